@@ -1,0 +1,31 @@
+# monopick: the two commands of the README, and helpers.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: run test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/cell run $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m ruff check cell trees drivers sim tests
+	$(BIN)/python -m mypy
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/python -m ruff check cell trees drivers sim tests
+	$(BIN)/python -m mypy
+
+bench: $(STAMP)
+	$(BIN)/cell bench sim $(ARGS)
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Zenoh bus: keys, session and codecs."""

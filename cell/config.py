@@ -1,0 +1,273 @@
+"""Cell configuration: one TOML file, validated at start, with errors that name the field."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterable
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
+PosFloat = Annotated[float, Field(gt=0)]
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; `field` names the offending key (dotted)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field = field
+        self.message = message
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, value: Any) -> Any:
+        """Reject NaN and infinity anywhere in the config."""
+        values = value if isinstance(value, list) else [value]
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError("must be a finite number")
+        return value
+
+
+class CellSection(_Model):
+    id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "demo"
+
+
+class PelletSection(_Model):
+    diameter: PosFloat = 0.020
+    length: PosFloat = 0.040
+    mass: PosFloat = 0.015
+
+
+class BusSecurity(_Model):
+    config_file: str | None = None  # a zenoh JSON5 file merged over the generated config
+
+
+class BusSection(_Model):
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    security: BusSecurity = BusSecurity()
+
+
+class StateMix(_Model):
+    standing: Annotated[float, Field(ge=0)] = 0.3
+    sleeping: Annotated[float, Field(ge=0)] = 0.45
+    slant: Annotated[float, Field(ge=0)] = 0.25
+
+    @model_validator(mode="after")
+    def _some(self) -> StateMix:
+        if self.standing + self.sleeping + self.slant <= 0:
+            raise ValueError("at least one state needs a positive weight")
+        return self
+
+
+class Lighting(_Model):
+    shadows: bool = True
+    light_elevation_deg: Annotated[list[float], Field(min_length=2, max_length=2)] = [35.0, 55.0]
+    shadow_strength: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.45, 0.7]
+    ambient: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.35, 0.5]
+    unevenness: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.2, 0.45]
+    noise_std: Annotated[float, Field(ge=0)] = 2.0
+
+
+class StationLayout(_Model):
+    """Station centres (x, y) on the table, in the world frame."""
+
+    robot_base: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.55, 0.0]
+    pick_area_size: PosFloat = 0.26
+    changeover: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.17, 0.32]
+    bin: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.34]
+    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.17, -0.32]
+    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, -0.33]
+    checkerboard: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.30, 0.0]
+
+
+class SimSection(_Model):
+    seed: Annotated[int, Field(ge=0)] = 0
+    pellets: Annotated[int, Field(ge=0, le=80)] = 10
+    mix: StateMix = StateMix()
+    cluster_fraction: Annotated[float, Field(ge=0, le=1)] = 0.4
+    size_spread: Annotated[float, Field(ge=0, le=0.2)] = 0.02
+    lighting: Lighting = Lighting()
+    layout: StationLayout = StationLayout()
+    real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
+    physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
+    gui: bool = False
+    grid_rows: Annotated[int, Field(ge=1, le=10)] = 3
+    grid_cols: Annotated[int, Field(ge=1, le=10)] = 4
+    grid_pitch: PosFloat = 0.045
+    holes: Annotated[int, Field(ge=1, le=12)] = 4
+    hole_pitch: PosFloat = 0.06
+    hole_clearance: PosFloat = 0.002
+    pipe_height: PosFloat = 0.03
+
+
+class WorkspaceBox(_Model):
+    min: Vec3 = [-0.45, -0.6, -0.005]
+    max: Vec3 = [0.6, 0.6, 0.9]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorkspaceBox:
+        if any(lo >= hi for lo, hi in zip(self.min, self.max, strict=True)):
+            raise ValueError("workspace min must be below max on every axis")
+        return self
+
+
+class RobotSection(_Model):
+    # LBR iiwa 14 R820 joint speed limits (85, 85, 100, 75, 130, 135, 135 deg/s).
+    max_velocity: Vec7 = [1.48, 1.48, 1.74, 1.30, 2.26, 2.35, 2.35]
+    max_acceleration: Vec7 = [8.0, 8.0, 8.0, 8.0, 10.0, 10.0, 10.0]
+    max_jerk: Vec7 = [80.0, 80.0, 80.0, 80.0, 100.0, 100.0, 100.0]
+    # Linear (Cartesian) motion limits of the tool centre point.
+    max_linear_velocity: PosFloat = 0.5
+    max_linear_acceleration: PosFloat = 2.0
+    max_linear_jerk: PosFloat = 20.0
+    workspace: WorkspaceBox = WorkspaceBox()
+    home: Vec7 = [0.0, 0.35, 0.0, -1.6, 0.0, 1.2, 0.0]
+    gripper_max_width: PosFloat = 0.085
+    gripper_default_force: PosFloat = 30.0
+    gripper_max_force: PosFloat = 80.0
+    state_rate_hz: Annotated[float, Field(ge=20)] = 50.0
+
+    @field_validator("max_velocity", "max_acceleration", "max_jerk")
+    @classmethod
+    def _positive(cls, value: list[float]) -> list[float]:
+        if any(v <= 0 for v in value):
+            raise ValueError("every joint limit must be positive")
+        return value
+
+
+class CameraSection(_Model):
+    width: Annotated[int, Field(ge=64, le=4096)] = 640
+    height: Annotated[int, Field(ge=48, le=4096)] = 480
+    fov_deg: Annotated[float, Field(gt=10, lt=120)] = 50.0
+    near: PosFloat = 0.02
+    far: PosFloat = 3.0
+    # True mount of the camera on the flange (sim only; perception must calibrate it).
+    mount_xyz: Vec3 = [-0.075, 0.0, 0.095]
+    mount_rpy: Vec3 = [0.0, 0.03, 1.5708]
+    capture_height: PosFloat = 0.40
+
+
+class PerceptionSection(_Model):
+    segmentation: Literal["nayar", "otsu"] = "nayar"
+    isolated: Literal["pca_svr", "svd"] = "pca_svr"
+    model_path: str | None = None
+    calibration_path: str | None = None
+    workers: Annotated[int, Field(ge=1, le=8)] = 1
+
+
+class BinPlacement(_Model):
+    drop_height: PosFloat = 0.15
+
+
+class GridPlacement(_Model):
+    rows: Annotated[int, Field(ge=1, le=10)] = 3
+    cols: Annotated[int, Field(ge=1, le=10)] = 4
+
+
+class HolePlacement(_Model):
+    approach_height: PosFloat = 0.05
+
+
+class PlacementSection(_Model):
+    mode: Literal["bin", "grid", "hole"] = "bin"
+    custom: str | None = None  # "package.module:factory" building a subtree of your own
+    bin: BinPlacement = BinPlacement()
+    grid: GridPlacement = GridPlacement()
+    hole: HolePlacement = HolePlacement()
+
+
+class TreeSection(_Model):
+    tick_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
+    retries: Annotated[int, Field(ge=0, le=10)] = 3
+    timeout_s: PosFloat = 30.0
+
+
+class CellConfig(_Model):
+    """The whole configuration of one cell."""
+
+    cell: CellSection = CellSection()
+    pellet: PelletSection = PelletSection()
+    bus: BusSection = BusSection()
+    sim: SimSection = SimSection()
+    robot: RobotSection = RobotSection()
+    camera: CameraSection = CameraSection()
+    perception: PerceptionSection = PerceptionSection()
+    placement: PlacementSection = PlacementSection()
+    tree: TreeSection = TreeSection()
+
+
+def _parse_value(text: str) -> Any:
+    """Parse a `--set` value as a TOML value, falling back to a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_set(data: dict[str, Any], assignment: str) -> None:
+    """Apply one `key.path=value` assignment to a nested dict in place."""
+    key, sep, value = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(key or assignment, "expected key=value")
+    parts = key.split(".")
+    node = data
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(key, f"'{part}' is not a table")
+        node = child
+    node[parts[-1]] = _parse_value(value.strip())
+
+
+def default_toml() -> str:
+    """The packaged default configuration file's text."""
+    return resources.files("cell").joinpath("default.toml").read_text()
+
+
+def load_config(path: str | Path | None = None, sets: Iterable[str] = ()) -> CellConfig:
+    """Load the packaged default, merge FILE over it, apply `--set`s and validate."""
+    data = tomllib.loads(default_toml())
+    if path is not None:
+        try:
+            override = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError("--config", f"no such file: {path}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("--config", f"{path} is not valid TOML: {exc}") from exc
+        _merge(data, override)
+    for assignment in sets:
+        apply_set(data, assignment)
+    return validate_config(data)
+
+
+def validate_config(data: dict[str, Any]) -> CellConfig:
+    """Validate a nested dict; raise ConfigError naming the first bad field."""
+    try:
+        return CellConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"])
+        raise ConfigError(field, err["msg"]) from exc
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value

@@ -1,0 +1,1 @@
+"""Robot and camera interfaces, the PyBullet KUKA driver and Ruckig motion."""

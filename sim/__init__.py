@@ -1,0 +1,1 @@
+"""Simulated cell: world, pellets, stations, lighting and ground truth."""

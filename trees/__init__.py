@@ -1,0 +1,1 @@
+"""Behaviour-tree stages, placement subtrees and the tree factory."""
