@@ -134,11 +134,26 @@ class RobotSection(_Model):
     max_linear_velocity: PosFloat = 0.5
     max_linear_acceleration: PosFloat = 2.0
     max_linear_jerk: PosFloat = 20.0
-    workspace: WorkspaceBox = WorkspaceBox()
+    # Orientation limits of linear moves (rotation about the slerp axis).
+    max_angular_velocity: PosFloat = 1.5
+    max_angular_acceleration: PosFloat = 6.0
+    max_angular_jerk: PosFloat = 60.0
+    # Joint position limits (LBR iiwa: +-170, +-120, +-170, +-120, +-170, +-120, +-175 deg).
+    min_position: Vec7 = [-2.967, -2.094, -2.967, -2.094, -2.967, -2.094, -3.054]
+    max_position: Vec7 = [2.967, 2.094, 2.967, 2.094, 2.967, 2.094, 3.054]
+    # The TCP box; min z 8 mm keeps the fingertips (8 mm below the TCP) off the table.
+    workspace: WorkspaceBox = WorkspaceBox(min=[-0.45, -0.6, 0.008], max=[0.6, 0.6, 0.9])
     home: Vec7 = [0.0, 0.35, 0.0, -1.6, 0.0, 1.2, 0.0]
+    # Flange -> TCP along the tool axis (flange z): the TCP sits between the finger pads.
+    tcp_offset: PosFloat = 0.112
     gripper_max_width: PosFloat = 0.085
     gripper_default_force: PosFloat = 30.0
     gripper_max_force: PosFloat = 80.0
+    gripper_speed: PosFloat = 0.15  # m/s of each finger while closing or opening
+    gripper_timeout: PosFloat = 1.0  # s of sim time before a gripper command gives up
+    gripper_holding_width: PosFloat = 0.003  # closed on something when wider than this
+    settle_tolerance: PosFloat = 2e-4  # rad: a move ends when every joint is this close
+    self_collision_margin: Annotated[float, Field(ge=0)] = 0.002
     state_rate_hz: Annotated[float, Field(ge=20)] = 50.0
 
     @field_validator("max_velocity", "max_acceleration", "max_jerk")
@@ -156,7 +171,8 @@ class CameraSection(_Model):
     near: PosFloat = 0.02
     far: PosFloat = 3.0
     # True mount of the camera on the flange (sim only; perception must calibrate it).
-    mount_xyz: Vec3 = [-0.075, 0.0, 0.095]
+    # Camera eye 0.077 m behind the TCP, to the side: the gripper stays out of view.
+    mount_xyz: Vec3 = [-0.075, 0.0, 0.035]
     mount_rpy: Vec3 = [0.0, 0.03, 1.5708]
     capture_height: PosFloat = 0.40
 

@@ -1,0 +1,33 @@
+"""Key expressions of bus contract v1; every key sits under `cell/<id>/`."""
+
+from __future__ import annotations
+
+CONTRACT_VERSION = 1
+
+ALIVE = "alive"
+ROBOT_STATE = "robot/state"
+ROBOT_MOVE = "robot/move"
+ROBOT_GRIPPER = "robot/gripper"
+ROBOT_ESTOP = "robot/estop"
+CAMERA_CAPTURE = "camera/capture"
+CAMERA_IMAGE = "camera/image"
+PERCEPTION_SEGMENT = "perception/segment"
+PERCEPTION_POSE = "perception/pose"
+PERCEPTION_DETECT = "perception/detect"
+PERCEPTION_HOLES = "perception/holes"
+PERCEPTION_OVERLAY = "perception/overlay"
+TREE_SNAPSHOT = "tree/snapshot"
+EVENTS = "events"
+METRICS = "metrics"
+SIM_TRUTH = "sim/truth"
+SIM_RESET = "sim/reset"
+
+
+def key(cell_id: str, suffix: str) -> str:
+    """The full key expression `cell/<id>/<suffix>`."""
+    return f"cell/{cell_id}/{suffix}"
+
+
+def alive(cell_id: str, component: str) -> str:
+    """The liveliness token key of one component (`driver`, `controller`, `perception/<w>`)."""
+    return key(cell_id, f"{ALIVE}/{component}")

@@ -1,0 +1,38 @@
+"""Open Zenoh sessions from the `bus` config section."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import zenoh
+
+from cell.config import BusSection
+
+logger = logging.getLogger(__name__)
+
+
+def zenoh_config(bus: BusSection, *, listen: bool) -> zenoh.Config:
+    """A zenoh.Config for this peer: listen on `bus.listen` if it is the first peer, else connect."""
+    if bus.security.config_file:
+        conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(bus.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    if listen and bus.mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
+        if bus.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
+    else:
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", json.dumps(bus.connect or bus.listen))
+    return conf
+
+
+def open_session(bus: BusSection, *, listen: bool = False) -> zenoh.Session:
+    """Open a session; the first peer (listen=True) binds the listen endpoints."""
+    conf = zenoh_config(bus, listen=listen)
+    logger.debug("opening zenoh session (listen=%s)", listen)
+    return zenoh.open(conf)

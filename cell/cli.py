@@ -1,0 +1,130 @@
+"""`cell`: the one console script of monopick (sim, bench, monitor, ...)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+
+from cell.config import CellConfig, ConfigError, load_config
+
+logger = logging.getLogger(__name__)
+
+EXIT_CONFIG = 2
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="TOML file merged over the default")
+    parser.add_argument(
+        "--set",
+        dest="sets",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        help="override one config value (repeatable), e.g. --set sim.pellets=20",
+    )
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        logger.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Start the simulated cell and its KUKA driver peer."""
+    from drivers.peer import main as sim_main
+
+    return sim_main(cfg, _stop_on_signals())
+
+
+def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Run a benchmark and print its figures."""
+    from sim.bench import print_report, run_sim_bench
+
+    print_report(run_sim_bench(cfg))
+    return 0
+
+
+def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Print every message on the cell's bus (read-only)."""
+    from cell.monitor import main as monitor_main
+
+    return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
+    parser = argparse.ArgumentParser(
+        prog="cell",
+        description="monopick: monocular-vision pellet picking cell over Zenoh.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="start the simulated cell and its KUKA driver peer")
+    _common(p)
+    p.add_argument("--seed", type=int, help="scene seed (sim.seed)")
+    p.add_argument("--pellets", type=int, help="number of pellets (sim.pellets)")
+    p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("bench", help="run a benchmark and print its figures")
+    _common(p)
+    p.add_argument("suite", nargs="?", default="sim", choices=["sim"], help="what to measure")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("monitor", help="print the cell's bus traffic (read-only subscriber)")
+    _common(p)
+    p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
+    p.set_defaults(func=cmd_monitor)
+    return parser
+
+
+def _sets_from_flags(args: argparse.Namespace) -> list[str]:
+    sets = list(args.sets)
+    for flag, key in (("seed", "sim.seed"), ("pellets", "sim.pellets")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            sets.append(f"{key}={value}")
+    if getattr(args, "gui", False):
+        sets.append("sim.gui=true")
+    return sets
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `cell` console script."""
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.log_level)
+    try:
+        cfg = load_config(args.config, _sets_from_flags(args))
+    except ConfigError as exc:
+        print(f"cell: invalid configuration: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    func: Callable[[argparse.Namespace, CellConfig], int] = args.func
+    return func(args, cfg)
+
+
+def _setup_logging(level: str) -> None:
+    from rich.console import Console
+    from rich.logging import RichHandler
+
+    logging.basicConfig(
+        level=level.upper(),
+        format="%(name)s: %(message)s",
+        handlers=[RichHandler(show_path=False, console=Console(stderr=True))],
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

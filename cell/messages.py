@@ -1,0 +1,201 @@
+"""Message models of bus contract v1; requests are validated here, errors name the field."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cell.bus.codec import BusError, decode_object
+
+Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
+Mat16 = Annotated[list[float], Field(min_length=16, max_length=16)]
+
+
+class Message(BaseModel):
+    """Base of every bus message: unknown fields are refused, numbers must be finite."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _finite(cls, value: Any) -> Any:
+        values = value if isinstance(value, list) else [value]
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError("must be a finite number")
+        return value
+
+
+class Reply(Message):
+    """Field common to every reply."""
+
+    model_config = ConfigDict(extra="allow")
+    ok: bool
+
+
+class ErrorBody(Message):
+    code: str
+    message: str
+
+
+class ErrorReply(Message):
+    """What every request that cannot be honoured gets; nothing is changed."""
+
+    ok: Literal[False] = False
+    error: ErrorBody
+
+
+class MoveRequest(Message):
+    """`robot/move`: a joint target or a TCP pose target; the reply comes when the motion ends."""
+
+    joints: Vec7 | None = None
+    pose: Vec7 | None = Field(None, description="TCP target [x, y, z, qx, qy, qz, qw] (world)")
+    linear: bool = Field(False, description="straight-line Cartesian path (pose targets only)")
+    speed: Annotated[float, Field(gt=0, le=1)] = 1.0
+    record: bool = Field(False, description="reply with the commanded trajectory samples")
+
+    @model_validator(mode="after")
+    def _one_target(self) -> MoveRequest:
+        if (self.joints is None) == (self.pose is None):
+            raise ValueError("give exactly one of 'joints' or 'pose'")
+        if self.linear and self.pose is None:
+            raise ValueError("'linear' needs a 'pose' target")
+        if self.pose is not None:
+            norm = math.sqrt(sum(v * v for v in self.pose[3:]))
+            if abs(norm - 1.0) > 1e-3:
+                raise ValueError(f"pose quaternion must be unit length (norm {norm:.4f})")
+        return self
+
+
+class GripperRequest(Message):
+    """`robot/gripper`: open, or close with a force in newtons."""
+
+    command: Literal["open", "close"]
+    force: Annotated[float, Field(gt=0)] | None = None
+
+
+class EstopMessage(Message):
+    """`robot/estop`: engage brakes the arm at once; motion is refused until release."""
+
+    engaged: bool
+    reason: str | None = None
+
+
+class ResetRequest(Message):
+    """`sim/reset`: rebuild the scene from a seed."""
+
+    seed: Annotated[int, Field(ge=0)]
+    pellets: Annotated[int, Field(ge=0, le=80)] | None = None
+
+
+class GripperState(Message):
+    width: float
+    holding: bool
+
+
+class RobotState(Message):
+    """`robot/state`: measured joint state, TCP pose, gripper and mode."""
+
+    stamp: float
+    q: Vec7
+    qd: Vec7
+    tcp: Vec7
+    gripper: GripperState
+    mode: Literal["idle", "moving", "estop", "fault"]
+
+
+class MoveReply(Message):
+    ok: Literal[True] = True
+    duration: float
+    state: RobotState
+    trajectory: dict[str, list[Any]] | None = None
+
+
+class GripperReply(Message):
+    ok: Literal[True] = True
+    width: float
+    holding: bool
+
+
+class FrameHeader(Message):
+    """Attachment of every frame: the flange pose from forward kinematics, not the camera's."""
+
+    model_config = ConfigDict(extra="allow")
+    frame_id: int
+    stamp: float
+    width: Annotated[int, Field(gt=0)]
+    height: Annotated[int, Field(gt=0)]
+    encoding: Literal["rgb8"] = "rgb8"
+    T_world_flange: Mat16
+
+
+class TruthPellet(Message):
+    model_config = ConfigDict(extra="allow")
+    id: int
+    position: Annotated[list[float], Field(min_length=3, max_length=3)]
+    quat: Annotated[list[float], Field(min_length=4, max_length=4)]
+    state: Literal["standing", "sleeping", "slant"]
+    location: Literal["pick_area", "gripper", "changeover", "bin", "grid", "hole", "table", "floor"]
+    slot: int | None = None
+
+
+class TruthCamera(Message):
+    K: Annotated[list[float], Field(min_length=9, max_length=9)]
+    T_world_camera: Mat16
+
+
+class TruthMount(Message):
+    T_flange_camera: Mat16
+
+
+class TruthReply(Message):
+    """`sim/truth` (sim only, for tests and benchmarks)."""
+
+    model_config = ConfigDict(extra="allow")
+    stamp: float
+    pellets: list[TruthPellet]
+    camera: TruthCamera
+    mount: TruthMount
+
+
+M = TypeVar("M", bound=Message)
+
+
+def parse(model: type[M], data: bytes | bytearray | None) -> M:
+    """Decode and validate a request payload, or raise BusError naming the bad field."""
+    obj = decode_object(data)
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err["loc"]) or "payload"
+        code = "unknown_field" if err["type"] == "extra_forbidden" else "invalid"
+        if err["type"] == "missing":
+            code = "missing_field"
+        raise BusError(code, f"{loc}: {err['msg']}") from exc
+
+
+SCHEMAS: dict[str, type[Message]] = {
+    "robot/state": RobotState,
+    "robot/move (request)": MoveRequest,
+    "robot/move (reply)": MoveReply,
+    "robot/gripper (request)": GripperRequest,
+    "robot/gripper (reply)": GripperReply,
+    "robot/estop": EstopMessage,
+    "camera/capture, camera/image (attachment)": FrameHeader,
+    "sim/truth (reply)": TruthReply,
+    "sim/reset (request)": ResetRequest,
+    "error reply": ErrorReply,
+}
+
+
+def json_schemas() -> dict[str, Any]:
+    """JSON Schema of every message, keyed by where it travels."""
+    return {name: model.model_json_schema() for name, model in SCHEMAS.items()}
+
+
+if __name__ == "__main__":
+    print(json.dumps(json_schemas(), indent=2, sort_keys=True))

@@ -1,0 +1,287 @@
+"""`cell sim`: the simulated cell and its KUKA driver as one Zenoh peer (bus contract v1)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from cell.bus import keys
+from cell.bus.codec import JSON, BusError, encode, error_reply
+from cell.bus.session import open_session
+from cell.config import CellConfig
+from cell.messages import EstopMessage, GripperRequest, MoveRequest, ResetRequest, parse
+from drivers.kinematics import mount_transform
+from drivers.motion import MotionError
+from drivers.sim_kuka import SimKuka, load_kuka
+from sim.render import intrinsics
+from sim.world import World
+
+logger = logging.getLogger(__name__)
+
+IDLE_STATE_PERIOD_S = 1.0
+POLL_EVERY_STEPS = 2
+
+
+@dataclass
+class _Action:
+    """A motion or gripper action in progress and the query waiting for its end."""
+
+    kind: str
+    query: zenoh.Query
+    record: bool = False
+    started_sim: float = 0.0
+
+
+class SimPeer:
+    """Serves robot/*, camera/*, sim/* of one cell from a PyBullet world, in lockstep."""
+
+    def __init__(self, cfg: CellConfig, session: zenoh.Session) -> None:
+        self.cfg = cfg
+        self.session = session
+        self.world = World(cfg, robot_loader=partial(load_kuka, cfg=cfg))
+        self.world.reset()
+        self.robot = SimKuka(self.world, cfg)
+        self.robot.on_reset()
+        self.K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+        self.frame_id = 0
+        self._k = partial(keys.key, cfg.cell.id)
+        self._pending: deque[tuple[str, zenoh.Query]] = deque()
+        self._action: _Action | None = None
+        self._last_state_wall = 0.0
+        self._steps_since_state = 0
+        self._state_every = max(1, int(round(cfg.sim.physics_hz / cfg.robot.state_rate_hz)))
+        self._queryables = {
+            name: session.declare_queryable(self._k(name))
+            for name in (
+                keys.ROBOT_MOVE,
+                keys.ROBOT_GRIPPER,
+                keys.CAMERA_CAPTURE,
+                keys.SIM_TRUTH,
+                keys.SIM_RESET,
+            )
+        }
+        self._estop_sub = session.declare_subscriber(self._k(keys.ROBOT_ESTOP))
+        self._state_pub = session.declare_publisher(self._k(keys.ROBOT_STATE), encoding=JSON)
+        self._image_pub = session.declare_publisher(self._k(keys.CAMERA_IMAGE))
+        self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, "driver"))
+        self._handlers: dict[str, Callable[[zenoh.Query], None]] = {
+            keys.ROBOT_MOVE: self._on_move,
+            keys.ROBOT_GRIPPER: self._on_gripper,
+            keys.CAMERA_CAPTURE: self._on_capture,
+            keys.SIM_TRUTH: self._on_truth,
+            keys.SIM_RESET: self._on_reset,
+        }
+        logger.info("sim driver ready: cell %s, %d pellets", cfg.cell.id, len(self.world.pellets))
+
+    # -- main loop -------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        """Serve until `stop` is set; physics advances only while an action runs."""
+        while not stop.is_set():
+            self._poll()
+            if self._action is not None:
+                self._advance()
+                continue
+            if self._pending:
+                name, query = self._pending.popleft()
+                self._dispatch(name, query)
+                continue
+            now = time.monotonic()
+            if now - self._last_state_wall >= IDLE_STATE_PERIOD_S:
+                self._publish_state()
+            time.sleep(0.001)
+
+    def close(self) -> None:
+        """Undeclare everything and close the world."""
+        for q in self._queryables.values():
+            q.undeclare()
+        self._token.undeclare()
+        self.world.close()
+
+    def _poll(self) -> None:
+        while (sample := self._estop_sub.try_recv()) is not None:
+            self._on_estop(sample.payload.to_bytes())
+        for name, queryable in self._queryables.items():
+            while (query := queryable.try_recv()) is not None:
+                if self._action is None:
+                    self._pending.append((name, query))
+                elif name in (keys.CAMERA_CAPTURE, keys.SIM_TRUTH):
+                    self._dispatch(name, query)  # answered between physics steps
+                else:
+                    busy = f"a {self._action.kind} action is in progress; retry when it ends"
+                    self._reply(query, error_reply("busy", busy))
+
+    def _dispatch(self, name: str, query: zenoh.Query) -> None:
+        try:
+            self._handlers[name](query)
+        except BusError as exc:
+            self._reply(query, exc.reply())
+        except MotionError as exc:
+            self._reply(query, error_reply(exc.code, exc.message))
+        except Exception as exc:  # a bug must not take the driver down; say what happened
+            logger.exception("request on %s failed", name)
+            self._reply(query, error_reply("internal", f"{type(exc).__name__}: {exc}"))
+
+    def _advance(self) -> None:
+        """Run a few physics steps of the current action, paced by the real-time factor."""
+        action = self._action
+        assert action is not None
+        wall0, sim0 = time.monotonic(), self.world.sim_time
+        for _ in range(POLL_EVERY_STEPS):
+            done = self.robot.step()
+            self._steps_since_state += 1
+            if self._steps_since_state >= self._state_every:
+                self._publish_state()
+            if done:
+                self._finish(action)
+                return
+        rtf = self.cfg.sim.real_time_factor
+        if rtf > 0:
+            ahead = (self.world.sim_time - sim0) / rtf - (time.monotonic() - wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+
+    def _finish(self, action: _Action) -> None:
+        self._action = None
+        self._publish_state()
+        state = self.robot.state()
+        if action.kind == "move":
+            if self.robot.interrupted:
+                self._reply(
+                    action.query,
+                    error_reply("estop", "motion interrupted by e-stop; the arm braked to rest"),
+                )
+                return
+            reply: dict[str, Any] = {
+                "ok": True,
+                "duration": self.world.sim_time - action.started_sim,
+                "state": state,
+            }
+            if action.record:
+                reply["trajectory"] = self.robot.last_trajectory_dict()
+            self._reply(action.query, reply)
+        else:
+            g = state["gripper"]
+            self._reply(action.query, {"ok": True, "width": g["width"], "holding": g["holding"]})
+
+    # -- handlers --------------------------------------------------------------------------
+    def _on_move(self, query: zenoh.Query) -> None:
+        req = parse(MoveRequest, _payload(query))
+        if req.joints is not None:
+            self.robot.begin_move_joints(np.asarray(req.joints), req.speed)
+        else:
+            assert req.pose is not None
+            self.robot.begin_move_pose(np.asarray(req.pose), req.linear, req.speed)
+        self._action = _Action("move", query, req.record, self.world.sim_time)
+
+    def _on_gripper(self, query: zenoh.Query) -> None:
+        req = parse(GripperRequest, _payload(query))
+        force = req.force if req.force is not None else self.cfg.robot.gripper_default_force
+        if force > self.cfg.robot.gripper_max_force:
+            raise BusError(
+                "out_of_range",
+                f"force: {force} N exceeds robot.gripper_max_force "
+                f"{self.cfg.robot.gripper_max_force} N",
+            )
+        self.robot.begin_gripper(req.command, force)
+        self._action = _Action("gripper", query, False, self.world.sim_time)
+
+    def _on_capture(self, query: zenoh.Query) -> None:
+        cam = self.cfg.camera
+        rgb = self.world.render(
+            self.robot.camera_pose_true(), cam.width, cam.height, cam.fov_deg, cam.near, cam.far,
+            self.frame_id,
+        )
+        header = {
+            "frame_id": self.frame_id,
+            "stamp": self.world.sim_time,
+            "width": cam.width,
+            "height": cam.height,
+            "encoding": "rgb8",
+            "T_world_flange": self.robot.flange_pose().reshape(-1).tolist(),
+        }
+        self.frame_id += 1
+        data, attachment = np.ascontiguousarray(rgb, dtype=np.uint8).tobytes(), encode(header)
+        query.reply(query.key_expr, data, attachment=attachment)
+        query.drop()
+        self._image_pub.put(data, attachment=attachment)
+
+    def _on_truth(self, query: zenoh.Query) -> None:
+        T_fc = mount_transform(self.cfg)
+        self._reply(
+            query,
+            {
+                "ok": True,
+                "stamp": self.world.sim_time,
+                "pellets": self.world.truth_pellets(),
+                "camera": {
+                    "K": self.K.reshape(-1).tolist(),
+                    "T_world_camera": self.robot.camera_pose_true().reshape(-1).tolist(),
+                },
+                "mount": {"T_flange_camera": T_fc.reshape(-1).tolist()},
+                "layout": self.world.layout(),
+                "robot": self.robot.state(),
+            },
+        )
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        req = parse(ResetRequest, _payload(query))
+        if self.robot.mode == "estop":
+            raise BusError("estop", "e-stop engaged: release it before a reset")
+        self.world.reset(req.seed, req.pellets)
+        self.robot.on_reset()
+        self.frame_id = 0
+        self._publish_state()
+        self._reply(query, {"ok": True, "seed": req.seed, "pellets": len(self.world.pellets)})
+
+    def _on_estop(self, payload: bytes) -> None:
+        try:
+            msg = parse(EstopMessage, payload)
+        except BusError as exc:
+            logger.warning("ignored malformed e-stop message: %s", exc.message)
+            return
+        if msg.engaged:
+            logger.warning("e-stop engaged%s", f": {msg.reason}" if msg.reason else "")
+            self.robot.engage_estop()
+            if self._action is not None and self._action.kind == "gripper":
+                self.robot.cancel_gripper()
+                action, self._action = self._action, None
+                self._reply(action.query, error_reply("estop", "gripper action stopped by e-stop"))
+        else:
+            logger.info("e-stop released")
+            self.robot.release_estop()
+        self._publish_state()
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _publish_state(self) -> None:
+        self._steps_since_state = 0
+        self._last_state_wall = time.monotonic()
+        self._state_pub.put(encode(self.robot.state()))
+
+    def _reply(self, query: zenoh.Query, obj: dict[str, Any]) -> None:
+        query.reply(query.key_expr, encode(obj), encoding=JSON)
+        query.drop()
+
+
+def _payload(query: zenoh.Query) -> bytes | None:
+    return query.payload.to_bytes() if query.payload is not None else None
+
+
+def main(cfg: CellConfig, stop: threading.Event | None = None) -> int:
+    """Run the sim driver peer until stopped (SIGINT/SIGTERM or `stop`)."""
+    stop = stop or threading.Event()
+    with open_session(cfg.bus, listen=True) as session:
+        peer = SimPeer(cfg, session)
+        try:
+            peer.run(stop)
+        finally:
+            peer.close()
+    return 0

@@ -1,0 +1,74 @@
+"""Config loading, overrides and errors that name the field."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cell.config import ConfigError, load_config
+
+
+def test_default_loads_and_matches_design() -> None:
+    cfg = load_config()
+    assert cfg.cell.id == "demo"
+    assert cfg.bus.listen == ["tcp/127.0.0.1:7447"]
+    assert cfg.placement.mode == "bin"
+    assert cfg.pellet.diameter == pytest.approx(0.020)
+
+
+def test_file_and_set_overrides(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text('[sim]\npellets = 7\n[cell]\nid = "line2"\n')
+    cfg = load_config(f, ["sim.seed=42", "placement.mode=hole", "robot.home=[0,0,0,-1,0,1,0]"])
+    assert (cfg.sim.pellets, cfg.cell.id, cfg.sim.seed) == (7, "line2", 42)
+    assert cfg.placement.mode == "hole"
+    assert cfg.robot.home[3] == -1
+
+
+@pytest.mark.parametrize(
+    ("assignment", "field"),
+    [
+        ("sim.pellets=-3", "sim.pellets"),
+        ("placement.mode=drawer", "placement.mode"),
+        ("robot.max_velocity=[1,2]", "robot.max_velocity"),
+        ("robot.max_jerk=[1,1,1,1,1,1,0]", "robot.max_jerk"),
+        ("sim.mix.standing=nan", "sim.mix.standing"),
+        ("bogus.key=1", "bogus"),
+        ("robot.workspace.min=[1,1,1]", "robot.workspace"),
+        ("cell.id='bad id!'", "cell.id"),
+    ],
+)
+def test_bad_values_name_the_field(assignment: str, field: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(sets=[assignment])
+    assert info.value.field == field
+
+
+def test_bad_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sim\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_cli_exits_2_naming_the_field() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "cell.cli", "sim", "--set", "sim.physics_hz=5"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "sim.physics_hz" in proc.stderr
+
+
+def test_cli_help_lists_commands() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "cell.cli", "--help"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0
+    for command in ("sim", "bench", "monitor"):
+        assert command in proc.stdout

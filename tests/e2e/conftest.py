@@ -1,0 +1,81 @@
+"""Fixtures that start real `cell` processes on loopback and a Zenoh session to talk to them."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from cell.bus.client import wait_alive
+from cell.bus.session import open_session
+from cell.config import BusSection
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    """A TCP port free on loopback right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Cell:
+    """A running cell process and a session connected to its bus."""
+
+    proc: subprocess.Popen[bytes]
+    session: zenoh.Session
+    cell_id: str
+    endpoint: str
+    log: Path
+
+    def key(self, suffix: str) -> str:
+        return f"cell/{self.cell_id}/{suffix}"
+
+
+def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t") -> Cell:
+    """Start `cell <command>` listening on a free loopback port; wait for the driver token."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp / f"{command}.log"
+    args = [
+        sys.executable, "-m", "cell.cli", command,
+        "--set", f"cell.id={json.dumps(cell_id)}",
+        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
+        *[a for s in sets for a in ("--set", s)],
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+    session = open_session(BusSection(listen=[], connect=[endpoint]))
+    if not wait_alive(session, f"cell/{cell_id}/alive/driver", timeout=60):
+        proc.kill()
+        session.close()
+        raise RuntimeError(f"driver never came up; log:\n{log.read_text()[-3000:]}")
+    return Cell(proc, session, cell_id, endpoint, log)
+
+
+def stop_cell(cell: Cell) -> None:
+    """Stop the process (SIGTERM, then kill) and close the session."""
+    cell.session.close()
+    cell.proc.terminate()
+    try:
+        cell.proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        cell.proc.kill()
+        cell.proc.wait(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def sim_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
+    """`cell sim` as a separate process with a small seeded scene."""
+    cell = start_cell(tmp_path_factory.mktemp("sim"), "sim", "sim.pellets=4", "sim.seed=1")
+    yield cell
+    stop_cell(cell)

@@ -1,0 +1,282 @@
+"""`cell sim` as a separate process, driven over Zenoh from this test process only."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from cell.bus.client import request, request_json
+from cell.bus.codec import encode
+from cell.config import load_config
+from tests.e2e.conftest import Cell
+
+pytestmark = pytest.mark.e2e
+
+CFG = load_config()
+VMAX = np.array(CFG.robot.max_velocity)
+AMAX = np.array(CFG.robot.max_acceleration)
+JMAX = np.array(CFG.robot.max_jerk)
+HOME = CFG.robot.home
+
+
+def move(cell: Cell, timeout: float = 60.0, **req: Any) -> dict[str, Any]:
+    return request_json(cell.session, cell.key("robot/move"), req, timeout=timeout)
+
+
+def grip(cell: Cell, command: str, **kw: Any) -> dict[str, Any]:
+    return request_json(cell.session, cell.key("robot/gripper"), {"command": command, **kw})
+
+
+def truth(cell: Cell) -> dict[str, Any]:
+    return request_json(cell.session, cell.key("sim/truth"), {})
+
+
+def reset(cell: Cell, seed: int, pellets: int) -> dict[str, Any]:
+    return request_json(cell.session, cell.key("sim/reset"), {"seed": seed, "pellets": pellets})
+
+
+class StateLog:
+    """Collects robot/state samples in the background."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.samples: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        import json
+
+        with self._lock:
+            self.samples.append(json.loads(sample.payload.to_bytes()))
+
+    def take(self) -> list[dict[str, Any]]:
+        with self._lock:
+            out, self.samples = self.samples, []
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def tool_down(yaw: float) -> list[float]:
+    """Quaternion of a TCP pointing straight down, its x axis at `yaw` about +z."""
+    # R = Rz(yaw) @ Rx(pi)
+    half = yaw / 2
+    return [math.cos(half), math.sin(half), 0.0, 0.0]
+
+
+def check_limits(traj: dict[str, list[Any]], speed: float = 1.0) -> None:
+    t = np.asarray(traj["t"])
+    q = np.asarray(traj["q"])
+    qd, qdd = np.asarray(traj["qd"]), np.asarray(traj["qdd"])
+    dt = float(np.median(np.diff(t)))
+    tol = 1.0 + 1e-3
+    assert np.all(np.abs(qd) <= VMAX * speed * tol + 1e-9)
+    assert np.all(np.abs(qdd) <= AMAX * speed**2 * tol + 1e-9)
+    # finite differences of the sampled positions: the samples themselves obey the limits
+    v = np.diff(q, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(qdd, axis=0) / dt
+    assert np.all(np.abs(v) <= VMAX * speed * tol + 1e-6)
+    assert np.all(np.abs(a) <= AMAX * speed**2 * tol + 1e-3)
+    assert np.all(np.abs(j) <= JMAX * speed**3 * tol + 1e-2)
+
+
+def test_driver_liveliness_and_state(sim_cell: Cell) -> None:
+    replies = list(sim_cell.session.liveliness().get(sim_cell.key("alive/**"), timeout=2.0))
+    keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+    assert sim_cell.key("alive/driver") in keys
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    deadline = time.monotonic() + 5
+    while not log.samples and time.monotonic() < deadline:
+        time.sleep(0.05)
+    log.close()
+    state = log.take()[0]
+    assert len(state["q"]) == 7 and len(state["tcp"]) == 7 and state["mode"] == "idle"
+
+
+def test_joint_moves_converge_within_limits(sim_cell: Cell) -> None:
+    targets = [
+        [0.3, 0.5, -0.2, -1.4, 0.2, 1.1, 0.4],
+        [-0.4, 0.2, 0.3, -1.9, -0.3, 0.9, -0.6],
+        HOME,
+    ]
+    for speed, target in zip([1.0, 0.5, 1.0], targets, strict=True):
+        reply = move(sim_cell, joints=target, speed=speed, record=True)
+        assert reply["ok"], reply
+        assert np.max(np.abs(np.subtract(reply["state"]["q"], target))) < 1e-3
+        check_limits(reply["trajectory"], speed)
+        assert reply["duration"] > 0
+
+
+def test_linear_move_stays_on_line(sim_cell: Cell) -> None:
+    a = np.array([0.0, -0.08, 0.12])
+    b = np.array([0.0, 0.10, 0.12])
+    quat = tool_down(0.0)
+    assert move(sim_cell, pose=[*a, *quat])["ok"]
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    reply = move(sim_cell, pose=[*b, *quat], linear=True, record=True)
+    time.sleep(0.2)
+    log.close()
+    assert reply["ok"], reply
+    check_limits(reply["trajectory"])
+    pts = np.array([s["tcp"][:3] for s in log.take()])
+    assert len(pts) >= 10
+    u = (b - a) / np.linalg.norm(b - a)
+    rel = pts - a
+    dev = np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)
+    assert dev.max() < 1e-3, f"max deviation {dev.max() * 1e3:.2f} mm"
+    assert np.linalg.norm(np.asarray(reply["state"]["tcp"][:3]) - b) < 1e-3
+
+
+def _isolated(t: dict[str, Any], state: str) -> dict[str, Any] | None:
+    for pel in t["pellets"]:
+        if pel["state"] == state and not pel["touching"] and pel["location"] == "pick_area":
+            x, y = pel["position"][:2]
+            if abs(x) < 0.09 and abs(y) < 0.09:
+                return pel
+    return None
+
+
+def _axis_yaw(quat: list[float]) -> float:
+    x, y, z, w = quat
+    # pellet axis = body z axis
+    ax = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    return math.atan2(ax[1], ax[0])
+
+
+def _pick_and_carry(cell: Cell, pel: dict[str, Any]) -> None:
+    pos = np.asarray(pel["position"])
+    yaw = _axis_yaw(pel["quat"]) if pel["state"] == "sleeping" else 0.0
+    quat = tool_down(yaw)
+    grasp_z = pos[2] if pel["state"] == "sleeping" else pos[2] + 0.005
+    assert grip(cell, "open")["ok"]
+    assert move(cell, pose=[pos[0], pos[1], grasp_z + 0.10, *quat])["ok"]
+    assert move(cell, pose=[pos[0], pos[1], grasp_z, *quat], linear=True, speed=0.5)["ok"]
+    closed = grip(cell, "close", force=30.0)
+    assert closed["ok"] and closed["holding"], closed
+    up = move(cell, pose=[pos[0], pos[1], grasp_z + 0.12, *quat], linear=True, speed=0.5)
+    assert up["ok"], up
+    mid = next(p for p in truth(cell)["pellets"] if p["id"] == pel["id"])
+    assert mid["position"][2] - pos[2] >= 0.05
+    assert mid["location"] == "gripper"
+    dest = [pos[0] - 0.2, pos[1] + 0.22, grasp_z + 0.12]
+    assert np.linalg.norm(np.subtract(dest, [pos[0], pos[1], grasp_z + 0.12])) >= 0.3 - 1e-9
+    assert move(cell, pose=[*dest, *quat])["ok"]
+    after = next(p for p in truth(cell)["pellets"] if p["id"] == pel["id"])
+    assert after["location"] == "gripper", after
+    assert np.linalg.norm(np.subtract(after["position"][:2], dest[:2])) < 0.03
+    assert after["position"][2] - pos[2] >= 0.05
+    assert grip(cell, "open")["ok"]
+    assert move(cell, joints=HOME)["ok"]
+
+
+@pytest.mark.parametrize("state", ["standing", "sleeping"])
+def test_physical_pick(sim_cell: Cell, state: str) -> None:
+    for seed in range(40):
+        reset(sim_cell, seed, 3)
+        pel = _isolated(truth(sim_cell), state)
+        if pel is not None:
+            break
+    else:
+        pytest.fail(f"no seed gave an isolated {state} pellet")
+    _pick_and_carry(sim_cell, pel)
+
+
+def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
+    assert move(sim_cell, joints=[-1.2, 0.3, 0, -1.6, 0, 1.2, 0])["ok"]
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    replies = sim_cell.session.get(
+        sim_cell.key("robot/move"),
+        payload=encode({"joints": [1.2, 0.6, 0.3, -1.0, 0.4, 1.0, 0.5]}),
+        timeout=30.0,
+    )
+    deadline = time.monotonic() + 20
+    fast = False
+    while time.monotonic() < deadline and not fast:
+        fast = any(np.max(np.abs(s["qd"])) > 0.5 for s in log.samples)
+        time.sleep(0.001)
+    assert fast, "the arm never got going"
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": True, "reason": "test"}))
+    reply = next(iter(replies))
+    import json
+
+    body = json.loads(reply.ok.payload.to_bytes())
+    assert body["ok"] is False and body["error"]["code"] == "estop"
+    time.sleep(0.3)
+    states = log.take()
+    log.close()
+    engaged = next(s for s in states if s["mode"] == "estop")
+    stopped = next(
+        s for s in states if s["stamp"] >= engaged["stamp"] and np.max(np.abs(s["qd"])) < 1e-2
+    )
+    assert stopped["stamp"] - engaged["stamp"] <= 0.5
+    refused = move(sim_cell, joints=HOME)
+    assert refused["ok"] is False and refused["error"]["code"] == "estop"
+    refused = grip(sim_cell, "open")
+    assert refused["ok"] is False and refused["error"]["code"] == "estop"
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": False}))
+    time.sleep(0.2)
+    assert move(sim_cell, joints=HOME)["ok"]
+
+
+BAD_MOVES: list[tuple[bytes, str]] = [
+    (b"", "malformed"),
+    (b"not json", "malformed"),
+    (b"[1, 2, 3]", "malformed"),
+    (b'{"joints": [0, 0, 0, NaN, 0, 0, 0]}', "malformed"),
+    (b'{"joints": [0, 0, 0, 0, 0, 0]}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "sped": 1}', "unknown_field"),
+    (b'{"speed": 0.5}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "pose": [0, 0, 0.2, 1, 0, 0, 0]}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "speed": 0}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "speed": 1.5}', "invalid"),
+    (b'{"joints": ["a", 0, 0, -1, 0, 1, 0]}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 3.5]}', "out_of_limits"),
+    (b'{"joints": [0, 2.5, 0, -1, 0, 1, 0]}', "out_of_limits"),
+    (b'{"pose": [0, 0, 0.2, 0.5, 0.5, 0, 0]}', "invalid"),
+    (b'{"pose": [0.1, 0.1, -0.1, 1, 0, 0, 0]}', "outside_workspace"),
+    (b'{"pose": [0.58, 0.58, 0.05, 1, 0, 0, 0]}', "unreachable"),
+    (b'{"joints": [0, 0.5, 0, -2.09, 0, -2.09, 0]}', "self_collision"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "linear": true}', "invalid"),
+]
+BAD_GRIPPER: list[tuple[bytes, str]] = [
+    (b'{"command": "squeeze"}', "invalid"),
+    (b'{"command": "close", "force": -5}', "invalid"),
+    (b'{"command": "close", "force": 5000}', "out_of_range"),
+    (b"{}", "missing_field"),
+]
+BAD_RESET: list[tuple[bytes, str]] = [
+    (b'{"seed": -1}', "invalid"),
+    (b'{"seed": 1, "pellets": 1000}', "invalid"),
+]
+
+
+def test_bad_requests_get_structured_errors(sim_cell: Cell) -> None:
+    import json
+
+    assert move(sim_cell, joints=HOME)["ok"]
+    before = truth(sim_cell)
+    cases = (
+        [("robot/move", p, c) for p, c in BAD_MOVES]
+        + [("robot/gripper", p, c) for p, c in BAD_GRIPPER]
+        + [("sim/reset", p, c) for p, c in BAD_RESET]
+    )
+    for suffix, payload, code in cases:
+        raw = request(sim_cell.session, sim_cell.key(suffix), payload or None, timeout=10)
+        body = json.loads(raw.payload)
+        assert body["ok"] is False, (suffix, payload, body)
+        assert body["error"]["code"] == code, (suffix, payload, body)
+        assert body["error"]["message"]
+    after = truth(sim_cell)
+    assert np.allclose(before["robot"]["q"], after["robot"]["q"], atol=1e-9)
+    for p0, p1 in zip(before["pellets"], after["pellets"], strict=True):
+        assert np.allclose(p0["position"], p1["position"], atol=1e-9)
+    # a good request is still served
+    assert move(sim_cell, joints=HOME)["ok"]
