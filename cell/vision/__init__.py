@@ -1,0 +1,1 @@
+"""Vision: calibration, segmentation, pose and holes, as pure functions."""

@@ -1,0 +1,166 @@
+"""Camera calibration: Zhang intrinsics, eye-in-hand mount, table plane; saved as JSON."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cell.vision.camera import CameraModel, camera_from_flange
+
+CALIBRATION_VERSION = 1
+
+
+class CalibrationError(ValueError):
+    """A calibration that cannot be computed, read, or used with this camera."""
+
+
+@dataclass
+class Calibration:
+    """What perception needs to map pixels to the world, with its quality figures."""
+
+    K: list[float]
+    dist: list[float]
+    width: int
+    height: int
+    T_flange_camera: list[float]
+    table_z: float
+    rms_px: float
+    views: int
+    hand_eye_residual_mm: float
+    date: str
+    version: int = CALIBRATION_VERSION
+
+    def camera(self, T_world_flange: np.ndarray) -> CameraModel:
+        """The camera model of a frame taken at this flange pose."""
+        return camera_from_flange(
+            np.asarray(self.K).reshape(3, 3), np.asarray(self.dist),
+            np.asarray(T_world_flange).reshape(4, 4), np.asarray(self.T_flange_camera).reshape(4, 4),
+        )
+
+    def check_fits(self, width: int, height: int) -> None:
+        """Raise CalibrationError if frames of this size cannot use this calibration."""
+        if (width, height) != (self.width, self.height):
+            raise CalibrationError(
+                f"calibration is for {self.width}x{self.height} frames, camera gives "
+                f"{width}x{height}: run `cell calibrate` again"
+            )
+
+    def save(self, path: str | Path) -> None:
+        """Write as JSON."""
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(asdict(self), indent=2))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Calibration:
+        """Read and check a calibration JSON file."""
+        try:
+            data = json.loads(Path(path).read_text())
+            cal = cls(**data)
+        except FileNotFoundError as exc:
+            raise CalibrationError(f"no calibration at {path}: run `cell calibrate`") from exc
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(f"{path} is not a monopick calibration: {exc}") from exc
+        if cal.version != CALIBRATION_VERSION:
+            raise CalibrationError(f"{path}: calibration version {cal.version} is not supported")
+        if len(cal.K) != 9 or len(cal.T_flange_camera) != 16:
+            raise CalibrationError(f"{path}: K needs 9 numbers and T_flange_camera 16")
+        if not all(math.isfinite(v) for v in [*cal.K, *cal.dist, *cal.T_flange_camera]):
+            raise CalibrationError(f"{path}: calibration holds non-finite numbers")
+        return cal
+
+
+def board_points(pattern: tuple[int, int], square: float) -> np.ndarray:
+    """Inner-corner coordinates (N, 3) of a checkerboard in its own frame (z = 0)."""
+    cols, rows = pattern
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2).astype(np.float32)
+    return np.c_[grid * square, np.zeros(len(grid), np.float32)]
+
+
+def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | None:
+    """Sub-pixel inner corners (N, 2) of a checkerboard, or None if not all are seen."""
+    img = gray.astype(np.uint8)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, corners = cv2.findChessboardCorners(img, pattern, flags=flags)
+    if not ok:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 60, 1e-4)
+    corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), criteria)
+    return corners.reshape(-1, 2)
+
+
+def _rt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return T[:3, :3], T[:3, 3:4]
+
+
+def calibrate(
+    corners: list[np.ndarray],
+    flange_poses: list[np.ndarray],
+    pattern: tuple[int, int],
+    square: float,
+    image_size: tuple[int, int],
+    board_thickness: float = 0.0,
+) -> Calibration:
+    """Zhang's method for K and distortion, then hand-eye (eye-in-hand) and the table plane."""
+    if len(corners) < 3 or len(corners) != len(flange_poses):
+        raise CalibrationError(f"need >= 3 views with corners and flange poses, got {len(corners)}")
+    obj = board_points(pattern, square)
+    objs = [obj] * len(corners)
+    imgs = [c.reshape(-1, 1, 2).astype(np.float32) for c in corners]
+    flags = cv2.CALIB_FIX_K3
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, image_size, None, None, flags=flags)
+    R_g2b = [np.asarray(T)[:3, :3] for T in flange_poses]
+    t_g2b = [np.asarray(T)[:3, 3] for T in flange_poses]
+    R_t2c = [cv2.Rodrigues(r)[0] for r in rvecs]
+    t_t2c = [np.asarray(t).reshape(3) for t in tvecs]
+    R_c2g, t_c2g = cv2.calibrateHandEye(R_g2b, t_g2b, R_t2c, t_t2c, method=cv2.CALIB_HAND_EYE_PARK)
+    T_fc = np.eye(4)
+    T_fc[:3, :3], T_fc[:3, 3] = R_c2g, np.asarray(t_c2g).reshape(3)
+    # the board must come out at one place in the world from every view
+    boards = []
+    for T_wf, R, t in zip(flange_poses, R_t2c, t_t2c, strict=True):
+        T_cb = np.eye(4)
+        T_cb[:3, :3], T_cb[:3, 3] = R, t
+        boards.append(np.asarray(T_wf) @ T_fc @ T_cb)
+    origins = np.array([B[:3, 3] for B in boards])
+    residual = float(np.linalg.norm(origins - origins.mean(axis=0), axis=1).mean() * 1000)
+    corner_world = np.vstack([(B[:3, :3] @ obj.T).T + B[:3, 3] for B in boards])
+    table_z = float(np.median(corner_world[:, 2]) - board_thickness)
+    return Calibration(
+        K=K.reshape(-1).tolist(), dist=np.asarray(dist).reshape(-1).tolist(),
+        width=image_size[0], height=image_size[1], T_flange_camera=T_fc.reshape(-1).tolist(),
+        table_z=table_z, rms_px=float(rms), views=len(corners),
+        hand_eye_residual_mm=residual, date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    )
+
+
+def view_poses(
+    target: np.ndarray, count: int, distance: float, seed: int = 0,
+    elevation_deg: tuple[float, float] = (40.0, 65.0),
+) -> list[np.ndarray]:
+    """Camera poses (4x4, OpenCV convention) looking at `target` from tilted directions."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(count):
+        az = 2 * math.pi * k / count + rng.uniform(-0.2, 0.2)
+        el = math.radians(rng.uniform(*elevation_deg))
+        eye = target + distance * np.array(
+            [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+        )
+        z = target - eye
+        z /= np.linalg.norm(z)
+        roll = rng.uniform(-0.4, 0.4)
+        up = np.array([math.cos(az + math.pi / 2 + roll), math.sin(az + math.pi / 2 + roll), 0.0])
+        x = np.cross(up, z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        T = np.eye(4)
+        T[:3, :3] = np.c_[x, y, z]
+        T[:3, 3] = eye
+        out.append(T)
+    return out

@@ -1,0 +1,69 @@
+"""Pinhole camera model: projection, back-projection and pixel-to-plane intersection."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics K (3x3), distortion and the OpenCV camera pose in the world (4x4)."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    T_world_camera: np.ndarray
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in the world."""
+        return self.T_world_camera[:3, 3]
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted normalised image coordinates (N, 2) of pixels (N, 2)."""
+        pts = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
+        if not np.any(self.dist):
+            k_inv = np.linalg.inv(self.K)
+            h = np.c_[pts.reshape(-1, 2), np.ones(len(pts))] @ k_inv.T
+            return h[:, :2] / h[:, 2:3]
+        return cv2.undistortPoints(pts, self.K, self.dist).reshape(-1, 2)
+
+    def rays(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit ray directions in the world (N, 3) through pixels (N, 2)."""
+        xy = self.undistort(pixels)
+        d_cam = np.c_[xy, np.ones(len(xy))]
+        d = d_cam @ self.T_world_camera[:3, :3].T
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def pixel_to_plane(self, pixels: np.ndarray, z: float | np.ndarray) -> np.ndarray:
+        """World points (N, 3) where the rays of pixels (N, 2) meet the plane(s) z = const."""
+        d = self.rays(np.atleast_2d(pixels))
+        c = self.center
+        s = (np.asarray(z, np.float64) - c[2]) / d[:, 2]
+        return c + d * s[:, None]
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of world points (N, 3)."""
+        T_cw = np.linalg.inv(self.T_world_camera)
+        pts = np.atleast_2d(np.asarray(points, np.float64))
+        rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
+        px, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T_cw[:3, 3], self.K, self.dist)
+        return px.reshape(-1, 2)
+
+    def depth_of(self, point: np.ndarray) -> float:
+        """Distance of a world point along the optical axis."""
+        T_cw = np.linalg.inv(self.T_world_camera)
+        return float((T_cw[:3, :3] @ np.asarray(point) + T_cw[:3, 3])[2])
+
+    def focal(self) -> float:
+        """Mean focal length in pixels."""
+        return float((self.K[0, 0] + self.K[1, 1]) / 2)
+
+
+def camera_from_flange(
+    K: np.ndarray, dist: np.ndarray, T_world_flange: np.ndarray, T_flange_camera: np.ndarray
+) -> CameraModel:
+    """The camera of a frame: its flange pose (from the header) times the calibrated mount."""
+    return CameraModel(np.asarray(K), np.asarray(dist), T_world_flange @ T_flange_camera)

@@ -1,0 +1,83 @@
+"""Pellet geometry seen through the camera: silhouettes, axis angles and plane mappings."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from cell.vision.camera import CameraModel
+
+RIM_POINTS = 24
+
+
+def axis_vector(yaw: float, inclination: float) -> np.ndarray:
+    """Unit axis of a pellet with a yaw about +z and an inclination above the table."""
+    c = math.cos(inclination)
+    return np.array([c * math.cos(yaw), c * math.sin(yaw), math.sin(inclination)])
+
+
+def cylinder_rims(
+    center: np.ndarray, axis: np.ndarray, diameter: float, length: float, n: int = RIM_POINTS
+) -> np.ndarray:
+    """Points (2n, 3) on the two end rims of a cylinder."""
+    axis = axis / np.linalg.norm(axis)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = (np.outer(np.cos(ang), u) + np.outer(np.sin(ang), v)) * (diameter / 2)
+    ends = [center + axis * (length / 2), center - axis * (length / 2)]
+    return np.vstack([e + ring for e in ends])
+
+
+def silhouette(
+    cam: CameraModel, center: np.ndarray, axis: np.ndarray, diameter: float, length: float
+) -> np.ndarray:
+    """Image polygon (M, 2) of a cylinder's silhouette: the hull of its projected rims."""
+    px = cam.project(cylinder_rims(center, axis, diameter, length))
+    return cv2.convexHull(px.astype(np.float32)).reshape(-1, 2)
+
+
+def polygon_centroid(poly: np.ndarray) -> np.ndarray:
+    """Area centroid of a polygon (M, 2)."""
+    m = cv2.moments(poly.astype(np.float32))
+    if abs(m["m00"]) < 1e-9:
+        return np.asarray(poly, np.float64).mean(axis=0)
+    return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+
+
+def image_angle_to_yaw(cam: CameraModel, pixel: np.ndarray, angle: float, z: float) -> float:
+    """World yaw in [0, π) of an image direction `angle` (rad, atan2(dv, du)) at a pixel."""
+    step = 10.0
+    a = np.asarray(pixel, np.float64)
+    d = np.array([math.cos(angle), math.sin(angle)]) * step
+    w = cam.pixel_to_plane(np.vstack([a - d, a + d]), z)
+    return wrap_pi(math.atan2(w[1, 1] - w[0, 1], w[1, 0] - w[0, 0]))
+
+
+def yaw_to_image_angle(cam: CameraModel, point: np.ndarray, yaw: float) -> float:
+    """Image direction angle in [0, π) of a world yaw at a world point."""
+    d = np.array([math.cos(yaw), math.sin(yaw), 0.0]) * 0.005
+    px = cam.project(np.vstack([point - d, point + d]))
+    return wrap_pi(math.atan2(px[1, 1] - px[0, 1], px[1, 0] - px[0, 0]))
+
+
+def wrap_pi(angle: float) -> float:
+    """An axis angle folded into [0, π) (a pellet is symmetric end for end)."""
+    return float(angle % math.pi)
+
+
+def axis_error(a: float, b: float) -> float:
+    """Smallest difference (rad, in [0, π/2]) between two axis angles modulo π."""
+    d = abs(wrap_pi(a) - wrap_pi(b))
+    return min(d, math.pi - d)
+
+
+def pixel_area_of_pellet(cam: CameraModel, diameter: float, length: float, z: float) -> float:
+    """Approximate image area (px²) of a sleeping pellet under the camera's centre."""
+    depth = cam.center[2] - z
+    f = cam.focal()
+    return float(diameter * length * (f / depth) ** 2)
