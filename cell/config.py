@@ -87,11 +87,12 @@ class StationLayout(_Model):
 
     robot_base: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.55, 0.0]
     pick_area_size: PosFloat = 0.26
-    changeover: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.17, 0.32]
-    bin: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.34]
-    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.17, -0.32]
-    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, -0.33]
-    checkerboard: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.30, 0.0]
+    changeover: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.20, 0.30]
+    bin: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.33]
+    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.25, -0.30]
+    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, -0.31]
+    # between the robot base and the tray: a camera above it stays within reach
+    checkerboard: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.31, 0.0]
 
 
 class SimSection(_Model):

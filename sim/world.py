@@ -2,20 +2,30 @@
 
 from __future__ import annotations
 
+import copy
 import logging
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pybullet as p
 
 from cell.config import CellConfig
+from sim import truth
+from sim.render import Frame, LightingParams, render_frame, sample_lighting
+from sim.scene import spawn_pellets
+from sim.stations import FLOOR_Z, TABLE_SIZE, TABLE_THICKNESS, Stations, build_stations
 
 logger = logging.getLogger(__name__)
 
-TABLE_SIZE = (1.6, 1.3)
-TABLE_THICKNESS = 0.04
-FLOOR_Z = -0.75
+__all__ = [
+    "FLOOR_Z", "TABLE_SIZE", "TABLE_THICKNESS", "PelletInfo", "RobotHandle", "RobotLoader",
+    "Stations", "World",
+]
+
+PELLET_RGBA = (0.045, 0.045, 0.05, 1.0)
+PELLET_FRICTION = 0.8
 
 
 @dataclass
@@ -35,15 +45,6 @@ class PelletInfo:
     length: float
 
 
-@dataclass
-class Stations:
-    """Body ids of the static parts of the cell."""
-
-    table: int = -1
-    floor: int = -1
-    bodies: dict[str, int] = field(default_factory=dict)
-
-
 RobotLoader = Callable[[int], RobotHandle]
 
 
@@ -60,6 +61,8 @@ class World:
         self.pellets: list[PelletInfo] = []
         self.robot: RobotHandle | None = None
         self.stations = Stations()
+        self.lighting: LightingParams = sample_lighting(cfg.sim.lighting, self.seed)
+        self.planned_states: list[str] = []
 
     # -- lifecycle -------------------------------------------------------------------------
     def reset(self, seed: int | None = None, pellets: int | None = None) -> None:
@@ -70,18 +73,33 @@ class World:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(self.dt, physicsClientId=c)
-        p.setPhysicsEngineParameter(numSolverIterations=80, physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=80, deterministicOverlappingPairs=1,
+                                    physicsClientId=c)
         self.sim_time = 0.0
-        self._build_static()
+        self.stations = build_stations(c, self.cfg)
         self.robot = self.robot_loader(c) if self.robot_loader else None
+        self.lighting = sample_lighting(self.cfg.sim.lighting, self.seed)
         rng = np.random.default_rng(self.seed)
-        self.pellets = self._spawn_pellets(rng, count)
-        self.settle()
+        self.pellets = []
+        bodies, plans = spawn_pellets(c, self.cfg, rng, count, self._create_pellet,
+                                      [self.stations.bodies["tray"]])
+        self.pellets = [PelletInfo(b, pl.diameter, pl.length)
+                        for b, pl in zip(bodies, plans, strict=True)]
+        self.planned_states = [pl.state for pl in plans]
+        self.settle(max_time=3.0)
+        logger.info("reset seed=%d: %d pellets settled at t=%.2fs", self.seed, count,
+                    self.sim_time)
 
     def close(self) -> None:
         """Disconnect from the physics server."""
         if p.isConnected(self.client):
             p.disconnect(self.client)
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def step(self, n: int = 1) -> None:
         """Advance physics by n fixed steps (simulation time moves only here)."""
@@ -97,68 +115,51 @@ class World:
             if i % 24 == 23 and self._pellets_at_rest(tol):
                 break
 
-    # -- building --------------------------------------------------------------------------
-    def _build_static(self) -> None:
-        c = self.client
-        half = [TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, TABLE_THICKNESS / 2]
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
-        vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=half, rgbaColor=[0.72, 0.70, 0.66, 1], physicsClientId=c
-        )
-        self.stations.table = p.createMultiBody(
-            0, col, vis, basePosition=[0, 0, -TABLE_THICKNESS / 2], physicsClientId=c
-        )
-        p.changeDynamics(self.stations.table, -1, lateralFriction=0.6, physicsClientId=c)
-        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
-        self.stations.floor = p.createMultiBody(
-            0, plane, -1, basePosition=[0, 0, FLOOR_Z], physicsClientId=c
-        )
-
-    def _spawn_pellets(self, rng: np.random.Generator, count: int) -> list[PelletInfo]:
-        pc = self.cfg.pellet
-        half = self.cfg.sim.layout.pick_area_size / 2 - pc.length
-        out: list[PelletInfo] = []
-        for _ in range(count):
-            scale = 1.0 + rng.uniform(-self.cfg.sim.size_spread, self.cfg.sim.size_spread)
-            d, length = pc.diameter * scale, pc.length * scale
-            standing = rng.random() < self.cfg.sim.mix.standing
-            xy = rng.uniform(-half, half, size=2)
-            if standing:
-                quat = [0, 0, 0, 1]
-                z = length / 2
-            else:
-                quat = list(p.getQuaternionFromEuler([np.pi / 2, 0, rng.uniform(0, np.pi)]))
-                z = d / 2
-            out.append(PelletInfo(self.add_pellet([*xy, z + 0.002], quat, d, length), d, length))
-        return out
-
-    def add_pellet(
-        self, position: list[float], quat: list[float], diameter: float, length: float
-    ) -> int:
-        """Create one black matte pellet body; returns its body id."""
+    # -- pellets ---------------------------------------------------------------------------
+    def _create_pellet(self, position: list[float], quat: list[float], diameter: float,
+                       length: float) -> int:
         c = self.client
         col = p.createCollisionShape(
             p.GEOM_CYLINDER, radius=diameter / 2, height=length, physicsClientId=c
         )
         vis = p.createVisualShape(
-            p.GEOM_CYLINDER,
-            radius=diameter / 2,
-            length=length,
-            rgbaColor=[0.05, 0.05, 0.05, 1],
-            specularColor=[0, 0, 0],
-            physicsClientId=c,
+            p.GEOM_CYLINDER, radius=diameter / 2, length=length, rgbaColor=list(PELLET_RGBA),
+            specularColor=[0, 0, 0], physicsClientId=c,
         )
         body = p.createMultiBody(
             self.cfg.pellet.mass, col, vis, basePosition=position, baseOrientation=quat,
             physicsClientId=c,
         )
         p.changeDynamics(
-            body, -1, lateralFriction=0.8, spinningFriction=0.001, rollingFriction=0.0005,
-            restitution=0.0, physicsClientId=c,
+            body, -1, lateralFriction=PELLET_FRICTION, spinningFriction=0.002,
+            rollingFriction=0.002, restitution=0.0, linearDamping=0.04, angularDamping=0.04,
+            physicsClientId=c,
         )
         return body
 
-    # -- queries -----------------------------------------------------------------------------
+    def add_pellet(
+        self, position: Sequence[float], quat: Sequence[float], diameter: float | None = None,
+        length: float | None = None,
+    ) -> int:
+        """Create one black matte pellet body (nominal size by default) and track it."""
+        d = self.cfg.pellet.diameter if diameter is None else diameter
+        length_ = self.cfg.pellet.length if length is None else length
+        body = self._create_pellet(list(position), list(quat), d, length_)
+        self.pellets.append(PelletInfo(body, d, length_))
+        return body
+
+    def pellet_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """Position and quaternion [qx, qy, qz, qw] of a pellet body."""
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        return np.asarray(pos), np.asarray(quat)
+
+    def pellet_id(self, body: int) -> int:
+        """The stable id (index in .pellets) of a pellet body."""
+        for i, info in enumerate(self.pellets):
+            if info.body == body:
+                return i
+        raise KeyError(f"body {body} is not a pellet")
+
     def _pellets_at_rest(self, tol: float) -> bool:
         for info in self.pellets:
             lin, ang = p.getBaseVelocity(info.body, physicsClientId=self.client)
@@ -166,7 +167,51 @@ class World:
                 return False
         return True
 
-    def pellet_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
-        """Position and quaternion [qx, qy, qz, qw] of a pellet body."""
-        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
-        return np.asarray(pos), np.asarray(quat)
+    # -- geometry and truth ----------------------------------------------------------------
+    def layout(self) -> dict[str, Any]:
+        """Geometry of the static cell (stations, slots, holes, checkerboard) as plain data."""
+        return copy.deepcopy(self.stations.layout)
+
+    def sim_bodies(self) -> dict[str, int]:
+        """Body ids of the sim-only static parts (table, floor, tray, stations...)."""
+        return {"table": self.stations.table, "floor": self.stations.floor,
+                **self.stations.bodies}
+
+    def truth_pellets(self) -> list[dict[str, Any]]:
+        """Ground truth per pellet: pose, state, inclination, location, slot, touching ids."""
+        robot, fingers = None, ()
+        if self.robot is not None:
+            robot, fingers = self.robot.body, self.robot.finger_links
+        others = [b for k, b in self.sim_bodies().items() if k != "floor"]
+        return truth.truth_records(
+            self.client, [i.body for i in self.pellets], [i.length for i in self.pellets],
+            self.stations.layout, robot, fingers, others)
+
+    def truth_clusters(self) -> list[list[int]]:
+        """Groups (size >= 2) of pellet ids that touch each other, directly or in a chain."""
+        return truth.clusters_of(truth.touching(self.client, [i.body for i in self.pellets]))
+
+    # -- rendering -------------------------------------------------------------------------
+    def render_debug(
+        self, T_world_camera: np.ndarray, width: int | None = None, height: int | None = None,
+        fov_deg: float | None = None, near: float | None = None, far: float | None = None,
+        frame_index: int = 0, shadows: bool | None = None,
+    ) -> Frame:
+        """A frame with the seg mask (body ids), depth (m) and cast-shadow mask beside the rgb."""
+        cam = self.cfg.camera
+        return render_frame(
+            self.client, T_world_camera, width or cam.width, height or cam.height,
+            fov_deg or cam.fov_deg, near or cam.near, far or cam.far, self.lighting, self.seed,
+            frame_index, shadows=shadows)
+
+    def render(
+        self, T_world_camera: np.ndarray, width: int | None = None, height: int | None = None,
+        fov_deg: float | None = None, near: float | None = None, far: float | None = None,
+        frame_index: int = 0,
+    ) -> np.ndarray:
+        """The camera image (HxWx3 uint8) from an OpenCV camera pose in the world."""
+        cam = self.cfg.camera
+        return render_frame(
+            self.client, T_world_camera, width or cam.width, height or cam.height,
+            fov_deg or cam.fov_deg, near or cam.near, far or cam.far, self.lighting, self.seed,
+            frame_index, segmentation=False).rgb

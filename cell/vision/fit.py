@@ -1,0 +1,248 @@
+"""Cluster decomposition by silhouette fitting: the blob is the union of its pellets' silhouettes.
+
+All pellets are black, so a cluster's mask is exactly the union of the projected
+silhouettes of the pellets in it, whatever occludes what. Hypotheses seeded by the
+paper's longest-edge heuristic and Hough circles are added greedily while they explain
+more of the blob, each refined by coordinate descent on (x, y, yaw, inclination) so the
+union matches the blob (`score = inside − 2·outside` pixels). A slant pellet rests with
+its lower end on the table, so its height follows from its inclination; its footprint
+is foreshortened, which is what fixes the inclination.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from cell.vision.camera import CameraModel
+from cell.vision.geometry import axis_vector, silhouette, wrap_pi
+from cell.vision.pose import Detection, PelletSpec, hough_circles, top_radius_px
+
+OUTSIDE_PENALTY = 2.0
+SLANT_MIN = math.radians(8.0)
+
+
+@dataclass(frozen=True)
+class Hyp:
+    """A pellet hypothesis: state, table-plane position of its centre, yaw, inclination."""
+
+    state: str  # standing | lying (sleeping or slant, by inclination)
+    x: float
+    y: float
+    yaw: float = 0.0  # for lying pellets: direction from the lower end to the upper end
+    incl: float = 0.0
+
+    def center_axis(self, spec: PelletSpec) -> tuple[np.ndarray, np.ndarray]:
+        """Centre and unit axis in the world."""
+        if self.state == "standing":
+            return np.array([self.x, self.y, spec.length / 2]), np.array([0.0, 0.0, 1.0])
+        z = spec.diameter / 2 * math.cos(self.incl) + spec.length / 2 * math.sin(self.incl)
+        return np.array([self.x, self.y, z]), axis_vector(self.yaw, self.incl)
+
+
+class ClusterFitter:
+    """Fits pellet hypotheses to one cluster blob (a crop of the frame)."""
+
+    def __init__(
+        self, blob: np.ndarray, offset: np.ndarray, cam: CameraModel, spec: PelletSpec
+    ) -> None:
+        self.blob = blob > 0
+        self.offset = offset
+        self.cam = cam
+        self.spec = spec
+        self.area = int(np.count_nonzero(self.blob))
+
+    # -- rasterisation ---------------------------------------------------------------------
+    def raster(self, hyp: Hyp, into: np.ndarray | None = None) -> np.ndarray:
+        """Fill a hypothesis' silhouette into a crop-sized uint8 image."""
+        img = np.zeros(self.blob.shape, np.uint8) if into is None else into
+        c, a = hyp.center_axis(self.spec)
+        poly = silhouette(self.cam, c, a, self.spec.diameter, self.spec.length) - self.offset
+        cv2.fillPoly(img, [np.round(poly * 4).astype(np.int32)], 1, shift=2)
+        return img
+
+    def score(self, union: np.ndarray) -> float:
+        """Pixels of the blob covered minus a penalty for pixels outside it."""
+        u = union > 0
+        inside = np.count_nonzero(u & self.blob)
+        outside = np.count_nonzero(u & ~self.blob)
+        return inside - OUTSIDE_PENALTY * outside
+
+    def score_with(self, base: np.ndarray, hyp: Hyp) -> float:
+        """Score of the union of `base` and one hypothesis."""
+        return self.score(self.raster(hyp, base.copy()))
+
+    # -- refinement ------------------------------------------------------------------------
+    def refine(self, hyp: Hyp, base: np.ndarray) -> tuple[Hyp, float]:
+        """Coordinate descent of one hypothesis with the others (`base`) fixed."""
+        best, best_s = hyp, self.score_with(base, hyp)
+        steps = [(0.002, 0.035), (0.001, 0.017), (0.0005, 0.009), (0.00025, 0.004)]
+        for dxy, dang in steps:
+            improved = True
+            while improved:
+                improved = False
+                for cand in self._neighbours(best, dxy, dang):
+                    s = self.score_with(base, cand)
+                    if s > best_s + 1e-9:
+                        best, best_s, improved = cand, s, True
+        return best, best_s
+
+    def _neighbours(self, h: Hyp, dxy: float, dang: float) -> list[Hyp]:
+        out = [replace(h, x=h.x + dxy), replace(h, x=h.x - dxy),
+               replace(h, y=h.y + dxy), replace(h, y=h.y - dxy)]
+        if h.state != "standing":
+            out += [replace(h, yaw=h.yaw + dang), replace(h, yaw=h.yaw - dang)]
+            out += [replace(h, incl=min(h.incl + dang * 2, math.radians(75))),
+                    replace(h, incl=max(h.incl - dang * 2, 0.0))]
+        return out
+
+    # -- seeds -----------------------------------------------------------------------------
+    def seeds(self, residual: np.ndarray, gray: np.ndarray | None) -> list[Hyp]:
+        """Hypotheses from the residual blob: Hough circles and its polygon's long edges."""
+        cam, spec = self.cam, self.spec
+        out: list[Hyp] = []
+        if gray is not None and np.count_nonzero(residual):
+            ys, xs = np.nonzero(residual)
+            centre = np.array([xs.mean(), ys.mean()]) + self.offset
+            r_px = top_radius_px(cam, spec, centre)
+            for u, v, _ in hough_circles(gray, (residual > 0).astype(np.uint8) * 255, r_px):
+                top = cam.pixel_to_plane(np.array([[u, v]]) + self.offset, spec.length)[0]
+                out.append(Hyp("standing", float(top[0]), float(top[1])))
+        contours, _ = cv2.findContours(residual.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
+        length_px, radius_px = spec.length * f_px, spec.diameter / 2 * f_px
+        for contour in contours:
+            if cv2.contourArea(contour) < 0.3 * spec.diameter * spec.length * f_px**2:
+                continue
+            out.extend(self._blob_seeds(contour, residual))
+            poly = cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True).reshape(-1, 2).astype(float)
+            if len(poly) < 3:
+                continue
+            edges = sorted(
+                ((i, (i + 1) % len(poly)) for i in range(len(poly))),
+                key=lambda e: -float(np.linalg.norm(poly[e[1]] - poly[e[0]])),
+            )[:3]
+            for i, j in edges:
+                out.extend(self._edge_seeds(poly[i], poly[j], residual, length_px, radius_px))
+        return out
+
+    def _blob_seeds(self, contour: np.ndarray, residual: np.ndarray) -> list[Hyp]:
+        """Seeds from one residual component: standing at its thickest point, lying along it."""
+        comp = np.zeros(residual.shape, np.uint8)
+        cv2.drawContours(comp, [contour], -1, 1, thickness=cv2.FILLED)
+        comp &= residual.astype(np.uint8)
+        dist = cv2.distanceTransform(comp, cv2.DIST_L2, 5)
+        v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        top = self.cam.pixel_to_plane(np.array([[u, v]], float) + self.offset, self.spec.length)[0]
+        out = [Hyp("standing", float(top[0]), float(top[1]))]
+        ys, xs = np.nonzero(comp)
+        if len(xs) > 10:
+            pts = np.c_[xs, ys].astype(float)
+            mean = pts.mean(axis=0)
+            _, _, vt = np.linalg.svd(pts - mean, full_matrices=False)
+            z = self.spec.diameter / 2
+            p0, p1 = self.cam.pixel_to_plane(np.vstack([mean, mean + vt[0] * 10]) + self.offset, z)
+            yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+            out.append(Hyp("lying", float(p0[0]), float(p0[1]), yaw, 0.0))
+        return out
+
+    def _edge_seeds(
+        self, a: np.ndarray, b: np.ndarray, residual: np.ndarray, length_px: float, radius_px: float
+    ) -> list[Hyp]:
+        d = b - a
+        edge = float(np.linalg.norm(d))
+        if edge < 2 * radius_px * 0.8:
+            return []
+        u = d / edge
+        n = np.array([-u[1], u[0]])
+        side = 1.0 if _at(residual, (a + b) / 2 + n * radius_px) >= _at(residual, (a + b) / 2 - n * radius_px) else -1.0
+        out = []
+        z = self.spec.diameter / 2
+        for anchor, direction in ((a, u), (b, -u)):
+            px = anchor + direction * min(length_px, edge) / 2 + side * n * radius_px
+            p0, p1 = self.cam.pixel_to_plane(np.vstack([px, px + direction * 10]) + self.offset, z)
+            yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+            out.append(Hyp("lying", float(p0[0]), float(p0[1]), yaw, 0.0))
+            if edge < 0.9 * length_px:
+                incl = math.acos(max(min(edge / length_px, 1.0), 0.0))
+                mid = (a + b) / 2 + side * n * radius_px
+                m0 = self.cam.pixel_to_plane((mid + self.offset)[None], z)[0]
+                for yw in (yaw, yaw + math.pi):
+                    out.append(Hyp("lying", float(m0[0]), float(m0[1]), yw, incl))
+        return out
+
+    # -- the whole cluster -----------------------------------------------------------------
+    def fit(self, gray: np.ndarray | None, max_pellets: int = 6) -> list[tuple[Hyp, float]]:
+        """Greedy decomposition of the blob into pellet hypotheses with their gains."""
+        union = np.zeros(self.blob.shape, np.uint8)
+        chosen: list[tuple[Hyp, float]] = []
+        current = self.score(union)
+        single = self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
+        for _ in range(max_pellets):
+            residual = (self.blob & (union == 0)).astype(np.uint8)
+            residual = cv2.morphologyEx(residual, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            if np.count_nonzero(residual) < 0.25 * single:
+                break
+            seeds = self.seeds(residual, gray)
+            if not seeds:
+                break
+            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[:4]
+            best_h, best_s = None, current
+            for _, h in scored:
+                h2, s2 = self.refine(h, union)
+                if s2 > best_s:
+                    best_h, best_s = h2, s2
+            if best_h is None or best_s - current < 0.12 * single:
+                break
+            chosen.append((best_h, best_s - current))
+            self.raster(best_h, union)
+            current = best_s
+        return self._polish(chosen)
+
+    def _polish(self, chosen: list[tuple[Hyp, float]]) -> list[tuple[Hyp, float]]:
+        """Refine each hypothesis once more with all the others fixed."""
+        hyps = [h for h, _ in chosen]
+        for k in [*range(len(hyps)), *range(len(hyps))]:
+            base = np.zeros(self.blob.shape, np.uint8)
+            for m, h in enumerate(hyps):
+                if m != k:
+                    self.raster(h, base)
+            hyps[k], _ = self.refine(hyps[k], base)
+        return [(h, g) for h, (_, g) in zip(hyps, chosen, strict=True)]
+
+
+def _at(mask: np.ndarray, p: np.ndarray) -> int:
+    u, v = int(round(p[0])), int(round(p[1]))
+    if 0 <= v < mask.shape[0] and 0 <= u < mask.shape[1]:
+        return int(mask[v, u] > 0)
+    return 0
+
+
+def to_detection(h: Hyp, cam: CameraModel, spec: PelletSpec, gain: float, single: float) -> Detection:
+    """A fitted hypothesis as a Detection."""
+    c, _ = h.center_axis(spec)
+    px = cam.project(c[None])[0]
+    if h.state == "standing":
+        return Detection("standing", (px[0], px[1]), tuple(c), None, math.pi / 2, True, "fit", min(gain / single, 1.0))
+    state = "slant" if h.incl >= SLANT_MIN else "sleeping"
+    return Detection(state, (px[0], px[1]), tuple(c), wrap_pi(h.yaw), h.incl, True, "fit", min(gain / single, 1.0))
+
+
+def fit_cluster(
+    gray: np.ndarray, mask: np.ndarray, bbox: tuple[int, int, int, int], cam: CameraModel, spec: PelletSpec
+) -> list[Detection]:
+    """Pellets of one cluster region (its bbox-sized mask) by silhouette fitting."""
+    x, y, w, h = bbox
+    pad = 6
+    blob = cv2.copyMakeBorder(mask, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    off = np.array([x - pad, y - pad], np.float64)
+    gcrop = np.full(blob.shape, 255, np.uint8)
+    y0, x0 = max(y - pad, 0), max(x - pad, 0)
+    part = gray[y0 : y + h + pad, x0 : x + w + pad]
+    gcrop[y0 - (y - pad) : y0 - (y - pad) + part.shape[0], x0 - (x - pad) : x0 - (x - pad) + part.shape[1]] = part
+    fitter = ClusterFitter(blob, off, cam, spec)
+    single = spec.diameter * spec.length * (cam.focal() / cam.center[2]) ** 2
+    return [to_detection(hh, cam, spec, g, single) for hh, g in fitter.fit(gcrop)]

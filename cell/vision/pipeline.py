@@ -1,0 +1,82 @@
+"""The perception pipeline of one frame: segment, then pose every region (pure function)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cell.vision.camera import CameraModel
+from cell.vision.fit import fit_cluster
+from cell.vision.geometry import image_angle_to_yaw, pixel_area_of_pellet
+from cell.vision.learned import OrientationModel, crop_features
+from cell.vision.pose import Detection, PelletSpec, blob_axis, cluster_poses, isolated_pose
+from cell.vision.segmentation import RatioParams, Region, segment, to_gray
+
+
+@dataclass
+class FrameResult:
+    """What one frame gave: the mask, regions and pellets."""
+
+    mask: np.ndarray
+    regions: list[Region]
+    pellets: list[Detection] = field(default_factory=list)
+
+
+def single_area_px(cam: CameraModel, spec: PelletSpec) -> float:
+    """Image area of one sleeping pellet seen from this camera's height."""
+    return pixel_area_of_pellet(cam, spec.diameter, spec.length, spec.diameter / 2)
+
+
+def segment_frame(
+    rgb: np.ndarray, cam: CameraModel, spec: PelletSpec, method: str = "nayar",
+    params: RatioParams = RatioParams(),
+) -> FrameResult:
+    """Segment a frame into pellet regions (clusters flagged)."""
+    mask, regions = segment(rgb, method, single_area_px(cam, spec), params)
+    return FrameResult(mask, regions)
+
+
+def pose_regions(
+    rgb: np.ndarray, result: FrameResult, cam: CameraModel, spec: PelletSpec,
+    isolated: str = "svd", model: OrientationModel | None = None, cluster: str = "fit",
+) -> list[Detection]:
+    """Pose of every region: isolated ones by Hough/SVD or PCA+SVR, clusters by Algorithm 2."""
+    gray = to_gray(rgb)
+    out: list[Detection] = []
+    f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
+    for region in result.regions:
+        if region.cluster:
+            if cluster == "fit":
+                out.extend(fit_cluster(gray, region.mask, region.bbox, cam, spec))
+            else:
+                out.extend(cluster_poses(gray, region, cam, spec))
+            continue
+        yaw = None
+        method = "svd"
+        if isolated == "pca_svr" and model is not None:
+            centroid, _, _, _ = blob_axis(region.mask)
+            feats = crop_features(region.mask, centroid, spec.length * f_px)
+            angle = float(model.predict(feats)[0])
+            x, y = region.bbox[:2]
+            yaw = image_angle_to_yaw(cam, centroid + [x, y], angle, spec.diameter / 2)
+            method = "pca_svr"
+        out.append(isolated_pose(gray, result.mask, region, cam, spec, yaw, method))
+    return out
+
+
+def detect_frame(
+    rgb: np.ndarray, cam: CameraModel, spec: PelletSpec, segmentation: str = "nayar",
+    isolated: str = "svd", model: OrientationModel | None = None, cluster: str = "fit",
+) -> FrameResult:
+    """Segment and pose one frame."""
+    result = segment_frame(rgb, cam, spec, segmentation)
+    result.pellets = pose_regions(rgb, result, cam, spec, isolated, model, cluster)
+    return result
+
+
+def yaw_error_deg(a: float, b: float) -> float:
+    """Axis-angle difference modulo π, in degrees."""
+    d = abs(a - b) % math.pi
+    return math.degrees(min(d, math.pi - d))

@@ -1,0 +1,88 @@
+"""Small device interfaces that a simulated or a real robot and camera both implement."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from types import TracebackType
+from typing import Any, Literal
+
+import numpy as np
+
+Mode = Literal["idle", "moving", "estop", "fault"]
+GripperCommand = Literal["open", "close"]
+
+
+class Device(ABC):
+    """The connection contract: connect, disconnect, is_connected, context manager."""
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the device (idempotent)."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the device (idempotent)."""
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool:
+        """Whether the device is connected."""
+
+    def __enter__(self) -> Device:
+        self.connect()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.disconnect()
+
+
+class Robot(Device):
+    """An arm with a parallel gripper, driven by begin_* commands and polled with step().
+
+    begin_* validate first and raise `MotionError` changing nothing when they cannot be
+    honoured; step() advances the controller by one control period.
+    """
+
+    @abstractmethod
+    def state(self) -> dict[str, Any]:
+        """`{"stamp", "q", "qd", "tcp", "gripper": {"width", "holding"}, "mode"}` (measured)."""
+
+    @abstractmethod
+    def begin_move_joints(self, q: Sequence[float], speed: float = 1.0) -> float:
+        """Start a joint move; returns its planned duration (s)."""
+
+    @abstractmethod
+    def begin_move_pose(self, pose: Sequence[float], linear: bool = False,
+                        speed: float = 1.0) -> float:
+        """Start a move of the TCP to [x, y, z, qx, qy, qz, qw]; returns the planned duration."""
+
+    @abstractmethod
+    def begin_gripper(self, command: GripperCommand, force: float | None = None) -> float:
+        """Start opening or closing the gripper; returns the force actually applied (N)."""
+
+    @abstractmethod
+    def step(self) -> bool:
+        """Advance one control period; True when no motion or gripper action is in flight."""
+
+    @property
+    @abstractmethod
+    def busy(self) -> bool:
+        """Whether a motion or a gripper action is in flight."""
+
+    @abstractmethod
+    def engage_estop(self, reason: str = "") -> None:
+        """Stop at once (jerk-limited braking) and refuse new motions until released."""
+
+    @abstractmethod
+    def release_estop(self) -> None:
+        """Accept motions again."""
+
+
+class Camera(Device):
+    """A wrist camera: an image and the flange pose (from forward kinematics) it was taken at."""
+
+    @abstractmethod
+    def capture(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb HxWx3 uint8, T_world_flange 4x4) of one frame."""

@@ -1,0 +1,303 @@
+"""Jerk-limited trajectories (Ruckig): joint moves, straight-line Cartesian moves, braking.
+
+Pure functions: no simulator here. The Ruckig community build ignores position limits, so
+every target and every sample is checked against the joint limits in this module.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError
+from ruckig import Trajectory as _RuckigTrajectory
+
+from cell.config import RobotSection
+from drivers.errors import MotionError
+from drivers.transforms import interpolate_pose, rotation_angle
+
+logger = logging.getLogger(__name__)
+
+Samples = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # t, q, qd, qdd
+IkStep = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]  # (pose 4x4, seed) -> q
+MAX_TIME_SCALE = 25.0  # a line needing more stretch than this passes too near a singularity
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint position, velocity, acceleration and jerk limits."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+    @classmethod
+    def from_config(cls, robot: RobotSection) -> JointLimits:
+        """Limits of the robot section of the config."""
+        return cls(*(np.asarray(v, dtype=float) for v in (
+            robot.min_position, robot.max_position, robot.max_velocity,
+            robot.max_acceleration, robot.max_jerk)))
+
+    def scaled(self, speed: float) -> JointLimits:
+        """Limits for a speed factor: velocity * s, acceleration * s^2, jerk * s^3."""
+        check_speed(speed)
+        return JointLimits(self.lower, self.upper, self.velocity * speed,
+                           self.acceleration * speed**2, self.jerk * speed**3)
+
+
+@dataclass(frozen=True)
+class LinearLimits:
+    """Limits of the TCP along a straight line and of the rotation about the slerp axis."""
+
+    velocity: float
+    acceleration: float
+    jerk: float
+    angular_velocity: float
+    angular_acceleration: float
+    angular_jerk: float
+
+    @classmethod
+    def from_config(cls, robot: RobotSection) -> LinearLimits:
+        """Linear limits of the robot section of the config."""
+        return cls(robot.max_linear_velocity, robot.max_linear_acceleration,
+                   robot.max_linear_jerk, robot.max_angular_velocity,
+                   robot.max_angular_acceleration, robot.max_angular_jerk)
+
+
+class Trajectory(ABC):
+    """A joint trajectory from t = 0 to `duration`."""
+
+    duration: float
+
+    @abstractmethod
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration at time t (clamped to [0, duration])."""
+
+    def sample_all(self, dt: float) -> Samples:
+        """Samples at k * dt, k = 0..ceil(duration / dt); the last one is the end state."""
+        n = max(0, math.ceil(self.duration / dt - 1e-9))
+        times = np.arange(n + 1) * dt
+        rows = [self.sample(min(float(t), self.duration)) for t in times]
+        return (times, *(np.array([r[i] for r in rows]) for i in range(3)))  # type: ignore[return-value]
+
+
+class RuckigTrajectory(Trajectory):
+    """A trajectory computed by Ruckig (analytic samples)."""
+
+    def __init__(self, traj: _RuckigTrajectory) -> None:
+        self._traj = traj
+        self.duration = float(traj.duration)
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration at time t."""
+        pos, vel, acc = self._traj.at_time(min(max(t, 0.0), self.duration))
+        return np.asarray(pos), np.asarray(vel), np.asarray(acc)
+
+
+class SampledTrajectory(Trajectory):
+    """A trajectory given by samples at a fixed period (linear interpolation between)."""
+
+    def __init__(self, dt: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
+        self.dt = dt
+        self.q, self.qd, self.qdd = (np.atleast_2d(np.asarray(a, dtype=float))
+                                     for a in (q, qd, qdd))
+        self.duration = (len(self.q) - 1) * dt
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Interpolated position, velocity and acceleration at time t."""
+        x = min(max(t, 0.0), self.duration) / self.dt
+        i = min(int(x), len(self.q) - 1)
+        j = min(i + 1, len(self.q) - 1)
+        f = x - i
+        return tuple((1 - f) * a[i] + f * a[j] for a in (self.q, self.qd, self.qdd))  # type: ignore[return-value]
+
+
+# -- checks ------------------------------------------------------------------------------------
+def check_speed(speed: float) -> None:
+    """Raise `invalid` unless 0 < speed <= 1."""
+    if not (isinstance(speed, int | float) and math.isfinite(speed) and 0 < speed <= 1):
+        raise MotionError("invalid", f"speed must be in (0, 1], got {speed!r}")
+
+
+def as_joint_vector(q: Sequence[float] | np.ndarray, n: int = 7) -> np.ndarray:
+    """A finite float vector of n joints, or `invalid`."""
+    try:
+        a = np.asarray(q, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise MotionError("invalid", f"joint target is not {n} numbers: {q!r}") from exc
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise MotionError("invalid", f"joint target must be {n} finite numbers, got {q!r}")
+    return a
+
+
+def check_positions(q: np.ndarray, limits: JointLimits, what: str = "target") -> None:
+    """Raise `out_of_limits` when any joint of q (one or many rows) leaves its limits."""
+    a = np.atleast_2d(q)
+    bad = (a < limits.lower - 1e-9) | (a > limits.upper + 1e-9)
+    if np.any(bad):
+        row, joint = (int(v[0]) for v in np.nonzero(bad))
+        raise MotionError("out_of_limits", f"{what}: joint {joint + 1} at {a[row, joint]:.4f} rad "
+                          f"outside [{limits.lower[joint]:.3f}, {limits.upper[joint]:.3f}]")
+
+
+def finite_differences(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocity, acceleration and jerk of a sampled path by backward differences."""
+    qd = np.diff(q, axis=0) / dt
+    qdd = np.diff(qd, axis=0) / dt
+    return qd, qdd, np.diff(qdd, axis=0) / dt
+
+
+def limit_ratio(q: np.ndarray, dt: float, limits: JointLimits) -> float:
+    """The time scaling k >= 0 that brings the sampled path within the limits (<= 1: within)."""
+    qd, qdd, qddd = finite_differences(q, dt)
+    ratios = [0.0]
+    if len(qd):
+        ratios.append(float(np.max(np.abs(qd) / limits.velocity)))
+    if len(qdd):
+        ratios.append(math.sqrt(float(np.max(np.abs(qdd) / limits.acceleration))))
+    if len(qddd):
+        ratios.append(float(np.max(np.abs(qddd) / limits.jerk)) ** (1 / 3))
+    return max(ratios)
+
+
+# -- planners ----------------------------------------------------------------------------------
+def _calculate(inp: InputParameter, dofs: int) -> RuckigTrajectory:
+    traj = _RuckigTrajectory(dofs)
+    try:
+        result = Ruckig(dofs).calculate(inp, traj)
+    except RuckigError as exc:
+        raise MotionError("invalid", f"trajectory generation failed: {exc}") from exc
+    if result not in (Result.Working, Result.Finished):
+        raise MotionError("invalid", f"trajectory generation failed: {result}")
+    return RuckigTrajectory(traj)
+
+
+def plan_joint_move(q0: Sequence[float] | np.ndarray, q1: Sequence[float] | np.ndarray,
+                    limits: JointLimits, speed: float = 1.0, dt: float | None = None,
+                    qd0: np.ndarray | None = None, qdd0: np.ndarray | None = None
+                    ) -> RuckigTrajectory:
+    """Time-optimal jerk-limited move q0 -> q1 (rest at the end) within the scaled limits.
+
+    With dt, every sample at that period is checked against the position limits too.
+    """
+    start, goal = as_joint_vector(q0), as_joint_vector(q1)
+    check_positions(goal, limits)
+    lim = limits.scaled(speed)
+    n = len(goal)
+    inp = InputParameter(n)
+    inp.current_position = list(start)
+    inp.current_velocity = list(np.zeros(n) if qd0 is None else qd0)
+    inp.current_acceleration = list(np.zeros(n) if qdd0 is None else qdd0)
+    inp.target_position = list(goal)
+    inp.target_velocity = [0.0] * n
+    inp.target_acceleration = [0.0] * n
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
+        list(lim.velocity), list(lim.acceleration), list(lim.jerk))
+    traj = _calculate(inp, n)
+    if dt is not None:
+        check_positions(traj.sample_all(dt)[1], limits, "trajectory")
+    return traj
+
+
+def plan_brake(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+               limits: JointLimits) -> RuckigTrajectory:
+    """Shortest jerk-limited stop from (q, qd, qdd) to standstill (velocity interface)."""
+    n = len(q)
+    inp = InputParameter(n)
+    inp.control_interface = ControlInterface.Velocity
+    inp.current_position, inp.current_velocity, inp.current_acceleration = (
+        list(map(float, q)), list(map(float, qd)), list(map(float, qdd)))
+    inp.target_velocity = [0.0] * n
+    inp.target_acceleration = [0.0] * n
+    inp.max_velocity = list(np.maximum(limits.velocity, np.abs(qd)))
+    inp.max_acceleration = list(np.maximum(limits.acceleration, np.abs(qdd)))
+    inp.max_jerk = list(limits.jerk)
+    return _calculate(inp, n)
+
+
+def _profile_1d(limits: tuple[float, float, float]) -> RuckigTrajectory:
+    """Rest-to-rest profile of s from 0 to 1 with the given (v, a, j) limits of s."""
+    inp = InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [1.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([v] for v in limits)
+    return _calculate(inp, 1)
+
+
+def plan_linear_move(T0: np.ndarray, T1: np.ndarray, q0: np.ndarray, ik: IkStep,
+                     limits: JointLimits, linear: LinearLimits, speed: float, dt: float
+                     ) -> tuple[SampledTrajectory, list[np.ndarray]]:
+    """Straight TCP line T0 -> T1 (lerp + slerp along a Ruckig s(t)), joints by IK per sample,
+    stretched in time until every joint's sampled velocity, acceleration and jerk fit.
+
+    Returns the trajectory and the TCP pose of every sample.
+    """
+    check_speed(speed)
+    jl = limits.scaled(speed)
+    length = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    angle = rotation_angle(T0[:3, :3].T @ T1[:3, :3])
+    q_start = as_joint_vector(q0)
+    if length < 1e-6 and angle < 1e-6:
+        z = np.zeros((1, len(q_start)))
+        return SampledTrajectory(dt, q_start[None, :], z, z), [T0]
+    s_lim = []
+    for lin, ang, power in ((linear.velocity, linear.angular_velocity, 1),
+                            (linear.acceleration, linear.angular_acceleration, 2),
+                            (linear.jerk, linear.angular_jerk, 3)):
+        cands = [lin * speed**power / length] if length > 1e-9 else []
+        cands += [ang * speed**power / angle] if angle > 1e-9 else []
+        s_lim.append(min(cands))
+    profile = _profile_1d((s_lim[0], s_lim[1], s_lim[2]))
+    k = 1.0
+    for _ in range(8):
+        n = max(1, math.ceil(profile.duration * k / dt - 1e-9))
+        poses, path = [], [q_start]
+        for i in range(n + 1):
+            s = float(profile.sample(min(i * dt / k, profile.duration))[0][0])
+            poses.append(interpolate_pose(T0, T1, min(max(s, 0.0), 1.0)))
+            if i == 0:
+                continue
+            q = ik(poses[-1], path[-1])
+            if q is None:
+                raise MotionError("unreachable", f"the line leaves the reachable space at "
+                                  f"{np.round(poses[-1][:3, 3], 3).tolist()}")
+            path.append(np.asarray(q, dtype=float))
+        qs = np.array(path)
+        check_positions(qs, limits, "linear path")
+        ratio = limit_ratio(qs, dt, jl)
+        if ratio <= 1.0:
+            qd, qdd = _central_derivatives(qs, dt)
+            logger.debug("linear move %.3f m, %.2f rad: %.3f s (time scale %.2f)",
+                         length, angle, n * dt, k)
+            return SampledTrajectory(dt, qs, qd, qdd), poses
+        k *= ratio * 1.02
+        if k > MAX_TIME_SCALE:
+            break
+    raise MotionError("unreachable", "the line passes too close to a singularity to be "
+                      "followed within the joint limits")
+
+
+def _central_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration setpoints of a sampled path (zero at both ends)."""
+    qd, qdd = np.zeros_like(q), np.zeros_like(q)
+    if len(q) > 2:
+        qd[1:-1] = (q[2:] - q[:-2]) / (2 * dt)
+        qdd[1:-1] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
+    return qd, qdd
+
+
+def concatenate(parts: Sequence[Samples]) -> Samples:
+    """Join sample sets end to end in time (each part's t starts at 0)."""
+    if not parts:
+        z = np.zeros((0, 7))
+        return np.zeros(0), z, z, z
+    out_t, offset = [], 0.0
+    for t, *_ in parts:
+        out_t.append(t + offset)
+        offset += float(t[-1]) if len(t) else 0.0
+    return (np.concatenate(out_t), *(np.concatenate([p[i] for p in parts]) for i in (1, 2, 3)))  # type: ignore[return-value]

@@ -1,0 +1,317 @@
+"""The simulated KUKA iiwa driver: Ruckig setpoints tracked in lockstep with the World."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+from cell.config import CellConfig
+from drivers.base import Mode, Robot
+from drivers.errors import MotionError
+from drivers.kinematics import Kinematics
+from drivers.kuka_model import robot_links
+from drivers.motion import (
+    JointLimits,
+    LinearLimits,
+    Samples,
+    as_joint_vector,
+    check_positions,
+    check_speed,
+    plan_brake,
+    plan_joint_move,
+    plan_linear_move,
+)
+from drivers.sim_gripper import SimGripper
+from drivers.transforms import matrix_to_pose, pose_to_matrix
+from sim.world import World
+
+logger = logging.getLogger(__name__)
+
+ARM_FORCE = 400.0  # N m: motor force limit of each arm joint
+POSITION_GAIN = 0.6
+VELOCITY_GAIN = 1.0
+SETTLE_TIMEOUT = 1.0  # s after a trajectory's end before the move is declared done anyway
+COLLISION_CHECK_EVERY = 4  # control samples between self-collision checks along a path
+
+
+class SimKuka(Robot):
+    """Drives the robot loaded by `load_kuka` in a World, one physics step per `step()`."""
+
+    def __init__(self, world: World, cfg: CellConfig) -> None:
+        self.world, self.cfg = world, cfg
+        self.kin: Kinematics | None = None
+        self.limits = JointLimits.from_config(cfg.robot)
+        self.linear_limits = LinearLimits.from_config(cfg.robot)
+        self.estop = False
+        self.estop_reason = ""
+        self.motion_error: MotionError | None = None  # why the last motion did not complete
+        self._setpoints: Samples | None = None
+        self._index = 0
+        self._after_end = 0.0
+        self._log: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._cmd = (np.zeros(7), np.zeros(7), np.zeros(7))
+        self.max_tracking_error = 0.0  # rad, of the current or last motion
+        self.gripper: SimGripper | None = None
+
+    # -- connection ----------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Build the kinematic model and attach to the world's robot."""
+        if self.kin is None:
+            self.kin = Kinematics(self.cfg)
+        self.on_reset()
+
+    def disconnect(self) -> None:
+        """Release the kinematic model."""
+        if self.kin is not None:
+            self.kin.close()
+            self.kin = None
+
+    @property
+    def is_connected(self) -> bool:
+        """Whether the driver is attached to a robot in the world."""
+        return self.kin is not None and self.world.robot is not None
+
+    def on_reset(self) -> None:
+        """Re-attach after `world.reset()`: new body, hold the measured pose, gripper open."""
+        if self.world.robot is None:
+            raise MotionError("not_connected", "the world has no robot (reset it with load_kuka)")
+        self.body = self.world.robot.body
+        self.links = robot_links(self.world.client, self.body)
+        self.gripper = SimGripper(self.world.client, self.body, self.links.fingers,
+                                  self.cfg.robot, self.world.dt)
+        q, _ = self._measured()
+        self._cmd = (q, np.zeros(7), np.zeros(7))
+        self._setpoints, self._index, self._log = None, 0, []
+        self.estop, self.motion_error = False, None
+
+    def _require(self) -> Kinematics:
+        if self.kin is None or self.world.robot is None:
+            raise MotionError("not_connected", "the robot driver is not connected")
+        return self.kin
+
+    # -- state ---------------------------------------------------------------------------------
+    def _measured(self) -> tuple[np.ndarray, np.ndarray]:
+        st = p.getJointStates(self.body, list(self.links.arm), physicsClientId=self.world.client)
+        return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+    @property
+    def moving(self) -> bool:
+        """Whether an arm motion (or e-stop braking) is in flight."""
+        return self._setpoints is not None
+
+    @property
+    def busy(self) -> bool:
+        """Whether an arm motion or a gripper action is in flight."""
+        return self.moving or (self.gripper is not None and self.gripper.busy)
+
+    @property
+    def mode(self) -> Mode:
+        """idle, moving or estop."""
+        if self.estop:
+            return "estop"
+        return "moving" if self.moving else "idle"
+
+    def state(self) -> dict[str, Any]:
+        """The bus contract's robot state, from measured joint states."""
+        kin = self._require()
+        q, qd = self._measured()
+        assert self.gripper is not None
+        return {
+            "stamp": self.world.sim_time,
+            "q": q.tolist(),
+            "qd": qd.tolist(),
+            "tcp": matrix_to_pose(kin.fk(q)).tolist(),
+            "gripper": {"width": self.gripper.width, "holding": self.gripper.holding},
+            "mode": self.mode,
+        }
+
+    def flange_pose(self) -> np.ndarray:
+        """World pose (4x4) of the flange by FK of the measured joints."""
+        return self._require().fk(self._measured()[0], "flange")
+
+    def tcp_pose(self) -> np.ndarray:
+        """World pose (4x4) of the TCP by FK of the measured joints."""
+        return self._require().fk(self._measured()[0], "tcp")
+
+    def camera_pose_true(self) -> np.ndarray:
+        """True OpenCV camera pose in the world (flange x mount), for rendering only."""
+        st = p.getLinkState(self.body, self.links.camera, computeForwardKinematics=True,
+                            physicsClientId=self.world.client)
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+        T[:3, 3] = st[4]
+        return T
+
+    @property
+    def last_trajectory(self) -> Samples:
+        """Commanded setpoints (t, q, qd, qdd) of the last motion, braking included."""
+        if not self._log:
+            z = np.zeros((0, 7))
+            return np.zeros(0), z, z, z
+        return (np.array([r[0] for r in self._log]),
+                *(np.array([r[i] for r in self._log]) for i in (1, 2, 3)))  # type: ignore[return-value]
+
+    # -- motion --------------------------------------------------------------------------------
+    def _ready(self) -> Kinematics:
+        kin = self._require()
+        if self.estop:
+            raise MotionError("estop", f"e-stop engaged{': ' + self.estop_reason if self.estop_reason else ''}")
+        if self.moving:
+            raise MotionError("busy", "a motion is in progress")
+        return kin
+
+    def _check_workspace(self, T: np.ndarray, what: str) -> None:
+        ws = self.cfg.robot.workspace
+        xyz = T[:3, 3]
+        if np.any(xyz < np.asarray(ws.min) - 1e-9) or np.any(xyz > np.asarray(ws.max) + 1e-9):
+            raise MotionError("outside_workspace", f"{what} TCP {np.round(xyz, 4).tolist()} "
+                              f"outside the workspace box {ws.min}..{ws.max}")
+
+    def _check_collision(self, kin: Kinematics, q: np.ndarray, what: str) -> None:
+        assert self.gripper is not None
+        hits = kin.self_collision(q, self.gripper.width)
+        if hits:
+            raise MotionError("self_collision", f"{what} collides: {hits[0][0]} with {hits[0][1]}")
+
+    def _validate_path(self, kin: Kinematics, qs: np.ndarray,
+                       poses: Sequence[np.ndarray] | None = None) -> None:
+        """Limits, workspace (every sample) and self-collision (every few samples) of a path."""
+        check_positions(qs, self.limits, "trajectory")
+        for i in range(1, len(qs)):
+            T = poses[i] if poses is not None else kin.fk(qs[i])
+            self._check_workspace(T, f"trajectory sample {i}")
+        for i in [*range(COLLISION_CHECK_EVERY, len(qs), COLLISION_CHECK_EVERY), len(qs) - 1]:
+            self._check_collision(kin, qs[i], f"trajectory sample {i}")
+
+    def _start(self, samples: Samples) -> float:
+        self._setpoints, self._index, self._after_end = samples, 0, 0.0
+        self._log, self.motion_error = [], None
+        self.max_tracking_error = 0.0
+        return float(samples[0][-1])
+
+    def begin_move_joints(self, q: Sequence[float], speed: float = 1.0) -> float:
+        """Validate and start a jerk-limited joint move; returns its duration (s)."""
+        kin = self._ready()
+        target = as_joint_vector(q)
+        check_speed(speed)
+        check_positions(target, self.limits)
+        self._check_collision(kin, target, "joint target")
+        self._check_workspace(kin.fk(target), "target")
+        traj = plan_joint_move(self._cmd[0], target, self.limits, speed)
+        samples = traj.sample_all(self.world.dt)
+        self._validate_path(kin, samples[1])
+        logger.debug("joint move %.3f s", traj.duration)
+        return self._start(samples)
+
+    def begin_move_pose(self, pose: Sequence[float], linear: bool = False,
+                        speed: float = 1.0) -> float:
+        """Validate and start a TCP move (joint-interpolated or straight line); returns duration."""
+        kin = self._ready()
+        T = _parse_pose(pose)
+        check_speed(speed)
+        self._check_workspace(T, "target")
+        if not linear:
+            return self.begin_move_joints(kin.ik(T, self._cmd[0]), speed)
+        T0 = kin.fk(self._cmd[0])
+        traj, poses = plan_linear_move(T0, T, self._cmd[0], kin.refine, self.limits,
+                                       self.linear_limits, speed, self.world.dt)
+        samples = (np.arange(len(traj.q)) * self.world.dt, traj.q, traj.qd, traj.qdd)
+        self._validate_path(kin, traj.q, poses)
+        return self._start(samples)
+
+    def begin_gripper(self, command: str, force: float | None = None) -> float:  # type: ignore[override]
+        """Start opening or closing the gripper; returns the force actually applied (N)."""
+        self._require()
+        if self.estop:
+            raise MotionError("estop", "e-stop engaged")
+        assert self.gripper is not None
+        return self.gripper.begin(command, force)
+
+    def engage_estop(self, reason: str = "") -> None:
+        """Brake at once from the commanded state (jerk-limited) and refuse new motions."""
+        self.estop, self.estop_reason = True, reason
+        if self.moving:
+            q, qd, qdd = self._cmd
+            brake = plan_brake(q, qd, qdd, self.limits)
+            t, bq, bqd, bqdd = brake.sample_all(self.world.dt)
+            t0 = self._log[-1][0] if self._log else 0.0
+            # Drop the first brake sample: it equals the last commanded setpoint.
+            self._setpoints = (t[1:] + t0, bq[1:], bqd[1:], bqdd[1:]) if len(t) > 1 else (
+                t + t0, bq, bqd, bqdd)
+            self._index, self._after_end = 0, 0.0
+            self.motion_error = MotionError("estop", f"motion stopped by e-stop {reason}".strip())
+            logger.warning("e-stop while moving: braking in %.3f s", brake.duration)
+        else:
+            logger.warning("e-stop engaged %s", reason)
+
+    def release_estop(self) -> None:
+        """Accept motions again (a braking stop in progress still completes)."""
+        self.estop, self.estop_reason = False, ""
+
+    # -- control loop ----------------------------------------------------------------------------
+    def step(self) -> bool:
+        """Apply this period's setpoints, advance physics one step; True when nothing is in flight."""
+        self._require()
+        assert self.gripper is not None
+        if self._setpoints is not None:
+            t, q, qd, qdd = self._setpoints
+            i = min(self._index, len(t) - 1)
+            if self._index < len(t):
+                self._cmd = (q[i], qd[i], qdd[i])
+                self._log.append((float(t[i]), q[i], qd[i], qdd[i]))
+                self._index += 1
+            else:
+                self._cmd = (q[-1], np.zeros(7), np.zeros(7))
+        self._apply_arm()
+        self.gripper.apply()
+        self.world.step(1)
+        self.gripper.update()
+        if self._setpoints is not None:
+            # The motor drives toward the next sample by the end of the step: compare with it.
+            q_next = self._setpoints[1][min(self._index, len(self._setpoints[0]) - 1)]
+            err = float(np.max(np.abs(self._measured()[0] - q_next)))
+            self.max_tracking_error = max(self.max_tracking_error, err)
+        if self._setpoints is not None and self._index >= len(self._setpoints[0]):
+            self._after_end += self.world.dt
+            q_meas, qd_meas = self._measured()
+            settled = (np.max(np.abs(q_meas - self._cmd[0])) < self.cfg.robot.settle_tolerance
+                       and np.max(np.abs(qd_meas)) < 1e-2)
+            if settled or self._after_end >= SETTLE_TIMEOUT:
+                if not settled:
+                    logger.warning("arm did not settle within %.1f s", SETTLE_TIMEOUT)
+                self._setpoints = None
+        return not self.busy
+
+    def _apply_arm(self) -> None:
+        q, qd, _ = self._cmd
+        p.setJointMotorControlArray(
+            self.body, list(self.links.arm), p.POSITION_CONTROL, targetPositions=list(q),
+            targetVelocities=list(qd), forces=[ARM_FORCE] * 7,
+            positionGains=[POSITION_GAIN] * 7, velocityGains=[VELOCITY_GAIN] * 7,
+            physicsClientId=self.world.client,
+        )
+
+    def run_until_idle(self, timeout: float = 20.0) -> bool:
+        """Step until nothing is in flight or `timeout` s of sim time pass (tests, scripts)."""
+        end = self.world.sim_time + timeout
+        while self.world.sim_time < end:
+            if self.step():
+                return True
+        return False
+
+
+def _parse_pose(pose: Sequence[float]) -> np.ndarray:
+    """A 4x4 transform from [x, y, z, qx, qy, qz, qw], or `invalid`."""
+    try:
+        a = np.asarray(pose, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise MotionError("invalid", f"pose is not 7 numbers: {pose!r}") from exc
+    if a.shape != (7,) or not np.all(np.isfinite(a)):
+        raise MotionError("invalid", f"pose must be 7 finite numbers, got {pose!r}")
+    if np.linalg.norm(a[3:]) < 1e-6:
+        raise MotionError("invalid", "pose quaternion has zero norm")
+    return pose_to_matrix(a)

@@ -1,0 +1,277 @@
+"""Camera images of the cell: tiny-renderer pass, shadow-map cast shadows, uneven light, noise."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pybullet as p
+
+from cell.config import CellConfig, Lighting
+
+logger = logging.getLogger(__name__)
+
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+EXPOSURE = 1.12  # lit table at the bright side comes out light grey (~210)
+LIGHT_DISTANCE = 10.0  # m: the shadow-map "sun" is far away (nearly parallel rays)
+SHADOW_MAP_PIXELS = 72_000  # budget of the shadow-map pass
+SHADOW_PIXEL = 0.0008  # m per shadow-map pixel wanted (finest)
+VIGNETTE = 0.25  # share of the unevenness spent on the lens vignette
+
+
+@dataclass(frozen=True)
+class LightingParams:
+    """The light of one scene, drawn from the seed within the configured ranges."""
+
+    azimuth: float  # rad, about +z from +x, of the direction towards the light
+    elevation: float  # rad above the table
+    shadow_strength: float  # share of the light removed in a cast shadow
+    ambient: float  # share of the light that is diffuse (reaches faces turned away)
+    unevenness: float  # largest relative drop of the illumination across the view
+    gradient_azimuth: float  # rad: the illumination falls off along this direction
+    spot: tuple[float, float]  # (x, y) m: centre of the brightest spot on the table
+    noise_std: float  # sensor noise, grey levels
+    shadows: bool = True
+
+    def direction(self) -> np.ndarray:
+        """Unit vector from the scene towards the light."""
+        ce = math.cos(self.elevation)
+        return np.array([ce * math.cos(self.azimuth), ce * math.sin(self.azimuth),
+                         math.sin(self.elevation)])
+
+
+def sample_lighting(light: Lighting, seed: int) -> LightingParams:
+    """Draw the scene's light from its own seeded stream (independent of the pellets)."""
+    rng = np.random.default_rng([seed, 0x11647])
+    return LightingParams(
+        azimuth=float(rng.uniform(-math.pi, math.pi)),
+        elevation=math.radians(float(rng.uniform(*light.light_elevation_deg))),
+        shadow_strength=float(rng.uniform(*light.shadow_strength)),
+        ambient=float(rng.uniform(*light.ambient)),
+        unevenness=float(rng.uniform(*light.unevenness)),
+        gradient_azimuth=float(rng.uniform(-math.pi, math.pi)),
+        spot=(float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-0.1, 0.1))),
+        noise_std=light.noise_std,
+        shadows=light.shadows,
+    )
+
+
+@dataclass
+class Frame:
+    """One rendered image with what the sim knows about each pixel."""
+
+    rgb: np.ndarray  # HxWx3 uint8
+    seg: np.ndarray  # HxW int32 body ids, -1 where nothing
+    depth: np.ndarray  # HxW float32 m along the optical axis (far where nothing)
+    shadow: np.ndarray  # HxW bool: the pixel's surface is in a cast shadow
+    K: np.ndarray  # 3x3 intrinsics
+    T_world_camera: np.ndarray  # 4x4 OpenCV camera pose
+
+
+def intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
+    """Pinhole K of the tiny renderer (vertical fov; principal point (W/2, H/2 - 1))."""
+    f = height / 2 / math.tan(math.radians(fov_deg) / 2)
+    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2 - 1.0], [0.0, 0.0, 1.0]])
+
+
+def look_at(eye: Sequence[float], target: Sequence[float],
+            down: Sequence[float] = (0.0, -1.0, 0.0)) -> np.ndarray:
+    """OpenCV camera pose at eye looking at target, image 'down' as close to `down` as possible."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    y = np.asarray(down, float) - np.dot(down, z) * z
+    if np.linalg.norm(y) < 1e-6:
+        y = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(y, z), y, z, eye
+    return T
+
+
+def capture_pose(cfg: CellConfig) -> np.ndarray:
+    """Straight-down camera at the capture height over the pick area (image x = world +x)."""
+    return look_at([0.0, 0.0, cfg.camera.capture_height], [0.0, 0.0, 0.0])
+
+
+def view_matrix(T_world_camera: np.ndarray) -> list[float]:
+    """PyBullet (OpenGL, column-major) view matrix of an OpenCV camera pose."""
+    view = np.linalg.inv(np.asarray(T_world_camera, float) @ GL_FROM_CV)
+    return [float(v) for v in view.T.flatten()]
+
+
+def _depth_metres(buf: np.ndarray, near: float, far: float) -> np.ndarray:
+    return (far * near / (far - (far - near) * buf)).astype(np.float32)
+
+
+class _Unprojector:
+    """World coordinates of every pixel along a direction, from the depth: (P - X) . e."""
+
+    def __init__(self, T: np.ndarray, rays: np.ndarray, z: np.ndarray) -> None:
+        self.centre = T[:3, 3]
+        self.R = T[:3, :3]
+        self.rays = rays
+        self.z = z
+
+    def along(self, e: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
+        """Coordinate of every pixel's world point along unit vector e, relative to origin."""
+        off = float(np.dot(self.centre - (0.0 if origin is None else origin), e))
+        return off + self.z * (self.rays @ (self.R.T @ e).astype(np.float32))
+
+    def points(self, index: np.ndarray) -> np.ndarray:
+        """World points (Kx3) of the pixels at flat indices `index`."""
+        return (self.rays[index] * self.z[index, None]) @ self.R.T + self.centre
+
+
+def _shadow_mask(client: int, world: _Unprojector, valid: np.ndarray,
+                 light: np.ndarray) -> np.ndarray:
+    """Which pixels' world points the light cannot see, from a depth map rendered at the light."""
+    up = np.array([0.0, 0.0, 1.0]) if abs(light[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+    back = light / np.linalg.norm(light)
+    right = np.cross(up, back)
+    right /= np.linalg.norm(right)
+    upv = np.cross(back, right)
+    # fit the light's view tightly around the seen points (a sparse sample is enough)
+    sample = world.points(np.flatnonzero(valid)[::13])
+    centre = sample.mean(axis=0)
+    px, py = (sample - centre) @ right, (sample - centre) @ upv
+    x0, x1, y0, y1 = float(px.min()), float(px.max()), float(py.min()), float(py.max())
+    target = centre + right * (x0 + x1) / 2 + upv * (y0 + y1) / 2
+    hw, hh = (x1 - x0) / 2 + 0.01, (y1 - y0) / 2 + 0.01
+    pixel = max(SHADOW_PIXEL, math.sqrt(4 * hw * hh / SHADOW_MAP_PIXELS))
+    nx, ny = max(16, math.ceil(2 * hw / pixel)), max(16, math.ceil(2 * hh / pixel))
+    eye = target + back * LIGHT_DISTANCE
+    vm = p.computeViewMatrix(eye.tolist(), target.tolist(), upv.tolist(), physicsClientId=client)
+    near, far = LIGHT_DISTANCE - 2.0, LIGHT_DISTANCE + 1.0
+    tan_y = ny * pixel / 2 / LIGHT_DISTANCE  # a far-away perspective camera: nearly parallel
+    pm = p.computeProjectionMatrixFOV(math.degrees(2 * math.atan(tan_y)), nx / ny, near, far,
+                                      physicsClientId=client)
+    _, _, _, dbuf, _ = p.getCameraImage(
+        nx, ny, vm, pm, renderer=p.ER_TINY_RENDERER, shadow=0,
+        flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+    zmap = _depth_metres(np.reshape(np.asarray(dbuf, np.float32), (ny, nx)), near, far)
+    # farthest depth of each 3x3 neighbourhood: no acne on surfaces at grazing light
+    zmax = cv2.dilate(zmap, np.ones((3, 3), np.uint8))
+    zpt = world.along(-back, eye)  # depth along the light's view direction
+    f = ny / 2 / tan_y
+    col = np.rint(world.along(right, eye) / zpt * f + nx / 2).astype(np.int32)
+    row = np.rint(-world.along(upv, eye) / zpt * f + ny / 2 - 1).astype(np.int32)
+    inside = valid & (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
+    bias = 0.001 + 0.5 * pixel / max(math.tan(math.asin(min(abs(light[2]), 0.999))), 0.05)
+    occluder = zmax[np.clip(row, 0, ny - 1), np.clip(col, 0, nx - 1)]
+    return inside & (zpt > occluder + bias)
+
+
+@lru_cache(maxsize=8)
+def _rays(width: int, height: int, fov_deg: float) -> np.ndarray:
+    """Camera-frame ray per pixel (z = 1), row-major, float32."""
+    K = intrinsics(width, height, fov_deg)
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float32)
+    rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1],
+                     np.ones_like(uu)], axis=-1).reshape(-1, 3)
+    rays.flags.writeable = False
+    return rays
+
+
+@lru_cache(maxsize=8)
+def _radius2(width: int, height: int) -> np.ndarray:
+    """Squared normalised distance of each pixel from the image centre."""
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float32)
+    r2 = ((uu - width / 2) ** 2 + (vv - height / 2) ** 2) / ((width / 2) ** 2 + (height / 2) ** 2)
+    r2.flags.writeable = False
+    return r2
+
+
+def _illumination(world: _Unprojector, valid: np.ndarray, light: LightingParams,
+                  shape: tuple[int, int]) -> np.ndarray:
+    """Relative illumination (<= 1) per pixel: a gradient and a spot over the table, a vignette."""
+    h, w = shape
+    u = light.unevenness
+    ga = light.gradient_azimuth
+    x = world.along(np.array([1.0, 0.0, 0.0]))
+    y = world.along(np.array([0.0, 1.0, 0.0]))
+    t = np.clip((x * math.cos(ga) + y * math.sin(ga)) / 0.25, -1.0, 1.0)  # -1 bright, +1 dark
+    r2 = np.clip(((x - light.spot[0]) ** 2 + (y - light.spot[1]) ** 2) / 0.3**2, 0.0, 1.0)
+    fall = np.where(valid, 0.3 * (t + 1) + 0.4 * r2, 1.0)
+    gain = 1.0 - (u * (1 - VIGNETTE)) * fall
+    return gain.reshape(h, w) * (1.0 - u * VIGNETTE * _radius2(w, h))
+
+
+def render_frame(
+    client: int, T_world_camera: np.ndarray, width: int, height: int, fov_deg: float,
+    near: float, far: float, light: LightingParams, seed: int, frame_index: int = 0,
+    shadows: bool | None = None, segmentation: bool = True,
+) -> Frame:
+    """Render one camera frame with the scene's light; same seed and frame index, same image."""
+    T = np.asarray(T_world_camera, float)
+    K = intrinsics(width, height, fov_deg)
+    pm = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=client)
+    L = light.direction()
+    a = light.ambient
+    _, _, rgba, dbuf, seg = p.getCameraImage(
+        width, height, view_matrix(T), pm, renderer=p.ER_TINY_RENDERER, shadow=0,
+        lightDirection=L.tolist(), lightColor=[1, 1, 1], lightAmbientCoeff=a,
+        lightDiffuseCoeff=1.0 - a, lightSpecularCoeff=0.0,
+        flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+    img = np.reshape(np.asarray(rgba, np.uint8), (height, width, 4))[..., :3]
+    dbuf = np.reshape(np.asarray(dbuf, np.float32), (height, width))
+    depth = _depth_metres(dbuf, near, far)
+    valid = (dbuf < 0.99999).reshape(-1)
+    segm = (np.reshape(np.asarray(seg, np.int32), (height, width)) if segmentation
+            else np.where(valid.reshape(height, width), 0, -1).astype(np.int32))
+    world = _Unprojector(T, _rays(width, height, fov_deg), depth.reshape(-1))
+    use_shadows = light.shadows if shadows is None else shadows
+    if use_shadows and valid.any() and L[2] > 0:
+        shadow = _shadow_mask(client, world, valid, L)
+    else:
+        shadow = np.zeros(height * width, bool)
+    flat = a + (1 - a) * max(L[2], 0.0)  # the renderer's brightness of a lit table
+    gain = _illumination(world, valid, light, (height, width)) * (EXPOSURE / flat)
+    gain[shadow.reshape(height, width)] *= 1.0 - light.shadow_strength
+    out = img * gain[..., None]
+    if light.noise_std > 0:
+        rng = np.random.default_rng([seed, frame_index, 0x5E45])
+        out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(light.noise_std)
+    rgb = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    return Frame(rgb, segm, depth, shadow.reshape(height, width), K, T)
+
+
+def save_capture(cfg: CellConfig, seed: int, out: Path, pellets: int | None = None) -> Path:
+    """Reset a world from the seed and write its capture-pose frame as a PNG."""
+    from sim.world import World
+
+    world = World(cfg)
+    try:
+        world.reset(seed=seed, pellets=pellets)
+        rgb = world.render(capture_pose(cfg))
+    finally:
+        world.close()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Write a PNG of a seeded scene seen from the capture pose."""
+    from cell.config import load_config
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--config", default=None, help="TOML file merged over the default")
+    parser.add_argument("--set", action="append", default=[], help="key=value override")
+    parser.add_argument("--seed", type=int, default=None, help="scene seed (default sim.seed)")
+    parser.add_argument("--pellets", type=int, default=None, help="pellet count")
+    parser.add_argument("--out", type=Path, default=Path("docs/img/capture.png"))
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+    seed = cfg.sim.seed if args.seed is None else args.seed
+    print(save_capture(cfg, seed, args.out, args.pellets))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,252 @@
+"""Static bodies of the cell (table, tray, stations, calibration target) and their geometry as data."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+from cell.config import CellConfig
+
+logger = logging.getLogger(__name__)
+
+TABLE_SIZE = (1.6, 1.3)
+TABLE_THICKNESS = 0.04
+FLOOR_Z = -0.75
+
+TABLE_RGBA = (0.74, 0.72, 0.68, 1.0)
+TRAY_RGBA = (0.52, 0.53, 0.56, 1.0)
+CHANGEOVER_RGBA = (0.62, 0.68, 0.76, 1.0)
+BIN_RGBA = (0.28, 0.42, 0.62, 1.0)
+GRID_RGBA = (0.80, 0.66, 0.42, 1.0)
+HOLE_PLATE_RGBA = (0.16, 0.18, 0.22, 1.0)
+PIPE_RGBA = (0.95, 0.93, 0.86, 1.0)
+
+TRAY_RIM_HEIGHT = 0.012
+TRAY_RIM_THICKNESS = 0.008
+CHANGEOVER_SIZE = 0.12
+CHANGEOVER_THICKNESS = 0.008
+BIN_INNER = 0.14
+BIN_WALL_HEIGHT = 0.08
+BIN_WALL = 0.006
+BIN_FLOOR = 0.004
+GRID_BASE = 0.004
+GRID_POCKET_DEPTH = 0.008
+GRID_SLOT_CLEARANCE = 0.006
+HOLE_PLATE_THICKNESS = 0.01
+HOLE_PLATE_DEPTH = 0.08
+PIPE_WALL = 0.003
+PIPE_SEGMENTS = 20
+BOARD_SQUARES = (9, 7)  # along the board's x (world +y) and y (world -x)
+BOARD_SQUARE = 0.015
+BOARD_BORDER = 0.01
+BOARD_THICKNESS = 0.002
+
+Box = tuple[Sequence[float], Sequence[float], Sequence[float]]  # half extents, position, quat
+
+
+@dataclass
+class Stations:
+    """Body ids of the static parts of the cell and their geometry."""
+
+    table: int = -1
+    floor: int = -1
+    bodies: dict[str, int] = field(default_factory=dict)
+    layout: dict[str, Any] = field(default_factory=dict)
+
+
+def _compound(
+    client: int, boxes: list[Box], rgba: Sequence[float], base: Sequence[float],
+    collide: bool = True,
+) -> int:
+    """One static body made of boxes given in a frame at `base` (x, y, z)."""
+    halves = [list(b[0]) for b in boxes]
+    poss = [list(b[1]) for b in boxes]
+    quats = [list(b[2]) for b in boxes]
+    n = len(boxes)
+    col = -1
+    if collide:
+        col = p.createCollisionShapeArray(
+            [p.GEOM_BOX] * n, halfExtents=halves, collisionFramePositions=poss,
+            collisionFrameOrientations=quats, physicsClientId=client,
+        )
+    vis = p.createVisualShapeArray(
+        [p.GEOM_BOX] * n, halfExtents=halves, visualFramePositions=poss,
+        visualFrameOrientations=quats, physicsClientId=client,
+    )
+    body = p.createMultiBody(0, col, vis, basePosition=list(base), physicsClientId=client)
+    p.changeVisualShape(body, -1, rgbaColor=list(rgba), specularColor=[0, 0, 0],
+                        physicsClientId=client)
+    if collide:
+        p.changeDynamics(body, -1, lateralFriction=0.6, restitution=0.0, physicsClientId=client)
+    return body
+
+
+_Q0 = (0.0, 0.0, 0.0, 1.0)
+
+
+def _open_box(inner: float, height: float, wall: float, floor: float) -> list[Box]:
+    """Boxes of a square open box (floor + 4 walls) around the local origin."""
+    h, o = inner / 2, inner / 2 + wall / 2
+    boxes: list[Box] = []
+    if floor > 0:
+        boxes.append(((h + wall, h + wall, floor / 2), (0, 0, floor / 2), _Q0))
+    wz = height / 2
+    boxes += [
+        ((h + wall, wall / 2, wz), (0, o, wz), _Q0),
+        ((h + wall, wall / 2, wz), (0, -o, wz), _Q0),
+        ((wall / 2, h, wz), (o, 0, wz), _Q0),
+        ((wall / 2, h, wz), (-o, 0, wz), _Q0),
+    ]
+    return boxes
+
+
+def _pipe(inner_radius: float, height: float, z0: float) -> list[Box]:
+    """A ring of box segments whose inner faces touch a circle of inner_radius."""
+    n = PIPE_SEGMENTS
+    rc = inner_radius + PIPE_WALL / 2
+    half_w = (inner_radius + PIPE_WALL) * math.tan(math.pi / n) * 1.02
+    boxes: list[Box] = []
+    for k in range(n):
+        a = 2 * math.pi * k / n
+        quat = p.getQuaternionFromEuler([0, 0, a])
+        boxes.append(((PIPE_WALL / 2, half_w, height / 2),
+                      (rc * math.cos(a), rc * math.sin(a), z0 + height / 2), quat))
+    return boxes
+
+
+def build_stations(client: int, cfg: CellConfig) -> Stations:
+    """Create every static body of the cell and return their ids and geometry."""
+    sim, lay, pel = cfg.sim, cfg.sim.layout, cfg.pellet
+    st = Stations()
+    half = [TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, TABLE_THICKNESS / 2]
+    st.table = _compound(client, [(half, (0, 0, 0), _Q0)], TABLE_RGBA, (0, 0, -half[2]))
+    plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client)
+    st.floor = p.createMultiBody(0, plane, -1, basePosition=[0, 0, FLOOR_Z],
+                                 physicsClientId=client)
+    p.changeDynamics(st.floor, -1, lateralFriction=0.6, physicsClientId=client)
+    L: dict[str, Any] = {
+        "table": {"top_z": 0.0, "size": list(TABLE_SIZE)},
+        "floor_z": FLOOR_Z,
+        "robot_base": [lay.robot_base[0], lay.robot_base[1], 0.0],
+    }
+    b = st.bodies
+
+    s = lay.pick_area_size
+    b["tray"] = _compound(client, _open_box(s, TRAY_RIM_HEIGHT, TRAY_RIM_THICKNESS, 0.0),
+                          TRAY_RGBA, (0, 0, 0))
+    L["pick_area"] = {"center": [0.0, 0.0, 0.0], "size": [s, s], "rim_height": TRAY_RIM_HEIGHT,
+                      "rim_thickness": TRAY_RIM_THICKNESS}
+
+    cx, cy = lay.changeover
+    hc = CHANGEOVER_SIZE / 2
+    b["changeover"] = _compound(client, [((hc, hc, CHANGEOVER_THICKNESS / 2),
+                                          (0, 0, CHANGEOVER_THICKNESS / 2), _Q0)],
+                                CHANGEOVER_RGBA, (cx, cy, 0))
+    L["changeover"] = {"center": [cx, cy, CHANGEOVER_THICKNESS], "quat": list(_Q0),
+                       "size": [CHANGEOVER_SIZE, CHANGEOVER_SIZE], "top_z": CHANGEOVER_THICKNESS}
+
+    bx, by = lay.bin
+    b["bin"] = _compound(client, _open_box(BIN_INNER, BIN_WALL_HEIGHT, BIN_WALL, BIN_FLOOR),
+                         BIN_RGBA, (bx, by, 0))
+    L["bin"] = {"center": [bx, by, BIN_FLOOR], "inner_size": [BIN_INNER, BIN_INNER],
+                "wall_height": BIN_WALL_HEIGHT, "floor_z": BIN_FLOOR, "wall": BIN_WALL}
+
+    b["grid"], L["grid"] = _grid_tray(client, cfg)
+    b["hole_plate"], L["holes"], pipes = _hole_plate(client, cfg)
+    for i, body in enumerate(pipes):
+        b[f"pipe_{i}"] = body
+    b["checkerboard"], L["checkerboard"] = _checkerboard(client, lay.checkerboard)
+    st.layout = L
+    logger.debug("built %d station bodies (pellet d=%.3f, %d holes)", len(b), pel.diameter,
+                 sim.holes)
+    return st
+
+
+def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any]]:
+    """A base plate with ribs forming rows x cols square pockets."""
+    sim = cfg.sim
+    gx, gy = sim.layout.grid
+    rows, cols, pitch = sim.grid_rows, sim.grid_cols, sim.grid_pitch
+    slot = min(cfg.pellet.diameter + GRID_SLOT_CLEARANCE, pitch - 0.004)
+    rib = pitch - slot
+    ex, ey = cols * pitch + rib, rows * pitch + rib
+    zr = GRID_BASE + GRID_POCKET_DEPTH / 2
+    boxes: list[Box] = [((ex / 2, ey / 2, GRID_BASE / 2), (0, 0, GRID_BASE / 2), _Q0)]
+    for i in range(rows + 1):
+        y = (i - rows / 2) * pitch
+        boxes.append(((ex / 2, rib / 2, GRID_POCKET_DEPTH / 2), (0, y, zr), _Q0))
+    for j in range(cols + 1):
+        x = (j - cols / 2) * pitch
+        boxes.append(((rib / 2, ey / 2, GRID_POCKET_DEPTH / 2), (x, 0, zr), _Q0))
+    body = _compound(client, boxes, GRID_RGBA, (gx, gy, 0))
+    slots = [[gx + (j - (cols - 1) / 2) * pitch, gy + (i - (rows - 1) / 2) * pitch, GRID_BASE]
+             for i in range(rows) for j in range(cols)]
+    return body, {"center": [gx, gy, GRID_BASE], "rows": rows, "cols": cols, "pitch": pitch,
+                  "slot_size": slot, "pocket_depth": GRID_POCKET_DEPTH, "size": [ex, ey],
+                  "slots": slots}
+
+
+def _hole_plate(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any], list[int]]:
+    """A dark plate with a row (along x) of light upright pipes."""
+    sim = cfg.sim
+    hx, hy = sim.layout.holes
+    n, pitch = sim.holes, sim.hole_pitch
+    inner_d = cfg.pellet.diameter + sim.hole_clearance
+    ex = n * pitch
+    t = HOLE_PLATE_THICKNESS
+    plate = _compound(client, [((ex / 2, HOLE_PLATE_DEPTH / 2, t / 2), (0, 0, t / 2), _Q0)],
+                      HOLE_PLATE_RGBA, (hx, hy, 0))
+    centres = [[hx + (k - (n - 1) / 2) * pitch, hy, t + sim.pipe_height] for k in range(n)]
+    pipes = [_compound(client, _pipe(inner_d / 2, sim.pipe_height, t), PIPE_RGBA,
+                       (c[0], c[1], 0)) for c in centres]
+    return plate, {"center": [hx, hy, t], "count": n, "pitch": pitch, "inner_diameter": inner_d,
+                   "pipe_height": sim.pipe_height, "bottom_z": t,
+                   "outer_diameter": inner_d + 2 * PIPE_WALL,
+                   "size": [ex, HOLE_PLATE_DEPTH], "holes": centres}, pipes
+
+
+def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]]:
+    """A flat black/white checkerboard; board x = world +y, y = world -x, z up."""
+    nx, ny = BOARD_SQUARES
+    sq = BOARD_SQUARE
+    wx, wy = nx * sq + 2 * BOARD_BORDER, ny * sq + 2 * BOARD_BORDER  # along board x, y
+    top = BOARD_THICKNESS
+    x_b, y_b, z_b = np.array([0.0, 1.0, 0.0]), np.array([-1.0, 0.0, 0.0]), np.array([0, 0, 1.0])
+    centre = np.array([xy[0], xy[1], 0.0])
+    white = p.createVisualShape(p.GEOM_BOX, halfExtents=[wy / 2, wx / 2, top / 2],
+                                rgbaColor=[0.93, 0.93, 0.93, 1], specularColor=[0, 0, 0],
+                                physicsClientId=client)
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[wy / 2, wx / 2, top / 2],
+                                 physicsClientId=client)
+    black = p.createVisualShape(p.GEOM_BOX, halfExtents=[sq / 2, sq / 2, 0.0003],
+                                rgbaColor=[0.03, 0.03, 0.03, 1], specularColor=[0, 0, 0],
+                                physicsClientId=client)
+    links: list[list[float]] = []
+    for i in range(nx):
+        for j in range(ny):
+            if (i + j) % 2 == 0:
+                off = ((i - (nx - 1) / 2) * x_b + (j - (ny - 1) / 2) * y_b) * sq
+                links.append([off[0], off[1], top / 2 - 0.0002])  # 0.1 mm proud of the white
+    n = len(links)
+    body = p.createMultiBody(
+        0, col, white, basePosition=[xy[0], xy[1], top / 2], physicsClientId=client,
+        linkMasses=[0.0] * n, linkCollisionShapeIndices=[-1] * n,
+        linkVisualShapeIndices=[black] * n, linkPositions=links,
+        linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+        linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
+    )
+    origin = centre + np.array([0, 0, top]) - ((nx - 2) / 2 * x_b + (ny - 2) / 2 * y_b) * sq
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x_b, y_b, z_b, origin
+    corners = [(origin + i * sq * x_b + j * sq * y_b).tolist()
+               for j in range(ny - 1) for i in range(nx - 1)]
+    return body, {"center": centre.tolist(), "T_world_board": T.tolist(), "square_size": sq,
+                  "pattern_size": [nx - 1, ny - 1], "squares": [nx, ny], "size": [wy, wx],
+                  "corners": corners}

@@ -1,0 +1,58 @@
+"""Fixtures: one real PyBullet world with the KUKA (no pellets) per test module."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from cell.config import CellConfig
+from drivers.kinematics import Kinematics
+from drivers.kuka_model import load_kuka
+from drivers.sim_kuka import SimKuka
+from drivers.transforms import matrix_to_pose
+from sim.world import World
+
+
+@pytest.fixture(scope="module")
+def cfg() -> CellConfig:
+    """The default configuration."""
+    return CellConfig()
+
+
+@pytest.fixture(scope="module")
+def kin(cfg: CellConfig) -> Iterator[Kinematics]:
+    """A kinematic model in its own client."""
+    k = Kinematics(cfg)
+    yield k
+    k.close()
+
+
+@pytest.fixture(scope="module")
+def world(cfg: CellConfig) -> Iterator[World]:
+    """A world with the robot and no pellets."""
+    w = World(cfg, functools.partial(load_kuka, cfg=cfg))
+    w.reset(pellets=0)
+    yield w
+    w.close()
+
+
+@pytest.fixture()
+def robot(world: World, cfg: CellConfig) -> Iterator[SimKuka]:
+    """A connected driver at home, gripper open (the world is reset for every test)."""
+    world.reset(pellets=0)
+    r = SimKuka(world, cfg)
+    with r:
+        yield r
+
+
+def top_down(x: float, y: float, z: float, yaw: float = 0.0) -> list[float]:
+    """TCP pose [x, y, z, qx, qy, qz, qw] pointing straight down, fingers closing along yaw+90."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([-1.0, 1.0, -1.0])
+    T[:3, 3] = [x, y, z]
+    return matrix_to_pose(T).tolist()

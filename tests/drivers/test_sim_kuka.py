@@ -1,0 +1,175 @@
+"""SimKuka in a real PyBullet world: tracking, limits, lines, picks, e-stop, rejections."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from cell.config import CellConfig
+from drivers.errors import MotionError
+from drivers.kuka_model import capture_pose
+from drivers.motion import JointLimits, finite_differences
+from drivers.sim_kuka import SimKuka
+from drivers.transforms import matrix_to_pose
+from sim.world import World
+from tests.drivers.conftest import top_down
+
+TOL = 1 + 1e-6
+
+
+def _go(robot: SimKuka, pose: list[float], linear: bool, speed: float = 1.0) -> None:
+    robot.begin_move_pose(pose, linear=linear, speed=speed)
+    assert robot.run_until_idle(10.0)
+
+
+def test_joint_targets_converge_and_respect_limits(robot: SimKuka, cfg: CellConfig) -> None:
+    home = np.array(cfg.robot.home)
+    limits = JointLimits.from_config(cfg.robot)
+    targets = [home + [0.5, 0.3, -0.4, 0.4, 0.6, -0.5, 1.0],
+               home + [-0.7, -0.2, 0.5, -0.3, -0.8, 0.4, -1.5], home]
+    for target in targets:
+        robot.begin_move_joints(list(target), speed=1.0)
+        assert robot.state()["mode"] == "moving"
+        assert robot.run_until_idle(10.0)
+        state = robot.state()
+        assert state["mode"] == "idle"
+        assert np.max(np.abs(np.array(state["q"]) - target)) < 1e-3
+        assert robot.max_tracking_error < 1e-3
+        t, q, qd, qdd = robot.last_trajectory
+        assert np.allclose(np.diff(t), robot.world.dt)
+        assert np.all(np.abs(qd) <= limits.velocity * TOL)
+        assert np.all(np.abs(qdd) <= limits.acceleration * TOL)
+        v, a, j = finite_differences(q, robot.world.dt)
+        assert np.all(np.abs(v) <= limits.velocity * TOL)
+        assert np.all(np.abs(a) <= limits.acceleration * TOL)
+        assert np.all(np.abs(j) <= limits.jerk * TOL)
+
+
+def test_linear_move_keeps_measured_tcp_on_line(robot: SimKuka, cfg: CellConfig) -> None:
+    _go(robot, matrix_to_pose(capture_pose(cfg)).tolist(), linear=False)
+    start = robot.tcp_pose()
+    goal = start.copy()
+    goal[:3, 3] += [0.15, -0.15, -0.25]
+    robot.begin_move_pose(matrix_to_pose(goal).tolist(), linear=True)
+    p0, p1 = start[:3, 3], goal[:3, 3]
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    worst = 0.0
+    while not robot.step():
+        v = robot.tcp_pose()[:3, 3] - p0
+        worst = max(worst, float(np.linalg.norm(v - np.dot(v, u) * u)))
+    assert worst < 1e-3
+    assert np.linalg.norm(robot.tcp_pose()[:3, 3] - p1) < 1e-3
+    limits = JointLimits.from_config(cfg.robot)
+    _, q, _, _ = robot.last_trajectory
+    v, a, j = finite_differences(q, robot.world.dt)
+    assert np.all(np.abs(v) <= limits.velocity * TOL)
+    assert np.all(np.abs(a) <= limits.acceleration * TOL)
+    assert np.all(np.abs(j) <= limits.jerk * TOL)
+
+
+@pytest.mark.parametrize("standing", [True, False], ids=["standing", "sleeping"])
+def test_pick_isolated_pellet(robot: SimKuka, world: World, cfg: CellConfig,
+                              standing: bool) -> None:
+    d, length = cfg.pellet.diameter, cfg.pellet.length
+    yaw = 0.4
+    if standing:
+        body = world.add_pellet([0.02, 0.04, length / 2 + 0.001], [0, 0, 0, 1], d, length)
+        grasp_z = 0.02
+    else:  # axis along the tool's x, so the fingers close across the diameter
+        quat = p.getQuaternionFromEuler([math.pi / 2, 0, yaw + math.pi / 2])
+        body = world.add_pellet([0.02, 0.04, d / 2 + 0.001], list(quat), d, length)
+        grasp_z = 0.011
+    world.step(120)
+    pos0, _ = world.pellet_pose(body)
+    x, y = float(pos0[0]), float(pos0[1])
+    _go(robot, top_down(x, y, 0.12, yaw), linear=False)
+    _go(robot, top_down(x, y, grasp_z, yaw), linear=True, speed=0.5)
+    robot.begin_gripper("close", 30.0)
+    assert robot.run_until_idle(2.0)
+    assert robot.state()["gripper"]["holding"]
+    assert robot.state()["gripper"]["width"] == pytest.approx(d, abs=1e-3)
+    _go(robot, top_down(x, y, grasp_z + 0.1, yaw), linear=True)
+    assert world.pellet_pose(body)[0][2] - pos0[2] >= 0.05
+    _go(robot, top_down(x + 0.1, y - 0.25, grasp_z + 0.25, yaw + 0.5), linear=True)
+    tcp = robot.tcp_pose()
+    offset = tcp[:3, :3].T @ (world.pellet_pose(body)[0] - tcp[:3, 3])
+    assert np.linalg.norm(offset) < 3e-3  # still centred between the pads
+    assert robot.state()["gripper"]["holding"]
+    robot.begin_gripper("open")
+    assert robot.run_until_idle(2.0)
+    world.step(240)
+    assert world.pellet_pose(body)[0][2] < 0.03  # released: it fell to the table
+    assert not robot.state()["gripper"]["holding"]
+
+
+def test_close_on_nothing_is_not_holding(robot: SimKuka) -> None:
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(2.0)
+    assert robot.state()["gripper"]["width"] < 1e-3
+    assert not robot.state()["gripper"]["holding"]
+
+
+def test_estop_brakes_and_blocks(robot: SimKuka, cfg: CellConfig) -> None:
+    home = np.array(cfg.robot.home)
+    robot.begin_move_joints(list(home + [-0.7, 0.2, 0.5, 0.3, -0.8, 0.4, -1.5]), speed=1.0)
+    for _ in range(60):  # 0.25 s: near full speed
+        robot.step()
+    assert np.max(np.abs(robot.state()["qd"])) > 1.0
+    t_stop = robot.world.sim_time
+    robot.engage_estop("test")
+    assert robot.state()["mode"] == "estop"
+    while robot.world.sim_time - t_stop < 0.5:
+        robot.step()
+    assert np.max(np.abs(robot.state()["qd"])) < 1e-2
+    assert robot.motion_error is not None and robot.motion_error.code == "estop"
+    with pytest.raises(MotionError) as err:
+        robot.begin_move_joints(list(home))
+    assert err.value.code == "estop"
+    limits = JointLimits.from_config(cfg.robot)
+    _, q, qd, qdd = robot.last_trajectory  # the move plus its braking
+    assert np.all(np.abs(qd) <= limits.velocity * TOL)
+    assert np.all(np.abs(qdd) <= limits.acceleration * TOL)
+    _, _, jerk = finite_differences(q, robot.world.dt)
+    assert np.all(np.abs(jerk) <= limits.jerk * TOL)
+    robot.release_estop()
+    robot.begin_move_joints(list(home))
+    assert robot.run_until_idle(10.0)
+
+
+@pytest.mark.parametrize(
+    ("kind", "target", "code"),
+    [
+        ("joints", [0, 0, 0, 0, 0, 0, 3.2], "out_of_limits"),
+        ("joints", [0, 1.5, 0, -2.09, 0, 1.2, 0], "self_collision"),
+        ("joints", [0, math.nan, 0, 0, 0, 0, 0], "invalid"),
+        ("joints", "garbage", "invalid"),
+        ("pose", top_down(0.7, 0.0, 0.1), "outside_workspace"),
+        ("pose", top_down(0.0, 0.0, -0.02), "outside_workspace"),
+        ("pose", top_down(0.55, 0.55, 0.05), "unreachable"),
+        ("pose", [0.1, 0.0, 0.2, 0, 0, 0, 0], "invalid"),
+        ("pose", [0.1, 0.0, 0.2, math.inf, 0, 0, 1], "invalid"),
+        ("pose", [0.1, 0.0], "invalid"),
+    ],
+)
+def test_rejections_change_nothing(robot: SimKuka, kind: str, target: object, code: str) -> None:
+    before = robot.state()
+    with pytest.raises(MotionError) as err:
+        if kind == "joints":
+            robot.begin_move_joints(target)  # type: ignore[arg-type]
+        else:
+            robot.begin_move_pose(target, linear=True)  # type: ignore[arg-type]
+    assert err.value.code == code
+    assert not robot.busy
+    robot.step()
+    assert np.allclose(robot.state()["q"], before["q"], atol=1e-5)
+
+
+def test_linear_path_through_unreachable_region_rejected(robot: SimKuka) -> None:
+    _go(robot, top_down(0.0, 0.0, 0.2), linear=False)
+    with pytest.raises(MotionError) as err:  # passes too close to the base
+        robot.begin_move_pose(top_down(-0.40, 0.0, 0.2), linear=True)
+    assert err.value.code in ("unreachable", "self_collision", "out_of_limits")
+    assert not robot.busy
