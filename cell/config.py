@@ -164,6 +164,15 @@ class RobotSection(_Model):
             raise ValueError("every joint limit must be positive")
         return value
 
+    @model_validator(mode="after")
+    def _position_limits(self) -> RobotSection:
+        if any(lo >= hi for lo, hi in zip(self.min_position, self.max_position, strict=True)):
+            raise ValueError("min_position must be below max_position on every joint")
+        if any(not lo <= q <= hi for lo, q, hi in
+               zip(self.min_position, self.home, self.max_position, strict=True)):
+            raise ValueError("home must be inside the joint position limits")
+        return self
+
 
 class CameraSection(_Model):
     width: Annotated[int, Field(ge=64, le=4096)] = 640

@@ -50,16 +50,16 @@ class Robot(Device):
         """`{"stamp", "q", "qd", "tcp", "gripper": {"width", "holding"}, "mode"}` (measured)."""
 
     @abstractmethod
-    def begin_move_joints(self, q: Sequence[float], speed: float = 1.0) -> float:
+    def begin_move_joints(self, q: Sequence[float] | np.ndarray, speed: float = 1.0) -> float:
         """Start a joint move; returns its planned duration (s)."""
 
     @abstractmethod
-    def begin_move_pose(self, pose: Sequence[float], linear: bool = False,
+    def begin_move_pose(self, pose: Sequence[float] | np.ndarray, linear: bool = False,
                         speed: float = 1.0) -> float:
         """Start a move of the TCP to [x, y, z, qx, qy, qz, qw]; returns the planned duration."""
 
     @abstractmethod
-    def begin_gripper(self, command: GripperCommand, force: float | None = None) -> float:
+    def begin_gripper(self, command: str, force: float | None = None) -> float:
         """Start opening or closing the gripper; returns the force actually applied (N)."""
 
     @abstractmethod

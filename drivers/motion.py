@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError, Synchronization
 from ruckig import Trajectory as _RuckigTrajectory
 
 from cell.config import RobotSection
@@ -115,7 +115,8 @@ class SampledTrajectory(Trajectory):
         i = min(int(x), len(self.q) - 1)
         j = min(i + 1, len(self.q) - 1)
         f = x - i
-        return tuple((1 - f) * a[i] + f * a[j] for a in (self.q, self.qd, self.qdd))  # type: ignore[return-value]
+        q, qd, qdd = ((1 - f) * a[i] + f * a[j] for a in (self.q, self.qd, self.qdd))
+        return q, qd, qdd
 
 
 # -- checks ------------------------------------------------------------------------------------
@@ -211,6 +212,7 @@ def plan_brake(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
     n = len(q)
     inp = InputParameter(n)
     inp.control_interface = ControlInterface.Velocity
+    inp.synchronization = Synchronization.No  # every joint stops as fast as it can
     inp.current_position, inp.current_velocity, inp.current_acceleration = (
         list(map(float, q)), list(map(float, qd)), list(map(float, qdd)))
     inp.target_velocity = [0.0] * n
@@ -290,14 +292,3 @@ def _central_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarr
         qdd[1:-1] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
     return qd, qdd
 
-
-def concatenate(parts: Sequence[Samples]) -> Samples:
-    """Join sample sets end to end in time (each part's t starts at 0)."""
-    if not parts:
-        z = np.zeros((0, 7))
-        return np.zeros(0), z, z, z
-    out_t, offset = [], 0.0
-    for t, *_ in parts:
-        out_t.append(t + offset)
-        offset += float(t[-1]) if len(t) else 0.0
-    return (np.concatenate(out_t), *(np.concatenate([p[i] for p in parts]) for i in (1, 2, 3)))  # type: ignore[return-value]

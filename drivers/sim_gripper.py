@@ -29,6 +29,7 @@ class SimGripper:
         self.busy = False
         self._elapsed = 0.0
         self._stalled = 0
+        self._hold: np.ndarray | None = None  # finger positions held after a cancelled open
 
     def begin(self, command: str, force: float | None = None) -> float:
         """Start opening or closing; returns the force actually applied (clamped to the max)."""
@@ -41,8 +42,14 @@ class SimGripper:
             logger.warning("gripper force %.1f N clamped to %.1f N", f, self.cfg.gripper_max_force)
             f = self.cfg.gripper_max_force
         self.command, self.force = command, float(f)  # type: ignore[assignment]
-        self.busy, self._elapsed, self._stalled = True, 0.0, 0
+        self.busy, self._elapsed, self._stalled, self._hold = True, 0.0, 0, None
         return self.force
+
+    def cancel(self) -> None:
+        """End the action where the fingers are: an open stops, a close keeps its force."""
+        if self.busy and self.command == "open":
+            self._hold = self._joint_states()[0]
+        self.busy = False
 
     def _joint_states(self) -> tuple[np.ndarray, np.ndarray]:
         st = p.getJointStates(self.body, list(self.joints), physicsClientId=self.client)
@@ -62,8 +69,12 @@ class SimGripper:
     def apply(self) -> None:
         """Send this period's finger setpoints (call before the physics step)."""
         half = self.cfg.gripper_max_width / 2
-        for j in self.joints:
-            if self.command == "close":
+        for k, j in enumerate(self.joints):
+            if self._hold is not None:
+                p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL,
+                                        targetPosition=float(self._hold[k]), force=self.force,
+                                        physicsClientId=self.client)
+            elif self.command == "close":
                 p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL,
                                         targetVelocity=-self.cfg.gripper_speed, force=self.force,
                                         physicsClientId=self.client)

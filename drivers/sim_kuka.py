@@ -13,7 +13,7 @@ from cell.config import CellConfig
 from drivers.base import Mode, Robot
 from drivers.errors import MotionError
 from drivers.kinematics import Kinematics
-from drivers.kuka_model import robot_links
+from drivers.kuka_model import load_kuka, robot_links
 from drivers.motion import (
     JointLimits,
     LinearLimits,
@@ -30,6 +30,8 @@ from drivers.transforms import matrix_to_pose, pose_to_matrix
 from sim.world import World
 
 logger = logging.getLogger(__name__)
+
+__all__ = ["MotionError", "SimKuka", "load_kuka"]
 
 ARM_FORCE = 400.0  # N m: motor force limit of each arm joint
 POSITION_GAIN = 0.6
@@ -48,6 +50,7 @@ class SimKuka(Robot):
         self.linear_limits = LinearLimits.from_config(cfg.robot)
         self.estop = False
         self.estop_reason = ""
+        self.fault = False  # the last move did not settle; cleared by the next command
         self.motion_error: MotionError | None = None  # why the last motion did not complete
         self._setpoints: Samples | None = None
         self._index = 0
@@ -76,7 +79,9 @@ class SimKuka(Robot):
         return self.kin is not None and self.world.robot is not None
 
     def on_reset(self) -> None:
-        """Re-attach after `world.reset()`: new body, hold the measured pose, gripper open."""
+        """(Re-)attach after `world.reset()`: new body, hold the measured pose, gripper open."""
+        if self.kin is None:
+            self.kin = Kinematics(self.cfg)
         if self.world.robot is None:
             raise MotionError("not_connected", "the world has no robot (reset it with load_kuka)")
         self.body = self.world.robot.body
@@ -86,7 +91,7 @@ class SimKuka(Robot):
         q, _ = self._measured()
         self._cmd = (q, np.zeros(7), np.zeros(7))
         self._setpoints, self._index, self._log = None, 0, []
-        self.estop, self.motion_error = False, None
+        self.estop, self.fault, self.motion_error = False, False, None
 
     def _require(self) -> Kinematics:
         if self.kin is None or self.world.robot is None:
@@ -110,10 +115,17 @@ class SimKuka(Robot):
 
     @property
     def mode(self) -> Mode:
-        """idle, moving or estop."""
+        """idle, moving, estop or fault."""
         if self.estop:
             return "estop"
-        return "moving" if self.moving else "idle"
+        if self.moving:
+            return "moving"
+        return "fault" if self.fault else "idle"
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether the last motion was cut short by the e-stop."""
+        return self.motion_error is not None and self.motion_error.code == "estop"
 
     def state(self) -> dict[str, Any]:
         """The bus contract's robot state, from measured joint states."""
@@ -155,11 +167,16 @@ class SimKuka(Robot):
         return (np.array([r[0] for r in self._log]),
                 *(np.array([r[i] for r in self._log]) for i in (1, 2, 3)))  # type: ignore[return-value]
 
+    def last_trajectory_dict(self) -> dict[str, list[Any]]:
+        """`last_trajectory` as JSON-ready lists {t, q, qd, qdd}."""
+        t, q, qd, qdd = self.last_trajectory
+        return {"t": t.tolist(), "q": q.tolist(), "qd": qd.tolist(), "qdd": qdd.tolist()}
+
     # -- motion --------------------------------------------------------------------------------
     def _ready(self) -> Kinematics:
         kin = self._require()
         if self.estop:
-            raise MotionError("estop", f"e-stop engaged{': ' + self.estop_reason if self.estop_reason else ''}")
+            raise MotionError("estop", f"e-stop engaged {self.estop_reason}".strip())
         if self.moving:
             raise MotionError("busy", "a motion is in progress")
         return kin
@@ -189,11 +206,11 @@ class SimKuka(Robot):
 
     def _start(self, samples: Samples) -> float:
         self._setpoints, self._index, self._after_end = samples, 0, 0.0
-        self._log, self.motion_error = [], None
+        self._log, self.motion_error, self.fault = [], None, False
         self.max_tracking_error = 0.0
         return float(samples[0][-1])
 
-    def begin_move_joints(self, q: Sequence[float], speed: float = 1.0) -> float:
+    def begin_move_joints(self, q: Sequence[float] | np.ndarray, speed: float = 1.0) -> float:
         """Validate and start a jerk-limited joint move; returns its duration (s)."""
         kin = self._ready()
         target = as_joint_vector(q)
@@ -207,7 +224,7 @@ class SimKuka(Robot):
         logger.debug("joint move %.3f s", traj.duration)
         return self._start(samples)
 
-    def begin_move_pose(self, pose: Sequence[float], linear: bool = False,
+    def begin_move_pose(self, pose: Sequence[float] | np.ndarray, linear: bool = False,
                         speed: float = 1.0) -> float:
         """Validate and start a TCP move (joint-interpolated or straight line); returns duration."""
         kin = self._ready()
@@ -223,13 +240,18 @@ class SimKuka(Robot):
         self._validate_path(kin, traj.q, poses)
         return self._start(samples)
 
-    def begin_gripper(self, command: str, force: float | None = None) -> float:  # type: ignore[override]
+    def begin_gripper(self, command: str, force: float | None = None) -> float:
         """Start opening or closing the gripper; returns the force actually applied (N)."""
         self._require()
         if self.estop:
             raise MotionError("estop", "e-stop engaged")
         assert self.gripper is not None
         return self.gripper.begin(command, force)
+
+    def cancel_gripper(self) -> None:
+        """Stop a gripper action in flight (a close keeps squeezing, an open stops)."""
+        if self.gripper is not None:
+            self.gripper.cancel()
 
     def engage_estop(self, reason: str = "") -> None:
         """Brake at once from the commanded state (jerk-limited) and refuse new motions."""
@@ -254,7 +276,7 @@ class SimKuka(Robot):
 
     # -- control loop ----------------------------------------------------------------------------
     def step(self) -> bool:
-        """Apply this period's setpoints, advance physics one step; True when nothing is in flight."""
+        """Apply this period's setpoints, step physics once; True when nothing is in flight."""
         self._require()
         assert self.gripper is not None
         if self._setpoints is not None:
@@ -283,6 +305,9 @@ class SimKuka(Robot):
             if settled or self._after_end >= SETTLE_TIMEOUT:
                 if not settled:
                     logger.warning("arm did not settle within %.1f s", SETTLE_TIMEOUT)
+                    self.fault = True
+                    self.motion_error = MotionError("fault", "the arm did not reach the target "
+                                                    "(blocked?)")
                 self._setpoints = None
         return not self.busy
 
@@ -304,7 +329,7 @@ class SimKuka(Robot):
         return False
 
 
-def _parse_pose(pose: Sequence[float]) -> np.ndarray:
+def _parse_pose(pose: Sequence[float] | np.ndarray) -> np.ndarray:
     """A 4x4 transform from [x, y, z, qx, qy, qz, qw], or `invalid`."""
     try:
         a = np.asarray(pose, dtype=float)

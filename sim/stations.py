@@ -23,7 +23,8 @@ TABLE_RGBA = (0.74, 0.72, 0.68, 1.0)
 TRAY_RGBA = (0.52, 0.53, 0.56, 1.0)
 CHANGEOVER_RGBA = (0.62, 0.68, 0.76, 1.0)
 BIN_RGBA = (0.28, 0.42, 0.62, 1.0)
-GRID_RGBA = (0.80, 0.66, 0.42, 1.0)
+GRID_RGBA = (0.82, 0.68, 0.44, 1.0)
+GRID_FLOOR_RGBA = (0.42, 0.33, 0.20, 1.0)
 HOLE_PLATE_RGBA = (0.16, 0.18, 0.22, 1.0)
 PIPE_RGBA = (0.95, 0.93, 0.86, 1.0)
 
@@ -157,7 +158,7 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
     L["bin"] = {"center": [bx, by, BIN_FLOOR], "inner_size": [BIN_INNER, BIN_INNER],
                 "wall_height": BIN_WALL_HEIGHT, "floor_z": BIN_FLOOR, "wall": BIN_WALL}
 
-    b["grid"], L["grid"] = _grid_tray(client, cfg)
+    b["grid_base"], b["grid"], L["grid"] = _grid_tray(client, cfg)
     b["hole_plate"], L["holes"], pipes = _hole_plate(client, cfg)
     for i, body in enumerate(pipes):
         b[f"pipe_{i}"] = body
@@ -168,8 +169,8 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
     return st
 
 
-def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any]]:
-    """A base plate with ribs forming rows x cols square pockets."""
+def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
+    """A dark base plate (first id) with light ribs (second) forming rows x cols pockets."""
     sim = cfg.sim
     gx, gy = sim.layout.grid
     rows, cols, pitch = sim.grid_rows, sim.grid_cols, sim.grid_pitch
@@ -177,17 +178,19 @@ def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any]]:
     rib = pitch - slot
     ex, ey = cols * pitch + rib, rows * pitch + rib
     zr = GRID_BASE + GRID_POCKET_DEPTH / 2
-    boxes: list[Box] = [((ex / 2, ey / 2, GRID_BASE / 2), (0, 0, GRID_BASE / 2), _Q0)]
+    base = _compound(client, [((ex / 2, ey / 2, GRID_BASE / 2), (0, 0, GRID_BASE / 2), _Q0)],
+                     GRID_FLOOR_RGBA, (gx, gy, 0))
+    boxes: list[Box] = []
     for i in range(rows + 1):
         y = (i - rows / 2) * pitch
         boxes.append(((ex / 2, rib / 2, GRID_POCKET_DEPTH / 2), (0, y, zr), _Q0))
     for j in range(cols + 1):
         x = (j - cols / 2) * pitch
         boxes.append(((rib / 2, ey / 2, GRID_POCKET_DEPTH / 2), (x, 0, zr), _Q0))
-    body = _compound(client, boxes, GRID_RGBA, (gx, gy, 0))
+    ribs = _compound(client, boxes, GRID_RGBA, (gx, gy, 0))
     slots = [[gx + (j - (cols - 1) / 2) * pitch, gy + (i - (rows - 1) / 2) * pitch, GRID_BASE]
              for i in range(rows) for j in range(cols)]
-    return body, {"center": [gx, gy, GRID_BASE], "rows": rows, "cols": cols, "pitch": pitch,
+    return base, ribs, {"center": [gx, gy, GRID_BASE], "rows": rows, "cols": cols, "pitch": pitch,
                   "slot_size": slot, "pocket_depth": GRID_POCKET_DEPTH, "size": [ex, ey],
                   "slots": slots}
 

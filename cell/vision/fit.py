@@ -54,6 +54,7 @@ class ClusterFitter:
         self.cam = cam
         self.spec = spec
         self.area = int(np.count_nonzero(self.blob))
+        self._gray: np.ndarray | None = None
 
     # -- rasterisation ---------------------------------------------------------------------
     def raster(self, hyp: Hyp, into: np.ndarray | None = None) -> np.ndarray:
@@ -114,9 +115,10 @@ class ClusterFitter:
         contours, _ = cv2.findContours(residual.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
         length_px, radius_px = spec.length * f_px, spec.diameter / 2 * f_px
-        for contour in contours:
-            if cv2.contourArea(contour) < 0.3 * spec.diameter * spec.length * f_px**2:
-                continue
+        big = [c for c in contours if cv2.contourArea(c) >= 0.1 * spec.diameter * spec.length * f_px**2]
+        if len(big) > 1:  # pieces of one pellet split by another lying across it
+            out.extend(self._blob_seeds(np.vstack(big), residual, hull=True))
+        for contour in big:
             out.extend(self._blob_seeds(contour, residual))
             poly = cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True).reshape(-1, 2).astype(float)
             if len(poly) < 3:
@@ -129,10 +131,11 @@ class ClusterFitter:
                 out.extend(self._edge_seeds(poly[i], poly[j], residual, length_px, radius_px))
         return out
 
-    def _blob_seeds(self, contour: np.ndarray, residual: np.ndarray) -> list[Hyp]:
-        """Seeds from one residual component: standing at its thickest point, lying along it."""
+    def _blob_seeds(self, contour: np.ndarray, residual: np.ndarray, hull: bool = False) -> list[Hyp]:
+        """Seeds from residual pixels: standing at the thickest point, lying along them."""
         comp = np.zeros(residual.shape, np.uint8)
-        cv2.drawContours(comp, [contour], -1, 1, thickness=cv2.FILLED)
+        shape = cv2.convexHull(contour) if hull else contour
+        cv2.drawContours(comp, [shape], -1, 1, thickness=cv2.FILLED)
         comp &= residual.astype(np.uint8)
         dist = cv2.distanceTransform(comp, cv2.DIST_L2, 5)
         v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
@@ -177,6 +180,7 @@ class ClusterFitter:
     # -- the whole cluster -----------------------------------------------------------------
     def fit(self, gray: np.ndarray | None, max_pellets: int = 6) -> list[tuple[Hyp, float]]:
         """Greedy decomposition of the blob into pellet hypotheses with their gains."""
+        self._gray = gray
         union = np.zeros(self.blob.shape, np.uint8)
         chosen: list[tuple[Hyp, float]] = []
         current = self.score(union)
@@ -205,12 +209,18 @@ class ClusterFitter:
     def _polish(self, chosen: list[tuple[Hyp, float]]) -> list[tuple[Hyp, float]]:
         """Refine each hypothesis once more with all the others fixed."""
         hyps = [h for h, _ in chosen]
+        if len(hyps) < 2:
+            return chosen
         for k in [*range(len(hyps)), *range(len(hyps))]:
             base = np.zeros(self.blob.shape, np.uint8)
             for m, h in enumerate(hyps):
                 if m != k:
                     self.raster(h, base)
-            hyps[k], _ = self.refine(hyps[k], base)
+            # re-seed this pellet from what the others leave unexplained
+            residual = (self.blob & (base == 0)).astype(np.uint8)
+            cands = [hyps[k], *self.seeds(residual, self._gray)]
+            ranked = sorted(cands, key=lambda h: -self.score_with(base, h))[:3]
+            hyps[k] = max((self.refine(h, base) for h in ranked), key=lambda t: t[1])[0]
         return [(h, g) for h, (_, g) in zip(hyps, chosen, strict=True)]
 
 

@@ -15,6 +15,9 @@ from cell.vision.pose import Detection, PelletSpec, blob_axis, cluster_poses, is
 from cell.vision.segmentation import RatioParams, Region, segment, to_gray
 
 
+ISOLATED_MIN_IOU = 0.85
+
+
 @dataclass
 class FrameResult:
     """What one frame gave: the mask, regions and pellets."""
@@ -62,7 +65,13 @@ def pose_regions(
             x, y = region.bbox[:2]
             yaw = image_angle_to_yaw(cam, centroid + [x, y], angle, spec.diameter / 2)
             method = "pca_svr"
-        out.append(isolated_pose(gray, result.mask, region, cam, spec, yaw, method))
+        det = isolated_pose(gray, result.mask, region, cam, spec, yaw, method)
+        if det.score < ISOLATED_MIN_IOU and cluster == "fit":
+            # one pellet does not explain this blob: touching pellets, treat it as a cluster
+            region.cluster = True
+            out.extend(fit_cluster(gray, region.mask, region.bbox, cam, spec))
+            continue
+        out.append(det)
     return out
 
 
