@@ -129,9 +129,9 @@ class _Unprojector:
         return (self.rays[index] * self.z[index, None]) @ self.R.T + self.centre
 
 
-def _shadow_mask(client: int, world: _Unprojector, valid: np.ndarray,
-                 light: np.ndarray) -> np.ndarray:
-    """Which pixels' world points the light cannot see, from a depth map rendered at the light."""
+def _shadow_fraction(client: int, world: _Unprojector, valid: np.ndarray,
+                     light: np.ndarray) -> np.ndarray:
+    """How much of each pixel's world point the light cannot see (0..1), from a light depth map."""
     up = np.array([0.0, 0.0, 1.0]) if abs(light[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
     back = light / np.linalg.norm(light)
     right = np.cross(up, back)
@@ -160,12 +160,22 @@ def _shadow_mask(client: int, world: _Unprojector, valid: np.ndarray,
     zmax = cv2.dilate(zmap, np.ones((3, 3), np.uint8))
     zpt = world.along(-back, eye)  # depth along the light's view direction
     f = ny / 2 / tan_y
-    col = np.rint(world.along(right, eye) / zpt * f + nx / 2).astype(np.int32)
-    row = np.rint(-world.along(upv, eye) / zpt * f + ny / 2 - 1).astype(np.int32)
-    inside = valid & (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
+    col = world.along(right, eye) / zpt * f + nx / 2
+    row = -world.along(upv, eye) / zpt * f + ny / 2 - 1
     bias = 0.001 + 0.5 * pixel / max(math.tan(math.asin(min(abs(light[2]), 0.999))), 0.05)
-    occluder = zmax[np.clip(row, 0, ny - 1), np.clip(col, 0, nx - 1)]
-    return inside & (zpt > occluder + bias)
+    # bilinear percentage-closer filtering: hard edges without the shadow map's stair steps
+    c0, r0 = np.floor(col), np.floor(row)
+    fc, fr = (col - c0).astype(np.float32), (row - r0).astype(np.float32)
+    c0i = np.clip(c0, -1, nx).astype(np.int32)
+    r0i = np.clip(r0, -1, ny).astype(np.int32)
+    frac = np.zeros(len(zpt), np.float32)
+    for dr, dc, wgt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
+                        (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        r, c = r0i + dr, c0i + dc
+        ok = valid & (c >= 0) & (c < nx) & (r >= 0) & (r < ny)
+        occ = zmax[np.clip(r, 0, ny - 1), np.clip(c, 0, nx - 1)]
+        frac += np.where(ok & (zpt > occ + bias), wgt, np.float32(0.0))
+    return frac
 
 
 @lru_cache(maxsize=8)
@@ -228,18 +238,19 @@ def render_frame(
     world = _Unprojector(T, _rays(width, height, fov_deg), depth.reshape(-1))
     use_shadows = light.shadows if shadows is None else shadows
     if use_shadows and valid.any() and L[2] > 0:
-        shadow = _shadow_mask(client, world, valid, L)
+        shade = _shadow_fraction(client, world, valid, L).reshape(height, width)
     else:
-        shadow = np.zeros(height * width, bool)
+        shade = np.zeros((height, width), np.float32)
     flat = a + (1 - a) * max(L[2], 0.0)  # the renderer's brightness of a lit table
     gain = _illumination(world, valid, light, (height, width)) * (EXPOSURE / flat)
-    gain[shadow.reshape(height, width)] *= 1.0 - light.shadow_strength
+    gain *= 1.0 - np.float32(light.shadow_strength) * shade
+    shadow = shade > 0.5
     out = img * gain[..., None]
     if light.noise_std > 0:
         rng = np.random.default_rng([seed, frame_index, 0x5E45])
         out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(light.noise_std)
     rgb = np.clip(out + 0.5, 0, 255).astype(np.uint8)
-    return Frame(rgb, segm, depth, shadow.reshape(height, width), K, T)
+    return Frame(rgb, segm, depth, shadow, K, T)
 
 
 def save_capture(cfg: CellConfig, seed: int, out: Path, pellets: int | None = None) -> Path:

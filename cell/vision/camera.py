@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -44,17 +45,30 @@ class CameraModel:
         s = (np.asarray(z, np.float64) - c[2]) / d[:, 2]
         return c + d * s[:, None]
 
+    @cached_property
+    def T_camera_world(self) -> np.ndarray:
+        """World-to-camera transform."""
+        return np.linalg.inv(self.T_world_camera)
+
+    @cached_property
+    def _distorted(self) -> bool:
+        return bool(np.any(self.dist))
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of world points (N, 3)."""
-        T_cw = np.linalg.inv(self.T_world_camera)
+        T_cw = self.T_camera_world
         pts = np.atleast_2d(np.asarray(points, np.float64))
+        if not self._distorted:
+            pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+            uv = pc[:, :2] / pc[:, 2:3]
+            return uv @ self.K[:2, :2].T + self.K[:2, 2]
         rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
         px, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T_cw[:3, 3], self.K, self.dist)
         return px.reshape(-1, 2)
 
     def depth_of(self, point: np.ndarray) -> float:
         """Distance of a world point along the optical axis."""
-        T_cw = np.linalg.inv(self.T_world_camera)
+        T_cw = self.T_camera_world
         return float((T_cw[:3, :3] @ np.asarray(point) + T_cw[:3, 3])[2])
 
     def focal(self) -> float:

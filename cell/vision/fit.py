@@ -80,7 +80,7 @@ class ClusterFitter:
     def refine(self, hyp: Hyp, base: np.ndarray) -> tuple[Hyp, float]:
         """Coordinate descent of one hypothesis with the others (`base`) fixed."""
         best, best_s = hyp, self.score_with(base, hyp)
-        steps = [(0.002, 0.035), (0.001, 0.017), (0.0005, 0.009), (0.00025, 0.004)]
+        steps = [(0.002, 0.035), (0.0007, 0.012), (0.00025, 0.004)]
         for dxy, dang in steps:
             improved = True
             while improved:
@@ -193,7 +193,7 @@ class ClusterFitter:
             seeds = self.seeds(residual, gray)
             if not seeds:
                 break
-            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[:4]
+            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[:2]
             best_h, best_s = None, current
             for _, h in scored:
                 h2, s2 = self.refine(h, union)
@@ -219,7 +219,7 @@ class ClusterFitter:
             # re-seed this pellet from what the others leave unexplained
             residual = (self.blob & (base == 0)).astype(np.uint8)
             cands = [hyps[k], *self.seeds(residual, self._gray)]
-            ranked = sorted(cands, key=lambda h: -self.score_with(base, h))[:3]
+            ranked = sorted(cands, key=lambda h: -self.score_with(base, h))[:2]
             hyps[k] = max((self.refine(h, base) for h in ranked), key=lambda t: t[1])[0]
         return [(h, g) for h, (_, g) in zip(hyps, chosen, strict=True)]
 

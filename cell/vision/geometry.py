@@ -22,15 +22,28 @@ def cylinder_rims(
     center: np.ndarray, axis: np.ndarray, diameter: float, length: float, n: int = RIM_POINTS
 ) -> np.ndarray:
     """Points (2n, 3) on the two end rims of a cylinder."""
-    axis = axis / np.linalg.norm(axis)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = np.cross(axis, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ring = (np.outer(np.cos(ang), u) + np.outer(np.sin(ang), v)) * (diameter / 2)
-    ends = [center + axis * (length / 2), center - axis * (length / 2)]
-    return np.vstack([e + ring for e in ends])
+    ax, ay, az = np.asarray(axis, np.float64) / math.sqrt(float(np.dot(axis, axis)))
+    # u = axis x helper, v = axis x u (written out: np.cross is slow on tiny arrays)
+    if abs(az) < 0.9:
+        u = np.array([ay, -ax, 0.0])
+    else:
+        u = np.array([0.0, az, -ay])
+    u /= math.sqrt(float(u @ u))
+    v = np.array([ay * u[2] - az * u[1], az * u[0] - ax * u[2], ax * u[1] - ay * u[0]])
+    cs = _circle(n)
+    ring = (cs[:, :1] * u + cs[:, 1:] * v) * (diameter / 2)
+    half = np.array([ax, ay, az]) * (length / 2)
+    return np.vstack([center + half + ring, center - half + ring])
+
+
+_CIRCLES: dict[int, np.ndarray] = {}
+
+
+def _circle(n: int) -> np.ndarray:
+    if n not in _CIRCLES:
+        ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        _CIRCLES[n] = np.c_[np.cos(ang), np.sin(ang)]
+    return _CIRCLES[n]
 
 
 def silhouette(

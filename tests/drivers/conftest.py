@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Iterator
 
-import numpy as np
 import pytest
 
 from cell.config import CellConfig
 from drivers.kinematics import Kinematics
 from drivers.kuka_model import load_kuka
 from drivers.sim_kuka import SimKuka
-from drivers.transforms import matrix_to_pose
 from sim.world import World
 
 
@@ -48,11 +45,3 @@ def robot(world: World, cfg: CellConfig) -> Iterator[SimKuka]:
     with r:
         yield r
 
-
-def top_down(x: float, y: float, z: float, yaw: float = 0.0) -> list[float]:
-    """TCP pose [x, y, z, qx, qy, qz, qw] pointing straight down, fingers closing along yaw+90."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([-1.0, 1.0, -1.0])
-    T[:3, 3] = [x, y, z]
-    return matrix_to_pose(T).tolist()

@@ -15,9 +15,17 @@ from drivers.motion import JointLimits, finite_differences
 from drivers.sim_kuka import SimKuka
 from drivers.transforms import matrix_to_pose
 from sim.world import World
-from tests.drivers.conftest import top_down
 
 TOL = 1 + 1e-6
+
+
+def top_down(x: float, y: float, z: float, yaw: float = 0.0) -> list[float]:
+    """TCP pose [x, y, z, qx, qy, qz, qw] pointing straight down, fingers closing along yaw+90."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([-1.0, 1.0, -1.0])
+    T[:3, 3] = [x, y, z]
+    return matrix_to_pose(T).tolist()
 
 
 def _go(robot: SimKuka, pose: list[float], linear: bool, speed: float = 1.0) -> None:

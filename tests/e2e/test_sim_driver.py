@@ -166,7 +166,7 @@ def _pick_and_carry(cell: Cell, pel: dict[str, Any]) -> None:
     mid = next(p for p in truth(cell)["pellets"] if p["id"] == pel["id"])
     assert mid["position"][2] - pos[2] >= 0.05
     assert mid["location"] == "gripper"
-    dest = [pos[0] - 0.2, pos[1] + 0.22, grasp_z + 0.12]
+    dest = [pos[0] - 0.2, pos[1] + 0.23, grasp_z + 0.12]
     assert np.linalg.norm(np.subtract(dest, [pos[0], pos[1], grasp_z + 0.12])) >= 0.3 - 1e-9
     assert move(cell, pose=[*dest, *quat])["ok"]
     after = next(p for p in truth(cell)["pellets"] if p["id"] == pel["id"])
@@ -194,7 +194,7 @@ def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
     log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
     replies = sim_cell.session.get(
         sim_cell.key("robot/move"),
-        payload=encode({"joints": [1.2, 0.6, 0.3, -1.0, 0.4, 1.0, 0.5]}),
+        payload=encode({"joints": [1.0, 0.5, 0.0, -1.4, 0.0, 1.2, 0.5]}),
         timeout=30.0,
     )
     deadline = time.monotonic() + 20

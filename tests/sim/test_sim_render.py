@@ -32,10 +32,14 @@ def test_every_pellet_visible_with_hard_shadow(scene: tuple[World, Frame]) -> No
     pellets = {i.body for i in world.pellets}
     background = ~np.isin(frame.seg, list(pellets))
     lit_table = background & ~frame.shadow & (frame.seg == world.stations.table)
-    for info in world.pellets:
+    groups = {i: g for g in world.truth_clusters() for i in g}
+    for k, info in enumerate(world.pellets):
         mask = (frame.seg == info.body).astype(np.uint8)
         assert mask.sum() > 80, f"pellet {info.body} hardly visible"
-        near = cv2.dilate(mask, np.ones((7, 7), np.uint8)).astype(bool)
+        # a pellet in a cluster may throw its shadow over a neighbour: look beside the cluster
+        group = [world.pellets[j].body for j in groups.get(k, [k])]
+        near = cv2.dilate(np.isin(frame.seg, group).astype(np.uint8),
+                          np.ones((7, 7), np.uint8)).astype(bool)
         beside = near & frame.shadow & background
         assert beside.sum() >= 20, f"no cast shadow beside pellet {info.body}"
         around = cv2.dilate(mask, np.ones((81, 81), np.uint8)).astype(bool) & lit_table

@@ -1,0 +1,244 @@
+"""`cell perception`: a perception worker peer serving segment, pose, detect and holes."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from cell.bus import keys
+from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
+from cell.bus.session import open_session
+from cell.config import CellConfig
+from cell.messages import FrameHeader
+from cell.vision.calibration import Calibration, CalibrationError
+from cell.vision.camera import CameraModel
+from cell.vision.holes import detect_holes
+from cell.vision.learned import OrientationModel
+from cell.vision.overlay import draw, to_png
+from cell.vision.pipeline import FrameResult, pose_regions, segment_frame
+from cell.vision.pose import PelletSpec
+from cell.vision.segmentation import Region, regions_from_mask
+
+logger = logging.getLogger(__name__)
+
+SERVICES = (keys.PERCEPTION_SEGMENT, keys.PERCEPTION_POSE, keys.PERCEPTION_DETECT, keys.PERCEPTION_HOLES)
+PACKAGED_MODEL = Path(__file__).with_name("data") / "orientation.npz"
+
+
+def default_state_dir() -> Path:
+    """Where calibration and trained models live unless config says otherwise."""
+    return Path.cwd() / ".monopick"
+
+
+def calibration_path(cfg: CellConfig) -> Path:
+    """The calibration file of this cell."""
+    return Path(cfg.perception.calibration_path or default_state_dir() / "calibration.json")
+
+
+def load_model(cfg: CellConfig) -> OrientationModel | None:
+    """The PCA+SVR orientation model: the configured file, else the packaged one."""
+    path = Path(cfg.perception.model_path) if cfg.perception.model_path else PACKAGED_MODEL
+    if not path.exists():
+        logger.warning("no orientation model at %s: isolated pellets fall back to SVD", path)
+        return None
+    return OrientationModel.load(path)
+
+
+class Frame:
+    """A decoded request frame: pixels, header and the camera to use for it."""
+
+    def __init__(self, rgb: np.ndarray, header: FrameHeader, cam: CameraModel, extra: dict[str, Any]) -> None:
+        self.rgb = rgb
+        self.header = header
+        self.cam = cam
+        self.extra = extra
+
+
+class PerceptionWorker:
+    """Serves the perception keys of DESIGN.md from the pure functions of cell.vision."""
+
+    def __init__(self, cfg: CellConfig, session: zenoh.Session, name: str = "0") -> None:
+        self.cfg = cfg
+        self.session = session
+        self.name = name
+        self.spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
+        self.calibration: Calibration | None = None
+        path = calibration_path(cfg)
+        if path.exists():
+            try:
+                self.calibration = Calibration.load(path)
+                self.calibration.check_fits(cfg.camera.width, cfg.camera.height)
+                logger.info("calibration %s (rms %.3f px)", path, self.calibration.rms_px)
+            except CalibrationError as exc:
+                logger.error("calibration rejected: %s", exc)
+                self.calibration = None
+        self.model = load_model(cfg) if cfg.perception.isolated == "pca_svr" else None
+        k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
+        self._queryables = {s: session.declare_queryable(k(s)) for s in SERVICES}
+        self._overlay = session.declare_publisher(k(keys.PERCEPTION_OVERLAY), encoding="image/png")
+        self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, f"perception/{name}"))
+        self._handlers: dict[str, Callable[[Frame], dict[str, Any]]] = {
+            keys.PERCEPTION_SEGMENT: self.on_segment,
+            keys.PERCEPTION_POSE: self.on_pose,
+            keys.PERCEPTION_DETECT: self.on_detect,
+            keys.PERCEPTION_HOLES: self.on_holes,
+        }
+
+    def run(self, stop: threading.Event) -> None:
+        """Answer requests until `stop` is set."""
+        while not stop.is_set():
+            busy = False
+            for service, queryable in self._queryables.items():
+                query = queryable.try_recv()
+                if query is not None:
+                    busy = True
+                    self._serve(service, query)
+            if not busy:
+                time.sleep(0.001)
+
+    def close(self) -> None:
+        """Undeclare the services."""
+        for q in self._queryables.values():
+            q.undeclare()
+        self._token.undeclare()
+
+    def _serve(self, service: str, query: zenoh.Query) -> None:
+        try:
+            frame = self.decode(query)
+            reply = self._handlers[service](frame)
+        except BusError as exc:
+            reply = exc.reply()
+        except Exception as exc:  # keep serving; say what went wrong
+            logger.exception("%s failed", service)
+            reply = error_reply("internal", f"{type(exc).__name__}: {exc}")
+        query.reply(query.key_expr, encode(reply), encoding=JSON)
+        query.drop()
+
+    # -- decoding --------------------------------------------------------------------------
+    def decode(self, query: zenoh.Query) -> Frame:
+        """Pixels + FrameHeader attachment → Frame, or BusError naming what is wrong."""
+        if query.attachment is None:
+            raise BusError("missing_header", "a frame request needs the FrameHeader JSON as attachment")
+        raw = decode_object(query.attachment.to_bytes())
+        extra = {k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw}
+        try:
+            header = FrameHeader.model_validate(raw)
+        except Exception as exc:
+            raise BusError("invalid", f"FrameHeader: {exc}".splitlines()[0] + " " + str(exc).splitlines()[-1]) from exc
+        data = query.payload.to_bytes() if query.payload is not None else b""
+        expected = header.width * header.height * 3
+        if len(data) != expected:
+            raise BusError("bad_frame", f"payload has {len(data)} bytes, {header.width}x{header.height} rgb8 needs {expected}")
+        rgb = np.frombuffer(data, np.uint8).reshape(header.height, header.width, 3)
+        return Frame(rgb, header, self._camera(header, extra), extra)
+
+    def _camera(self, header: FrameHeader, extra: dict[str, Any]) -> CameraModel:
+        override = extra.get("camera")
+        if override is not None:
+            try:
+                K = np.asarray(override["K"], np.float64).reshape(3, 3)
+                dist = np.asarray(override.get("dist", [0, 0, 0, 0, 0]), np.float64)
+                T = np.asarray(override["T_world_camera"], np.float64).reshape(4, 4)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise BusError("invalid", f"camera: needs K [9] and T_world_camera [16] ({exc})") from exc
+            if not (np.all(np.isfinite(K)) and np.all(np.isfinite(T)) and np.all(np.isfinite(dist))):
+                raise BusError("invalid", "camera: numbers must be finite")
+            return CameraModel(K, dist, T)
+        if self.calibration is None:
+            raise BusError("no_calibration", "this worker has no calibration: run `cell calibrate` or send camera in the header")
+        try:
+            self.calibration.check_fits(header.width, header.height)
+        except CalibrationError as exc:
+            raise BusError("calibration_mismatch", str(exc)) from exc
+        return self.calibration.camera(np.asarray(header.T_world_flange).reshape(4, 4))
+
+    # -- services --------------------------------------------------------------------------
+    def on_segment(self, frame: Frame) -> dict[str, Any]:
+        """Regions of the frame."""
+        t0 = time.perf_counter()
+        result = segment_frame(frame.rgb, frame.cam, self.spec, self.cfg.perception.segmentation)
+        ms = (time.perf_counter() - t0) * 1000
+        return {"frame_id": frame.header.frame_id, "regions": [r.to_json() for r in result.regions],
+                "timing_ms": round(ms, 3)}
+
+    def on_pose(self, frame: Frame) -> dict[str, Any]:
+        """Detections, reusing regions sent in the attachment if any."""
+        if "regions" in frame.extra:
+            t0 = time.perf_counter()
+            result = self._result_from_regions(frame)
+            seg_ms = (time.perf_counter() - t0) * 1000
+            return self._pose(frame, result, seg_ms)
+        return self.on_detect(frame)
+
+    def on_detect(self, frame: Frame) -> dict[str, Any]:
+        """Segment and pose."""
+        t0 = time.perf_counter()
+        result = segment_frame(frame.rgb, frame.cam, self.spec, self.cfg.perception.segmentation)
+        return self._pose(frame, result, (time.perf_counter() - t0) * 1000)
+
+    def _pose(self, frame: Frame, result: FrameResult, seg_ms: float) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        result.pellets = pose_regions(frame.rgb, result, frame.cam, self.spec,
+                                      self.cfg.perception.isolated, self.model)
+        pose_ms = (time.perf_counter() - t0) * 1000
+        self._publish_overlay(frame, draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec))
+        return {
+            "frame_id": frame.header.frame_id,
+            "pellets": [d.to_json() for d in result.pellets],
+            "regions": [r.to_json() for r in result.regions],
+            "timing_ms": round(seg_ms + pose_ms, 3),
+            "stages_ms": {"segment": round(seg_ms, 3), "pose": round(pose_ms, 3)},
+        }
+
+    def on_holes(self, frame: Frame) -> dict[str, Any]:
+        """Pipe openings of the hole plate in the frame."""
+        t0 = time.perf_counter()
+        top_z = float(frame.extra.get("top_z", self.cfg.perception.hole_top_z))
+        inner = self.cfg.pellet.diameter + self.cfg.sim.hole_clearance
+        holes = detect_holes(frame.rgb, frame.cam, top_z, inner)
+        ms = (time.perf_counter() - t0) * 1000
+        circles = [(h.pixel[0], h.pixel[1], h.radius_px) for h in holes]
+        self._publish_overlay(frame, draw(frame.rgb, [], [], holes=circles))
+        return {"frame_id": frame.header.frame_id, "holes": [h.to_json() for h in holes],
+                "timing_ms": round(ms, 3)}
+
+    def _result_from_regions(self, frame: Frame) -> FrameResult:
+        import cv2
+
+        mask = np.zeros(frame.rgb.shape[:2], np.uint8)
+        try:
+            contours = [np.asarray(r["contour"], np.int32).reshape(-1, 1, 2) for r in frame.extra["regions"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BusError("invalid", f"regions: each needs a contour [[u, v], ...] ({exc})") from exc
+        cv2.drawContours(mask, contours, -1, 255, thickness=cv2.FILLED)
+        from cell.vision.pipeline import single_area_px
+
+        regions: list[Region] = regions_from_mask(mask, single_area_px(frame.cam, self.spec))
+        return FrameResult(mask, regions)
+
+    def _publish_overlay(self, frame: Frame, bgr: np.ndarray) -> None:
+        png = to_png(bgr)
+        self._overlay.put(png, attachment=encode({"frame_id": frame.header.frame_id}))
+        if frame.extra.get("save_overlay"):
+            out = Path(self.cfg.perception.overlay_dir or default_state_dir() / "overlays")
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"frame_{frame.header.frame_id:06d}.png").write_bytes(png)
+
+
+def main(cfg: CellConfig, stop: threading.Event, name: str = "0") -> int:
+    """Run one perception worker until stopped."""
+    with open_session(cfg.bus, listen=False) as session:
+        worker = PerceptionWorker(cfg, session, name)
+        logger.info("perception worker %s ready", name)
+        try:
+            worker.run(stop)
+        finally:
+            worker.close()
+    return 0
