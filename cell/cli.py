@@ -50,9 +50,9 @@ def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Run a benchmark and print its figures."""
-    from sim.bench import print_report, run_sim_bench
+    from sim.bench import format_report, run_sim_bench
 
-    print_report(run_sim_bench(cfg))
+    print(format_report(run_sim_bench(cfg)))
     return 0
 
 

@@ -168,8 +168,10 @@ class RobotSection(_Model):
     def _position_limits(self) -> RobotSection:
         if any(lo >= hi for lo, hi in zip(self.min_position, self.max_position, strict=True)):
             raise ValueError("min_position must be below max_position on every joint")
-        if any(not lo <= q <= hi for lo, q, hi in
-               zip(self.min_position, self.home, self.max_position, strict=True)):
+        if any(
+            not lo <= q <= hi
+            for lo, q, hi in zip(self.min_position, self.home, self.max_position, strict=True)
+        ):
             raise ValueError("home must be inside the joint position limits")
         return self
 
@@ -193,6 +195,8 @@ class PerceptionSection(_Model):
     model_path: str | None = None
     calibration_path: str | None = None
     workers: Annotated[int, Field(ge=1, le=8)] = 1
+    hole_top_z: float = 0.036  # z of the pipe openings on the hole plate (station geometry)
+    overlay_dir: str | None = None  # where overlays asked for with "save_overlay" are written
 
 
 class BinPlacement(_Model):

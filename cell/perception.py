@@ -28,7 +28,12 @@ from cell.vision.segmentation import Region, regions_from_mask
 
 logger = logging.getLogger(__name__)
 
-SERVICES = (keys.PERCEPTION_SEGMENT, keys.PERCEPTION_POSE, keys.PERCEPTION_DETECT, keys.PERCEPTION_HOLES)
+SERVICES = (
+    keys.PERCEPTION_SEGMENT,
+    keys.PERCEPTION_POSE,
+    keys.PERCEPTION_DETECT,
+    keys.PERCEPTION_HOLES,
+)
 PACKAGED_MODEL = Path(__file__).with_name("data") / "orientation.npz"
 
 
@@ -54,7 +59,9 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
 class Frame:
     """A decoded request frame: pixels, header and the camera to use for it."""
 
-    def __init__(self, rgb: np.ndarray, header: FrameHeader, cam: CameraModel, extra: dict[str, Any]) -> None:
+    def __init__(
+        self, rgb: np.ndarray, header: FrameHeader, cam: CameraModel, extra: dict[str, Any]
+    ) -> None:
         self.rgb = rgb
         self.header = header
         self.cam = cam
@@ -83,7 +90,9 @@ class PerceptionWorker:
         k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
         self._queryables = {s: session.declare_queryable(k(s)) for s in SERVICES}
         self._overlay = session.declare_publisher(k(keys.PERCEPTION_OVERLAY), encoding="image/png")
-        self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, f"perception/{name}"))
+        self._token = session.liveliness().declare_token(
+            keys.alive(cfg.cell.id, f"perception/{name}")
+        )
         self._handlers: dict[str, Callable[[Frame], dict[str, Any]]] = {
             keys.PERCEPTION_SEGMENT: self.on_segment,
             keys.PERCEPTION_POSE: self.on_pose,
@@ -125,17 +134,25 @@ class PerceptionWorker:
     def decode(self, query: zenoh.Query) -> Frame:
         """Pixels + FrameHeader attachment → Frame, or BusError naming what is wrong."""
         if query.attachment is None:
-            raise BusError("missing_header", "a frame request needs the FrameHeader JSON as attachment")
+            raise BusError(
+                "missing_header", "a frame request needs the FrameHeader JSON as attachment"
+            )
         raw = decode_object(query.attachment.to_bytes())
-        extra = {k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw}
+        extra: dict[str, Any] = {k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw}
         try:
             header = FrameHeader.model_validate(raw)
         except Exception as exc:
-            raise BusError("invalid", f"FrameHeader: {exc}".splitlines()[0] + " " + str(exc).splitlines()[-1]) from exc
+            raise BusError(
+                "invalid", f"FrameHeader: {exc}".splitlines()[0] + " " + str(exc).splitlines()[-1]
+            ) from exc
         data = query.payload.to_bytes() if query.payload is not None else b""
         expected = header.width * header.height * 3
         if len(data) != expected:
-            raise BusError("bad_frame", f"payload has {len(data)} bytes, {header.width}x{header.height} rgb8 needs {expected}")
+            raise BusError(
+                "bad_frame",
+                f"payload has {len(data)} bytes; {header.width}x{header.height} rgb8 "
+                f"needs {expected}",
+            )
         rgb = np.frombuffer(data, np.uint8).reshape(header.height, header.width, 3)
         return Frame(rgb, header, self._camera(header, extra), extra)
 
@@ -147,12 +164,19 @@ class PerceptionWorker:
                 dist = np.asarray(override.get("dist", [0, 0, 0, 0, 0]), np.float64)
                 T = np.asarray(override["T_world_camera"], np.float64).reshape(4, 4)
             except (KeyError, TypeError, ValueError) as exc:
-                raise BusError("invalid", f"camera: needs K [9] and T_world_camera [16] ({exc})") from exc
-            if not (np.all(np.isfinite(K)) and np.all(np.isfinite(T)) and np.all(np.isfinite(dist))):
+                raise BusError(
+                    "invalid", f"camera: needs K [9] and T_world_camera [16] ({exc})"
+                ) from exc
+            if not (
+                np.all(np.isfinite(K)) and np.all(np.isfinite(T)) and np.all(np.isfinite(dist))
+            ):
                 raise BusError("invalid", "camera: numbers must be finite")
             return CameraModel(K, dist, T)
         if self.calibration is None:
-            raise BusError("no_calibration", "this worker has no calibration: run `cell calibrate` or send camera in the header")
+            raise BusError(
+                "no_calibration",
+                "this worker has no calibration: run `cell calibrate` or send camera in the header",
+            )
         try:
             self.calibration.check_fits(header.width, header.height)
         except CalibrationError as exc:
@@ -165,8 +189,11 @@ class PerceptionWorker:
         t0 = time.perf_counter()
         result = segment_frame(frame.rgb, frame.cam, self.spec, self.cfg.perception.segmentation)
         ms = (time.perf_counter() - t0) * 1000
-        return {"frame_id": frame.header.frame_id, "regions": [r.to_json() for r in result.regions],
-                "timing_ms": round(ms, 3)}
+        return {
+            "frame_id": frame.header.frame_id,
+            "regions": [r.to_json() for r in result.regions],
+            "timing_ms": round(ms, 3),
+        }
 
     def on_pose(self, frame: Frame) -> dict[str, Any]:
         """Detections, reusing regions sent in the attachment if any."""
@@ -185,10 +212,13 @@ class PerceptionWorker:
 
     def _pose(self, frame: Frame, result: FrameResult, seg_ms: float) -> dict[str, Any]:
         t0 = time.perf_counter()
-        result.pellets = pose_regions(frame.rgb, result, frame.cam, self.spec,
-                                      self.cfg.perception.isolated, self.model)
+        result.pellets = pose_regions(
+            frame.rgb, result, frame.cam, self.spec, self.cfg.perception.isolated, self.model
+        )
         pose_ms = (time.perf_counter() - t0) * 1000
-        self._publish_overlay(frame, draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec))
+        self._publish_overlay(
+            frame, draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec)
+        )
         return {
             "frame_id": frame.header.frame_id,
             "pellets": [d.to_json() for d in result.pellets],
@@ -206,17 +236,24 @@ class PerceptionWorker:
         ms = (time.perf_counter() - t0) * 1000
         circles = [(h.pixel[0], h.pixel[1], h.radius_px) for h in holes]
         self._publish_overlay(frame, draw(frame.rgb, [], [], holes=circles))
-        return {"frame_id": frame.header.frame_id, "holes": [h.to_json() for h in holes],
-                "timing_ms": round(ms, 3)}
+        return {
+            "frame_id": frame.header.frame_id,
+            "holes": [h.to_json() for h in holes],
+            "timing_ms": round(ms, 3),
+        }
 
     def _result_from_regions(self, frame: Frame) -> FrameResult:
         import cv2
 
         mask = np.zeros(frame.rgb.shape[:2], np.uint8)
         try:
-            contours = [np.asarray(r["contour"], np.int32).reshape(-1, 1, 2) for r in frame.extra["regions"]]
+            contours = [
+                np.asarray(r["contour"], np.int32).reshape(-1, 1, 2) for r in frame.extra["regions"]
+            ]
         except (KeyError, TypeError, ValueError) as exc:
-            raise BusError("invalid", f"regions: each needs a contour [[u, v], ...] ({exc})") from exc
+            raise BusError(
+                "invalid", f"regions: each needs a contour [[u, v], ...] ({exc})"
+            ) from exc
         cv2.drawContours(mask, contours, -1, 255, thickness=cv2.FILLED)
         from cell.vision.pipeline import single_area_px
 

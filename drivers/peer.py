@@ -197,7 +197,12 @@ class SimPeer:
     def _on_capture(self, query: zenoh.Query) -> None:
         cam = self.cfg.camera
         rgb = self.world.render(
-            self.robot.camera_pose_true(), cam.width, cam.height, cam.fov_deg, cam.near, cam.far,
+            self.robot.camera_pose_true(),
+            cam.width,
+            cam.height,
+            cam.fov_deg,
+            cam.near,
+            cam.far,
             self.frame_id,
         )
         header = {

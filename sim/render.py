@@ -21,7 +21,7 @@ logger = logging.getLogger(__name__)
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 EXPOSURE = 1.12  # lit table at the bright side comes out light grey (~210)
 LIGHT_DISTANCE = 10.0  # m: the shadow-map "sun" is far away (nearly parallel rays)
-SHADOW_MAP_PIXELS = 72_000  # budget of the shadow-map pass
+SHADOW_MAP_PIXELS = 100_000  # budget of the shadow-map pass
 SHADOW_PIXEL = 0.0008  # m per shadow-map pixel wanted (finest)
 VIGNETTE = 0.25  # share of the unevenness spent on the lens vignette
 
@@ -163,18 +163,19 @@ def _shadow_fraction(client: int, world: _Unprojector, valid: np.ndarray,
     col = world.along(right, eye) / zpt * f + nx / 2
     row = -world.along(upv, eye) / zpt * f + ny / 2 - 1
     bias = 0.001 + 0.5 * pixel / max(math.tan(math.asin(min(abs(light[2]), 0.999))), 0.05)
-    # bilinear percentage-closer filtering: hard edges without the shadow map's stair steps
-    c0, r0 = np.floor(col), np.floor(row)
+    # bilinear percentage-closer filtering: hard edges without the shadow map's stair steps;
+    # a border of "far" around the map leaves points outside it lit
+    zflat = np.pad(zmax, 1, constant_values=np.float32(np.inf)).reshape(-1)
+    stride = nx + 2
+    c0 = np.clip(np.floor(col), -1, nx)
+    r0 = np.clip(np.floor(row), -1, ny)
     fc, fr = (col - c0).astype(np.float32), (row - r0).astype(np.float32)
-    c0i = np.clip(c0, -1, nx).astype(np.int32)
-    r0i = np.clip(r0, -1, ny).astype(np.int32)
-    frac = np.zeros(len(zpt), np.float32)
-    for dr, dc, wgt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
-                        (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
-        r, c = r0i + dr, c0i + dc
-        ok = valid & (c >= 0) & (c < nx) & (r >= 0) & (r < ny)
-        occ = zmax[np.clip(r, 0, ny - 1), np.clip(c, 0, nx - 1)]
-        frac += np.where(ok & (zpt > occ + bias), wgt, np.float32(0.0))
+    idx = (r0.astype(np.int32) + 1) * stride + (c0.astype(np.int32) + 1)
+    np.clip(idx, 0, len(zflat) - stride - 2, out=idx)
+    t = (zpt - bias).astype(np.float32)
+    top = (1 - fc) * (zflat[idx] < t) + fc * (zflat[idx + 1] < t)
+    bottom = (1 - fc) * (zflat[idx + stride] < t) + fc * (zflat[idx + stride + 1] < t)
+    frac = np.where(valid, np.clip((1 - fr) * top + fr * bottom, 0, 1), np.float32(0.0))
     return frac
 
 

@@ -35,7 +35,9 @@ def request(
     for reply in session.get(key, **kwargs):
         if reply.ok is not None:
             att = reply.ok.attachment
-            return RawReply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
+            return RawReply(
+                reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None
+            )
         err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
         raise BusError("timeout" if "Timeout" in err else "reply_error", f"{key}: {err}")
     raise BusError("no_reply", f"{key}: nobody answered (is the peer up?)")

@@ -14,7 +14,7 @@ logger = logging.getLogger(__name__)
 
 
 def zenoh_config(bus: BusSection, *, listen: bool) -> zenoh.Config:
-    """A zenoh.Config for this peer: listen on `bus.listen` if it is the first peer, else connect."""
+    """Zenoh config of a peer: the first one listens on `bus.listen`, the others connect."""
     if bus.security.config_file:
         conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
     else:

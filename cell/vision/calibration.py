@@ -39,8 +39,10 @@ class Calibration:
     def camera(self, T_world_flange: np.ndarray) -> CameraModel:
         """The camera model of a frame taken at this flange pose."""
         return camera_from_flange(
-            np.asarray(self.K).reshape(3, 3), np.asarray(self.dist),
-            np.asarray(T_world_flange).reshape(4, 4), np.asarray(self.T_flange_camera).reshape(4, 4),
+            np.asarray(self.K).reshape(3, 3),
+            np.asarray(self.dist),
+            np.asarray(T_world_flange).reshape(4, 4),
+            np.asarray(self.T_flange_camera).reshape(4, 4),
         )
 
     def check_fits(self, width: int, height: int) -> None:
@@ -113,7 +115,9 @@ def calibrate(
     objs = [obj] * len(corners)
     imgs = [c.reshape(-1, 1, 2).astype(np.float32) for c in corners]
     flags = cv2.CALIB_FIX_K3
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, image_size, None, None, flags=flags)
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+        objs, imgs, image_size, None, None, flags=flags
+    )
     R_g2b = [np.asarray(T)[:3, :3] for T in flange_poses]
     t_g2b = [np.asarray(T)[:3, 3] for T in flange_poses]
     R_t2c = [cv2.Rodrigues(r)[0] for r in rvecs]
@@ -132,15 +136,24 @@ def calibrate(
     corner_world = np.vstack([(B[:3, :3] @ obj.T).T + B[:3, 3] for B in boards])
     table_z = float(np.median(corner_world[:, 2]) - board_thickness)
     return Calibration(
-        K=K.reshape(-1).tolist(), dist=np.asarray(dist).reshape(-1).tolist(),
-        width=image_size[0], height=image_size[1], T_flange_camera=T_fc.reshape(-1).tolist(),
-        table_z=table_z, rms_px=float(rms), views=len(corners),
-        hand_eye_residual_mm=residual, date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        K=K.reshape(-1).tolist(),
+        dist=np.asarray(dist).reshape(-1).tolist(),
+        width=image_size[0],
+        height=image_size[1],
+        T_flange_camera=T_fc.reshape(-1).tolist(),
+        table_z=table_z,
+        rms_px=float(rms),
+        views=len(corners),
+        hand_eye_residual_mm=residual,
+        date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     )
 
 
 def view_poses(
-    target: np.ndarray, count: int, distance: float, seed: int = 0,
+    target: np.ndarray,
+    count: int,
+    distance: float,
+    seed: int = 0,
     elevation_deg: tuple[float, float] = (40.0, 65.0),
 ) -> list[np.ndarray]:
     """Camera poses (4x4, OpenCV convention) looking at `target` from tilted directions."""

@@ -53,8 +53,15 @@ def match(
     """
     if not detections or not truth:
         return [], [int(t["id"]) for t in truth], len(detections)
-    D = np.array([[np.hypot(d.position[0] - t["position"][0], d.position[1] - t["position"][1])
-                   for t in truth] for d in detections])
+    D = np.array(
+        [
+            [
+                np.hypot(d.position[0] - t["position"][0], d.position[1] - t["position"][1])
+                for t in truth
+            ]
+            for d in detections
+        ]
+    )
     rows, cols = linear_sum_assignment(D)
     out: list[Match] = []
     used_t, used_d = set(), set()
@@ -68,7 +75,17 @@ def match(
         yaw_err = None
         if d.yaw is not None and t["state"] != "standing":
             yaw_err = axis_diff_deg(d.yaw, true_yaw(t["quat"]))
-        out.append(Match(int(t["id"]), t["state"], d.state, d.method, d.in_cluster,
-                         bool(t.get("touching")), err, yaw_err))
+        out.append(
+            Match(
+                int(t["id"]),
+                t["state"],
+                d.state,
+                d.method,
+                d.in_cluster,
+                bool(t.get("touching")),
+                err,
+                yaw_err,
+            )
+        )
     missed = [int(truth[i]["id"]) for i in range(len(truth)) if i not in used_t]
     return out, missed, len(detections) - len(used_d)

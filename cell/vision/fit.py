@@ -92,12 +92,18 @@ class ClusterFitter:
         return best, best_s
 
     def _neighbours(self, h: Hyp, dxy: float, dang: float) -> list[Hyp]:
-        out = [replace(h, x=h.x + dxy), replace(h, x=h.x - dxy),
-               replace(h, y=h.y + dxy), replace(h, y=h.y - dxy)]
+        out = [
+            replace(h, x=h.x + dxy),
+            replace(h, x=h.x - dxy),
+            replace(h, y=h.y + dxy),
+            replace(h, y=h.y - dxy),
+        ]
         if h.state != "standing":
             out += [replace(h, yaw=h.yaw + dang), replace(h, yaw=h.yaw - dang)]
-            out += [replace(h, incl=min(h.incl + dang * 2, math.radians(75))),
-                    replace(h, incl=max(h.incl - dang * 2, 0.0))]
+            out += [
+                replace(h, incl=min(h.incl + dang * 2, math.radians(75))),
+                replace(h, incl=max(h.incl - dang * 2, 0.0)),
+            ]
         return out
 
     # -- seeds -----------------------------------------------------------------------------
@@ -112,15 +118,23 @@ class ClusterFitter:
             for u, v, _ in hough_circles(gray, (residual > 0).astype(np.uint8) * 255, r_px):
                 top = cam.pixel_to_plane(np.array([[u, v]]) + self.offset, spec.length)[0]
                 out.append(Hyp("standing", float(top[0]), float(top[1])))
-        contours, _ = cv2.findContours(residual.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours, _ = cv2.findContours(
+            residual.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
         f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
         length_px, radius_px = spec.length * f_px, spec.diameter / 2 * f_px
-        big = [c for c in contours if cv2.contourArea(c) >= 0.1 * spec.diameter * spec.length * f_px**2]
+        big = [
+            c for c in contours if cv2.contourArea(c) >= 0.1 * spec.diameter * spec.length * f_px**2
+        ]
         if len(big) > 1:  # pieces of one pellet split by another lying across it
             out.extend(self._blob_seeds(np.vstack(big), residual, hull=True))
         for contour in big:
             out.extend(self._blob_seeds(contour, residual))
-            poly = cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True).reshape(-1, 2).astype(float)
+            poly = (
+                cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True)
+                .reshape(-1, 2)
+                .astype(float)
+            )
             if len(poly) < 3:
                 continue
             edges = sorted(
@@ -131,7 +145,9 @@ class ClusterFitter:
                 out.extend(self._edge_seeds(poly[i], poly[j], residual, length_px, radius_px))
         return out
 
-    def _blob_seeds(self, contour: np.ndarray, residual: np.ndarray, hull: bool = False) -> list[Hyp]:
+    def _blob_seeds(
+        self, contour: np.ndarray, residual: np.ndarray, hull: bool = False
+    ) -> list[Hyp]:
         """Seeds from residual pixels: standing at the thickest point, lying along them."""
         comp = np.zeros(residual.shape, np.uint8)
         shape = cv2.convexHull(contour) if hull else contour
@@ -161,7 +177,12 @@ class ClusterFitter:
             return []
         u = d / edge
         n = np.array([-u[1], u[0]])
-        side = 1.0 if _at(residual, (a + b) / 2 + n * radius_px) >= _at(residual, (a + b) / 2 - n * radius_px) else -1.0
+        side = (
+            1.0
+            if _at(residual, (a + b) / 2 + n * radius_px)
+            >= _at(residual, (a + b) / 2 - n * radius_px)
+            else -1.0
+        )
         out = []
         z = self.spec.diameter / 2
         for anchor, direction in ((a, u), (b, -u)):
@@ -184,7 +205,9 @@ class ClusterFitter:
         union = np.zeros(self.blob.shape, np.uint8)
         chosen: list[tuple[Hyp, float]] = []
         current = self.score(union)
-        single = self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
+        single = (
+            self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
+        )
         for _ in range(max_pellets):
             residual = (self.blob & (union == 0)).astype(np.uint8)
             residual = cv2.morphologyEx(residual, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
@@ -193,7 +216,9 @@ class ClusterFitter:
             seeds = self.seeds(residual, gray)
             if not seeds:
                 break
-            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[:2]
+            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[
+                :2
+            ]
             best_h, best_s = None, current
             for _, h in scored:
                 h2, s2 = self.refine(h, union)
@@ -231,18 +256,42 @@ def _at(mask: np.ndarray, p: np.ndarray) -> int:
     return 0
 
 
-def to_detection(h: Hyp, cam: CameraModel, spec: PelletSpec, gain: float, single: float) -> Detection:
+def to_detection(
+    h: Hyp, cam: CameraModel, spec: PelletSpec, gain: float, single: float
+) -> Detection:
     """A fitted hypothesis as a Detection."""
     c, _ = h.center_axis(spec)
     px = cam.project(c[None])[0]
     if h.state == "standing":
-        return Detection("standing", (px[0], px[1]), tuple(c), None, math.pi / 2, True, "fit", min(gain / single, 1.0))
+        return Detection(
+            "standing",
+            (px[0], px[1]),
+            tuple(c),
+            None,
+            math.pi / 2,
+            True,
+            "fit",
+            min(gain / single, 1.0),
+        )
     state = "slant" if h.incl >= SLANT_MIN else "sleeping"
-    return Detection(state, (px[0], px[1]), tuple(c), wrap_pi(h.yaw), h.incl, True, "fit", min(gain / single, 1.0))
+    return Detection(
+        state,
+        (px[0], px[1]),
+        tuple(c),
+        wrap_pi(h.yaw),
+        h.incl,
+        True,
+        "fit",
+        min(gain / single, 1.0),
+    )
 
 
 def fit_cluster(
-    gray: np.ndarray, mask: np.ndarray, bbox: tuple[int, int, int, int], cam: CameraModel, spec: PelletSpec
+    gray: np.ndarray,
+    mask: np.ndarray,
+    bbox: tuple[int, int, int, int],
+    cam: CameraModel,
+    spec: PelletSpec,
 ) -> list[Detection]:
     """Pellets of one cluster region (its bbox-sized mask) by silhouette fitting."""
     x, y, w, h = bbox
@@ -252,7 +301,10 @@ def fit_cluster(
     gcrop = np.full(blob.shape, 255, np.uint8)
     y0, x0 = max(y - pad, 0), max(x - pad, 0)
     part = gray[y0 : y + h + pad, x0 : x + w + pad]
-    gcrop[y0 - (y - pad) : y0 - (y - pad) + part.shape[0], x0 - (x - pad) : x0 - (x - pad) + part.shape[1]] = part
+    gcrop[
+        y0 - (y - pad) : y0 - (y - pad) + part.shape[0],
+        x0 - (x - pad) : x0 - (x - pad) + part.shape[1],
+    ] = part
     fitter = ClusterFitter(blob, off, cam, spec)
     single = spec.diameter * spec.length * (cam.focal() / cam.center[2]) ** 2
     return [to_detection(hh, cam, spec, g, single) for hh, g in fitter.fit(gcrop)]

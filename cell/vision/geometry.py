@@ -24,10 +24,7 @@ def cylinder_rims(
     """Points (2n, 3) on the two end rims of a cylinder."""
     ax, ay, az = np.asarray(axis, np.float64) / math.sqrt(float(np.dot(axis, axis)))
     # u = axis x helper, v = axis x u (written out: np.cross is slow on tiny arrays)
-    if abs(az) < 0.9:
-        u = np.array([ay, -ax, 0.0])
-    else:
-        u = np.array([0.0, az, -ay])
+    u = np.array([ay, -ax, 0.0]) if abs(az) < 0.9 else np.array([0.0, az, -ay])
     u /= math.sqrt(float(u @ u))
     v = np.array([ay * u[2] - az * u[1], az * u[0] - ax * u[2], ax * u[1] - ay * u[0]])
     cs = _circle(n)

@@ -33,20 +33,30 @@ def detect_holes(
 ) -> list[Hole]:
     """Pipe openings as circles about the inner radius; centres mapped onto z = top_z."""
     gray = cv2.GaussianBlur(to_gray(rgb).astype(np.uint8), (5, 5), 1.0)
-    centre = cam.project(cam.pixel_to_plane(np.array([[rgb.shape[1] / 2, rgb.shape[0] / 2]]), top_z))
+    centre = cam.project(
+        cam.pixel_to_plane(np.array([[rgb.shape[1] / 2, rgb.shape[0] / 2]]), top_z)
+    )
     depth = max(cam.depth_of(cam.pixel_to_plane(centre, top_z)[0]), 1e-6)
     r_in = inner_diameter / 2 * cam.focal() / depth
     r_out = (inner_diameter / 2 + wall) * cam.focal() / depth
     found = cv2.HoughCircles(
-        gray, cv2.HOUGH_GRADIENT, dp=1, minDist=max(2.5 * r_out, 8), param1=80,
-        param2=max(10.0, 0.6 * r_in), minRadius=int(0.8 * r_in), maxRadius=int(np.ceil(1.15 * r_out)),
+        gray,
+        cv2.HOUGH_GRADIENT,
+        dp=1,
+        minDist=max(2.5 * r_out, 8),
+        param1=80,
+        param2=max(10.0, 0.6 * r_in),
+        minRadius=int(0.8 * r_in),
+        maxRadius=int(np.ceil(1.15 * r_out)),
     )
     if found is None:
         return []
     holes: list[Hole] = []
     for u, v, r in found[0]:
         pos = cam.pixel_to_plane(np.array([[u, v]]), top_z)[0]
-        holes.append(Hole((float(u), float(v)), float(r), (float(pos[0]), float(pos[1]), float(pos[2]))))
+        holes.append(
+            Hole((float(u), float(v)), float(r), (float(pos[0]), float(pos[1]), float(pos[2])))
+        )
     return _dedupe(holes, 0.6 * inner_diameter)
 
 
@@ -54,6 +64,9 @@ def _dedupe(holes: list[Hole], gap: float) -> list[Hole]:
     """Merge circles of one pipe (inner and outer rims) into one hole."""
     out: list[Hole] = []
     for h in holes:
-        if all(np.hypot(h.position[0] - o.position[0], h.position[1] - o.position[1]) > gap for o in out):
+        if all(
+            np.hypot(h.position[0] - o.position[0], h.position[1] - o.position[1]) > gap
+            for o in out
+        ):
             out.append(h)
     return sorted(out, key=lambda h: (round(h.position[1], 2), h.position[0]))

@@ -31,8 +31,12 @@ def crop_features(mask: np.ndarray, centroid: np.ndarray, length_px: float) -> n
         np.float64,
     )
     crop = cv2.warpAffine(
-        (mask > 0).astype(np.float32), M, (CROP, CROP), flags=cv2.INTER_AREA,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+        (mask > 0).astype(np.float32),
+        M,
+        (CROP, CROP),
+        flags=cv2.INTER_AREA,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
     )
     return crop.reshape(-1)
 
@@ -71,8 +75,10 @@ class OrientationModel:
             window=np.array(WINDOW_SCALE),
             mean=self.mean,
             components=self.components,
-            support0=self.support[0], support1=self.support[1],
-            dual0=self.dual[0], dual1=self.dual[1],
+            support0=self.support[0],
+            support1=self.support[1],
+            dual0=self.dual[0],
+            dual1=self.dual[1],
             intercept=self.intercept,
             gamma=self.gamma,
         )
@@ -84,14 +90,22 @@ class OrientationModel:
             if int(f["version"]) != MODEL_VERSION or int(f["crop"]) != CROP:
                 raise ValueError(f"{path}: model version or crop size does not match")
             return cls(
-                f["mean"], f["components"], [f["support0"], f["support1"]],
-                [f["dual0"], f["dual1"]], f["intercept"], f["gamma"],
+                f["mean"],
+                f["components"],
+                [f["support0"], f["support1"]],
+                [f["dual0"], f["dual1"]],
+                f["intercept"],
+                f["gamma"],
             )
 
 
 def fit(
-    features: np.ndarray, theta: np.ndarray, components: int = 24, C: float = 3.0,
-    epsilon: float = 0.02, seed: int = 0,
+    features: np.ndarray,
+    theta: np.ndarray,
+    components: int = 24,
+    C: float = 3.0,
+    epsilon: float = 0.02,
+    seed: int = 0,
 ) -> OrientationModel:
     """Fit PCA + SVR on crops and their image axis angles."""
     from sklearn.decomposition import PCA
@@ -108,6 +122,10 @@ def fit(
         dual.append(svr.dual_coef_.ravel().copy())
         intercept.append(float(svr.intercept_[0]))
     return OrientationModel(
-        pca.mean_.copy(), pca.components_.copy(), support, dual,
-        np.array(intercept), np.array([gamma, gamma]),
+        pca.mean_.copy(),
+        pca.components_.copy(),
+        support,
+        dual,
+        np.array(intercept),
+        np.array([gamma, gamma]),
     )

@@ -36,7 +36,9 @@ def draw(
         poly = cv2.approxPolyDP(contour, 3.0, True).reshape(-1, 2)
         cv2.polylines(img, [poly], True, ORANGE, 1, cv2.LINE_AA)
         if len(poly) >= 2:
-            lengths = [np.linalg.norm(poly[(i + 1) % len(poly)] - poly[i]) for i in range(len(poly))]
+            lengths = [
+                np.linalg.norm(poly[(i + 1) % len(poly)] - poly[i]) for i in range(len(poly))
+            ]
             i = int(np.argmax(lengths))
             a, b = poly[i], poly[(i + 1) % len(poly)]
             cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), GREEN, 2, cv2.LINE_AA)
@@ -45,21 +47,40 @@ def draw(
     for det in pellets:
         u, v = (int(round(c)) for c in det.pixel)
         if cam is not None and spec is not None:
-            axis = np.array([0, 0, 1.0]) if det.yaw is None else axis_vector(det.yaw, det.inclination)
+            axis = (
+                np.array([0, 0, 1.0]) if det.yaw is None else axis_vector(det.yaw, det.inclination)
+            )
             sil = silhouette(cam, np.asarray(det.position), axis, spec.diameter, spec.length)
             cv2.polylines(img, [np.round(sil).astype(np.int32)], True, MAGENTA, 1, cv2.LINE_AA)
             if det.state == "standing":
-                r = spec.diameter / 2 * cam.focal() / max(cam.depth_of(np.asarray(det.position) + [0, 0, spec.length / 2]), 1e-6)
+                r = (
+                    spec.diameter
+                    / 2
+                    * cam.focal()
+                    / max(cam.depth_of(np.asarray(det.position) + [0, 0, spec.length / 2]), 1e-6)
+                )
                 cv2.circle(img, (u, v), int(round(r)), CYAN, 1, cv2.LINE_AA)
         if det.yaw is not None and cam is not None and spec is not None:
             half = axis_vector(det.yaw, det.inclination) * spec.length / 2
-            ends = cam.project(np.vstack([np.asarray(det.position) - half, np.asarray(det.position) + half]))
-            cv2.line(img, tuple(int(v) for v in ends[0]), tuple(int(v) for v in ends[1]), BLUE, 1, cv2.LINE_AA)
+            ends = cam.project(
+                np.vstack([np.asarray(det.position) - half, np.asarray(det.position) + half])
+            )
+            cv2.line(
+                img,
+                tuple(int(v) for v in ends[0]),
+                tuple(int(v) for v in ends[1]),
+                BLUE,
+                1,
+                cv2.LINE_AA,
+            )
         cv2.circle(img, (u, v), 3, BLUE, -1, cv2.LINE_AA)
-        cv2.putText(img, det.state[:2], (u + 5, v - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, BLUE, 1, cv2.LINE_AA)
-    for u, v, r in holes:
-        cv2.circle(img, (int(round(u)), int(round(v))), int(round(r)), GREEN, 1, cv2.LINE_AA)
-        cv2.circle(img, (int(round(u)), int(round(v))), 2, RED, -1)
+        cv2.putText(
+            img, det.state[:2], (u + 5, v - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.35, BLUE, 1, cv2.LINE_AA
+        )
+    for hu, hv, hr in holes:
+        centre = (int(round(hu)), int(round(hv)))
+        cv2.circle(img, centre, int(round(hr)), GREEN, 1, cv2.LINE_AA)
+        cv2.circle(img, centre, 2, RED, -1)
     return img
 
 

@@ -14,7 +14,6 @@ from cell.vision.learned import OrientationModel, crop_features
 from cell.vision.pose import Detection, PelletSpec, blob_axis, cluster_poses, isolated_pose
 from cell.vision.segmentation import RatioParams, Region, segment, to_gray
 
-
 ISOLATED_MIN_IOU = 0.85
 
 
@@ -33,7 +32,10 @@ def single_area_px(cam: CameraModel, spec: PelletSpec) -> float:
 
 
 def segment_frame(
-    rgb: np.ndarray, cam: CameraModel, spec: PelletSpec, method: str = "nayar",
+    rgb: np.ndarray,
+    cam: CameraModel,
+    spec: PelletSpec,
+    method: str = "nayar",
     params: RatioParams = RatioParams(),
 ) -> FrameResult:
     """Segment a frame into pellet regions (clusters flagged)."""
@@ -42,8 +44,13 @@ def segment_frame(
 
 
 def pose_regions(
-    rgb: np.ndarray, result: FrameResult, cam: CameraModel, spec: PelletSpec,
-    isolated: str = "svd", model: OrientationModel | None = None, cluster: str = "fit",
+    rgb: np.ndarray,
+    result: FrameResult,
+    cam: CameraModel,
+    spec: PelletSpec,
+    isolated: str = "svd",
+    model: OrientationModel | None = None,
+    cluster: str = "fit",
 ) -> list[Detection]:
     """Pose of every region: isolated ones by Hough/SVD or PCA+SVR, clusters by Algorithm 2."""
     gray = to_gray(rgb)
@@ -76,8 +83,13 @@ def pose_regions(
 
 
 def detect_frame(
-    rgb: np.ndarray, cam: CameraModel, spec: PelletSpec, segmentation: str = "nayar",
-    isolated: str = "svd", model: OrientationModel | None = None, cluster: str = "fit",
+    rgb: np.ndarray,
+    cam: CameraModel,
+    spec: PelletSpec,
+    segmentation: str = "nayar",
+    isolated: str = "svd",
+    model: OrientationModel | None = None,
+    cluster: str = "fit",
 ) -> FrameResult:
     """Segment and pose one frame."""
     result = segment_frame(rgb, cam, spec, segmentation)

@@ -93,12 +93,16 @@ def hough_circles(
     gray: np.ndarray, mask: np.ndarray, radius_px: float
 ) -> list[tuple[float, float, float]]:
     """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient)."""
-    img = np.where(mask > 0, gray, 255).astype(np.uint8)
-    img = cv2.GaussianBlur(img, (5, 5), 1.2)
+    img = cv2.GaussianBlur(np.where(mask > 0, gray, 255).astype(np.uint8), (5, 5), 1.2)
     found = cv2.HoughCircles(
-        img, cv2.HOUGH_GRADIENT, dp=1, minDist=max(radius_px * 1.5, 4),
-        param1=60, param2=max(8.0, radius_px * 0.7),
-        minRadius=int(radius_px * 0.8), maxRadius=int(math.ceil(radius_px * 1.2)),
+        img,
+        cv2.HOUGH_GRADIENT,
+        dp=1,
+        minDist=max(radius_px * 1.5, 4),
+        param1=60,
+        param2=max(8.0, radius_px * 0.7),
+        minRadius=int(radius_px * 0.8),
+        maxRadius=int(math.ceil(radius_px * 1.2)),
     )
     if found is None:
         return []
@@ -127,8 +131,12 @@ def _pellet_center(spec: PelletSpec, state: str, xy: np.ndarray, inclination: fl
 
 
 def _refine_centroid(
-    cam: CameraModel, spec: PelletSpec, target_px: np.ndarray, center: np.ndarray,
-    axis: np.ndarray, iterations: int = 3,
+    cam: CameraModel,
+    spec: PelletSpec,
+    target_px: np.ndarray,
+    center: np.ndarray,
+    axis: np.ndarray,
+    iterations: int = 3,
 ) -> np.ndarray:
     """Shift a pellet on its plane until its silhouette centroid lands on `target_px`."""
     c = center.copy()
@@ -144,8 +152,13 @@ def _refine_centroid(
 
 # -- isolated pellets ----------------------------------------------------------------------
 def isolated_pose(
-    gray: np.ndarray, full_mask: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec,
-    yaw_override: float | None = None, method: str = "svd",
+    gray: np.ndarray,
+    full_mask: np.ndarray,
+    region: Region,
+    cam: CameraModel,
+    spec: PelletSpec,
+    yaw_override: float | None = None,
+    method: str = "svd",
 ) -> Detection:
     """Pose of a single-pellet region: standing (Hough) or sleeping (SVD or a given yaw)."""
     x, y, w, h = region.bbox
@@ -158,7 +171,9 @@ def isolated_pose(
     for u, v, _r in hough_circles(gray, mask, r_px):
         top = cam.pixel_to_plane(np.array([[u, v]]), spec.length)[0]
         c = np.array([top[0], top[1], spec.length / 2])
-        score = silhouette_iou(mask, silhouette(cam, c, np.array([0, 0, 1.0]), spec.diameter, spec.length))
+        score = silhouette_iou(
+            mask, silhouette(cam, c, np.array([0, 0, 1.0]), spec.diameter, spec.length)
+        )
         if best is None or score > best.score:
             best = Detection("standing", (u, v), tuple(c), None, math.pi / 2, False, "hough", score)
     z = spec.diameter / 2
@@ -169,7 +184,9 @@ def isolated_pose(
     score = silhouette_iou(mask, silhouette(cam, c, axis, spec.diameter, spec.length))
     if best is None or score > best.score:
         px = cam.project(c[None])[0]
-        best = Detection("sleeping", (px[0], px[1]), tuple(c), wrap_pi(yaw), 0.0, False, method, score)
+        best = Detection(
+            "sleeping", (px[0], px[1]), tuple(c), wrap_pi(yaw), 0.0, False, method, score
+        )
     return best
 
 
@@ -179,7 +196,7 @@ def _corner_score(poly: np.ndarray, i: int) -> float:
     p0, p1, p2 = poly[i - 1], poly[i], poly[(i + 1) % len(poly)]
     a, b = p0 - p1, p2 - p1
     cos = abs(float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9))
-    return 1.0 - cos
+    return float(1.0 - cos)
 
 
 def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,7 +210,9 @@ def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.nda
     sel = (np.abs(across) < 2.5) & (along > 0.15 * length) & (along < 0.85 * length)
     if np.count_nonzero(sel) < 6:
         return a, u
-    vx, vy, x0, y0 = cv2.fitLine(contour[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    vx, vy, x0, y0 = cv2.fitLine(
+        contour[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
+    ).ravel()
     u2 = np.array([vx, vy], np.float64)
     if u2 @ u < 0:
         u2 = -u2
@@ -225,7 +244,9 @@ def cluster_poses(
     for _ in range(max_pellets):
         if np.count_nonzero(remaining) < 0.45 * single:
             break
-        det = _longest_edge_pellet(remaining, sub_gray, circles, off, cam, spec, length_px, radius_px)
+        det = _longest_edge_pellet(
+            remaining, sub_gray, circles, off, cam, spec, length_px, radius_px
+        )
         if det is None:
             break
         out.append(det)
@@ -244,27 +265,46 @@ def _pad_to(img: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _longest_edge_pellet(
-    mask: np.ndarray, gray: np.ndarray, circles: list[tuple[float, float, float]],
-    off: np.ndarray, cam: CameraModel, spec: PelletSpec, length_px: float, radius_px: float,
+    mask: np.ndarray,
+    gray: np.ndarray,
+    circles: list[tuple[float, float, float]],
+    off: np.ndarray,
+    cam: CameraModel,
+    spec: PelletSpec,
+    length_px: float,
+    radius_px: float,
 ) -> Detection | None:
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
     contour = max(contours, key=cv2.contourArea)
-    poly = cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True).reshape(-1, 2).astype(np.float64)
+    poly = (
+        cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True)
+        .reshape(-1, 2)
+        .astype(np.float64)
+    )
     if len(poly) < 3:
         return None
     pts = contour.reshape(-1, 2).astype(np.float64)
     edges = [(i, (i + 1) % len(poly)) for i in range(len(poly))]
     i, j = max(edges, key=lambda e: float(np.linalg.norm(poly[e[1]] - poly[e[0]])))
     # 3. a vertex of the longest edge on a standing pellet's circle: take the circle
-    for u, v, r in circles:
+    for cu, cv_, cr in circles:
         for k in (i, j):
-            if np.hypot(poly[k][0] - u, poly[k][1] - v) < 1.6 * r and mask[int(v), int(u)]:
-                top = cam.pixel_to_plane(np.array([[u + off[0], v + off[1]]]), spec.length)[0]
-                c = (top[0], top[1], spec.length / 2)
-                circles.remove((u, v, r))
-                return Detection("standing", (u + off[0], v + off[1]), c, None, math.pi / 2, True, "heuristic", 0.8)
+            if np.hypot(poly[k][0] - cu, poly[k][1] - cv_) < 1.6 * cr and mask[int(cv_), int(cu)]:
+                top = cam.pixel_to_plane(np.array([[cu + off[0], cv_ + off[1]]]), spec.length)[0]
+                c_top = (top[0], top[1], spec.length / 2)
+                circles.remove((cu, cv_, cr))
+                return Detection(
+                    "standing",
+                    (cu + off[0], cv_ + off[1]),
+                    c_top,
+                    None,
+                    math.pi / 2,
+                    True,
+                    "heuristic",
+                    0.8,
+                )
     # 4. two-stage centre from the corner vertex of the longest edge
     if _corner_score(poly, j) > _corner_score(poly, i):
         i, j = j, i
@@ -272,9 +312,7 @@ def _longest_edge_pellet(
     edge_len = float(np.linalg.norm(poly[j] - poly[i]))
     stage1 = a + u * min(length_px, edge_len) / 2
     n = np.array([-u[1], u[0]])
-    inside = [
-        _mask_at(mask, stage1 + s * n * radius_px) for s in (1.0, -1.0)
-    ]
+    inside = [_mask_at(mask, stage1 + s * n * radius_px) for s in (1.0, -1.0)]
     side = 1.0 if inside[0] >= inside[1] else -1.0
     center_px = stage1 + side * n * radius_px
     z = spec.diameter / 2
@@ -290,7 +328,16 @@ def _longest_edge_pellet(
     plane = cam.pixel_to_plane(np.atleast_2d(center_px + off), z)[0]
     c = _pellet_center(spec, state, plane[:2], inclination)
     score = float(min(edge_len / max(length_px, 1e-6), 1.0))
-    return Detection(state, (center_px[0] + off[0], center_px[1] + off[1]), tuple(c), wrap_pi(yaw), inclination, True, "heuristic", score)
+    return Detection(
+        state,
+        (center_px[0] + off[0], center_px[1] + off[1]),
+        tuple(c),
+        wrap_pi(yaw),
+        inclination,
+        True,
+        "heuristic",
+        score,
+    )
 
 
 def _mask_at(mask: np.ndarray, p: np.ndarray) -> int:

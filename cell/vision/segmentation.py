@@ -103,9 +103,7 @@ def ratio_image_mask(gray: np.ndarray, params: RatioParams = RatioParams()) -> n
     return _refine(raw, seed, params)
 
 
-def _dark_regions(
-    img: np.ndarray, labels: np.ndarray, n: int, params: RatioParams
-) -> list[int]:
+def _dark_regions(img: np.ndarray, labels: np.ndarray, n: int, params: RatioParams) -> list[int]:
     """Labels of regions whose reflectance ratio to their surround marks a pellet."""
     flat = labels.ravel()
     vals = img.ravel()
@@ -119,7 +117,8 @@ def _dark_regions(
     # candidate regions: darker than the image's bright level by a clear ratio
     ref = float(np.quantile(img, 0.9))
     candidates = [
-        lab for lab in range(1, n)
+        lab
+        for lab in range(1, n)
         if bounds[lab + 1] - bounds[lab] >= 4 and (medians[lab] - ref) / (medians[lab] + ref) < -0.2
     ]
     out: list[int] = []
@@ -174,8 +173,8 @@ def _refine(img: np.ndarray, seed: np.ndarray, params: RatioParams) -> np.ndarra
         keep = np.unique(glabels[blob.astype(bool) & (glabels > 0)])
         part = np.isin(glabels, keep[keep > 0])
         mask[y0:y1, x0:x1][part] = 255
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    return _fill_holes(mask)
+    closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    return _fill_holes(closed)
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -206,7 +205,9 @@ def regions_from_mask(
         sub = np.zeros((h, w), np.uint8)
         cv2.drawContours(sub, [c - [x, y]], -1, 255, thickness=cv2.FILLED)
         hull_area = float(cv2.contourArea(cv2.convexHull(c))) or 1.0
-        cluster = area > 1.5 * single_area_px or (area / hull_area < 0.85 and area > 0.8 * single_area_px)
+        cluster = area > 1.5 * single_area_px or (
+            area / hull_area < 0.85 and area > 0.8 * single_area_px
+        )
         out.append(Region(c.reshape(-1, 2).astype(np.int32), area, cluster, 0.0, (x, y, w, h), sub))
     return out
 

@@ -59,7 +59,9 @@ def test_bad_file(tmp_path: Path) -> None:
 def test_cli_exits_2_naming_the_field() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "cell.cli", "sim", "--set", "sim.physics_hz=5"],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert proc.returncode == 2
     assert "sim.physics_hz" in proc.stderr

@@ -47,13 +47,20 @@ def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t") -> Cell:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = tmp / f"{command}.log"
     args = [
-        sys.executable, "-m", "cell.cli", command,
-        "--set", f"cell.id={json.dumps(cell_id)}",
-        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
+        sys.executable,
+        "-m",
+        "cell.cli",
+        command,
+        "--set",
+        f"cell.id={json.dumps(cell_id)}",
+        "--set",
+        f"bus.listen=[{json.dumps(endpoint)}]",
         *[a for s in sets for a in ("--set", s)],
     ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+    proc = subprocess.Popen(
+        args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env
+    )
     session = open_session(BusSection(listen=[], connect=[endpoint]))
     if not wait_alive(session, f"cell/{cell_id}/alive/driver", timeout=60):
         proc.kill()
