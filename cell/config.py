@@ -75,6 +75,7 @@ class StateMix(_Model):
 
 class Lighting(_Model):
     shadows: bool = True
+    light_azimuth_deg: Annotated[list[float], Field(min_length=2, max_length=2)] = [-180.0, 180.0]
     light_elevation_deg: Annotated[list[float], Field(min_length=2, max_length=2)] = [35.0, 55.0]
     shadow_strength: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.45, 0.7]
     ambient: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.35, 0.5]
@@ -189,13 +190,24 @@ class CameraSection(_Model):
     capture_height: PosFloat = 0.40
 
 
+class BoardSection(_Model):
+    """The calibration checkerboard (inner corners), lying flat at `sim.layout.checkerboard`."""
+
+    cols: Annotated[int, Field(ge=3)] = 8
+    rows: Annotated[int, Field(ge=3)] = 6
+    square: PosFloat = 0.015
+    thickness: Annotated[float, Field(ge=0)] = 0.002
+    yaw_deg: float = 90.0  # direction of the board's x axis (along cols) about world +z
+
+
 class PerceptionSection(_Model):
     segmentation: Literal["nayar", "otsu"] = "nayar"
     isolated: Literal["pca_svr", "svd"] = "pca_svr"
     model_path: str | None = None
     calibration_path: str | None = None
     workers: Annotated[int, Field(ge=1, le=8)] = 1
-    hole_top_z: float = 0.036  # z of the pipe openings on the hole plate (station geometry)
+    board: BoardSection = BoardSection()
+    hole_top_z: float = 0.04  # z of the pipe openings on the hole plate (station geometry)
     overlay_dir: str | None = None  # where overlays asked for with "save_overlay" are written
 
 

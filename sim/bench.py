@@ -52,6 +52,7 @@ def bench_physics(world: World, steps: int, seed: int) -> dict[str, float]:
 def bench_render(world: World, frames: int, shadows: bool) -> float:
     """Median ms to render one capture-pose frame at the configured camera size."""
     T = capture_pose(world.cfg)
+    world.render(T, frame_index=0)  # warm the caches (rays, noise bank)
     times = []
     for k in range(frames):
         t0 = time.perf_counter()

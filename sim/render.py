@@ -47,15 +47,20 @@ class LightingParams:
                          math.sin(self.elevation)])
 
 
+def _between(rng: np.random.Generator, bounds: Sequence[float]) -> float:
+    """A uniform draw within [lo, hi] (in either order)."""
+    return float(rng.uniform(min(bounds), max(bounds)))
+
+
 def sample_lighting(light: Lighting, seed: int) -> LightingParams:
     """Draw the scene's light from its own seeded stream (independent of the pellets)."""
     rng = np.random.default_rng([seed, 0x11647])
     return LightingParams(
-        azimuth=float(rng.uniform(-math.pi, math.pi)),
-        elevation=math.radians(float(rng.uniform(*light.light_elevation_deg))),
-        shadow_strength=float(rng.uniform(*light.shadow_strength)),
-        ambient=float(rng.uniform(*light.ambient)),
-        unevenness=float(rng.uniform(*light.unevenness)),
+        azimuth=math.radians(_between(rng, light.light_azimuth_deg)),
+        elevation=math.radians(_between(rng, light.light_elevation_deg)),
+        shadow_strength=_between(rng, light.shadow_strength),
+        ambient=_between(rng, light.ambient),
+        unevenness=_between(rng, light.unevenness),
         gradient_azimuth=float(rng.uniform(-math.pi, math.pi)),
         spot=(float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-0.1, 0.1))),
         noise_std=light.noise_std,
@@ -190,6 +195,24 @@ def _rays(width: int, height: int, fov_deg: float) -> np.ndarray:
     return rays
 
 
+NOISE_SHIFTS = 1 << 17
+
+
+@lru_cache(maxsize=4)
+def _noise_bank(seed: int, size: int) -> np.ndarray:
+    """Unit Gaussian noise for one scene, a little longer than one frame."""
+    bank = np.random.default_rng([seed, 0x5E45]).standard_normal(size + NOISE_SHIFTS,
+                                                                   dtype=np.float32)
+    bank.flags.writeable = False
+    return bank
+
+
+def _noise(seed: int, frame_index: int, size: int) -> np.ndarray:
+    """Sensor noise of one frame: the scene's bank at a seeded shift (same seed+index, same)."""
+    shift = int(np.random.default_rng([seed, frame_index, 0x5E46]).integers(NOISE_SHIFTS))
+    return _noise_bank(seed, size)[shift:shift + size]
+
+
 @lru_cache(maxsize=8)
 def _radius2(width: int, height: int) -> np.ndarray:
     """Squared normalised distance of each pixel from the image centre."""
@@ -248,8 +271,7 @@ def render_frame(
     shadow = shade > 0.5
     out = img * gain[..., None]
     if light.noise_std > 0:
-        rng = np.random.default_rng([seed, frame_index, 0x5E45])
-        out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(light.noise_std)
+        out += _noise(seed, frame_index, out.size).reshape(out.shape) * np.float32(light.noise_std)
     rgb = np.clip(out + 0.5, 0, 255).astype(np.uint8)
     return Frame(rgb, segm, depth, shadow, K, T)
 

@@ -1,4 +1,4 @@
-"""Seeded single-layer pellet clutter: standing, sleeping and slant pellets, isolated or clustered."""
+"""Seeded single-layer pellet clutter: standing, sleeping and slant pellets, alone or clustered."""
 
 from __future__ import annotations
 
@@ -102,7 +102,7 @@ class SceneBuilder:
         self.bodies: list[int] = []
 
     # -- geometry helpers ------------------------------------------------------------------
-    def _pose(self, plan: PelletPlan, xy: Sequence[float], yaw: float,
+    def _pose(self, plan: PelletPlan, xy: Sequence[float] | np.ndarray, yaw: float,
               tilt: float | None = None) -> tuple[list[float], list[float]]:
         r, half_l = plan.diameter / 2, plan.length / 2
         if plan.state == "standing":

@@ -1,4 +1,4 @@
-"""Static bodies of the cell (table, tray, stations, calibration target) and their geometry as data."""
+"""Static bodies of the cell (table, tray, stations, calibration board) and their geometry."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Ground truth of the pellets: state, inclination, location, contacts (tests and benchmarks only)."""
+"""Ground truth of the pellets: state, inclination, location, contacts (tests, benchmarks)."""
 
 from __future__ import annotations
 
@@ -108,14 +108,15 @@ def clusters_of(neighbours: Sequence[Sequence[int]]) -> list[list[int]]:
     return groups
 
 
-def in_gripper(client: int, body: int, robot: int, fingers: Sequence[int],
+def in_gripper(client: int, body: int, diameter: float, robot: int, fingers: Sequence[int],
                others: Sequence[int]) -> bool:
-    """Held: touching both fingers, or one finger while lifted and touching nothing else."""
-    hits = [bool(p.getClosestPoints(body, robot, GRIP_DIST, linkIndexB=f, physicsClientId=client))
-            for f in fingers]
-    if not any(hits):
+    """Held: finger contacts on opposite sides, or a one-side contact while lifted and free."""
+    pts = [pt[5] for f in fingers for pt in
+           p.getClosestPoints(body, robot, GRIP_DIST, linkIndexB=f, physicsClientId=client)]
+    if not pts:
         return False
-    if len(fingers) >= 2 and all(hits):
+    spread = max(float(np.linalg.norm(np.subtract(a, b))) for a in pts for b in pts)
+    if spread >= 0.7 * diameter:
         return True
     lo, _ = p.getAABB(body, physicsClientId=client)
     if lo[2] <= LIFT_MIN:
@@ -125,7 +126,8 @@ def in_gripper(client: int, body: int, robot: int, fingers: Sequence[int],
 
 
 def truth_records(
-    client: int, bodies: Sequence[int], lengths: Sequence[float], layout: dict[str, Any],
+    client: int, bodies: Sequence[int], sizes: Sequence[tuple[float, float]],
+    layout: dict[str, Any],
     robot: int | None = None, fingers: Sequence[int] = (), others: Sequence[int] = (),
 ) -> list[dict[str, Any]]:
     """One ground-truth dict per pellet, in id order."""
@@ -134,8 +136,9 @@ def truth_records(
     for i, body in enumerate(bodies):
         pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
         incl = inclination(quat)
-        loc, slot = locate(pos, layout, lengths[i])
-        if robot is not None and fingers and in_gripper(client, body, robot, fingers,
+        diameter, length = sizes[i]
+        loc, slot = locate(pos, layout, length)
+        if robot is not None and fingers and in_gripper(client, body, diameter, robot, fingers,
                                                         list(bodies) + list(others)):
             loc, slot = "gripper", None
         rec: dict[str, Any] = {

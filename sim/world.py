@@ -81,8 +81,8 @@ class World:
         self.lighting = sample_lighting(self.cfg.sim.lighting, self.seed)
         rng = np.random.default_rng(self.seed)
         self.pellets = []
-        bodies, plans = spawn_pellets(c, self.cfg, rng, count, self._create_pellet,
-                                      [self.stations.bodies["tray"]])
+        obstacles = [self.stations.bodies["tray"]] + ([self.robot.body] if self.robot else [])
+        bodies, plans = spawn_pellets(c, self.cfg, rng, count, self._create_pellet, obstacles)
         self.pellets = [PelletInfo(b, pl.diameter, pl.length)
                         for b, pl in zip(bodies, plans, strict=True)]
         self.planned_states = [pl.state for pl in plans]
@@ -179,12 +179,14 @@ class World:
 
     def truth_pellets(self) -> list[dict[str, Any]]:
         """Ground truth per pellet: pose, state, inclination, location, slot, touching ids."""
-        robot, fingers = None, ()
+        robot: int | None = None
+        fingers: tuple[int, ...] = ()
         if self.robot is not None:
             robot, fingers = self.robot.body, self.robot.finger_links
         others = [b for k, b in self.sim_bodies().items() if k != "floor"]
         return truth.truth_records(
-            self.client, [i.body for i in self.pellets], [i.length for i in self.pellets],
+            self.client, [i.body for i in self.pellets],
+            [(i.diameter, i.length) for i in self.pellets],
             self.stations.layout, robot, fingers, others)
 
     def truth_clusters(self) -> list[list[int]]:

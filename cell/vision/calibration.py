@@ -92,7 +92,7 @@ def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | Non
     if not ok:
         return None
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 60, 1e-4)
-    corners = cv2.cornerSubPix(img, corners, (5, 5), (-1, -1), criteria)
+    corners = cv2.cornerSubPix(img, corners, (11, 11), (-1, -1), criteria)
     return corners.reshape(-1, 2)
 
 
@@ -155,6 +155,7 @@ def view_poses(
     distance: float,
     seed: int = 0,
     elevation_deg: tuple[float, float] = (40.0, 65.0),
+    spread: float = 0.06,
 ) -> list[np.ndarray]:
     """Camera poses (4x4, OpenCV convention) looking at `target` from tilted directions."""
     rng = np.random.default_rng(seed)
@@ -165,7 +166,9 @@ def view_poses(
         eye = target + distance * np.array(
             [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
         )
-        z = target - eye
+        # aim beside the board so it lands in every part of the image (pins down distortion)
+        aim = target + np.r_[rng.uniform(-spread, spread, 2), 0.0]
+        z = aim - eye
         z /= np.linalg.norm(z)
         roll = rng.uniform(-0.4, 0.4)
         up = np.array([math.cos(az + math.pi / 2 + roll), math.sin(az + math.pi / 2 + roll), 0.0])

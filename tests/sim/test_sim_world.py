@@ -105,7 +105,8 @@ def test_layout_stations_reachable_and_apart(cfg: CellConfig, empty_world: World
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
     assert np.allclose(corners[0], T[:3, 3])
     assert np.allclose(corners[1] - corners[0], T[:3, 0] * board["square_size"])
-    assert set(empty_world.sim_bodies()) >= {"table", "floor", "tray", "bin", "grid", "checkerboard"}
+    wanted = {"table", "floor", "tray", "bin", "grid", "checkerboard", "hole_plate"}
+    assert set(empty_world.sim_bodies()) >= wanted
 
 
 def test_truth_locations_by_hand(cfg: CellConfig, empty_world: World) -> None:
