@@ -56,6 +56,27 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
     return 0
 
 
+def cmd_perception(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Run one perception worker."""
+    from cell.perception import main as perception_main
+
+    return perception_main(cfg, _stop_on_signals(), name=args.name)
+
+
+def cmd_calibrate(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Calibrate the wrist camera with the robot and the checkerboard."""
+    from cell.calibrate import main as calibrate_main
+
+    return calibrate_main(cfg, args.out, args.views)
+
+
+def cmd_train(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Train the PCA+SVR orientation model on crops the sim renders."""
+    from cell.train import main as train_main
+
+    return train_main(cfg, args.out, args.crops, args.seed)
+
+
 def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Print every message on the cell's bus (read-only)."""
     from cell.monitor import main as monitor_main
@@ -77,6 +98,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pellets", type=int, help="number of pellets (sim.pellets)")
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("perception", help="run a perception worker (segment, pose, holes)")
+    _common(p)
+    p.add_argument("--name", default="0", help="worker name (liveliness: perception/NAME)")
+    p.set_defaults(func=cmd_perception)
+
+    p = sub.add_parser("calibrate", help="calibrate the wrist camera (Zhang + hand-eye)")
+    _common(p)
+    p.add_argument("--out", help="where to write the calibration JSON")
+    p.add_argument("--views", type=int, default=30, help="checkerboard views to use")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("train", help="train the PCA+SVR orientation model from sim crops")
+    _common(p)
+    p.add_argument("--out", help="model file (.npz); default: the packaged model")
+    p.add_argument("--crops", type=int, default=1500, help="training crops")
+    p.add_argument("--seed", type=int, default=0, help="data set seed")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     _common(p)

@@ -206,10 +206,9 @@ class SceneBuilder:
                 anchor = cluster[int(self.rng.integers(len(cluster)))]
                 pos_a, _ = p.getBasePositionAndOrientation(anchor, physicsClientId=self.client)
                 yaw, tilt = float(self.rng.uniform(-math.pi, math.pi)), 0.0
-            toward = np.array([math.cos(yaw), math.sin(yaw)])
-            if plan.state != "slant":
-                toward = np.array([math.cos(a := float(self.rng.uniform(-math.pi, math.pi))),
-                                   math.sin(a)])
+            # the slant rises towards its base; others come from any side
+            heading = yaw if plan.state == "slant" else float(self.rng.uniform(-math.pi, math.pi))
+            toward = np.array([math.cos(heading), math.sin(heading)])
             pos, quat = self._pose(plan, [0.0, 0.0], yaw, tilt if plan.state == "slant" else None)
             if body is None:
                 body = self.create(pos, quat, plan.diameter, plan.length)
