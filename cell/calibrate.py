@@ -15,7 +15,13 @@ from cell.bus.client import request, request_json, wait_alive
 from cell.bus.codec import BusError, decode_object
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.vision.calibration import Calibration, CalibrationError, calibrate, find_corners, view_poses
+from cell.vision.calibration import (
+    Calibration,
+    CalibrationError,
+    calibrate,
+    find_corners,
+    view_poses,
+)
 from cell.vision.segmentation import to_gray
 
 logger = logging.getLogger(__name__)
@@ -43,11 +49,15 @@ def target_from_config(cfg: CellConfig) -> Target:
     ey = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
     center = np.array([x, y, b.thickness])
     origin = center - ((b.cols - 1) / 2 * ex + (b.rows - 1) / 2 * ey) * b.square
-    corners = np.array([origin + (i * ex + j * ey) * b.square for j in range(b.rows) for i in range(b.cols)])
+    corners = np.array(
+        [origin + (i * ex + j * ey) * b.square for j in range(b.rows) for i in range(b.cols)]
+    )
     return Target(center, (b.cols, b.rows), b.square, b.thickness, corners)
 
 
-def orient_corners(found: np.ndarray, target: Target, T_world_camera: np.ndarray, K: np.ndarray) -> np.ndarray:
+def orient_corners(
+    found: np.ndarray, target: Target, T_world_camera: np.ndarray, K: np.ndarray
+) -> np.ndarray:
     """Resolve the 180° ambiguity of a symmetric board: corner 0 nearest its nominal pixel."""
     T_cw = np.linalg.inv(T_world_camera)
     pts = target.corners[[0, -1]] @ T_cw[:3, :3].T + T_cw[:3, 3]
@@ -59,11 +69,20 @@ def orient_corners(found: np.ndarray, target: Target, T_world_camera: np.ndarray
 
 def _rpy(rpy: list[float]) -> np.ndarray:
     r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     return np.array(
-        [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-         [-sp, cp * sr, cp * cr]]
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
     )
 
 
@@ -102,7 +121,8 @@ def run_calibration(
     """Move, capture and calibrate; raises CalibrationError with too few good views."""
     cid = cfg.cell.id
     target = target_from_config(cfg)
-    corners, flanges = [], []
+    corners: list[np.ndarray] = []
+    flanges: list[np.ndarray] = []
     skipped = unseen = 0
     size = (cfg.camera.width, cfg.camera.height)
     f = cfg.camera.height / 2 / math.tan(math.radians(cfg.camera.fov_deg) / 2)
@@ -111,8 +131,12 @@ def run_calibration(
     for T_cam in candidates:
         if len(corners) >= views:
             break
-        reply = request_json(session, keys.key(cid, keys.ROBOT_MOVE),
-                             {"pose": _pose7(tcp_for_camera(cfg, T_cam))}, timeout=timeout)
+        reply = request_json(
+            session,
+            keys.key(cid, keys.ROBOT_MOVE),
+            {"pose": _pose7(tcp_for_camera(cfg, T_cam))},
+            timeout=timeout,
+        )
         if not reply.get("ok"):
             logger.debug("view skipped: %s", reply.get("error"))
             skipped += 1
@@ -125,9 +149,15 @@ def run_calibration(
         T_wf = np.asarray(header["T_world_flange"]).reshape(4, 4)
         corners.append(orient_corners(found, target, T_wf @ nominal_mount(cfg), K_nominal))
         flanges.append(T_wf)
-    request_json(session, keys.key(cid, keys.ROBOT_MOVE), {"joints": cfg.robot.home}, timeout=timeout)
-    logger.info("calibration views: %d used, %d unreachable, %d without the whole board",
-                len(corners), skipped, unseen)
+    request_json(
+        session, keys.key(cid, keys.ROBOT_MOVE), {"joints": cfg.robot.home}, timeout=timeout
+    )
+    logger.info(
+        "calibration views: %d used, %d unreachable, %d without the whole board",
+        len(corners),
+        skipped,
+        unseen,
+    )
     if len(corners) < MIN_VIEWS:
         raise CalibrationError(f"only {len(corners)} views saw the whole board (need {MIN_VIEWS})")
     return calibrate(corners, flanges, target.pattern, target.square, size, target.thickness)
@@ -149,6 +179,13 @@ def main(cfg: CellConfig, out: str | None = None, views: int = 30) -> int:
             return 1
     cal.save(path)
     fx, fy = cal.K[0], cal.K[4]
-    logger.info("saved %s: %d views, rms %.3f px, fx %.1f fy %.1f, hand-eye residual %.2f mm",
-                path, cal.views, cal.rms_px, fx, fy, cal.hand_eye_residual_mm)
+    logger.info(
+        "saved %s: %d views, rms %.3f px, fx %.1f fy %.1f, hand-eye residual %.2f mm",
+        path,
+        cal.views,
+        cal.rms_px,
+        fx,
+        fy,
+        cal.hand_eye_residual_mm,
+    )
     return 0

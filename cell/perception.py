@@ -138,7 +138,9 @@ class PerceptionWorker:
                 "missing_header", "a frame request needs the FrameHeader JSON as attachment"
             )
         raw = decode_object(query.attachment.to_bytes())
-        extra: dict[str, Any] = {k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw}
+        extra: dict[str, Any] = {
+            k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw
+        }
         try:
             header = FrameHeader.model_validate(raw)
         except Exception as exc:

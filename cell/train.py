@@ -30,8 +30,12 @@ def _grid_positions(rng: np.random.Generator, half: float, count: int) -> list[n
     rng.shuffle(cells)
     step = 2 * half / 3
     return [
-        np.array([-half + step * (i + 0.5) + rng.uniform(-0.2, 0.2) * step,
-                  -half + step * (j + 0.5) + rng.uniform(-0.2, 0.2) * step])
+        np.array(
+            [
+                -half + step * (i + 0.5) + rng.uniform(-0.2, 0.2) * step,
+                -half + step * (j + 0.5) + rng.uniform(-0.2, 0.2) * step,
+            ]
+        )
         for i, j in cells[:count]
     ]
 
@@ -75,10 +79,10 @@ def make_dataset(cfg: CellConfig, crops: int, seed: int) -> tuple[np.ndarray, np
                 c_img = centroid + region.bbox[:2]
                 ground = cam.pixel_to_plane(c_img[None], spec.diameter / 2)[0]
                 k = int(np.argmin([np.linalg.norm(p[:2] - ground[:2]) for p, _ in truth]))
-                pos, quat = truth[k]
+                pos, true_quat = truth[k]
                 if np.linalg.norm(pos[:2] - ground[:2]) > 0.01:
                     continue
-                axis = _axis(quat)
+                axis = _axis(true_quat)
                 feats.append(crop_features(region.mask, centroid, spec.length * f_px))
                 angles.append(yaw_to_image_angle(cam, pos, math.atan2(axis[1], axis[0])))
             frame += 1
@@ -108,8 +112,12 @@ def train(cfg: CellConfig, out: Path, crops: int = 1500, seed: int = 0) -> dict[
     err = np.degrees(np.minimum(err, math.pi - err))
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
-    report = {"crops": float(n_train), "held_out": float(len(err)),
-              "held_out_mean_deg": float(err.mean()), "held_out_p95_deg": float(np.percentile(err, 95))}
+    report = {
+        "crops": float(n_train),
+        "held_out": float(len(err)),
+        "held_out_mean_deg": float(err.mean()),
+        "held_out_p95_deg": float(np.percentile(err, 95)),
+    }
     logger.info("orientation model -> %s: %s", out, report)
     return report
 
@@ -121,4 +129,3 @@ def main(cfg: CellConfig, out: str | None, crops: int, seed: int) -> int:
     report = train(cfg, Path(out) if out else PACKAGED_MODEL, crops, seed)
     print(", ".join(f"{k} {v:.3f}" for k, v in report.items()))
     return 0
-
