@@ -30,17 +30,25 @@ class Hyp:
     """A pellet hypothesis: state, table-plane position of its centre, yaw, inclination."""
 
     state: str  # standing | lying (sleeping or slant, by inclination)
-    x: float
+    x: float  # standing: the axis on the table; lying: the lower end's centre (x, y)
     y: float
     yaw: float = 0.0  # for lying pellets: direction from the lower end to the upper end
     incl: float = 0.0
+
+    @classmethod
+    def lying(cls, center_xy: np.ndarray, yaw: float, incl: float, spec: PelletSpec) -> Hyp:
+        """A lying pellet given the table-plane position of its centre."""
+        a = axis_vector(yaw, incl)
+        end = np.asarray(center_xy[:2]) - a[:2] * spec.length / 2
+        return cls("lying", float(end[0]), float(end[1]), yaw, incl)
 
     def center_axis(self, spec: PelletSpec) -> tuple[np.ndarray, np.ndarray]:
         """Centre and unit axis in the world."""
         if self.state == "standing":
             return np.array([self.x, self.y, spec.length / 2]), np.array([0.0, 0.0, 1.0])
-        z = spec.diameter / 2 * math.cos(self.incl) + spec.length / 2 * math.sin(self.incl)
-        return np.array([self.x, self.y, z]), axis_vector(self.yaw, self.incl)
+        a = axis_vector(self.yaw, self.incl)
+        end = np.array([self.x, self.y, spec.diameter / 2 * math.cos(self.incl)])
+        return end + a * spec.length / 2, a
 
 
 class ClusterFitter:
@@ -77,7 +85,7 @@ class ClusterFitter:
         return self.score(self.raster(hyp, base.copy()))
 
     # -- refinement ------------------------------------------------------------------------
-    def refine(self, hyp: Hyp, base: np.ndarray) -> tuple[Hyp, float]:
+    def refine(self, hyp: Hyp, base: np.ndarray, tilt: bool = True) -> tuple[Hyp, float]:
         """Coordinate descent of one hypothesis with the others (`base`) fixed."""
         best, best_s = hyp, self.score_with(base, hyp)
         steps = [(0.002, 0.035), (0.0007, 0.012), (0.00025, 0.004)]
@@ -85,13 +93,13 @@ class ClusterFitter:
             improved = True
             while improved:
                 improved = False
-                for cand in self._neighbours(best, dxy, dang):
+                for cand in self._neighbours(best, dxy, dang, tilt):
                     s = self.score_with(base, cand)
                     if s > best_s + 1e-9:
                         best, best_s, improved = cand, s, True
         return best, best_s
 
-    def _neighbours(self, h: Hyp, dxy: float, dang: float) -> list[Hyp]:
+    def _neighbours(self, h: Hyp, dxy: float, dang: float, tilt: bool = True) -> list[Hyp]:
         out = [
             replace(h, x=h.x + dxy),
             replace(h, x=h.x - dxy),
@@ -100,6 +108,7 @@ class ClusterFitter:
         ]
         if h.state != "standing":
             out += [replace(h, yaw=h.yaw + dang), replace(h, yaw=h.yaw - dang)]
+        if h.state != "standing" and tilt:
             out += [
                 replace(h, incl=min(h.incl + dang * 2, math.radians(75))),
                 replace(h, incl=max(h.incl - dang * 2, 0.0)),
@@ -165,7 +174,7 @@ class ClusterFitter:
             z = self.spec.diameter / 2
             p0, p1 = self.cam.pixel_to_plane(np.vstack([mean, mean + vt[0] * 10]) + self.offset, z)
             yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
-            out.append(Hyp("lying", float(p0[0]), float(p0[1]), yaw, 0.0))
+            out.append(Hyp.lying(p0, yaw, 0.0, self.spec))
         return out
 
     def _edge_seeds(
@@ -189,47 +198,112 @@ class ClusterFitter:
             px = anchor + direction * min(length_px, edge) / 2 + side * n * radius_px
             p0, p1 = self.cam.pixel_to_plane(np.vstack([px, px + direction * 10]) + self.offset, z)
             yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
-            out.append(Hyp("lying", float(p0[0]), float(p0[1]), yaw, 0.0))
+            out.append(Hyp.lying(p0, yaw, 0.0, self.spec))
             if edge < 0.9 * length_px:
                 incl = math.acos(max(min(edge / length_px, 1.0), 0.0))
                 mid = (a + b) / 2 + side * n * radius_px
                 m0 = self.cam.pixel_to_plane((mid + self.offset)[None], z)[0]
                 for yw in (yaw, yaw + math.pi):
-                    out.append(Hyp("lying", float(m0[0]), float(m0[1]), yw, incl))
+                    out.append(Hyp.lying(m0, yw, incl, self.spec))
         return out
 
     # -- the whole cluster -----------------------------------------------------------------
     def fit(self, gray: np.ndarray | None, max_pellets: int = 6) -> list[tuple[Hyp, float]]:
-        """Greedy decomposition of the blob into pellet hypotheses with their gains."""
+        """Decompose the blob into pellet hypotheses (with their gains in pixels)."""
         self._gray = gray
+        chosen = self._grow([], max_pellets)
+        if self._enforce_support(chosen):
+            chosen = self._grow(chosen, max_pellets)
+        chosen = self._polish(chosen)
+        self._enforce_support(chosen)
+        return chosen
+
+    @property
+    def _single(self) -> float:
+        return self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
+
+    def _union(self, hyps: list[Hyp], skip: int = -1) -> np.ndarray:
         union = np.zeros(self.blob.shape, np.uint8)
-        chosen: list[tuple[Hyp, float]] = []
+        for k, h in enumerate(hyps):
+            if k != skip:
+                self.raster(h, union)
+        return union
+
+    def _grow(self, chosen: list[tuple[Hyp, float]], max_pellets: int) -> list[tuple[Hyp, float]]:
+        """Greedily add the hypothesis that explains most of what is left, while it pays."""
+        chosen = list(chosen)
+        union = self._union([h for h, _ in chosen])
         current = self.score(union)
-        single = (
-            self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
-        )
-        for _ in range(max_pellets):
+        single = self._single
+        while len(chosen) < max_pellets:
             residual = (self.blob & (union == 0)).astype(np.uint8)
             residual = cv2.morphologyEx(residual, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
             if np.count_nonzero(residual) < 0.25 * single:
                 break
-            seeds = self.seeds(residual, gray)
+            seeds = self.seeds(residual, self._gray)
             if not seeds:
                 break
-            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])[
-                :2
-            ]
+            scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])
             best_h, best_s = None, current
-            for _, h in scored:
+            for _, h in scored[:2]:
                 h2, s2 = self.refine(h, union)
                 if s2 > best_s:
                     best_h, best_s = h2, s2
             if best_h is None or best_s - current < 0.12 * single:
                 break
+            best_h, best_s = self._try_inclinations(best_h, best_s, union)
             chosen.append((best_h, best_s - current))
             self.raster(best_h, union)
             current = best_s
-        return self._polish(chosen)
+        return chosen
+
+    def _supported(self, h: Hyp, others: list[Hyp]) -> bool:
+        """A slant pellet needs another pellet under its upper end."""
+        d, L = self.spec.diameter, self.spec.length
+        top = np.array([h.x, h.y]) + L * math.cos(h.incl) * np.array([math.cos(h.yaw), math.sin(h.yaw)])
+        for o in others:
+            if o.state == "standing":
+                if np.hypot(*(top - [o.x, o.y])) < 1.1 * d:
+                    return True
+                continue
+            a = np.array([o.x, o.y])
+            b = a + L * math.cos(o.incl) * np.array([math.cos(o.yaw), math.sin(o.yaw)])
+            t = float(np.clip((top - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-12), 0, 1))
+            if np.hypot(*(top - (a + t * (b - a)))) < 1.3 * d:
+                return True
+        return False
+
+    def _enforce_support(self, chosen: list[tuple[Hyp, float]]) -> bool:
+        """Lay down slant hypotheses that nothing holds up; True if any changed."""
+        changed = False
+        for k, (h, gain) in enumerate(chosen):
+            if h.state == "standing" or h.incl < SLANT_MIN:
+                continue
+            others = [o for m, (o, _) in enumerate(chosen) if m != k]
+            if self._supported(h, others):
+                continue
+            base = self._union(others)
+            c, _ = h.center_axis(self.spec)
+            flat, fs = self.refine(Hyp.lying(c, h.yaw, 0.0, self.spec), base, tilt=False)
+            stand, ss = self.refine(Hyp("standing", float(c[0]), float(c[1])), base)
+            chosen[k] = (flat if fs >= ss else stand, gain)
+            changed = True
+        return changed
+
+    def _try_inclinations(self, h: Hyp, s: float, base: np.ndarray) -> tuple[Hyp, float]:
+        """Restart a lying pellet at a few inclinations, rising towards either end."""
+        if h.state == "standing":
+            return h, s
+        c, a = h.center_axis(self.spec)
+        best, best_s = h, s
+        for yaw in (h.yaw, h.yaw + math.pi):
+            for incl in (0.0, 0.35, 0.6, 0.85):
+                if incl == 0.0 and yaw == h.yaw:
+                    continue
+                cand, cs = self.refine(Hyp.lying(c, yaw, incl, self.spec), base)
+                if cs > best_s + 1e-9:
+                    best, best_s = cand, cs
+        return best, best_s
 
     def _polish(self, chosen: list[tuple[Hyp, float]]) -> list[tuple[Hyp, float]]:
         """Refine each hypothesis once more with all the others fixed."""
