@@ -211,12 +211,21 @@ class ClusterFitter:
     def fit(self, gray: np.ndarray | None, max_pellets: int = 6) -> list[tuple[Hyp, float]]:
         """Decompose the blob into pellet hypotheses (with their gains in pixels)."""
         self._gray = gray
-        chosen = self._grow([], max_pellets)
-        if self._enforce_support(chosen):
-            chosen = self._grow(chosen, max_pellets)
-        chosen = self._polish(chosen)
-        self._enforce_support(chosen)
-        return chosen
+        best: list[tuple[Hyp, float]] = []
+        best_score = -float("inf")
+        for standing_first in (False, True):
+            chosen = self._grow([], max_pellets, standing_first)
+            if standing_first and not chosen:
+                continue
+            if self._enforce_support(chosen):
+                chosen = self._grow(chosen, max_pellets)
+            chosen = self._polish(chosen)
+            self._enforce_support(chosen)
+            # total fit, with a small price per pellet so a blob is not split for nothing
+            total = self.score(self._union([h for h, _ in chosen])) - 0.05 * self._single * len(chosen)
+            if total > best_score:
+                best, best_score = chosen, total
+        return best
 
     @property
     def _single(self) -> float:
@@ -229,7 +238,9 @@ class ClusterFitter:
                 self.raster(h, union)
         return union
 
-    def _grow(self, chosen: list[tuple[Hyp, float]], max_pellets: int) -> list[tuple[Hyp, float]]:
+    def _grow(
+        self, chosen: list[tuple[Hyp, float]], max_pellets: int, standing_first: bool = False
+    ) -> list[tuple[Hyp, float]]:
         """Greedily add the hypothesis that explains most of what is left, while it pays."""
         chosen = list(chosen)
         union = self._union([h for h, _ in chosen])
@@ -241,6 +252,8 @@ class ClusterFitter:
             if np.count_nonzero(residual) < 0.25 * single:
                 break
             seeds = self.seeds(residual, self._gray)
+            if standing_first and not chosen:
+                seeds = [h for h in seeds if h.state == "standing"]
             if not seeds:
                 break
             scored = sorted(((self.score_with(union, h), h) for h in seeds), key=lambda t: -t[0])
@@ -279,7 +292,12 @@ class ClusterFitter:
         for k, (h, gain) in enumerate(chosen):
             if h.state == "standing" or h.incl < SLANT_MIN:
                 continue
-            others = [o for m, (o, _) in enumerate(chosen) if m != k]
+            # a pellet that rests on this one cannot hold it up: only lower pellets support
+            others = [
+                o for m, (o, _) in enumerate(chosen)
+                if m != k and not (o.state != "standing" and o.incl > h.incl
+                                   and self._supported(o, [h]))
+            ]
             if self._supported(h, others):
                 continue
             base = self._union(others)
