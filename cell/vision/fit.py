@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from cell.vision.camera import CameraModel
-from cell.vision.geometry import axis_vector, silhouette, wrap_pi
+from cell.vision.geometry import axis_vector, silhouette, silhouettes, wrap_pi
 from cell.vision.pose import Detection, PelletSpec, hough_circles, top_radius_px
 
 OUTSIDE_PENALTY = 2.0
@@ -58,6 +58,7 @@ class ClusterFitter:
         self, blob: np.ndarray, offset: np.ndarray, cam: CameraModel, spec: PelletSpec
     ) -> None:
         self.blob = blob > 0
+        self._blob8 = self.blob.astype(np.uint8)
         self.offset = offset
         self.cam = cam
         self.spec = spec
@@ -75,10 +76,26 @@ class ClusterFitter:
 
     def score(self, union: np.ndarray) -> float:
         """Pixels of the blob covered minus a penalty for pixels outside it."""
-        u = union > 0
-        inside = np.count_nonzero(u & self.blob)
-        outside = np.count_nonzero(u & ~self.blob)
-        return inside - OUTSIDE_PENALTY * outside
+        covered = int(np.count_nonzero(union))
+        inside = int(np.count_nonzero(union & self._blob8))
+        return inside - OUTSIDE_PENALTY * (covered - inside)
+
+    def _score_many(self, base: np.ndarray, hyps: list[Hyp]) -> list[float]:
+        """Scores of `base` united with each hypothesis in turn (silhouettes batched)."""
+        geo = [h.center_axis(self.spec) for h in hyps]
+        polys = silhouettes(
+            self.cam,
+            np.array([g[0] for g in geo]),
+            np.array([g[1] for g in geo]),
+            self.spec.diameter,
+            self.spec.length,
+        )
+        out = []
+        for poly in polys:
+            img = base.copy()
+            cv2.fillPoly(img, [((poly - self.offset) * 4 + 0.5).astype(np.int32)], 1, shift=2)
+            out.append(self.score(img))
+        return out
 
     def score_with(self, base: np.ndarray, hyp: Hyp) -> float:
         """Score of the union of `base` and one hypothesis."""
@@ -93,8 +110,8 @@ class ClusterFitter:
             improved = True
             while improved:
                 improved = False
-                for cand in self._neighbours(best, dxy, dang, tilt):
-                    s = self.score_with(base, cand)
+                cands = self._neighbours(best, dxy, dang, tilt)
+                for cand, s in zip(cands, self._score_many(base, cands), strict=True):
                     if s > best_s + 1e-9:
                         best, best_s, improved = cand, s, True
         return best, best_s
@@ -119,14 +136,7 @@ class ClusterFitter:
     def seeds(self, residual: np.ndarray, gray: np.ndarray | None) -> list[Hyp]:
         """Hypotheses from the residual blob: Hough circles and its polygon's long edges."""
         cam, spec = self.cam, self.spec
-        out: list[Hyp] = []
-        if gray is not None and np.count_nonzero(residual):
-            ys, xs = np.nonzero(residual)
-            centre = np.array([xs.mean(), ys.mean()]) + self.offset
-            r_px = top_radius_px(cam, spec, centre)
-            for u, v, _ in hough_circles(gray, (residual > 0).astype(np.uint8) * 255, r_px):
-                top = cam.pixel_to_plane(np.array([[u, v]]) + self.offset, spec.length)[0]
-                out.append(Hyp("standing", float(top[0]), float(top[1])))
+        out: list[Hyp] = self._circle_seeds(residual) if gray is not None else []
         contours, _ = cv2.findContours(
             residual.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
         )
@@ -152,6 +162,19 @@ class ClusterFitter:
             )[:3]
             for i, j in edges:
                 out.extend(self._edge_seeds(poly[i], poly[j], residual, length_px, radius_px))
+        return out
+
+    def _circle_seeds(self, residual: np.ndarray) -> list[Hyp]:
+        """Standing pellets where Hough finds a top-face circle in the residual."""
+        if self._gray is None or not np.count_nonzero(residual):
+            return []
+        ys, xs = np.nonzero(residual)
+        centre = np.array([xs.mean(), ys.mean()]) + self.offset
+        r_px = top_radius_px(self.cam, self.spec, centre)
+        out = []
+        for u, v, _ in hough_circles(self._gray, (residual > 0).astype(np.uint8) * 255, r_px):
+            top = self.cam.pixel_to_plane(np.array([[u, v]]) + self.offset, self.spec.length)[0]
+            out.append(Hyp("standing", float(top[0]), float(top[1])))
         return out
 
     def _blob_seeds(
@@ -213,7 +236,8 @@ class ClusterFitter:
         self._gray = gray
         best: list[tuple[Hyp, float]] = []
         best_score = -float("inf")
-        for standing_first in (False, True):
+        circles = self._circle_seeds(self.blob.astype(np.uint8))
+        for standing_first in (False, True) if circles else (False,):
             chosen = self._grow([], max_pellets, standing_first)
             if standing_first and not chosen:
                 continue
@@ -222,7 +246,9 @@ class ClusterFitter:
             chosen = self._polish(chosen)
             self._enforce_support(chosen)
             # total fit, with a small price per pellet so a blob is not split for nothing
-            total = self.score(self._union([h for h, _ in chosen])) - 0.05 * self._single * len(chosen)
+            total = self.score(self._union([h for h, _ in chosen])) - 0.05 * self._single * len(
+                chosen
+            )
             if total > best_score:
                 best, best_score = chosen, total
         return best
@@ -273,7 +299,9 @@ class ClusterFitter:
     def _supported(self, h: Hyp, others: list[Hyp]) -> bool:
         """A slant pellet needs another pellet under its upper end."""
         d, L = self.spec.diameter, self.spec.length
-        top = np.array([h.x, h.y]) + L * math.cos(h.incl) * np.array([math.cos(h.yaw), math.sin(h.yaw)])
+        top = np.array([h.x, h.y]) + L * math.cos(h.incl) * np.array(
+            [math.cos(h.yaw), math.sin(h.yaw)]
+        )
         for o in others:
             if o.state == "standing":
                 if np.hypot(*(top - [o.x, o.y])) < 1.1 * d:
@@ -294,9 +322,10 @@ class ClusterFitter:
                 continue
             # a pellet that rests on this one cannot hold it up: only lower pellets support
             others = [
-                o for m, (o, _) in enumerate(chosen)
-                if m != k and not (o.state != "standing" and o.incl > h.incl
-                                   and self._supported(o, [h]))
+                o
+                for m, (o, _) in enumerate(chosen)
+                if m != k
+                and not (o.state != "standing" and o.incl > h.incl and self._supported(o, [h]))
             ]
             if self._supported(h, others):
                 continue
@@ -315,9 +344,7 @@ class ClusterFitter:
         c, a = h.center_axis(self.spec)
         best, best_s = h, s
         for yaw in (h.yaw, h.yaw + math.pi):
-            for incl in (0.0, 0.35, 0.6, 0.85):
-                if incl == 0.0 and yaw == h.yaw:
-                    continue
+            for incl in (0.4, 0.75):
                 cand, cs = self.refine(Hyp.lying(c, yaw, incl, self.spec), base)
                 if cs > best_s + 1e-9:
                     best, best_s = cand, cs
@@ -328,7 +355,7 @@ class ClusterFitter:
         hyps = [h for h, _ in chosen]
         if len(hyps) < 2:
             return chosen
-        for k in [*range(len(hyps)), *range(len(hyps))]:
+        for k in range(len(hyps)):
             base = np.zeros(self.blob.shape, np.uint8)
             for m, h in enumerate(hyps):
                 if m != k:

@@ -51,6 +51,34 @@ def silhouette(
     return cv2.convexHull(px.astype(np.float32)).reshape(-1, 2)
 
 
+def silhouettes(
+    cam: CameraModel,
+    centers: np.ndarray,
+    axes: np.ndarray,
+    diameter: float,
+    length: float,
+    n: int = RIM_POINTS,
+) -> list[np.ndarray]:
+    """Silhouette polygons of many cylinders at once (batched projection)."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    a = np.asarray(axes, np.float64).reshape(-1, 3)
+    a = a / np.sqrt((a * a).sum(axis=1))[:, None]
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    zero = np.zeros_like(ax)
+    flat = np.abs(az) < 0.9
+    u = np.stack([np.where(flat, ay, zero), np.where(flat, -ax, az), np.where(flat, zero, -ay)], 1)
+    u /= np.sqrt((u * u).sum(axis=1))[:, None]
+    v = np.stack(
+        [ay * u[:, 2] - az * u[:, 1], az * u[:, 0] - ax * u[:, 2], ax * u[:, 1] - ay * u[:, 0]], 1
+    )
+    cs = _circle(n) * (diameter / 2)
+    ring = cs[None, :, 0, None] * u[:, None, :] + cs[None, :, 1, None] * v[:, None, :]
+    half = (a * (length / 2))[:, None, :]
+    pts = np.concatenate([c[:, None, :] + half + ring, c[:, None, :] - half + ring], axis=1)
+    px = cam.project(pts.reshape(-1, 3)).reshape(len(c), 2 * n, 2).astype(np.float32)
+    return [cv2.convexHull(p).reshape(-1, 2) for p in px]
+
+
 def polygon_centroid(poly: np.ndarray) -> np.ndarray:
     """Area centroid of a polygon (M, 2)."""
     m = cv2.moments(poly.astype(np.float32))
