@@ -15,6 +15,7 @@ from cell.bus.client import request, request_json, wait_alive
 from cell.bus.codec import BusError, decode_object
 from cell.bus.session import open_session
 from cell.config import CellConfig
+from cell.geometry import nominal_mount, pose7, tcp_for_camera
 from cell.vision.calibration import (
     Calibration,
     CalibrationError,
@@ -55,56 +56,35 @@ def target_from_config(cfg: CellConfig) -> Target:
     return Target(center, (b.cols, b.rows), b.square, b.thickness, corners)
 
 
+def _handedness(grid: np.ndarray) -> float:
+    """Sign of the image-plane turn from a corner grid's row direction to its column direction."""
+    row = grid[0, -1] - grid[0, 0]
+    col = grid[-1, 0] - grid[0, 0]
+    return float(np.sign(row[0] * col[1] - row[1] * col[0]))
+
+
 def orient_corners(
     found: np.ndarray, target: Target, T_world_camera: np.ndarray, K: np.ndarray
 ) -> np.ndarray:
-    """Resolve the 180° ambiguity of a symmetric board: corner 0 nearest its nominal pixel."""
+    """Resolve the 180° ambiguity of a symmetric board: the same corner first in every view.
+
+    OpenCV orders corners with one handedness in the image; the nominal corners seen from
+    above may have the other, so they are mirrored row-wise first. Of `found` and its
+    reversal the one nearest the nominal pixels (over all corners) is returned.
+    """
+    cols, rows = target.pattern
     T_cw = np.linalg.inv(T_world_camera)
-    pts = target.corners[[0, -1]] @ T_cw[:3, :3].T + T_cw[:3, 3]
-    px = (pts[:, :2] / pts[:, 2:3]) @ K[:2, :2].T + K[:2, 2]
-    if np.linalg.norm(found[0] - px[0]) > np.linalg.norm(found[0] - px[1]):
-        return found[::-1].copy()
+    pts = target.corners @ T_cw[:3, :3].T + T_cw[:3, 3]
+    px = ((pts[:, :2] / pts[:, 2:3]) @ K[:2, :2].T + K[:2, 2]).reshape(rows, cols, 2)
+    if _handedness(px) != _handedness(np.asarray(found).reshape(rows, cols, 2)):
+        px = px[::-1]
+    nominal = px.reshape(-1, 2)
+    reverse = found[::-1]
+    if np.linalg.norm(found - nominal, axis=1).sum() > np.linalg.norm(
+        reverse - nominal, axis=1
+    ).sum():
+        return reverse.copy()
     return found
-
-
-def _rpy(rpy: list[float]) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(p),
-        math.sin(p),
-        math.cos(y),
-        math.sin(y),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def nominal_mount(cfg: CellConfig) -> np.ndarray:
-    """The camera mount from the drawing (config): used only to aim the views."""
-    T = np.eye(4)
-    T[:3, :3] = _rpy(cfg.camera.mount_rpy)
-    T[:3, 3] = cfg.camera.mount_xyz
-    return T
-
-
-def tcp_for_camera(cfg: CellConfig, T_world_camera: np.ndarray) -> np.ndarray:
-    """TCP pose that puts the (nominal) camera at a camera pose."""
-    T_ft = np.eye(4)
-    T_ft[2, 3] = cfg.robot.tcp_offset
-    return T_world_camera @ np.linalg.inv(nominal_mount(cfg)) @ T_ft
-
-
-def _pose7(T: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    return [*T[:3, 3].tolist(), *Rotation.from_matrix(T[:3, :3]).as_quat().tolist()]
 
 
 def capture(session: zenoh.Session, cell_id: str, timeout: float = 10.0) -> tuple[np.ndarray, dict]:
@@ -134,7 +114,7 @@ def run_calibration(
         reply = request_json(
             session,
             keys.key(cid, keys.ROBOT_MOVE),
-            {"pose": _pose7(tcp_for_camera(cfg, T_cam))},
+            {"pose": pose7(tcp_for_camera(cfg, T_cam))},
             timeout=timeout,
         )
         if not reply.get("ok"):

@@ -49,10 +49,27 @@ def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 
 def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
-    """Run a benchmark and print its figures."""
-    from sim.bench import format_report, run_sim_bench
+    """Run a benchmark and print its figures (optionally also as JSON)."""
+    import json
+    from pathlib import Path
 
-    print(format_report(run_sim_bench(cfg)))
+    if args.suite == "perception":
+        from cell.vision.bench import format_report, run_perception_bench
+
+        scenes = args.scenes if args.scenes is not None else 10 if args.quick else 50
+        result = run_perception_bench(cfg, scenes=scenes, seed=args.bench_seed,
+                                      dense_scenes=3 if args.quick else 10)
+        report = format_report(result)
+    else:
+        from sim.bench import format_report as format_sim
+        from sim.bench import run_sim_bench
+
+        result = run_sim_bench(cfg)
+        report = format_sim(result)
+    print(report)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        logger.info("wrote %s", args.json)
     return 0
 
 
@@ -119,7 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     _common(p)
-    p.add_argument("suite", nargs="?", default="sim", choices=["sim"], help="what to measure")
+    p.add_argument("suite", nargs="?", default="sim", choices=["sim", "perception"],
+                   help="what to measure: sim (physics, render) or perception (issue 3)")
+    p.add_argument("--scenes", metavar="N", type=int, help="perception: seeded scenes (default 50)")
+    p.add_argument("--seed", dest="bench_seed", metavar="S", type=int, default=0,
+                   help="perception: first scene seed")
+    p.add_argument("--quick", action="store_true",
+                   help="perception: 10 scenes, 3 dense ones (a smoke run)")
+    p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("monitor", help="print the cell's bus traffic (read-only subscriber)")

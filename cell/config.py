@@ -107,13 +107,12 @@ class SimSection(_Model):
     real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
-    grid_rows: Annotated[int, Field(ge=1, le=10)] = 3
-    grid_cols: Annotated[int, Field(ge=1, le=10)] = 4
     grid_pitch: PosFloat = 0.045
     holes: Annotated[int, Field(ge=1, le=12)] = 4
     hole_pitch: PosFloat = 0.06
     hole_clearance: PosFloat = 0.002
     pipe_height: PosFloat = 0.03
+    changeover_height: PosFloat = 0.06  # a pedestal: the tool turns horizontal above the table
 
 
 class WorkspaceBox(_Model):
@@ -188,6 +187,8 @@ class CameraSection(_Model):
     mount_xyz: Vec3 = [-0.075, 0.0, 0.035]
     mount_rpy: Vec3 = [0.0, 0.03, 1.5708]
     capture_height: PosFloat = 0.40
+    # sim only: render at supersample x the size and area-average down (anti-aliasing)
+    supersample: Annotated[int, Field(ge=1, le=4)] = 2
 
 
 class BoardSection(_Model):
@@ -232,6 +233,20 @@ class PlacementSection(_Model):
     hole: HolePlacement = HolePlacement()
 
 
+class PlanningSection(_Model):
+    """Gripper footprint and margins of Algorithm 3 (cell/planning)."""
+
+    finger_depth: PosFloat = 0.016  # along the non-closing direction (pellet axis)
+    finger_width: PosFloat = 0.011  # finger + pad, along the closing direction
+    grasp_clearance: Annotated[float, Field(ge=0)] = 0.008  # open span = diameter + 2 x this
+    end_gap: Annotated[float, Field(ge=0)] = 0.004  # sections 1/3 start this far past the ends
+    safety_margin: Annotated[float, Field(ge=0)] = 0.002  # obstacles nearer than this collide
+    push_height: PosFloat = 0.012  # TCP z while travelling a path (fingertips 4 mm up)
+    min_grasp_z: PosFloat = 0.010  # lowest TCP z of a grasp
+    standing_yaw_step_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
+    score_step: Annotated[float, Field(gt=0, le=1)] = 0.1  # scores this close rank equal
+
+
 class TreeSection(_Model):
     tick_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
     retries: Annotated[int, Field(ge=0, le=10)] = 3
@@ -249,6 +264,7 @@ class CellConfig(_Model):
     camera: CameraSection = CameraSection()
     perception: PerceptionSection = PerceptionSection()
     placement: PlacementSection = PlacementSection()
+    planning: PlanningSection = PlanningSection()
     tree: TreeSection = TreeSection()
 
 

@@ -48,7 +48,7 @@ def make_dataset(cfg: CellConfig, crops: int, seed: int) -> tuple[np.ndarray, np
     spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
     world = World(cfg)
     rng = np.random.default_rng(seed)
-    K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+    K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg, cfg.camera.supersample)
     T0 = capture_pose(cfg)
     feats: list[np.ndarray] = []
     angles: list[float] = []

@@ -51,7 +51,8 @@ class SimPeer:
         self.world.reset()
         self.robot = SimKuka(self.world, cfg)
         self.robot.on_reset()
-        self.K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+        cam = cfg.camera
+        self.K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
         self.frame_id = 0
         self._k = partial(keys.key, cfg.cell.id)
         self._pending: deque[tuple[str, zenoh.Query]] = deque()

@@ -7,7 +7,7 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import cv2
@@ -80,10 +80,18 @@ class Frame:
     T_world_camera: np.ndarray  # 4x4 OpenCV camera pose
 
 
-def intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
-    """Pinhole K of the tiny renderer (vertical fov; principal point (W/2, H/2 - 1))."""
+def intrinsics(width: int, height: int, fov_deg: float, supersample: int = 1) -> np.ndarray:
+    """Pinhole K of a WxH frame rendered at `supersample` x the size and area-averaged down.
+
+    The tiny renderer's own pass (vertical fov) has its principal point at (W/2, H/2 - 1) at
+    every size. With pixel centres at integers, pixel u of the frame covers samples
+    u_hi = s (u + 0.5) - 0.5 of the pass, so c = (c_hi + 0.5) / s - 0.5 and f = f_hi / s.
+    """
+    s = supersample
     f = height / 2 / math.tan(math.radians(fov_deg) / 2)
-    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2 - 1.0], [0.0, 0.0, 1.0]])
+    cx = (s * width / 2 + 0.5) / s - 0.5
+    cy = (s * height / 2 - 1.0 + 0.5) / s - 0.5
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
 
 def look_at(eye: Sequence[float], target: Sequence[float],
@@ -185,9 +193,9 @@ def _shadow_fraction(client: int, world: _Unprojector, valid: np.ndarray,
 
 
 @lru_cache(maxsize=8)
-def _rays(width: int, height: int, fov_deg: float) -> np.ndarray:
-    """Camera-frame ray per pixel (z = 1), row-major, float32."""
-    K = intrinsics(width, height, fov_deg)
+def _rays(width: int, height: int, fov_deg: float, supersample: int = 1) -> np.ndarray:
+    """Camera-frame ray per pixel (z = 1) of a frame, row-major, float32."""
+    K = intrinsics(width, height, fov_deg, supersample)
     vv, uu = np.mgrid[0:height, 0:width].astype(np.float32)
     rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1],
                      np.ones_like(uu)], axis=-1).reshape(-1, 3)
@@ -237,43 +245,171 @@ def _illumination(world: _Unprojector, valid: np.ndarray, light: LightingParams,
     return gain.reshape(h, w) * (1.0 - u * VIGNETTE * _radius2(w, h))
 
 
+MIXED_DEPTH = 0.002  # m: a pixel whose samples span more depth than this straddles an edge
+TILE = 16  # frame pixels per side of the tiles drawn at the supersampled size
+EDGE_LEVEL = 6  # grey-level step between neighbours that marks an edge to anti-alias
+EDGE_DEPTH = 0.01  # relative depth step between neighbours that marks an edge
+
+
+@dataclass
+class _Pass:
+    """Raw tiny-renderer output of one window of a pixel grid."""
+
+    rgb: np.ndarray  # HxWx3 uint8
+    depth: np.ndarray  # HxW float32 m
+    seg: np.ndarray  # HxW int32
+    valid: np.ndarray  # HxW bool: something was drawn
+
+
+def _projection(K: np.ndarray, window: tuple[int, int, int, int], near: float,
+                far: float) -> list[float]:
+    """OpenGL projection (column-major) drawing window (c0, r0, w, h) of the pixel grid of K.
+
+    The renderer puts its principal point at (w/2, h/2 - 1) of the image it draws; the
+    off-axis terms move it to where K's grid has it, shifted by the window's origin.
+    """
+    c0, r0, w, h = window
+    m = np.zeros((4, 4))
+    m[0, 0], m[1, 1] = 2 * K[0, 0] / w, 2 * K[1, 1] / h
+    m[0, 2] = (w + 2 * c0 - 2 * K[0, 2]) / w
+    m[1, 2] = (2 * K[1, 2] - 2 * r0 - h + 2) / h
+    m[2, 2], m[2, 3], m[3, 2] = (far + near) / (near - far), 2 * far * near / (near - far), -1.0
+    return [float(v) for v in m.T.flatten()]
+
+
+def _draw(client: int, view: list[float], near: float, far: float, light: np.ndarray,
+          ambient: float, K: np.ndarray, window: tuple[int, int, int, int]) -> _Pass:
+    """One tiny-renderer pass of a window of K's pixel grid, lit by the scene's sun."""
+    w, h = window[2], window[3]
+    _, _, rgba, dbuf, seg = p.getCameraImage(
+        w, h, view, _projection(K, window, near, far), renderer=p.ER_TINY_RENDERER,
+        shadow=0, lightDirection=light.tolist(), lightColor=[1, 1, 1],
+        lightAmbientCoeff=ambient, lightDiffuseCoeff=1.0 - ambient, lightSpecularCoeff=0.0,
+        physicsClientId=client)
+    dbuf = np.reshape(np.asarray(dbuf, np.float32), (h, w))
+    return _Pass(np.reshape(np.asarray(rgba, np.uint8), (h, w, 4))[..., :3],
+                 _depth_metres(dbuf, near, far), np.reshape(np.asarray(seg, np.int32), (h, w)),
+                 dbuf < 0.99999)
+
+
+def _edges(lo: _Pass) -> np.ndarray:
+    """Pixels whose footprint an edge crosses: a neighbour differs in body, colour or depth."""
+    box = np.ones((3, 3), np.uint8)
+
+    def spread(a: np.ndarray) -> np.ndarray:
+        return cv2.dilate(a, box) - cv2.erode(a, box)
+
+    colour = spread(lo.rgb).max(axis=2) > EDGE_LEVEL
+    body = spread(lo.seg.astype(np.float32)) > 0
+    depth = spread(lo.depth) > EDGE_DEPTH * lo.depth
+    return colour | body | depth
+
+
+def _windows(need: np.ndarray, tile: int) -> list[tuple[int, int, int, int]]:
+    """Windows (c0, r0, w, h) covering `need`: runs of tiles along each row of tiles."""
+    h, w = need.shape
+    th, tw = -(-h // tile), -(-w // tile)
+    padded = np.zeros((th * tile, tw * tile), bool)
+    padded[:h, :w] = need
+    tiles = np.asarray(padded.reshape(th, tile, tw, tile).any(axis=(1, 3)))
+    out = []
+    for i, row in enumerate(tiles):
+        edges = np.flatnonzero(np.diff(np.r_[0, row.astype(np.int8), 0]))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            c0, r0 = int(a) * tile, i * tile
+            out.append((c0, r0, min(int(b) * tile, w) - c0, min(tile, h - r0)))
+    return out
+
+
+def _majority(samples: np.ndarray, odd: np.ndarray) -> np.ndarray:
+    """Index of the most frequent of each row's samples (N, n); ties alternate with `odd`."""
+    n = samples.shape[1]
+    counts = np.empty(samples.shape, np.int16)
+    for k in range(n):
+        counts[:, k] = (samples == samples[:, k:k + 1]).sum(axis=1)
+    first = np.argmax(counts, axis=1)
+    last = n - 1 - np.argmax(counts[:, ::-1], axis=1)
+    return np.where(odd, last, first)
+
+
 def render_frame(
     client: int, T_world_camera: np.ndarray, width: int, height: int, fov_deg: float,
     near: float, far: float, light: LightingParams, seed: int, frame_index: int = 0,
-    shadows: bool | None = None, segmentation: bool = True,
+    shadows: bool | None = None, segmentation: bool = True, supersample: int = 1,
 ) -> Frame:
-    """Render one camera frame with the scene's light; same seed and frame index, same image."""
+    """Render one camera frame with the scene's light; same seed and frame index, same image.
+
+    Anti-aliasing: one sample per pixel at its centre, and `supersample`^2 samples (area
+    average) at the pixels an edge crosses, drawn in windows at `supersample` x the size.
+    The shadow test runs per sample where a pixel straddles a depth edge. The seg mask and
+    depth of a pixel come from its majority sample; sensor noise is added last.
+    """
+    s = int(supersample)
     T = np.asarray(T_world_camera, float)
-    K = intrinsics(width, height, fov_deg)
-    pm = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=client)
+    K = intrinsics(width, height, fov_deg, s)
     L = light.direction()
     a = light.ambient
-    _, _, rgba, dbuf, seg = p.getCameraImage(
-        width, height, view_matrix(T), pm, renderer=p.ER_TINY_RENDERER, shadow=0,
-        lightDirection=L.tolist(), lightColor=[1, 1, 1], lightAmbientCoeff=a,
-        lightDiffuseCoeff=1.0 - a, lightSpecularCoeff=0.0,
-        flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
-    img = np.reshape(np.asarray(rgba, np.uint8), (height, width, 4))[..., :3]
-    dbuf = np.reshape(np.asarray(dbuf, np.float32), (height, width))
-    depth = _depth_metres(dbuf, near, far)
-    valid = (dbuf < 0.99999).reshape(-1)
-    segm = (np.reshape(np.asarray(seg, np.int32), (height, width)) if segmentation
-            else np.where(valid.reshape(height, width), 0, -1).astype(np.int32))
-    world = _Unprojector(T, _rays(width, height, fov_deg), depth.reshape(-1))
+    draw = partial(_draw, client, view_matrix(T), near, far, L, a)
+    lo = draw(K, (0, 0, width, height))
+    n_lo, m = width * height, s * s
+    need = _edges(lo) if s > 1 else np.zeros((height, width), bool)
+    idx = np.flatnonzero(need)
+    rows, cols = np.divmod(idx, width)
+    di, dj = np.divmod(np.arange(m), s)
+    hr, hc = rows[:, None] * s + di, cols[:, None] * s + dj  # (N, m) samples of those pixels
+    hi = _Pass(np.empty((height * s, width * s, 3), np.uint8),
+               np.empty((height * s, width * s), np.float32),
+               np.empty((height * s, width * s), np.int32),
+               np.empty((height * s, width * s), bool))
+    if len(idx):
+        K_hi = intrinsics(width * s, height * s, fov_deg)
+        for c0, r0, w, h in _windows(need, TILE):
+            win = draw(K_hi, (c0 * s, r0 * s, w * s, h * s))
+            box = np.s_[r0 * s:(r0 + h) * s, c0 * s:(c0 + w) * s]
+            hi.rgb[box], hi.depth[box], hi.seg[box], hi.valid[box] = (
+                win.rgb, win.depth, win.seg, win.valid)
+    rgb_s, depth_s, seg_s, valid_s = hi.rgb[hr, hc], hi.depth[hr, hc], hi.seg[hr, hc], \
+        hi.valid[hr, hc]
+    seg, depth, valid = lo.seg.reshape(-1), lo.depth.reshape(-1), lo.valid.reshape(-1)
+    if len(idx):
+        pick = _majority(seg_s, ((rows + cols) & 1).astype(bool))[:, None]
+        seg[idx] = np.take_along_axis(seg_s, pick, axis=1)[:, 0]
+        depth[idx] = np.take_along_axis(depth_s, pick, axis=1)[:, 0]
+        valid[idx] = np.take_along_axis(valid_s, pick, axis=1)[:, 0]
+    mixed_k = np.flatnonzero(np.ptp(depth_s, axis=1) > MIXED_DEPTH) if len(idx) else idx
+    mixed = idx[mixed_k]
+    rays_lo = _rays(width, height, fov_deg, s)
+    world = _Unprojector(T, rays_lo, depth)
     use_shadows = light.shadows if shadows is None else shadows
+    shade = np.zeros(n_lo, np.float32)
+    shade_mixed = np.zeros((len(mixed), m), np.float32)
     if use_shadows and valid.any() and L[2] > 0:
-        shade = _shadow_fraction(client, world, valid, L).reshape(height, width)
-    else:
-        shade = np.zeros((height, width), np.float32)
+        single = valid.copy()
+        single[mixed] = False
+        flat_hi = (hr[mixed_k] * (width * s) + hc[mixed_k]).reshape(-1)
+        both = _Unprojector(T, np.concatenate([rays_lo, _rays(width * s, height * s,
+                                                               fov_deg)[flat_hi]]),
+                            np.concatenate([depth, depth_s[mixed_k].reshape(-1)]))
+        frac = _shadow_fraction(client, both, np.concatenate(
+            [single, valid_s[mixed_k].reshape(-1)]), L)
+        shade, shade_mixed = frac[:n_lo].copy(), frac[n_lo:].reshape(-1, m)
+    k = np.float32(light.shadow_strength)
+    lit = lo.rgb.reshape(-1, 3) * (1.0 - k * shade)[:, None]
+    if len(idx):
+        g = np.repeat((1.0 - k * shade[idx])[:, None], m, axis=1)
+        g[mixed_k] = 1.0 - k * shade_mixed
+        lit[idx] = (rgb_s * g[..., None]).mean(axis=1)
+        shade[mixed] = shade_mixed.mean(axis=1)
     flat = a + (1 - a) * max(L[2], 0.0)  # the renderer's brightness of a lit table
     gain = _illumination(world, valid, light, (height, width)) * (EXPOSURE / flat)
-    gain *= 1.0 - np.float32(light.shadow_strength) * shade
-    shadow = shade > 0.5
-    out = img * gain[..., None]
+    out = lit.reshape(height, width, 3) * gain[..., None]
     if light.noise_std > 0:
         out += _noise(seed, frame_index, out.size).reshape(out.shape) * np.float32(light.noise_std)
     rgb = np.clip(out + 0.5, 0, 255).astype(np.uint8)
-    return Frame(rgb, segm, depth, shadow, K, T)
+    segm = seg.reshape(height, width) if segmentation else np.where(
+        valid.reshape(height, width), 0, -1).astype(np.int32)
+    return Frame(rgb, segm, depth.reshape(height, width), shade.reshape(height, width) > 0.5,
+                 K, T)
 
 
 def save_capture(cfg: CellConfig, seed: int, out: Path, pellets: int | None = None) -> Path:

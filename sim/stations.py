@@ -31,7 +31,6 @@ PIPE_RGBA = (0.95, 0.93, 0.86, 1.0)
 TRAY_RIM_HEIGHT = 0.012
 TRAY_RIM_THICKNESS = 0.008
 CHANGEOVER_SIZE = 0.12
-CHANGEOVER_THICKNESS = 0.008
 BIN_INNER = 0.14
 BIN_WALL_HEIGHT = 0.08
 BIN_WALL = 0.006
@@ -146,11 +145,11 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
 
     cx, cy = lay.changeover
     hc = CHANGEOVER_SIZE / 2
-    b["changeover"] = _compound(client, [((hc, hc, CHANGEOVER_THICKNESS / 2),
-                                          (0, 0, CHANGEOVER_THICKNESS / 2), _Q0)],
+    top = cfg.sim.changeover_height
+    b["changeover"] = _compound(client, [((hc, hc, top / 2), (0, 0, top / 2), _Q0)],
                                 CHANGEOVER_RGBA, (cx, cy, 0))
-    L["changeover"] = {"center": [cx, cy, CHANGEOVER_THICKNESS], "quat": list(_Q0),
-                       "size": [CHANGEOVER_SIZE, CHANGEOVER_SIZE], "top_z": CHANGEOVER_THICKNESS}
+    L["changeover"] = {"center": [cx, cy, top], "quat": list(_Q0),
+                       "size": [CHANGEOVER_SIZE, CHANGEOVER_SIZE], "top_z": top}
 
     bx, by = lay.bin
     b["bin"] = _compound(client, _open_box(BIN_INNER, BIN_WALL_HEIGHT, BIN_WALL, BIN_FLOOR),
@@ -173,7 +172,7 @@ def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
     """A dark base plate (first id) with light ribs (second) forming rows x cols pockets."""
     sim = cfg.sim
     gx, gy = sim.layout.grid
-    rows, cols, pitch = sim.grid_rows, sim.grid_cols, sim.grid_pitch
+    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, sim.grid_pitch
     slot = min(cfg.pellet.diameter + GRID_SLOT_CLEARANCE, pitch - 0.004)
     rib = pitch - slot
     ex, ey = cols * pitch + rib, rows * pitch + rib

@@ -204,7 +204,7 @@ class World:
         return render_frame(
             self.client, T_world_camera, width or cam.width, height or cam.height,
             fov_deg or cam.fov_deg, near or cam.near, far or cam.far, self.lighting, self.seed,
-            frame_index, shadows=shadows)
+            frame_index, shadows=shadows, supersample=cam.supersample)
 
     def render(
         self, T_world_camera: np.ndarray, width: int | None = None, height: int | None = None,
@@ -216,4 +216,4 @@ class World:
         return render_frame(
             self.client, T_world_camera, width or cam.width, height or cam.height,
             fov_deg or cam.fov_deg, near or cam.near, far or cam.far, self.lighting, self.seed,
-            frame_index, segmentation=False).rgb
+            frame_index, segmentation=False, supersample=cam.supersample).rgb

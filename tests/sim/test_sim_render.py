@@ -60,7 +60,7 @@ def test_intrinsics_match_renderer(cfg: CellConfig, empty_world: World) -> None:
     T = look_at([0.05, -0.1, 0.45], [0.0, 0.02, 0.0])
     w, h, fov = 640, 480, 50.0
     frame = empty_world.render_debug(T, w, h, fov, 0.02, 3.0)
-    K = intrinsics(w, h, fov)
+    K = intrinsics(w, h, fov, cfg.camera.supersample)
     assert np.allclose(frame.K, K)
     Tcw = np.linalg.inv(T)
     for body, q in zip(bodies, points, strict=True):

@@ -93,7 +93,7 @@ def test_layout_stations_reachable_and_apart(cfg: CellConfig, empty_world: World
             apart = (abs(ca[0] - cb[0]) >= (sa[0] + sb[0]) / 2 or
                      abs(ca[1] - cb[1]) >= (sa[1] + sb[1]) / 2)
             assert apart, (a, b)
-    assert len(lay["grid"]["slots"]) == cfg.sim.grid_rows * cfg.sim.grid_cols
+    assert len(lay["grid"]["slots"]) == cfg.placement.grid.rows * cfg.placement.grid.cols
     assert lay["grid"]["slot_size"] > cfg.pellet.diameter * (1 + cfg.sim.size_spread)
     holes = lay["holes"]
     assert len(holes["holes"]) == cfg.sim.holes

@@ -1,0 +1,171 @@
+"""`cell control`: the cell controller — ticks the tree, publishes snapshots, events, metrics."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import py_trees
+import zenoh
+from py_trees.common import Status
+
+from cell.bus import keys
+from cell.bus.codec import JSON, encode
+from cell.bus.session import open_session
+from cell.config import CellConfig
+from cell.report import Tracker
+from trees.bus_action import Context
+from trees.factory import create_root
+
+logger = logging.getLogger(__name__)
+
+METRICS_PERIOD_S = 1.0
+
+
+def tree_dict(node: py_trees.behaviour.Behaviour) -> dict[str, Any]:
+    """A behaviour and its children as plain data."""
+    out: dict[str, Any] = {
+        "name": node.name,
+        "type": type(node).__name__,
+        "status": node.status.value,
+        "feedback": node.feedback_message,
+    }
+    children = getattr(node, "children", None)
+    if children:
+        out["children"] = [tree_dict(c) for c in children]
+    return out
+
+
+class Controller:
+    """Owns the tree and its bus side; the scheduler ticks at `tree.tick_hz`."""
+
+    def __init__(self, cfg: CellConfig, session: zenoh.Session) -> None:
+        self.cfg = cfg
+        self.session = session
+        k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
+        self._events = session.declare_publisher(k(keys.EVENTS), encoding=JSON)
+        self._snapshots = session.declare_publisher(k(keys.TREE_SNAPSHOT), encoding=JSON)
+        self._metrics = session.declare_publisher(k(keys.METRICS), encoding=JSON)
+        self.tracker = Tracker(cfg)
+        self.ctx = Context(session, cfg, events=self.emit, tracker=self.tracker)
+        self.root = create_root(cfg)
+        self.tree = py_trees.trees.BehaviourTree(self.root)
+        self.bb = py_trees.blackboard.Client(name="controller")
+        for key in ("/cell/alive", "/robot/state", "/robot/mode", "/cell/halted"):
+            self.bb.register_key(key, access=py_trees.common.Access.WRITE)
+        self.bb.set("/cell/alive", set())
+        self.bb.set("/cell/halted", False)
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._state: dict[str, Any] | None = None
+        self._estop = False
+        self._state_sub = session.declare_subscriber(k(keys.ROBOT_STATE), self._on_state)
+        self._live_sub = session.liveliness().declare_subscriber(
+            k(f"{keys.ALIVE}/**"), self._on_alive, history=True
+        )
+        self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, "controller"))
+        self._last_text = ""
+        self._started = time.monotonic()
+        self.tree.setup(timeout=30.0, context=self.ctx)
+
+    # -- bus callbacks (zenoh threads) -------------------------------------------------------
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            state = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._lock:
+            self._state = state
+            self._estop = state.get("mode") == "estop"
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        prefix = keys.key(self.cfg.cell.id, f"{keys.ALIVE}/")
+        name = str(sample.key_expr)[len(prefix):]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+                logger.warning("peer gone: %s", name)
+
+    # -- publishing --------------------------------------------------------------------------
+    def emit(self, kind: str, **fields: Any) -> None:
+        """Publish one event and let the tracker see it."""
+        event = {"stamp": time.time(), "kind": kind, **fields}
+        self.tracker.on_event(event, self.bb)
+        self._events.put(encode(event))
+        logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})
+
+    def _snapshot(self, halted: bool) -> None:
+        text = py_trees.display.unicode_tree(self.root, show_status=True)
+        if text == self._last_text:
+            return
+        self._last_text = text
+        self._snapshots.put(encode({
+            "tick": self.tree.count,
+            "status": self.root.status.value,
+            "halted": halted,
+            "tree": tree_dict(self.root),
+            "text": text,
+        }))
+
+    def _publish_metrics(self) -> None:
+        self._metrics.put(encode(self.tracker.metrics(time.monotonic() - self._started)))
+
+    # -- the scheduler -----------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> Status:
+        """Tick until the tree finishes (or `stop`); e-stop halts ticking until release."""
+        period = 1.0 / self.cfg.tree.tick_hz
+        next_tick = time.monotonic()
+        next_metrics = next_tick
+        halted = False
+        while not stop.is_set():
+            with self._lock:
+                self.bb.set("/cell/alive", set(self._alive))
+                estop = self._estop
+                if self._state is not None:
+                    self.bb.set("/robot/state", self._state)
+                    self.tracker.on_state(float(self._state.get("stamp", 0.0)))
+            if estop != halted:
+                halted = estop
+                self.bb.set("/cell/halted", halted)
+                self.emit("estop" if halted else "resume")
+            if not halted:
+                self.tree.tick()
+            self._snapshot(halted)
+            now = time.monotonic()
+            if now >= next_metrics:
+                self._publish_metrics()
+                next_metrics = now + METRICS_PERIOD_S
+            if self.root.status in (Status.SUCCESS, Status.FAILURE):
+                break
+            next_tick += period
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+            next_tick = max(next_tick, time.monotonic() - period)
+        self._publish_metrics()
+        status = self.root.status
+        self.emit("done", status=status.value)
+        return status
+
+    def close(self) -> None:
+        """Stop the tree and undeclare."""
+        self.tree.interrupt()
+        self._token.undeclare()
+
+
+def main(cfg: CellConfig, stop: threading.Event, report: str | None = None) -> int:
+    """Run the controller until the job is done; exit 0 on success."""
+    with open_session(cfg.bus, listen=False) as session:
+        controller = Controller(cfg, session)
+        try:
+            status = controller.run(stop)
+        finally:
+            controller.close()
+        if report:
+            Path(report).write_text(json.dumps(controller.tracker.report(), indent=2))
+        time.sleep(0.2)  # let the last events leave
+    return 0 if status == Status.SUCCESS else 1

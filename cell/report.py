@@ -1,0 +1,159 @@
+"""What the controller knows of the run: pellet tracks, counts, timings, the JSON report."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from cell.config import CellConfig
+
+MATCH_GATE_M = 0.03  # a pellet seen again within this of where it was is the same pellet
+
+
+@dataclass
+class Track:
+    """One pellet as the controller follows it from capture to capture."""
+
+    id: int
+    initial_state: str
+    position: list[float]
+    attempts: int = 0
+    pushes: int = 0
+    changeover: bool = False
+    result: str = "pending"  # placed | failed | skipped (pending while the run goes on)
+    cycle_time_s: float | None = None
+    started_sim: float | None = None
+    missing: int = 0
+    detail: str = ""
+
+
+@dataclass
+class Tracker:
+    """Follows pellets across captures and turns events into the report and metrics."""
+
+    cfg: CellConfig
+    tracks: list[Track] = field(default_factory=list)
+    current: int | None = None
+    sim_time: float = 0.0
+    sim_start: float | None = None
+    wall_start: float = field(default_factory=time.monotonic)
+    perception_ms: list[float] = field(default_factory=list)
+    motion_s: float = 0.0
+    retries: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+
+    def observe(self, detections: list[dict[str, Any]]) -> list[int]:
+        """Match a capture's detections to the live tracks; new pellets get new tracks."""
+        live = [t for t in self.tracks if t.result == "pending"]
+        ids = [-1] * len(detections)
+        if live and detections:
+            D = np.array([[math.hypot(d["position"][0] - t.position[0], d["position"][1] - t.position[1])
+                           for t in live] for d in detections])
+            rows, cols = linear_sum_assignment(D)
+            for r, c in zip(rows, cols, strict=True):
+                if D[r, c] <= MATCH_GATE_M:
+                    ids[r] = live[c].id
+                    live[c].position = list(detections[r]["position"])
+                    live[c].missing = 0
+        seen = set(ids)
+        for t in live:
+            if t.id not in seen:
+                t.missing += 1
+                if t.missing >= 2 and t.id != self.current:
+                    t.result, t.detail = "failed", "no longer seen in the pick area"
+        for k, d in enumerate(detections):
+            if ids[k] < 0:
+                t = Track(len(self.tracks), str(d["state"]), list(d["position"]))
+                self.tracks.append(t)
+                ids[k] = t.id
+        return ids
+
+    def on_event(self, event: dict[str, Any], bb: Any = None) -> None:
+        """Update the tracks from one event."""
+        kind = event["kind"]
+        t = self.tracks[self.current] if self.current is not None and self.current < len(self.tracks) else None
+        if kind == "pick.started":
+            self.current = int(event["track"])
+            t = self.tracks[self.current]
+            t.attempts += 1
+            t.pushes += int(event.get("pushes", 0))
+            if t.started_sim is None:
+                t.started_sim = self.sim_time
+        elif kind == "changeover" and t is not None:
+            t.changeover = True
+        elif kind == "place.done" and t is not None:
+            t.result = "placed"
+            if t.started_sim is not None:
+                t.cycle_time_s = round(self.sim_time - t.started_sim, 3)
+            self.current = None
+        elif kind == "retry":
+            self.retries += 1
+        elif kind == "error":
+            code = str(event.get("code", "error"))
+            self.errors[code] = self.errors.get(code, 0) + 1
+        elif kind == "stuck":
+            for tr in self.tracks:
+                if tr.result == "pending":
+                    tr.result, tr.detail = "skipped", "surrounded on all sides (Algorithm 3, case 5)"
+        elif kind == "done":
+            for tr in self.tracks:
+                if tr.result == "pending":
+                    tr.result = "failed"
+                    tr.detail = tr.detail or "not placed when the run ended"
+
+    def on_state(self, stamp: float) -> None:
+        """Follow simulation (robot) time from robot/state."""
+        if self.sim_start is None:
+            self.sim_start = stamp
+        self.sim_time = stamp
+
+    def counts(self) -> dict[str, int]:
+        """Pellets by result."""
+        out = {"present": len(self.tracks), "placed": 0, "failed": 0, "skipped": 0, "pending": 0}
+        for t in self.tracks:
+            out[t.result] = out.get(t.result, 0) + 1
+        return out
+
+    def metrics(self, wall_s: float) -> dict[str, Any]:
+        """The 1 Hz `metrics` payload."""
+        c = self.counts()
+        placed_times = [t.cycle_time_s for t in self.tracks if t.cycle_time_s is not None]
+        return {
+            "stamp": time.time(),
+            **c,
+            "attempts": sum(t.attempts for t in self.tracks),
+            "pushes": sum(t.pushes for t in self.tracks),
+            "changeovers": sum(t.changeover for t in self.tracks),
+            "retries": self.retries,
+            "errors": dict(self.errors),
+            "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
+            "wall_time_s": round(wall_s, 3),
+            "cycle_time_s": round(float(np.mean(placed_times)), 3) if placed_times else None,
+            "perception_ms": round(float(np.median(self.perception_ms)), 2) if self.perception_ms else None,
+        }
+
+    def report(self) -> dict[str, Any]:
+        """The run report (`--report FILE`)."""
+        c = self.counts()
+        pellets = []
+        for t in self.tracks:
+            d = asdict(t)
+            d.pop("started_sim")
+            d.pop("missing")
+            pellets.append(d)
+        return {
+            "placement": self.cfg.placement.custom or self.cfg.placement.mode,
+            "pellets": pellets,
+            "totals": {
+                "present": c["present"], "placed": c["placed"], "failed": c["failed"] + c["pending"],
+                "skipped": c["skipped"],
+                "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
+                "wall_time_s": round(time.monotonic() - self.wall_start, 3),
+                "retries": self.retries,
+            },
+        }

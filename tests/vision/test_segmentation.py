@@ -1,0 +1,34 @@
+"""Segmentation on real rendered frames: Nayar reflectance ratios against Otsu."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cell.vision.pipeline import single_area_px
+from cell.vision.pose import PelletSpec
+from cell.vision.segmentation import iou, segment
+from tests.vision.conftest import Scene
+
+
+def test_nayar_beats_otsu_on_shadowed_frames(scenes: list[Scene], spec: PelletSpec) -> None:
+    for scene in scenes:
+        truth = np.isin(scene.frame.seg, scene.bodies)
+        single = single_area_px(scene.cam, spec)
+        nayar, regions = segment(scene.frame.rgb, "nayar", single)
+        otsu, _ = segment(scene.frame.rgb, "otsu", single)
+        score, baseline = iou(nayar, truth), iou(otsu, truth)
+        assert score >= 0.9, f"seed {scene.seed}: nayar IoU {score:.3f}"
+        assert score >= baseline + 0.2, f"seed {scene.seed}: nayar {score:.3f}, otsu {baseline:.3f}"
+        assert regions, "no regions"
+
+
+def test_iou_of_masks() -> None:
+    a = np.zeros((10, 10), np.uint8)
+    b = np.zeros((10, 10), np.uint8)
+    a[:, :5] = 255
+    b[:, 5:] = 1
+    assert iou(a, a) == 1.0
+    assert iou(a, b) == 0.0
+    b[:, 3:] = 1
+    assert abs(iou(a, b) - 2 / 10) < 1e-12
+    assert iou(np.zeros((3, 3)), np.zeros((3, 3))) == 1.0

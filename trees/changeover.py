@@ -1,0 +1,152 @@
+"""Change-over (paper §3.3.1): set a lying pellet down standing, look, re-grasp it upright.
+
+A sleeping pellet is held across its diameter with its axis along the TCP's x axis.
+Turning the tool by φ about the closing axis (TCP y) stands the axis up; for a slant
+pellet of inclination θ held with its upper end towards ±TCP x, φ = ±(π/2 − θ). The
+tool then points sideways, away from the robot base, over the change-over pedestal.
+After release a fresh capture of the pedestal tells (Hough circles of the top face)
+whether the pellet stands or lies; a standing one is gripped upright, a lying one is
+gripped as it lies and the change-over is tried again (bounded).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import py_trees
+from scipy.spatial.transform import Rotation
+
+from cell.config import CellConfig
+from cell.geometry import view_tcp
+from trees.common import (
+    APPROACH_DZ, DESCENT_SPEED, SAFE_Z, STANDING_GRIP_DOWN, Compute, Condition, Emit, base_yaw, down,
+    get,
+)
+from trees.motion import Gripper, Moves
+from trees.perceive import Capture, Pose, Segment
+
+RETREAT = 0.075  # m back along the tool axis after release
+PLACE_GAP = 0.002  # m above the pedestal when the pellet is let go
+ATTEMPTS = 3
+
+
+def place_orientation(held: dict[str, Any], transport_yaw: float) -> np.ndarray:
+    """TCP rotation that stands the held pellet up (tool sideways along the transport yaw)."""
+    s = float(held.get("sign", 1.0))
+    phi = s * (math.pi / 2 - float(held.get("incl", 0.0)))
+    R_down = Rotation.from_euler("z", transport_yaw) * Rotation.from_euler("x", math.pi)
+    return (R_down * Rotation.from_euler("y", phi)).as_matrix()
+
+
+def _transport_yaw(cfg: CellConfig, held: dict[str, Any]) -> float:
+    cx, cy = cfg.sim.layout.changeover
+    away = base_yaw(cfg, cx, cy)
+    return away if float(held.get("sign", 1.0)) > 0 else away + math.pi
+
+
+def _pose(p: np.ndarray, R: np.ndarray, linear: bool = False, speed: float = 1.0) -> dict[str, Any]:
+    body: dict[str, Any] = {"pose": [*p.tolist(), *Rotation.from_matrix(R).as_quat().tolist()]}
+    if linear:
+        body["linear"] = True
+    if speed < 1.0:
+        body["speed"] = speed
+    return body
+
+
+def make_targets(cfg: CellConfig) -> dict[str, Any]:
+    """The target functions of the change-over moves, closed over the config."""
+    cx, cy = cfg.sim.layout.changeover
+    top = cfg.sim.changeover_height
+    L = cfg.pellet.length
+
+    def to_pedestal(bb: Any) -> list[dict[str, Any]]:
+        held = bb.get("/plan/held")
+        yaw = _transport_yaw(cfg, held)
+        R = place_orientation(held, yaw)
+        tool = R[:, 2]
+        place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
+        above = place + np.array([0, 0, APPROACH_DZ]) - tool * 0.02
+        return [down(cx, cy, max(SAFE_Z, top + 0.12), yaw), _pose(above, R),
+                _pose(place, R, linear=True, speed=DESCENT_SPEED)]
+
+    def retreat(bb: Any) -> list[dict[str, Any]]:
+        held = bb.get("/plan/held")
+        yaw = _transport_yaw(cfg, held)
+        R = place_orientation(held, yaw)
+        place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
+        back = place - R[:, 2] * RETREAT
+        return [_pose(back, R, linear=True), _pose(back + [0, 0, 0.08], R, linear=True)]
+
+    def look(bb: Any) -> list[dict[str, Any]]:
+        return [{"pose": view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05)}]
+
+    def regrasp(bb: Any) -> list[dict[str, Any]]:
+        g = bb.get("/plan/regrasp")
+        return [down(g["x"], g["y"], g["z"] + APPROACH_DZ, g["yaw"]),
+                down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED)]
+
+    def lift(bb: Any) -> list[dict[str, Any]]:
+        g = bb.get("/plan/regrasp")
+        return [down(g["x"], g["y"], max(SAFE_Z, top + 0.12), g["yaw"], linear=True)]
+
+    return {"to_pedestal": to_pedestal, "retreat": retreat, "look": look, "regrasp": regrasp,
+            "lift": lift}
+
+
+def decide_regrasp(cfg: CellConfig) -> Any:
+    """From the pedestal detections: grip upright (standing) or as it lies (lying)."""
+    cx, cy = cfg.sim.layout.changeover
+    top = cfg.sim.changeover_height
+    L, d = cfg.pellet.length, cfg.pellet.diameter
+
+    def fn(bb: Any) -> str | None:
+        dets = [p for p in get(bb, "/perception/detections", []) if np.hypot(p["position"][0] - cx, p["position"][1] - cy) < 0.07]
+        if not dets:
+            return "changeover_lost: no pellet seen on the change-over pedestal"
+        p = min(dets, key=lambda q: np.hypot(q["position"][0] - cx, q["position"][1] - cy))
+        x, y = p["position"][:2]
+        if p["state"] == "standing":
+            yaw = base_yaw(cfg, cx, cy)
+            bb.set("/plan/regrasp", {"x": x, "y": y, "z": top + L - STANDING_GRIP_DOWN, "yaw": yaw, "upright": True})
+            bb.set("/plan/held", {"upright": True, "incl": math.pi / 2, "sign": 1.0})
+        else:
+            yaw = float(p["yaw"] or 0.0)
+            bb.set("/plan/regrasp", {"x": x, "y": y, "z": top + d / 2, "yaw": yaw, "upright": False})
+            bb.set("/plan/held", {"upright": False, "incl": 0.0, "sign": 1.0})
+        return None
+
+    return fn
+
+
+def _upright(bb: Any) -> str | None:
+    held = get(bb, "/plan/held", {})
+    return None if held.get("upright") else "changeover_lying: the pellet lay down on the pedestal; trying again"
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """ChangeOver: skipped for pellets already held upright."""
+    t = make_targets(cfg)
+    force = cfg.robot.gripper_default_force
+    attempt = py_trees.composites.Sequence("ChangeOverAttempt", memory=True, children=[
+        Moves("ToPedestal", t["to_pedestal"], reads=("/plan/held",)),
+        Gripper("Release", "open"),
+        Moves("Retreat", t["retreat"], reads=("/plan/held",)),
+        Moves("LookAtPedestal", t["look"]),
+        Capture("CapturePedestal", view="changeover"),
+        Segment("SegmentPedestal"),
+        Pose("PosePedestal"),
+        Compute("DecideRegrasp", decide_regrasp(cfg), reads=("/perception/detections",),
+                writes=("/plan/regrasp", "/plan/held")),
+        Moves("Regrasp", t["regrasp"], reads=("/plan/regrasp",)),
+        Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
+        Moves("LiftFromPedestal", t["lift"], reads=("/plan/regrasp",)),
+        Compute("HeldUpright", _upright, reads=("/plan/held",)),
+        Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),
+    ])
+    return py_trees.composites.Selector("ChangeOver", memory=True, children=[
+        Condition("AlreadyUpright", lambda bb: bool(get(bb, "/plan/held", {}).get("upright")),
+                  reads=("/plan/held",)),
+        py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
+    ])

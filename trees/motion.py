@@ -1,0 +1,84 @@
+"""Motion primitives of the tree: move along targets, open and close the gripper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from py_trees.common import Access
+
+from cell.bus import keys
+from trees.bus_action import BusAction, Failure, Reply, Request
+
+Target = dict[str, Any]  # a robot/move request body
+TargetsFn = Callable[[Any], Sequence[Target]]  # blackboard client -> move bodies
+
+MOVE_TIMEOUT_S = 60.0
+
+
+class Moves(BusAction):
+    """Sends robot/move requests one after another; targets are computed at initialise.
+
+    `targets(bb)` reads the blackboard (keys named in `reads`) and returns the move bodies
+    ({"pose": [7], "linear": bool, "speed": s} or {"joints": [7]}). An empty list succeeds.
+    """
+
+    def __init__(self, name: str, targets: TargetsFn, reads: Sequence[str] = ()) -> None:
+        super().__init__(name)
+        self.targets_fn = targets
+        self.bb = self.attach_blackboard_client(name=name)
+        for key in reads:
+            self.bb.register_key(key, access=Access.READ)
+        self.bb.register_key("/robot/last_move_s", access=Access.WRITE)
+        self._queue: list[Target] = []
+        self._total = 0
+
+    def first_request(self) -> Request | None:
+        try:
+            self._queue = list(self.targets_fn(self.bb))
+        except (KeyError, ValueError, TypeError) as exc:
+            raise Failure("no_target", f"{self.name}: {exc}") from exc
+        self._total = len(self._queue)
+        self.bb.set("/robot/last_move_s", 0.0)
+        return self._next() if self._queue else None
+
+    def on_reply(self, reply: Reply) -> Request | None:
+        body = reply.body or {}
+        self.bb.set("/robot/last_move_s", float(self.bb.get("/robot/last_move_s")) + float(body.get("duration", 0.0)))
+        return self._next() if self._queue else None
+
+    def _next(self) -> Request:
+        target = self._queue.pop(0)
+        done = self._total - len(self._queue)
+        req = Request.json(keys.ROBOT_MOVE, target, timeout=MOVE_TIMEOUT_S)
+        self.feedback_message = f"move {done}/{self._total}"
+        return req
+
+
+class Gripper(BusAction):
+    """Opens, or closes with a force; `expect_holding` makes an empty close a failure."""
+
+    def __init__(self, name: str, command: str, force: float | None = None,
+                 expect_holding: bool | None = None) -> None:
+        super().__init__(name)
+        self.command = command
+        self.force = force
+        self.expect_holding = expect_holding
+        self.bb = self.attach_blackboard_client(name=name)
+        self.bb.register_key("/robot/holding", access=Access.WRITE)
+
+    def first_request(self) -> Request:
+        body: dict[str, Any] = {"command": self.command}
+        if self.force is not None:
+            body["force"] = self.force
+        return Request.json(keys.ROBOT_GRIPPER, body, timeout=15.0)
+
+    def on_reply(self, reply: Reply) -> Request | None:
+        body = reply.body or {}
+        holding = bool(body.get("holding"))
+        self.bb.set("/robot/holding", holding)
+        if self.expect_holding is True and not holding:
+            raise Failure("grasp_failed", f"the gripper closed on nothing (width {body.get('width')})")
+        if self.expect_holding is False and holding:
+            raise Failure("still_holding", "the gripper still holds something")
+        return None

@@ -1,0 +1,65 @@
+"""Push hurdles and pick: follow the planned path at push height, close, lift (paper §3.3)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import py_trees
+
+from cell.config import CellConfig
+from trees.common import APPROACH_DZ, DESCENT_SPEED, SAFE_Z, Emit, down, get
+from trees.motion import Gripper, Moves
+
+PUSH_Z = 0.012  # m: TCP height while sweeping hurdles (fingertips 4 mm above the table)
+
+
+def _grasp(bb: Any) -> dict[str, float]:
+    plan = bb.get("/plan/pick")
+    return dict(plan["grasp"])
+
+
+def approach_targets(bb: Any) -> list[dict[str, Any]]:
+    """Above the first point of the path (or the grasp) at transit height, then lower."""
+    plan = bb.get("/plan/pick")
+    g = _grasp(bb)
+    first = plan["path"][0] if plan["path"] else [g["x"], g["y"]]
+    z_first = PUSH_Z if plan["path"] else g["z"]
+    return [down(first[0], first[1], max(z_first + APPROACH_DZ, 0.08), g["yaw"])]
+
+
+def push_targets(bb: Any) -> list[dict[str, Any]]:
+    """Descend at the first point, sweep through the path, end at the grasp pose."""
+    plan = bb.get("/plan/pick")
+    g = _grasp(bb)
+    moves: list[dict[str, Any]] = []
+    for x, y in plan["path"]:
+        moves.append(down(x, y, PUSH_Z, g["yaw"], linear=True, speed=DESCENT_SPEED))
+    if plan["path"]:
+        moves.append(down(g["x"], g["y"], PUSH_Z, g["yaw"], linear=True, speed=DESCENT_SPEED))
+    moves.append(down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED))
+    return moves
+
+
+def lift_targets(bb: Any) -> list[dict[str, Any]]:
+    """Straight up to transit height."""
+    g = _grasp(bb)
+    return [down(g["x"], g["y"], SAFE_Z, g["yaw"], linear=True)]
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """PushHurdles → Pick."""
+    force = cfg.robot.gripper_default_force
+    push = py_trees.composites.Sequence("PushHurdles", memory=True, children=[
+        Gripper("OpenGripper", "open"),
+        Moves("Approach", approach_targets, reads=("/plan/pick",)),
+        Emit("PushEvent", "push", lambda bb: {"case": get(bb, "/plan/pick", {}).get("case"),
+                                              "path": get(bb, "/plan/pick", {}).get("path")},
+             reads=("/plan/pick",)),
+        Moves("Sweep", push_targets, reads=("/plan/pick",)),
+    ])
+    pick = py_trees.composites.Sequence("Pick", memory=True, children=[
+        Gripper("Close", "close", force=force, expect_holding=True),
+        Moves("Lift", lift_targets, reads=("/plan/pick",)),
+        Gripper("StillHolding", "close", force=force, expect_holding=True),
+    ])
+    return py_trees.composites.Sequence("PushAndPick", memory=True, children=[push, pick])

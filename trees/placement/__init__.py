@@ -1,0 +1,46 @@
+"""Placement subtrees, chosen by `placement.mode`; `placement.custom` plugs in your own.
+
+A placement factory is `create(cfg: CellConfig) -> py_trees.behaviour.Behaviour`. It starts
+with the pellet held upright at transit height and must end with the gripper open and
+empty. Name your own with `placement.custom = "package.module:create"`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+import py_trees
+
+from cell.config import CellConfig
+
+Factory = Callable[[CellConfig], py_trees.behaviour.Behaviour]
+
+
+def factories() -> dict[str, Factory]:
+    """The built-in placement subtrees by mode."""
+    from trees.placement import bin as bin_mode
+    from trees.placement import grid, hole
+
+    return {"bin": bin_mode.create, "grid": grid.create, "hole": hole.create}
+
+
+def load_custom(spec: str) -> Factory:
+    """Import `package.module:factory`; errors name the config field."""
+    module, sep, attr = spec.partition(":")
+    if not sep or not module or not attr:
+        raise ValueError(f"placement.custom: expected 'package.module:factory', got {spec!r}")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"placement.custom: cannot load {spec!r}: {exc}") from exc
+    if not callable(factory):
+        raise ValueError(f"placement.custom: {spec!r} is not callable")
+    return factory
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """The placement subtree the config names."""
+    if cfg.placement.custom:
+        return load_custom(cfg.placement.custom)(cfg)
+    return factories()[cfg.placement.mode](cfg)
