@@ -41,6 +41,34 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def cmd_run(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Start the whole cell and clear the scene into the configured placement."""
+    from cell.launcher import main as run_main
+
+    return run_main(cfg, _stop_on_signals(), args.config, _sets_from_flags(args), args.report,
+                    args.logs)
+
+
+def cmd_control(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Run the cell controller (the behaviour tree) against peers on the bus."""
+    from cell.control import main as control_main
+
+    return control_main(cfg, _stop_on_signals(), args.report)
+
+
+def cmd_tree(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Print the configured tree as text and as dot."""
+    import py_trees
+
+    from trees.factory import create_root
+
+    root = create_root(cfg)
+    print(py_trees.display.unicode_tree(root))
+    if args.render:
+        print(py_trees.display.dot_tree(root).to_string())
+    return 0
+
+
 def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Start the simulated cell and its KUKA driver peer."""
     from drivers.peer import main as sim_main
@@ -98,7 +126,7 @@ def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Print every message on the cell's bus (read-only)."""
     from cell.monitor import main as monitor_main
 
-    return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration)
+    return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,6 +136,22 @@ def build_parser() -> argparse.ArgumentParser:
         description="monopick: monocular-vision pellet picking cell over Zenoh.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run the whole cell: sim, perception, controller (the main job)")
+    _common(p)
+    p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
+    p.add_argument("--logs", metavar="DIR", help="where the children's logs go (default: a temp dir)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("control", help="run the cell controller (behaviour tree) on the bus")
+    _common(p)
+    p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
+    p.set_defaults(func=cmd_control)
+
+    p = sub.add_parser("tree", help="print the configured behaviour tree")
+    _common(p)
+    p.add_argument("--render", action="store_true", help="also print it as graphviz dot")
+    p.set_defaults(func=cmd_tree)
 
     p = sub.add_parser("sim", help="start the simulated cell and its KUKA driver peer")
     _common(p)
@@ -146,10 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("monitor", help="print the cell's bus traffic (read-only subscriber)")
+    p = sub.add_parser("monitor", help="live view of the cell from its bus (read-only)")
     _common(p)
     p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
+    p.add_argument("--raw", action="store_true", help="one line per sample instead of the live view")
     p.set_defaults(func=cmd_monitor)
     return parser
 

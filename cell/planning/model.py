@@ -24,6 +24,7 @@ class Obs:
     inclination: float = 0.0
     in_cluster: bool = False
     score: float = 1.0
+    rise_yaw: float | None = None  # slant only, if known: direction the axis rises, [0, 2pi)
 
     @property
     def lying(self) -> bool:
@@ -52,10 +53,13 @@ class Obs:
         inclination = default_incl if incl_raw is None else float(incl_raw)
         score_raw = entry.get("score")
         score = 1.0 if score_raw is None else float(score_raw)
-        values = (*position, inclination, score, 0.0 if yaw is None else yaw)
+        rise_raw = entry.get("rise_yaw")
+        rise = None if rise_raw is None or state != "slant" else float(rise_raw) % (2 * math.pi)
+        values = (*position, inclination, score, yaw or 0.0, rise or 0.0)
         if not all(math.isfinite(v) for v in values):
-            raise ValueError("position, yaw, inclination and score must be finite")
-        return cls(state, position, yaw, inclination, bool(entry.get("in_cluster", False)), score)
+            raise ValueError("position, yaw, rise_yaw, inclination and score must be finite")
+        return cls(state, position, yaw, inclination, bool(entry.get("in_cluster", False)), score,
+                   rise)
 
 
 def as_obs(item: Obs | Mapping[str, Any]) -> Obs:

@@ -402,6 +402,7 @@ def to_detection(
         True,
         "fit",
         min(gain / single, 1.0),
+        h.yaw % (2 * math.pi) if state == "slant" else None,
     )
 
 

@@ -29,7 +29,8 @@ class Hole:
 
 
 def detect_holes(
-    rgb: np.ndarray, cam: CameraModel, top_z: float, inner_diameter: float, wall: float = 0.004
+    rgb: np.ndarray, cam: CameraModel, top_z: float, inner_diameter: float, wall: float = 0.004,
+    roi: tuple[float, float, float] | None = None,
 ) -> list[Hole]:
     """Pipe openings as circles about the inner radius; centres mapped onto z = top_z."""
     gray = cv2.GaussianBlur(to_gray(rgb).astype(np.uint8), (5, 5), 1.0)
@@ -54,10 +55,28 @@ def detect_holes(
     holes: list[Hole] = []
     for u, v, r in found[0]:
         pos = cam.pixel_to_plane(np.array([[u, v]]), top_z)[0]
+        if roi is not None and np.hypot(pos[0] - roi[0], pos[1] - roi[1]) > roi[2]:
+            continue  # outside the region asked about (e.g. the hole plate)
+        if not _bright_rim(gray, u, v, r_in, r_out):
+            continue  # a pipe opening is a light rim around a dark bore
         holes.append(
             Hole((float(u), float(v)), float(r), (float(pos[0]), float(pos[1]), float(pos[2])))
         )
     return _dedupe(holes, 0.6 * inner_diameter)
+
+
+def _bright_rim(gray: np.ndarray, u: float, v: float, r_in: float, r_out: float) -> bool:
+    """A pipe opening is a light rim all round a dark bore: check it angle by angle."""
+    h, w = gray.shape
+    ang = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    radii = np.linspace(0.85 * r_in, 1.15 * r_out, 6)
+    xs = np.clip(np.round(u + np.outer(radii, np.cos(ang))).astype(int), 0, w - 1)
+    ys = np.clip(np.round(v + np.outer(radii, np.sin(ang))).astype(int), 0, h - 1)
+    rim = gray[ys, xs].max(axis=0).astype(float)  # brightest sample along each ray
+    by = np.clip(np.round(v + 0.4 * r_in * np.sin(ang)).astype(int), 0, h - 1)
+    bx = np.clip(np.round(u + 0.4 * r_in * np.cos(ang)).astype(int), 0, w - 1)
+    bore = float(np.median(gray[by, bx]))
+    return float(np.mean(rim > bore + 60)) > 0.8
 
 
 def _dedupe(holes: list[Hole], gap: float) -> list[Hole]:

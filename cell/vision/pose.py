@@ -57,10 +57,11 @@ class Detection:
     in_cluster: bool
     method: str
     score: float
+    rise_yaw: float | None = None  # slant only: direction the axis rises, in [0, 2π)
 
     def to_json(self) -> dict[str, object]:
         """The `pellets[]` entry of Detections."""
-        return {
+        out: dict[str, object] = {
             "state": self.state,
             "pixel": [round(self.pixel[0], 2), round(self.pixel[1], 2)],
             "position": [round(v, 6) for v in self.position],
@@ -70,6 +71,9 @@ class Detection:
             "method": self.method,
             "score": round(self.score, 4),
         }
+        if self.rise_yaw is not None:
+            out["rise_yaw"] = round(self.rise_yaw, 6)
+        return out
 
 
 # -- shared pieces -------------------------------------------------------------------------

@@ -1,0 +1,158 @@
+"""`cell run`: start the sim + driver, a perception worker and the controller; supervise them."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from cell.bus import keys
+from cell.bus.session import open_session
+from cell.config import CellConfig
+
+logger = logging.getLogger(__name__)
+
+MAX_RESTARTS = 5
+STOP_GRACE_S = 10.0
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    args: list[str]
+    log: Path
+    proc: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    history: list[int] = field(default_factory=list)
+
+    def start(self) -> None:
+        """(Re)start the process, appending its output to its log."""
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        out = self.log.open("ab")
+        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                     stdin=subprocess.DEVNULL)
+        out.close()
+        logger.info("started %s (pid %d)", self.name, self.proc.pid)
+
+    def stop(self) -> None:
+        """SIGTERM, then kill after a grace period."""
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+
+
+def child_args(command: str, config: str | None, sets: list[str], endpoint: str) -> list[str]:
+    """Arguments of a child: the same config, connected to the launcher's endpoint."""
+    args = [sys.executable, "-m", "cell.cli", command]
+    if config:
+        args += ["--config", config]
+    for s in sets:
+        args += ["--set", s]
+    return args + ["--set", "bus.listen=[]", "--set", f"bus.connect=[{json.dumps(endpoint)}]"]
+
+
+def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[str],
+         report: str | None, log_dir: str | None = None) -> int:
+    """Run the whole cell until the controller finishes; print a summary."""
+    console = Console(stderr=False)
+    logs = Path(log_dir or tempfile.mkdtemp(prefix="monopick-"))
+    logs.mkdir(parents=True, exist_ok=True)
+    report_path = Path(report) if report else logs / "report.json"
+    endpoint = cfg.bus.listen[0]
+    with open_session(cfg.bus, listen=True) as session:
+        children = {
+            "sim": Child("sim", child_args("sim", config, sets, endpoint), logs / "sim.log"),
+            "perception": Child("perception", child_args("perception", config, sets, endpoint),
+                                logs / "perception.log"),
+            "control": Child("control", child_args("control", config, sets, endpoint)
+                             + ["--report", str(report_path)], logs / "control.log"),
+        }
+        metrics: dict[str, Any] = {}
+        lock = threading.Lock()
+
+        def on_metrics(sample: Any) -> None:
+            try:
+                data = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                return
+            with lock:
+                metrics.update(data)
+
+        sub = session.declare_subscriber(keys.key(cfg.cell.id, keys.METRICS), on_metrics)
+        for child in children.values():
+            child.start()
+        code = _supervise(children, stop, metrics, lock, console, cfg)
+        sub.undeclare()
+        for name in ("control", "perception", "sim"):
+            children[name].stop()
+    console.print(f"logs: {logs}")
+    if report_path.exists():
+        _summary(console, json.loads(report_path.read_text()), report_path)
+    return code
+
+
+def _supervise(children: dict[str, Child], stop: threading.Event, metrics: dict[str, Any],
+               lock: threading.Lock, console: Console, cfg: CellConfig) -> int:
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                        transient=False, disable=not console.is_terminal and bool(os.environ.get("CI")))
+    task = progress.add_task(f"placing ({cfg.placement.mode})", total=None, info="starting")
+    code = 1
+    with progress:
+        while not stop.is_set():
+            control = children["control"].proc
+            assert control is not None
+            rc = control.poll()
+            if rc is not None:
+                code = rc
+                break
+            for name in ("sim", "perception"):
+                child = children[name]
+                assert child.proc is not None
+                crc = child.proc.poll()
+                if crc is not None:
+                    if child.restarts >= MAX_RESTARTS:
+                        logger.error("%s crashed %d times; giving up", name, child.restarts)
+                        stop.set()
+                        break
+                    child.restarts += 1
+                    child.history.append(crc)
+                    logger.warning("%s exited with %s: restarting (%d)", name, crc, child.restarts)
+                    child.start()
+            with lock:
+                present, placed = metrics.get("present"), metrics.get("placed", 0)
+                info = f"retries {metrics.get('retries', 0)}  sim {metrics.get('sim_time_s', 0):.0f}s"
+            if present:
+                progress.update(task, total=present, completed=placed, info=info)
+            time.sleep(0.2)
+    return code
+
+
+def _summary(console: Console, report: dict[str, Any], path: Path) -> None:
+    t = report["totals"]
+    table = Table(title=f"monopick run — placement: {report['placement']}")
+    for col in ("present", "placed", "failed", "skipped", "sim time (s)", "wall time (s)"):
+        table.add_column(col, justify="right")
+    table.add_row(str(t["present"]), str(t["placed"]), str(t["failed"]), str(t["skipped"]),
+                  f"{t['sim_time_s']:.1f}", f"{t['wall_time_s']:.1f}")
+    console.print(table)
+    console.print(f"report: {path}")

@@ -1,0 +1,161 @@
+"""One pellet's grasp: sections, case, path, the hurdles its fingers push, its clearance.
+
+Hurdles are counted exactly: the two open fingers are swept along every leg of the path
+(legs run along the pellet's u or v, so a swept finger is again a box) and every other
+pellet whose footprint comes within the safety margin of a swept finger is pushed. The
+selected pellet passes between the fingers. A path whose fingers would reach into the rim
+is refused (walls cannot be pushed).
+
+A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
+and the best kept: a path first, then fewest hurdles, then fewest legs, then the largest
+clearance between the grasping fingers and anything else (capped), then the first tried.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from cell.planning.algorithm3 import CASE_TEXT, Case, Path, plan_path
+from cell.planning.model import Obs, PlanParams
+from cell.planning.occupancy import Occupancy, footprints, near, occupancy
+from cell.planning.sections import CENTRE, SectionFrame, candidate_axis_yaws, section_frame
+from cell.planning.shapes import Point, Shape, distance, hits_wall, overlaps, wall_clearance
+
+CLEARANCE_CAP = 0.03  # m: farther than this from the fingers makes no difference
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Everything the policy needs to know about picking one pellet now."""
+
+    index: int
+    obs: Obs
+    frame: SectionFrame
+    occupancy: Occupancy
+    path: Path
+    hurdles: tuple[int, ...]
+    clearance: float  # m between the grasping fingers and the nearest pellet or rim
+    blocked: str | None = None  # why it cannot be picked now
+
+    @property
+    def case(self) -> Case:
+        """The Algorithm 3 case."""
+        return self.path.case
+
+    @property
+    def pickable(self) -> bool:
+        """There is a path and nothing in it is a wall."""
+        return self.blocked is None
+
+    @property
+    def legs(self) -> int:
+        """Moves at push height before the grasp (0 = straight down)."""
+        return max(len(self.path.sections) - 1, 0)
+
+    def waypoints(self) -> list[tuple[int, Point]]:
+        """(section, world xy) of every path point, ending at the centre."""
+        return [(s, self.frame.centre_of(s)) for s in self.path.sections]
+
+    def summary(self) -> str:
+        """One line: case, what blocks which section, the path and the pushes."""
+        occ = self.occupancy
+        around = ", ".join(f"{s}: {occ.states[s].describe()}" for s in (1, 2, 3, 4)
+                           if occ.occupied(s))
+        text = f"case {self.case} ({CASE_TEXT[self.case]})"
+        if around:
+            text += f"; {around}"
+        if self.path.sections:
+            route = " -> ".join("centre" if s == CENTRE else str(s) for s in self.path.sections)
+            text += f"; path {route}"
+        if self.hurdles:
+            text += f"; pushes pellets {list(self.hurdles)}"
+        if self.blocked:
+            text += f"; not pickable: {self.blocked}"
+        return text
+
+
+def _legs(path: Path, frame: SectionFrame) -> list[tuple[Point, Point]]:
+    """Consecutive pellet-frame points of the path."""
+    pts = [frame.offset(s) for s in path.sections]
+    return list(zip(pts[:-1], pts[1:], strict=False))
+
+
+def _sweeps(path: Path, frame: SectionFrame) -> list[Shape]:
+    """The boxes the two fingers cover along the path, and at the grasp."""
+    shapes: list[Shape] = list(frame.fingers_at(0.0, 0.0))
+    for (u0, v0), (u1, v1) in _legs(path, frame):
+        x0, y0 = frame.to_world(u0, v0)
+        x1, y1 = frame.to_world(u1, v1)
+        shapes += [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
+    return shapes
+
+
+def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
+                    obstacles: Sequence[tuple[int, Shape]], params: PlanParams,
+                    reference: Point) -> Evaluation:
+    """Evaluate one pellet for one section frame."""
+    occ = occupancy(frame, obstacles, params)
+    path = plan_path(occ, frame, reference)
+    fingers = frame.fingers_at(0.0, 0.0)
+    clearance = min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
+                     *(distance(f, shape) for f in fingers for _, shape in obstacles)])
+    if path.blocked:
+        return Evaluation(index, obs, frame, occ, path, (), clearance, path.blocked)
+    sweeps = _sweeps(path, frame)
+    hurdles = tuple(i for i, shape in obstacles
+                    if any(overlaps(s, shape, params.safety_margin) for s in sweeps))
+    blocked = None
+    if any(hits_wall(s, params) for s in sweeps):
+        blocked = "the fingers would hit the tray rim"
+    return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked)
+
+
+def _yaw_key(ev: Evaluation) -> tuple[int, int, int, float]:
+    """Sort key of a standing pellet's candidate grasps, best first."""
+    return (0 if ev.pickable else 1, len(ev.hurdles), ev.legs, -round(ev.clearance, 4))
+
+
+def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
+                    reference: Point = (0.0, 0.0),
+                    shapes: Sequence[Shape] | None = None) -> Evaluation:
+    """Evaluate picking pellet `index` among the others (standing: the best grasp yaw)."""
+    obs = observations[index]
+    shapes = footprints(observations, params) if shapes is None else shapes
+    fp_reach = params.length + params.end_gap + 2 * (params.finger_depth + params.open_span
+                                                    + 2 * params.finger_width)
+    me = shapes[index]
+    obstacles = [(i, s) for i, s in enumerate(shapes)
+                 if i != index and near(me, s, fp_reach + params.safety_margin)]
+    if obs.lying:
+        return _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
+                               reference)
+    best: Evaluation | None = None
+    for yaw in candidate_axis_yaws(params):
+        ev = _evaluate_frame(index, obs, section_frame(obs, params, yaw), obstacles, params,
+                             reference)
+        if best is None or _yaw_key(ev) < _yaw_key(best):
+            best = ev
+    assert best is not None
+    return best
+
+
+def evaluate_all(observations: Sequence[Obs], params: PlanParams,
+                 reference: Point = (0.0, 0.0)) -> list[Evaluation]:
+    """Evaluate every pellet of a scene."""
+    shapes = footprints(observations, params)
+    return [evaluate_pellet(i, observations, params, reference, shapes)
+            for i in range(len(observations))]
+
+
+def grasp_z(obs: Obs, params: PlanParams) -> float:
+    """TCP height of the grasp: the pellet's centre, never below `min_grasp_z`."""
+    return max(obs.position[2], params.min_grasp_z)
+
+
+def tool_down_quat(closing_yaw: float) -> tuple[float, float, float, float]:
+    """[qx, qy, qz, qw] of the tool pointing down (z = -z world), its y along closing_yaw."""
+    k = 1 / math.sqrt(2)
+    c, s = math.cos(closing_yaw / 2), math.sin(closing_yaw / 2)
+    return (k * (c - s), k * (c + s), 0.0, 0.0)
