@@ -21,6 +21,7 @@ from cell.vision.calibration import (
     CalibrationError,
     calibrate,
     find_corners,
+    planar_residual_px,
     view_poses,
 )
 from cell.vision.segmentation import to_gray
@@ -28,6 +29,7 @@ from cell.vision.segmentation import to_gray
 logger = logging.getLogger(__name__)
 
 MIN_VIEWS = 15
+MAX_PLANAR_RESIDUAL_PX = 1.0  # a corner farther off the board's homography spoils a view
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,7 @@ def run_calibration(
     target = target_from_config(cfg)
     corners: list[np.ndarray] = []
     flanges: list[np.ndarray] = []
-    skipped = unseen = 0
+    skipped = unseen = rejected = 0
     size = (cfg.camera.width, cfg.camera.height)
     f = cfg.camera.height / 2 / math.tan(math.radians(cfg.camera.fov_deg) / 2)
     K_nominal = np.array([[f, 0, size[0] / 2], [0, f, size[1] / 2], [0, 0, 1.0]])  # data sheet
@@ -126,6 +128,11 @@ def run_calibration(
         if found is None:
             unseen += 1
             continue
+        residual = planar_residual_px(found, target.pattern)
+        if residual > MAX_PLANAR_RESIDUAL_PX:
+            logger.debug("view rejected: corners %.2f px off a flat board", residual)
+            rejected += 1
+            continue
         T_wf = np.asarray(header["T_world_flange"]).reshape(4, 4)
         corners.append(orient_corners(found, target, T_wf @ nominal_mount(cfg), K_nominal))
         flanges.append(T_wf)
@@ -133,10 +140,12 @@ def run_calibration(
         session, keys.key(cid, keys.ROBOT_MOVE), {"joints": cfg.robot.home}, timeout=timeout
     )
     logger.info(
-        "calibration views: %d used, %d unreachable, %d without the whole board",
+        "calibration views: %d used, %d unreachable, %d without the whole board, "
+        "%d with corners off the board plane (shadow or occlusion)",
         len(corners),
         skipped,
         unseen,
+        rejected,
     )
     if len(corners) < MIN_VIEWS:
         raise CalibrationError(f"only {len(corners)} views saw the whole board (need {MIN_VIEWS})")

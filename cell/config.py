@@ -57,6 +57,8 @@ class BusSection(_Model):
     mode: Literal["peer", "client"] = "peer"
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
+    # where the other peers listen so that gossip can mesh them (port 0: any free port)
+    peer_listen: list[str] = ["tcp/127.0.0.1:0"]
     multicast_scouting: bool = False
     security: BusSecurity = BusSecurity()
 
@@ -249,6 +251,8 @@ class PlanningSection(_Model):
 
 class TreeSection(_Model):
     tick_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
+    # direction the tool points (about +z) while it stands a pellet up on the pedestal
+    changeover_tool_yaw_deg: float = 330.0
     retries: Annotated[int, Field(ge=0, le=10)] = 3
     timeout_s: PosFloat = 30.0
 

@@ -60,14 +60,16 @@ class Child:
             self.proc.wait(timeout=5)
 
 
-def child_args(command: str, config: str | None, sets: list[str], endpoint: str) -> list[str]:
+def child_args(command: str, config: str | None, sets: list[str], endpoint: str,
+               peer_listen: list[str]) -> list[str]:
     """Arguments of a child: the same config, connected to the launcher's endpoint."""
     args = [sys.executable, "-m", "cell.cli", command]
     if config:
         args += ["--config", config]
     for s in sets:
         args += ["--set", s]
-    return args + ["--set", "bus.listen=[]", "--set", f"bus.connect=[{json.dumps(endpoint)}]"]
+    peer = json.dumps(list(peer_listen))
+    return args + ["--set", f"bus.listen={peer}", "--set", f"bus.connect=[{json.dumps(endpoint)}]"]
 
 
 def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[str],
@@ -80,10 +82,10 @@ def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[
     endpoint = cfg.bus.listen[0]
     with open_session(cfg.bus, listen=True) as session:
         children = {
-            "sim": Child("sim", child_args("sim", config, sets, endpoint), logs / "sim.log"),
-            "perception": Child("perception", child_args("perception", config, sets, endpoint),
+            "sim": Child("sim", child_args("sim", config, sets, endpoint, cfg.bus.peer_listen), logs / "sim.log"),
+            "perception": Child("perception", child_args("perception", config, sets, endpoint, cfg.bus.peer_listen),
                                 logs / "perception.log"),
-            "control": Child("control", child_args("control", config, sets, endpoint)
+            "control": Child("control", child_args("control", config, sets, endpoint, cfg.bus.peer_listen)
                              + ["--report", str(report_path)], logs / "control.log"),
         }
         metrics: dict[str, Any] = {}

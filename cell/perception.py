@@ -77,15 +77,8 @@ class PerceptionWorker:
         self.name = name
         self.spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
         self.calibration: Calibration | None = None
-        path = calibration_path(cfg)
-        if path.exists():
-            try:
-                self.calibration = Calibration.load(path)
-                self.calibration.check_fits(cfg.camera.width, cfg.camera.height)
-                logger.info("calibration %s (rms %.3f px)", path, self.calibration.rms_px)
-            except CalibrationError as exc:
-                logger.error("calibration rejected: %s", exc)
-                self.calibration = None
+        self._calibration_mtime = 0.0
+        self._reload_calibration()
         self.model = load_model(cfg) if cfg.perception.isolated == "pca_svr" else None
         k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
         self._queryables = {s: session.declare_queryable(k(s)) for s in SERVICES}
@@ -99,6 +92,26 @@ class PerceptionWorker:
             keys.PERCEPTION_DETECT: self.on_detect,
             keys.PERCEPTION_HOLES: self.on_holes,
         }
+
+    def _reload_calibration(self) -> None:
+        """(Re)load the calibration file when it appears or changes (`cell calibrate`)."""
+        path = calibration_path(self.cfg)
+        try:
+            mtime = path.stat().st_mtime
+        except OSError:
+            return
+        if mtime == self._calibration_mtime:
+            return
+        self._calibration_mtime = mtime
+        try:
+            cal = Calibration.load(path)
+            cal.check_fits(self.cfg.camera.width, self.cfg.camera.height)
+        except CalibrationError as exc:
+            logger.error("calibration rejected: %s", exc)
+            self.calibration = None
+            return
+        self.calibration = cal
+        logger.info("calibration %s (rms %.3f px)", path, cal.rms_px)
 
     def run(self, stop: threading.Event) -> None:
         """Answer requests until `stop` is set."""
@@ -174,6 +187,7 @@ class PerceptionWorker:
             ):
                 raise BusError("invalid", "camera: numbers must be finite")
             return CameraModel(K, dist, T)
+        self._reload_calibration()
         if self.calibration is None:
             raise BusError(
                 "no_calibration",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pybullet as p
@@ -133,17 +133,31 @@ class Kinematics:
 
     # -- inverse kinematics ------------------------------------------------------------------
     def ik(self, target: np.ndarray, seed: Sequence[float] | np.ndarray,
-           frame: str = "tcp") -> np.ndarray:
-        """Joint positions reaching the 4x4 `target` pose of `frame`, closest to `seed`."""
+           frame: str = "tcp", accept: Callable[[np.ndarray], bool] | None = None,
+           extra_seeds: Sequence[Sequence[float]] = ()) -> np.ndarray:
+        """Joint positions reaching the 4x4 `target` pose of `frame`, closest to `seed`.
+
+        With `accept`, solutions it rejects (e.g. self-colliding ones) are passed over and
+        the other seeds (`extra_seeds`, e.g. the home pose) are tried too.
+        """
         seed_q = np.clip(np.asarray(seed, dtype=float), self.lower, self.upper)
-        candidates = []
-        for start in self._seeds(target, seed_q, frame):
+        starts = self._seeds(target, seed_q, frame)
+        starts += [np.clip(np.asarray(s, dtype=float), self.lower, self.upper) for s in extra_seeds]
+        candidates, rejected = [], 0
+        for start in starts:
             q = self._solve(target, start, frame)
-            if q is not None:
-                candidates.append(q)
-                if np.max(np.abs(q - seed_q)) < 0.5:
-                    break
+            if q is None:
+                continue
+            if accept is not None and not accept(q):
+                rejected += 1
+                continue
+            candidates.append(q)
+            if np.max(np.abs(q - seed_q)) < 0.5:
+                break
         if not candidates:
+            if rejected:
+                raise MotionError("self_collision", "every joint solution reaching the pose makes "
+                                  "the arm hit itself")
             raise MotionError("unreachable", "no joint solution reaches the pose within "
                               f"{IK_POS_TOL * 1e3:.1f} mm / {math.degrees(IK_ROT_TOL):.1f} deg")
         return min(candidates, key=lambda q: float(np.sum((q - seed_q) ** 2)))

@@ -232,7 +232,9 @@ class SimKuka(Robot):
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
-            return self.begin_move_joints(kin.ik(T, self._cmd[0]), speed)
+            q = kin.ik(T, self._cmd[0], accept=lambda q: not kin.self_collision(q),
+                       extra_seeds=[self.cfg.robot.home])
+            return self.begin_move_joints(q, speed)
         T0 = kin.fk(self._cmd[0])
         traj, poses = plan_linear_move(T0, T, self._cmd[0], kin.refine, self.limits,
                                        self.linear_limits, speed, self.world.dt)

@@ -41,9 +41,9 @@ def place_orientation(held: dict[str, Any], transport_yaw: float) -> np.ndarray:
 
 
 def _transport_yaw(cfg: CellConfig, held: dict[str, Any]) -> float:
-    cx, cy = cfg.sim.layout.changeover
-    away = base_yaw(cfg, cx, cy)
-    return away if float(held.get("sign", 1.0)) > 0 else away + math.pi
+    """TCP yaw while carrying, so the tool ends up pointing along `changeover_tool_yaw_deg`."""
+    tool = math.radians(cfg.tree.changeover_tool_yaw_deg)
+    return tool if float(held.get("sign", 1.0)) > 0 else tool + math.pi
 
 
 def _pose(p: np.ndarray, R: np.ndarray, linear: bool = False, speed: float = 1.0) -> dict[str, Any]:

@@ -66,7 +66,7 @@ class PlanPick(py_trees.behaviour.Behaviour):
                 self.ctx.emit("clear")
             return Status.SUCCESS
         try:
-            plan, reasons = policy.choose(dets, self.params)
+            plan, reasons = policy.plan_next_pick(dets, self.params)
         except ValueError as exc:
             self.bb.set("/errors/code", "bad_detections")
             self.bb.set("/errors/message", str(exc))
@@ -93,14 +93,19 @@ class PlanPick(py_trees.behaviour.Behaviour):
 
 
 def plan_dict(plan: Any, dets: list[dict[str, Any]]) -> dict[str, Any]:
-    """The planner's PickPlan as the blackboard dict the stages read."""
+    """The planner's PickPlan as the blackboard dict the stages read.
+
+    The planner gives the fingers' closing direction; the TCP's x axis (the yaw of
+    `cell.geometry.tool_down`) is a quarter turn from it, folded to keep the wrist near 0.
+    """
     d = plan.to_json()
     index = int(d["index"])
     g = d["grasp"]
-    grasp = {"x": float(g["x"]), "y": float(g["y"]), "z": float(g["z"]), "yaw": fold_yaw(float(g["yaw"]))}
+    yaw = fold_yaw(float(g["closing_yaw"]) - math.pi / 2)
+    grasp = {"x": float(g["x"]), "y": float(g["y"]), "z": float(g["z"]), "yaw": yaw}
     path = [[float(w["xy"][0]), float(w["xy"][1])] for w in d.get("path", [])]
     return {"index": index, "target": dets[index], "case": d["case"], "grasp": grasp,
-            "path": path, "pushes": list(d.get("pushes", [])), "reason": d.get("reason", "")}
+            "path": path, "pushes": list(d.get("hurdles", [])), "reason": d.get("reason", "")}
 
 
 def finish_cycle(bb: Any) -> str | None:

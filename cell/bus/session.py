@@ -26,7 +26,9 @@ def zenoh_config(bus: BusSection, *, listen: bool) -> zenoh.Config:
         if bus.connect:
             conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
     else:
-        conf.insert_json5("listen/endpoints", "[]")
+        # peers do not route for each other: each listens too, and gossip meshes them
+        peer_listen = bus.peer_listen if bus.mode == "peer" else []
+        conf.insert_json5("listen/endpoints", json.dumps(peer_listen))
         conf.insert_json5("connect/endpoints", json.dumps(bus.connect or bus.listen))
     return conf
 

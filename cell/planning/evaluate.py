@@ -20,8 +20,22 @@ from dataclasses import dataclass
 from cell.planning.algorithm3 import CASE_TEXT, Case, Path, plan_path
 from cell.planning.model import Obs, PlanParams
 from cell.planning.occupancy import Occupancy, footprints, near, occupancy
-from cell.planning.sections import CENTRE, SectionFrame, candidate_axis_yaws, section_frame
-from cell.planning.shapes import Point, Shape, distance, hits_wall, overlaps, wall_clearance
+from cell.planning.sections import (
+    CENTRE,
+    SectionFrame,
+    candidate_axis_yaws,
+    gripper_footprint,
+    section_frame,
+)
+from cell.planning.shapes import (
+    Disc,
+    Point,
+    Shape,
+    distance,
+    hits_wall,
+    overlaps,
+    wall_clearance,
+)
 
 CLEARANCE_CAP = 0.03  # m: farther than this from the fingers makes no difference
 
@@ -99,8 +113,10 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
     occ = occupancy(frame, obstacles, params)
     path = plan_path(occ, frame, reference)
     fingers = frame.fingers_at(0.0, 0.0)
+    grasp = frame.gripper_at(0.0, 0.0)
+    close = [shape for _, shape in obstacles if near(grasp, shape, CLEARANCE_CAP)]
     clearance = min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
-                     *(distance(f, shape) for f in fingers for _, shape in obstacles)])
+                     *(distance(f, shape) for f in fingers for shape in close)])
     if path.blocked:
         return Evaluation(index, obs, frame, occ, path, (), clearance, path.blocked)
     sweeps = _sweeps(path, frame)
@@ -123,11 +139,13 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     """Evaluate picking pellet `index` among the others (standing: the best grasp yaw)."""
     obs = observations[index]
     shapes = footprints(observations, params) if shapes is None else shapes
-    fp_reach = params.length + params.end_gap + 2 * (params.finger_depth + params.open_span
-                                                    + 2 * params.finger_width)
-    me = shapes[index]
+    # Everything the sections and sweeps can reach lies within this disc around the pellet.
+    fp = gripper_footprint(params)
+    reach = Disc(obs.position[0], obs.position[1], math.hypot(
+        math.hypot(params.length, params.diameter) / 2 + params.end_gap + fp.along,
+        params.diameter / 2 + fp.across))
     obstacles = [(i, s) for i, s in enumerate(shapes)
-                 if i != index and near(me, s, fp_reach + params.safety_margin)]
+                 if i != index and near(reach, s, params.safety_margin)]
     if obs.lying:
         return _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
                                reference)
@@ -154,8 +172,10 @@ def grasp_z(obs: Obs, params: PlanParams) -> float:
     return max(obs.position[2], params.min_grasp_z)
 
 
-def tool_down_quat(closing_yaw: float) -> tuple[float, float, float, float]:
-    """[qx, qy, qz, qw] of the tool pointing down (z = -z world), its y along closing_yaw."""
-    k = 1 / math.sqrt(2)
-    c, s = math.cos(closing_yaw / 2), math.sin(closing_yaw / 2)
-    return (k * (c - s), k * (c + s), 0.0, 0.0)
+def tool_down_quat(tool_yaw: float) -> tuple[float, float, float, float]:
+    """[qx, qy, qz, qw] of the tool pointing down, its x axis at tool_yaw (its y closes).
+
+    The same convention as `cell.geometry.tool_down`: a half turn about the horizontal
+    axis at tool_yaw / 2, so tool x = (cos, sin, 0) of tool_yaw and tool z = -z world.
+    """
+    return (math.cos(tool_yaw / 2), math.sin(tool_yaw / 2), 0.0, 0.0)

@@ -34,13 +34,20 @@ Detection = Obs | Mapping[str, Any]
 
 @dataclass(frozen=True)
 class GraspPose:
-    """The TCP at the grasp: tool straight down, its closing axis (y) along closing_yaw."""
+    """The TCP at the grasp, tool straight down.
+
+    `yaw` is the direction of the tool's x axis (the non-closing one) about +z, the
+    convention of `cell.geometry.tool_down`: for a lying pellet it is the pellet's axis.
+    `closing_yaw` = yaw + pi/2 (mod pi) is the direction the fingers close along. The
+    gripper is symmetric, so yaw + pi is the same grasp (fold it for the wrist's range).
+    """
 
     x: float
     y: float
     z: float
-    closing_yaw: float  # [0, pi); the gripper is symmetric, so closing_yaw + pi is the same
-    quat: tuple[float, float, float, float]  # [qx, qy, qz, qw]
+    yaw: float
+    closing_yaw: float
+    quat: tuple[float, float, float, float]  # [qx, qy, qz, qw] of yaw
 
     def pose(self) -> list[float]:
         """[x, y, z, qx, qy, qz, qw] as `robot/move` takes it."""
@@ -55,34 +62,47 @@ class Waypoint:
     x: float
     y: float
 
+    def to_json(self) -> dict[str, Any]:
+        """`{"section", "xy"}`."""
+        return {"section": self.section, "xy": [round(self.x, 6), round(self.y, 6)]}
+
 
 @dataclass(frozen=True)
 class PickPlan:
-    """The next pick: which pellet, its case, the path at push height, the grasp."""
+    """The next pick: which pellet, its case, the path at push height, the grasp.
+
+    The gripper comes down at `path[0]` to `push_z` (at the grasp xy when `path` is
+    empty), travels the path at `push_z`, moves to the grasp xy (section 0) and descends to
+    the grasp z; `waypoints` is that path with the centre appended.
+    """
 
     index: int
     state: str
     case: str
     grasp: GraspPose
-    push_z: float  # TCP z along the waypoints
-    waypoints: tuple[Waypoint, ...]
+    push_z: float  # TCP z along the path
+    path: tuple[Waypoint, ...]  # the sections before the centre; empty = straight down
     hurdles: tuple[int, ...]  # detection indices expected to be pushed
     pushed_sections: tuple[int, ...]
     reason: str
 
+    @property
+    def waypoints(self) -> tuple[Waypoint, ...]:
+        """The path with the centre (section 0) at its end."""
+        return (*self.path, Waypoint(0, self.grasp.x, self.grasp.y))
+
     def to_json(self) -> dict[str, Any]:
-        """The plan as plain JSON values."""
+        """The plan as plain JSON values ("pushes" = the hurdle indices)."""
         g = self.grasp
         return {
             "index": self.index, "state": self.state, "case": self.case,
-            "grasp": {"position": [round(g.x, 6), round(g.y, 6), round(g.z, 6)],
-                      "closing_yaw": round(g.closing_yaw, 6),
+            "grasp": {"x": round(g.x, 6), "y": round(g.y, 6), "z": round(g.z, 6),
+                      "yaw": round(g.yaw, 6), "closing_yaw": round(g.closing_yaw, 6),
                       "quat": [round(q, 9) for q in g.quat]},
             "push_z": round(self.push_z, 6),
-            "waypoints": [{"section": w.section, "xy": [round(w.x, 6), round(w.y, 6)]}
-                          for w in self.waypoints],
-            "hurdles": list(self.hurdles), "pushed_sections": list(self.pushed_sections),
-            "pushes": self.case in PUSHING_CASES, "reason": self.reason,
+            "path": [w.to_json() for w in self.path],
+            "pushes": list(self.hurdles), "pushed_sections": list(self.pushed_sections),
+            "pushing_case": self.case in PUSHING_CASES, "reason": self.reason,
         }
 
 
@@ -154,12 +174,12 @@ def _why_not(ev: Evaluation, waiting: Mapping[int, tuple[int, ...]]) -> str:
 def _plan(ev: Evaluation, params: PlanParams) -> PickPlan:
     """The pick plan of one evaluated pellet."""
     o, frame = ev.obs, ev.frame
-    yaw = frame.closing_yaw
-    grasp = GraspPose(o.position[0], o.position[1], grasp_z(o, params), yaw, tool_down_quat(yaw))
-    waypoints = tuple(Waypoint(s, x, y) for s, (x, y) in ev.waypoints())
+    grasp = GraspPose(o.position[0], o.position[1], grasp_z(o, params), frame.axis_yaw,
+                      frame.closing_yaw, tool_down_quat(frame.axis_yaw))
+    path = tuple(Waypoint(s, x, y) for s, (x, y) in ev.waypoints()[:-1])
     reason = (f"pellet {ev.index} ({o.state}, score {o.score:.2f}): {ev.summary()}; "
-              f"closing at {math.degrees(yaw):.0f} deg")
-    return PickPlan(ev.index, o.state, str(ev.case), grasp, params.push_height, waypoints,
+              f"fingers close at {math.degrees(frame.closing_yaw):.0f} deg")
+    return PickPlan(ev.index, o.state, str(ev.case), grasp, params.push_height, path,
                     ev.hurdles, ev.path.pushed_sections, reason)
 
 
@@ -195,3 +215,6 @@ def pick_order_report(detections: Sequence[Detection] | Mapping[str, Any],
                                   ev.pickable, ranked.waiting.get(ev.index, ()), ev.hurdles,
                                   ev.frame.closing_yaw, text))
     return lines
+
+
+choose = plan_next_pick  # the name the controller calls

@@ -28,10 +28,11 @@ class Rect:
     def corners(self) -> list[Point]:
         """The four corners, counter-clockwise."""
         (ux, uy), (vx, vy) = self.axes()
-        return [
-            (self.cx + a * self.hx * ux + b * self.hy * vx, self.cy + a * self.hx * uy + b * self.hy * vy)
-            for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))
-        ]
+        out = []
+        for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+            du, dv = a * self.hx, b * self.hy
+            out.append((self.cx + du * ux + dv * vx, self.cy + du * uy + dv * vy))
+        return out
 
     def to_local(self, x: float, y: float) -> Point:
         """A world point in the rectangle's own frame."""

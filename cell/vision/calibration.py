@@ -91,9 +91,32 @@ def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | Non
     ok, corners = cv2.findChessboardCorners(img, pattern, flags=flags)
     if not ok:
         return None
+    # the refinement window must stay inside the squares around a corner: a window that
+    # reaches the next corners (foreshortened squares of tilted views) biases it
+    grid = corners.reshape(pattern[1], pattern[0], 2)
+    spacing = min(
+        float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()),
+        float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+    )
+    half = int(np.clip(0.35 * spacing, 3, 7))
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 60, 1e-4)
-    corners = cv2.cornerSubPix(img, corners, (11, 11), (-1, -1), criteria)
+    corners = cv2.cornerSubPix(img, corners, (half, half), (-1, -1), criteria)
     return corners.reshape(-1, 2)
+
+
+def planar_residual_px(corners: np.ndarray, pattern: tuple[int, int]) -> float:
+    """Largest distance (px) of a corner from the best homography of the flat board.
+
+    A view whose corners a shadow edge or an occluder dragged off shows up here; lens
+    distortion of the small board adds only a little.
+    """
+    obj = board_points(pattern, 1.0)[:, :2]
+    pts = np.asarray(corners, np.float64).reshape(-1, 2)
+    H, _ = cv2.findHomography(obj, pts, 0)
+    if H is None:
+        return math.inf
+    fit = cv2.perspectiveTransform(obj.reshape(-1, 1, 2), H).reshape(-1, 2)
+    return float(np.linalg.norm(fit - pts, axis=1).max())
 
 
 def _rt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -114,7 +137,9 @@ def calibrate(
     obj = board_points(pattern, square)
     objs = [obj] * len(corners)
     imgs = [c.reshape(-1, 1, 2).astype(np.float32) for c in corners]
-    flags = cv2.CALIB_FIX_K3
+    # radial k1, k2 only: the decentring terms trade off against the principal point and
+    # a small board does not pin them down
+    flags = cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
         objs, imgs, image_size, None, None, flags=flags
     )

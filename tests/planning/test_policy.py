@@ -1,0 +1,161 @@
+"""The next-pick policy: standing grasp yaw, pick order, waiting, case 5, JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from typing import Any
+
+import pytest
+
+from cell.planning import (
+    Case,
+    Obs,
+    PlanParams,
+    evaluate_pellet,
+    pick_order_report,
+    plan_next_pick,
+)
+from cell.planning.policy import choose
+from tests.planning.scene import CU, PARAMS, at, slant, sleeping, standing
+
+
+def _closing_deg(closing_yaw: float) -> float:
+    return round(math.degrees(closing_yaw)) % 180
+
+
+@pytest.mark.parametrize(("neighbour", "closing"), [((0.035, 0.0), 90), ((0.0, 0.035), 0),
+                                                     ((-0.0247, 0.0247), 45)])
+def test_standing_grasp_turns_its_fingers_away_from_a_close_neighbour(
+        neighbour: tuple[float, float], closing: int) -> None:
+    scene = [standing(0.0, 0.0), standing(*neighbour)]
+    ev = evaluate_pellet(0, scene, PARAMS)
+    assert _closing_deg(ev.frame.closing_yaw) == closing
+    assert ev.case is Case.C2A and ev.hurdles == ()  # the neighbour is beyond an end
+
+
+def test_standing_grasp_with_room_is_case_1_and_keeps_clear() -> None:
+    scene = [standing(0.0, 0.0), standing(0.06, 0.0)]
+    ev = evaluate_pellet(0, scene, PARAMS)
+    assert ev.case is Case.C1 and _closing_deg(ev.frame.closing_yaw) == 90
+
+
+@pytest.mark.parametrize("yaw", [0.0, math.radians(37), math.radians(120)])
+def test_lying_grasp_closes_across_the_axis_and_path_rotates(yaw: float) -> None:
+    p = (0.02, 0.01)
+    scene = [sleeping(*p, yaw), standing(*at(p, yaw, CU, 0.0), score=0.5)]  # blocks end 1
+    plan, reasons = plan_next_pick(scene, PARAMS)
+    assert plan is not None and plan.index == 0 and plan.case == "2a"
+    assert plan.grasp.yaw == pytest.approx(yaw)
+    assert plan.grasp.closing_yaw == pytest.approx((yaw + math.pi / 2) % math.pi)
+    assert plan.grasp.z == pytest.approx(PARAMS.min_grasp_z)
+    assert [w.section for w in plan.path] == [3]
+    assert (plan.path[0].x, plan.path[0].y) == pytest.approx(at(p, yaw, -CU, 0.0))
+    assert plan.waypoints[-1].section == 0
+    assert (plan.waypoints[-1].x, plan.waypoints[-1].y) == pytest.approx(p)
+    assert reasons == []  # the other one is pickable, only later
+
+
+def _scene() -> list[Obs]:
+    return [
+        sleeping(-0.05, 0.055, 0.0, score=0.90),  # 0: isolated, case 1
+        standing(0.055, 0.055, score=0.92),  # 1: isolated, case 1, standing
+        sleeping(0.04, -0.055, 0.0, score=0.99),  # 2: touching 3 side by side: 2b, 1 push
+        sleeping(0.04, -0.035, 0.0, score=0.99),  # 3
+        sleeping(-0.06, -0.045, math.pi / 2, score=0.99),  # 4: slant 5 leans on it
+        slant(-0.035, -0.045, 0.0, 0.4, score=0.95, rise_yaw=math.pi),  # 5: case 2a
+    ]
+
+
+def test_pick_order_on_a_small_scene() -> None:
+    report = pick_order_report(_scene(), PARAMS)
+    order = [r.index for r in report if r.rank is not None]
+    # no pushes first (standing before lying at equal score, direct before a slide),
+    # then the pushing ones; the pellet under the slant one waits
+    assert order == [1, 0, 5, 3, 2]
+    by_index = {r.index: r for r in report}
+    assert by_index[4].rank is None and by_index[4].waiting_for == (5,)
+    assert by_index[4].pickable and "waits" in by_index[4].reason
+    assert by_index[2].case == "2b" and by_index[2].hurdles == (3,)
+    assert by_index[5].case == "2a" and by_index[5].hurdles == ()
+    assert by_index[0].case == "1" and by_index[1].case == "1"
+    json.dumps([r.to_json() for r in report])
+    plan, reasons = plan_next_pick(_scene(), PARAMS)
+    assert plan is not None and plan.index == 1 and plan.path == ()
+    assert plan.grasp.z == pytest.approx(PARAMS.length / 2)
+    assert len(reasons) == 1 and "pellet 4" in reasons[0]
+
+
+def test_pellet_is_picked_once_the_slant_one_is_gone() -> None:
+    scene = _scene()[4:5]  # the pellet that was under the slant one, alone
+    plan, _ = plan_next_pick(scene, PARAMS)
+    assert plan is not None and plan.index == 0 and plan.case == "1"
+
+
+def test_only_case_5_left_returns_none_with_reasons() -> None:
+    # a centre pellet boxed in on all four sides by its neighbours ...
+    cross = [sleeping(0.0, 0.0, 0.0), sleeping(0.045, 0.0, 0.0), sleeping(-0.045, 0.0, 0.0),
+             sleeping(0.0, 0.025, 0.0), sleeping(0.0, -0.025, 0.0)]
+    report = {r.index: r for r in pick_order_report(cross, PARAMS)}
+    assert report[0].case == "5" and report[0].rank is None and not report[0].pickable
+    plan, _ = plan_next_pick(cross, PARAMS)
+    assert plan is not None and plan.index != 0
+    # ... and a tray so small that every section of every pellet is in the rim
+    tight = PlanParams(tray_size=0.05)
+    plan, reasons = plan_next_pick([sleeping(0.0, 0.0, 0.0), standing(0.012, 0.012)], tight)
+    assert plan is None
+    assert len(reasons) == 2 and all("case 5" in r and "must not be picked" in r for r in reasons)
+    assert plan_next_pick([], PARAMS) == (None, [])
+
+
+def test_bus_json_goes_straight_in_and_the_plan_goes_straight_out() -> None:
+    pellets: list[dict[str, Any]] = [
+        {"state": "sleeping", "pixel": [1, 2], "position": [0.01, 0.0, 0.01], "yaw": 3.0,
+         "inclination": 0.0, "in_cluster": False, "method": "pca_svr", "score": 0.9},
+        {"state": "standing", "pixel": [5, 6], "position": [-0.08, 0.05, 0.02], "yaw": None,
+         "inclination": 1.5708, "in_cluster": False, "method": "hough", "score": 0.97},
+    ]
+    msg = {"frame_id": 3, "pellets": pellets}
+    plan, reasons = choose(pellets, PARAMS)
+    assert plan is not None and reasons == []
+    assert plan_next_pick(msg, PARAMS)[0] == plan
+    out = json.loads(json.dumps(plan.to_json()))
+    assert out["index"] == 1 and out["case"] == "1" and out["path"] == []
+    assert set(out["grasp"]) == {"x", "y", "z", "yaw", "closing_yaw", "quat"}
+    assert out["pushes"] == [] and out["pushing_case"] is False
+
+
+def test_bad_detection_names_the_field() -> None:
+    with pytest.raises(ValueError, match="state"):
+        plan_next_pick([{"state": "flying", "position": [0, 0, 0]}], PARAMS)
+    with pytest.raises(ValueError, match="yaw"):
+        plan_next_pick([{"state": "sleeping", "position": [0, 0, 0.01], "yaw": None}], PARAMS)
+
+
+def test_random_clutter_plans_are_consistent() -> None:
+    rng = random.Random(7)
+    half = PARAMS.tray_size / 2 - 0.02
+    for _ in range(5):
+        scene: list[Obs] = []
+        for _ in range(25):
+            x, y = rng.uniform(-half, half), rng.uniform(-half, half)
+            kind = rng.random()
+            if kind < 0.3:
+                scene.append(standing(x, y, score=rng.random()))
+            elif kind < 0.75:
+                scene.append(sleeping(x, y, rng.uniform(0, math.pi), score=rng.random()))
+            else:
+                scene.append(slant(x, y, rng.uniform(0, math.pi), rng.uniform(0.2, 1.2),
+                                   score=rng.random()))
+        plan, reasons = plan_next_pick(scene, PARAMS)
+        report = pick_order_report(scene, PARAMS)
+        assert len(report) == len(scene)
+        if plan is None:
+            assert len(reasons) == len(scene)
+            continue
+        assert report[0].index == plan.index and report[0].rank == 1
+        assert plan.case != "5" and plan.index not in plan.hurdles
+        assert len(reasons) == sum(r.rank is None for r in report)
+        for w in plan.waypoints:
+            assert abs(w.x) < PARAMS.tray_size / 2 and abs(w.y) < PARAMS.tray_size / 2
