@@ -46,7 +46,7 @@ def cmd_run(args: argparse.Namespace, cfg: CellConfig) -> int:
     from cell.launcher import main as run_main
 
     return run_main(cfg, _stop_on_signals(), args.config, _sets_from_flags(args), args.report,
-                    args.logs)
+                    args.logs, args.truth)
 
 
 def cmd_control(args: argparse.Namespace, cfg: CellConfig) -> int:
@@ -140,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the whole cell: sim, perception, controller (the main job)")
     _common(p)
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
-    p.add_argument("--logs", metavar="DIR", help="where the children's logs go (default: a temp dir)")
+    p.add_argument("--logs", metavar="DIR", help="children's logs (default: a temp dir)")
+    p.add_argument("--truth", metavar="FILE", help="sim only: save sim/truth at the end")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("control", help="run the cell controller (behaviour tree) on the bus")
@@ -194,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
-    p.add_argument("--raw", action="store_true", help="one line per sample instead of the live view")
+    p.add_argument("--raw", action="store_true", help="one line per sample, no live view")
     p.set_defaults(func=cmd_monitor)
     return parser
 

@@ -84,7 +84,7 @@ class Controller:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         prefix = keys.key(self.cfg.cell.id, f"{keys.ALIVE}/")
-        name = str(sample.key_expr)[len(prefix):]
+        name = str(sample.key_expr)[len(prefix) :]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(name)
@@ -105,13 +105,17 @@ class Controller:
         if text == self._last_text:
             return
         self._last_text = text
-        self._snapshots.put(encode({
-            "tick": self.tree.count,
-            "status": self.root.status.value,
-            "halted": halted,
-            "tree": tree_dict(self.root),
-            "text": text,
-        }))
+        self._snapshots.put(
+            encode(
+                {
+                    "tick": self.tree.count,
+                    "status": self.root.status.value,
+                    "halted": halted,
+                    "tree": tree_dict(self.root),
+                    "text": text,
+                }
+            )
+        )
 
     def _publish_metrics(self) -> None:
         self._metrics.put(encode(self.tracker.metrics(time.monotonic() - self._started)))

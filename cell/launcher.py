@@ -43,8 +43,9 @@ class Child:
         """(Re)start the process, appending its output to its log."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         out = self.log.open("ab")
-        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, env=env,
-                                     stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            self.args, stdout=out, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL
+        )
         out.close()
         logger.info("started %s (pid %d)", self.name, self.proc.pid)
 
@@ -60,8 +61,9 @@ class Child:
             self.proc.wait(timeout=5)
 
 
-def child_args(command: str, config: str | None, sets: list[str], endpoint: str,
-               peer_listen: list[str]) -> list[str]:
+def child_args(
+    command: str, config: str | None, sets: list[str], endpoint: str, peer_listen: list[str]
+) -> list[str]:
     """Arguments of a child: the same config, connected to the launcher's endpoint."""
     args = [sys.executable, "-m", "cell.cli", command]
     if config:
@@ -72,8 +74,15 @@ def child_args(command: str, config: str | None, sets: list[str], endpoint: str,
     return args + ["--set", f"bus.listen={peer}", "--set", f"bus.connect=[{json.dumps(endpoint)}]"]
 
 
-def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[str],
-         report: str | None, log_dir: str | None = None) -> int:
+def main(
+    cfg: CellConfig,
+    stop: threading.Event,
+    config: str | None,
+    sets: list[str],
+    report: str | None,
+    log_dir: str | None = None,
+    truth: str | None = None,
+) -> int:
     """Run the whole cell until the controller finishes; print a summary."""
     console = Console(stderr=False)
     logs = Path(log_dir or tempfile.mkdtemp(prefix="monopick-"))
@@ -82,11 +91,22 @@ def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[
     endpoint = cfg.bus.listen[0]
     with open_session(cfg.bus, listen=True) as session:
         children = {
-            "sim": Child("sim", child_args("sim", config, sets, endpoint, cfg.bus.peer_listen), logs / "sim.log"),
-            "perception": Child("perception", child_args("perception", config, sets, endpoint, cfg.bus.peer_listen),
-                                logs / "perception.log"),
-            "control": Child("control", child_args("control", config, sets, endpoint, cfg.bus.peer_listen)
-                             + ["--report", str(report_path)], logs / "control.log"),
+            "sim": Child(
+                "sim",
+                child_args("sim", config, sets, endpoint, cfg.bus.peer_listen),
+                logs / "sim.log",
+            ),
+            "perception": Child(
+                "perception",
+                child_args("perception", config, sets, endpoint, cfg.bus.peer_listen),
+                logs / "perception.log",
+            ),
+            "control": Child(
+                "control",
+                child_args("control", config, sets, endpoint, cfg.bus.peer_listen)
+                + ["--report", str(report_path)],
+                logs / "control.log",
+            ),
         }
         metrics: dict[str, Any] = {}
         lock = threading.Lock()
@@ -104,6 +124,8 @@ def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[
             child.start()
         code = _supervise(children, stop, metrics, lock, console, cfg)
         sub.undeclare()
+        if truth:
+            _save_truth(session, cfg, Path(truth))
         for name in ("control", "perception", "sim"):
             children[name].stop()
     console.print(f"logs: {logs}")
@@ -112,11 +134,24 @@ def main(cfg: CellConfig, stop: threading.Event, config: str | None, sets: list[
     return code
 
 
-def _supervise(children: dict[str, Child], stop: threading.Event, metrics: dict[str, Any],
-               lock: threading.Lock, console: Console, cfg: CellConfig) -> int:
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
-                        transient=False, disable=not console.is_terminal and bool(os.environ.get("CI")))
+def _supervise(
+    children: dict[str, Child],
+    stop: threading.Event,
+    metrics: dict[str, Any],
+    lock: threading.Lock,
+    console: Console,
+    cfg: CellConfig,
+) -> int:
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+        disable=not console.is_terminal and bool(os.environ.get("CI")),
+    )
     task = progress.add_task(f"placing ({cfg.placement.mode})", total=None, info="starting")
     code = 1
     with progress:
@@ -142,11 +177,26 @@ def _supervise(children: dict[str, Child], stop: threading.Event, metrics: dict[
                     child.start()
             with lock:
                 present, placed = metrics.get("present"), metrics.get("placed", 0)
-                info = f"retries {metrics.get('retries', 0)}  sim {metrics.get('sim_time_s', 0):.0f}s"
+                info = (
+                    f"retries {metrics.get('retries', 0)}  sim {metrics.get('sim_time_s', 0):.0f}s"
+                )
             if present:
                 progress.update(task, total=present, completed=placed, info=info)
             time.sleep(0.2)
     return code
+
+
+def _save_truth(session: Any, cfg: CellConfig, path: Path) -> None:
+    """Ground truth at the end of the run (sim only; for tests and benchmarks)."""
+    from cell.bus.client import request_json
+    from cell.bus.codec import BusError
+
+    try:
+        truth = request_json(session, keys.key(cfg.cell.id, keys.SIM_TRUTH), {}, timeout=10.0)
+    except BusError as exc:
+        logger.error("no sim/truth at the end of the run: %s", exc)
+        return
+    path.write_text(json.dumps(truth, indent=1))
 
 
 def _summary(console: Console, report: dict[str, Any], path: Path) -> None:
@@ -154,7 +204,13 @@ def _summary(console: Console, report: dict[str, Any], path: Path) -> None:
     table = Table(title=f"monopick run — placement: {report['placement']}")
     for col in ("present", "placed", "failed", "skipped", "sim time (s)", "wall time (s)"):
         table.add_column(col, justify="right")
-    table.add_row(str(t["present"]), str(t["placed"]), str(t["failed"]), str(t["skipped"]),
-                  f"{t['sim_time_s']:.1f}", f"{t['wall_time_s']:.1f}")
+    table.add_row(
+        str(t["present"]),
+        str(t["placed"]),
+        str(t["failed"]),
+        str(t["skipped"]),
+        f"{t['sim_time_s']:.1f}",
+        f"{t['wall_time_s']:.1f}",
+    )
     console.print(table)
     console.print(f"report: {path}")

@@ -56,12 +56,15 @@ class MoveRequest(Message):
     linear: bool = Field(False, description="straight-line Cartesian path (pose targets only)")
     speed: Annotated[float, Field(gt=0, le=1)] = 1.0
     record: bool = Field(False, description="reply with the commanded trajectory samples")
+    free_yaw: bool = Field(
+        False, description="the tool may turn about its own axis: the nearest reachable yaw is used"
+    )
 
     @model_validator(mode="after")
     def _one_target(self) -> MoveRequest:
         if (self.joints is None) == (self.pose is None):
             raise ValueError("give exactly one of 'joints' or 'pose'")
-        if self.linear and self.pose is None:
+        if (self.linear or self.free_yaw) and self.pose is None:
             raise ValueError("'linear' needs a 'pose' target")
         if self.pose is not None:
             norm = math.sqrt(sum(v * v for v in self.pose[3:]))

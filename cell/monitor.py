@@ -64,12 +64,14 @@ class View:
                 self.metrics = data
             elif key.endswith(keys.EVENTS):
                 stamp = time.strftime("%H:%M:%S", time.localtime(data.get("stamp", time.time())))
-                extra = {k: v for k, v in data.items() if k not in ("stamp", "kind", "path", "reasons")}
+                extra = {
+                    k: v for k, v in data.items() if k not in ("stamp", "kind", "path", "reasons")
+                }
                 self.events.appendleft(f"{stamp} {data.get('kind')} {json.dumps(extra)[:120]}")
 
     def on_alive(self, sample: zenoh.Sample, prefix: str) -> None:
         """Track liveliness tokens."""
-        name = str(sample.key_expr)[len(prefix):]
+        name = str(sample.key_expr)[len(prefix) :]
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(name)
@@ -82,25 +84,36 @@ class View:
             m, s = dict(self.metrics), dict(self.state)
             head = Table.grid(padding=(0, 2))
             head.add_row(
-                f"[bold]tree[/] {self.status}" + ("  [red bold]HALTED (e-stop)[/]" if self.halted else ""),
+                f"[bold]tree[/] {self.status}"
+                + ("  [red bold]HALTED (e-stop)[/]" if self.halted else ""),
                 f"[bold]placed[/] {m.get('placed', 0)}/{m.get('present', '?')}",
                 f"failed {m.get('failed', 0)}  skipped {m.get('skipped', 0)}",
                 f"retries {m.get('retries', 0)}",
                 f"sim {m.get('sim_time_s', 0)} s",
             )
             grip = s.get("gripper", {})
-            robot = Text(f"mode {s.get('mode', '?')}  tcp {[round(v, 3) for v in s.get('tcp', [])[:3]]}  "
-                         f"gripper {grip.get('width', 0):.3f} m {'holding' if grip.get('holding') else 'empty'}")
+            robot = Text(
+                f"mode {s.get('mode', '?')}  tcp {[round(v, 3) for v in s.get('tcp', [])[:3]]}  "
+                f"gripper {grip.get('width', 0):.3f} m "
+                f"{'holding' if grip.get('holding') else 'empty'}"
+            )
             peers = Text("peers: " + ", ".join(sorted(self.alive)) if self.alive else "peers: none")
             return Group(
-                head, robot, peers,
+                head,
+                robot,
+                peers,
                 Panel(Text(self.tree), title="behaviour tree"),
                 Panel(Text("\n".join(self.events) or "(no events yet)"), title="events"),
             )
 
 
-def main(cfg: CellConfig, stop: threading.Event, key: str = "**", duration: float = 0.0,
-         raw: bool = False) -> int:
+def main(
+    cfg: CellConfig,
+    stop: threading.Event,
+    key: str = "**",
+    duration: float = 0.0,
+    raw: bool = False,
+) -> int:
     """Live view (or, with `raw`, one line per sample) until stopped."""
     console = Console()
     deadline = time.monotonic() + duration if duration > 0 else float("inf")
@@ -117,8 +130,9 @@ def main(cfg: CellConfig, stop: threading.Event, key: str = "**", duration: floa
             return 0
         view = View()
         session.declare_subscriber(keys.key(cfg.cell.id, "**"), view.on_sample)
-        session.liveliness().declare_subscriber(prefix + "**", lambda s: view.on_alive(s, prefix),
-                                                history=True)
+        session.liveliness().declare_subscriber(
+            prefix + "**", lambda s: view.on_alive(s, prefix), history=True
+        )
         with Live(view.render(), console=console, refresh_per_second=4, screen=False) as live:
             while not stop.is_set() and time.monotonic() < deadline:
                 live.update(view.render())

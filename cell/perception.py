@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -11,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from cell.bus import keys
 from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
@@ -54,6 +56,22 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
         logger.warning("no orientation model at %s: isolated pellets fall back to SVD", path)
         return None
     return OrientationModel.load(path)
+
+
+EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z")
+
+
+def _check_extra(extra: dict[str, Any]) -> None:
+    """Refuse request fields beside the FrameHeader that have the wrong type."""
+    if "camera" in extra and not isinstance(extra["camera"], dict):
+        raise BusError("invalid", "camera: expected an object {K, dist?, T_world_camera}")
+    if "regions" in extra and not isinstance(extra["regions"], list):
+        raise BusError("invalid", "regions: expected a list of {contour: [[u, v], ...]}")
+    if "save_overlay" in extra and not isinstance(extra["save_overlay"], bool):
+        raise BusError("invalid", "save_overlay: expected true or false")
+    top_z = extra.get("top_z", 0.0)
+    if isinstance(top_z, bool) or not isinstance(top_z, int | float) or not math.isfinite(top_z):
+        raise BusError("invalid", "top_z: expected a finite number (m)")
 
 
 class Frame:
@@ -132,16 +150,19 @@ class PerceptionWorker:
         self._token.undeclare()
 
     def _serve(self, service: str, query: zenoh.Query) -> None:
+        """Answer one query; every query gets exactly one JSON reply, errors included."""
         try:
             frame = self.decode(query)
-            reply = self._handlers[service](frame)
+            body = encode(self._handlers[service](frame))
         except BusError as exc:
-            reply = exc.reply()
+            body = encode(exc.reply())
         except Exception as exc:  # keep serving; say what went wrong
             logger.exception("%s failed", service)
-            reply = error_reply("internal", f"{type(exc).__name__}: {exc}")
-        query.reply(query.key_expr, encode(reply), encoding=JSON)
-        query.drop()
+            body = encode(error_reply("internal", f"{type(exc).__name__}: {exc}"))
+        try:
+            query.reply(query.key_expr, body, encoding=JSON)
+        finally:
+            query.drop()
 
     # -- decoding --------------------------------------------------------------------------
     def decode(self, query: zenoh.Query) -> Frame:
@@ -151,16 +172,18 @@ class PerceptionWorker:
                 "missing_header", "a frame request needs the FrameHeader JSON as attachment"
             )
         raw = decode_object(query.attachment.to_bytes())
-        extra: dict[str, Any] = {
-            k: raw.pop(k) for k in ("camera", "regions", "save_overlay", "top_z") if k in raw
-        }
+        extra: dict[str, Any] = {k: raw.pop(k) for k in EXTRA_FIELDS if k in raw}
+        _check_extra(extra)
         try:
             header = FrameHeader.model_validate(raw)
-        except Exception as exc:
-            raise BusError(
-                "invalid", f"FrameHeader: {exc}".splitlines()[0] + " " + str(exc).splitlines()[-1]
-            ) from exc
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) or "header"
+            code = "missing_field" if err["type"] == "missing" else "invalid"
+            raise BusError(code, f"FrameHeader.{loc}: {err['msg']}") from exc
         data = query.payload.to_bytes() if query.payload is not None else b""
+        if not data:
+            raise BusError("bad_frame", "empty payload: a frame request carries rgb8 pixels")
         expected = header.width * header.height * 3
         if len(data) != expected:
             raise BusError(
@@ -176,12 +199,14 @@ class PerceptionWorker:
         if override is not None:
             try:
                 K = np.asarray(override["K"], np.float64).reshape(3, 3)
-                dist = np.asarray(override.get("dist", [0, 0, 0, 0, 0]), np.float64)
+                dist = np.asarray(override.get("dist", [0, 0, 0, 0, 0]), np.float64).reshape(-1)
                 T = np.asarray(override["T_world_camera"], np.float64).reshape(4, 4)
-            except (KeyError, TypeError, ValueError) as exc:
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
                 raise BusError(
                     "invalid", f"camera: needs K [9] and T_world_camera [16] ({exc})"
                 ) from exc
+            if len(dist) not in (0, 4, 5, 8, 12, 14):
+                raise BusError("invalid", f"camera.dist: {len(dist)} numbers (OpenCV: 4, 5, 8...)")
             if not (
                 np.all(np.isfinite(K)) and np.all(np.isfinite(T)) and np.all(np.isfinite(dist))
             ):

@@ -52,8 +52,17 @@ class Tracker:
         live = [t for t in self.tracks if t.result == "pending"]
         ids = [-1] * len(detections)
         if live and detections:
-            D = np.array([[math.hypot(d["position"][0] - t.position[0], d["position"][1] - t.position[1])
-                           for t in live] for d in detections])
+            D = np.array(
+                [
+                    [
+                        math.hypot(
+                            d["position"][0] - t.position[0], d["position"][1] - t.position[1]
+                        )
+                        for t in live
+                    ]
+                    for d in detections
+                ]
+            )
             rows, cols = linear_sum_assignment(D)
             for r, c in zip(rows, cols, strict=True):
                 if D[r, c] <= MATCH_GATE_M:
@@ -76,7 +85,11 @@ class Tracker:
     def on_event(self, event: dict[str, Any], bb: Any = None) -> None:
         """Update the tracks from one event."""
         kind = event["kind"]
-        t = self.tracks[self.current] if self.current is not None and self.current < len(self.tracks) else None
+        t = (
+            self.tracks[self.current]
+            if self.current is not None and self.current < len(self.tracks)
+            else None
+        )
         if kind == "pick.started":
             self.current = int(event["track"])
             t = self.tracks[self.current]
@@ -99,7 +112,10 @@ class Tracker:
         elif kind == "stuck":
             for tr in self.tracks:
                 if tr.result == "pending":
-                    tr.result, tr.detail = "skipped", "surrounded on all sides (Algorithm 3, case 5)"
+                    tr.result, tr.detail = (
+                        "skipped",
+                        "surrounded on all sides (Algorithm 3, case 5)",
+                    )
         elif kind == "done":
             for tr in self.tracks:
                 if tr.result == "pending":
@@ -134,7 +150,9 @@ class Tracker:
             "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
             "wall_time_s": round(wall_s, 3),
             "cycle_time_s": round(float(np.mean(placed_times)), 3) if placed_times else None,
-            "perception_ms": round(float(np.median(self.perception_ms)), 2) if self.perception_ms else None,
+            "perception_ms": round(float(np.median(self.perception_ms)), 2)
+            if self.perception_ms
+            else None,
         }
 
     def report(self) -> dict[str, Any]:
@@ -150,7 +168,9 @@ class Tracker:
             "placement": self.cfg.placement.custom or self.cfg.placement.mode,
             "pellets": pellets,
             "totals": {
-                "present": c["present"], "placed": c["placed"], "failed": c["failed"] + c["pending"],
+                "present": c["present"],
+                "placed": c["placed"],
+                "failed": c["failed"] + c["pending"],
                 "skipped": c["skipped"],
                 "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
                 "wall_time_s": round(time.monotonic() - self.wall_start, 3),

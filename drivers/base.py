@@ -55,7 +55,7 @@ class Robot(Device):
 
     @abstractmethod
     def begin_move_pose(self, pose: Sequence[float] | np.ndarray, linear: bool = False,
-                        speed: float = 1.0) -> float:
+                        speed: float = 1.0, free_yaw: bool = False) -> float:
         """Start a move of the TCP to [x, y, z, qx, qy, qz, qw]; returns the planned duration."""
 
     @abstractmethod

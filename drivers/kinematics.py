@@ -36,7 +36,8 @@ class Kinematics:
         self.upper = np.asarray(cfg.robot.max_position, dtype=float)
         n = p.getNumJoints(self.body, physicsClientId=self.client)
         self._movable = [
-            j for j in range(n)
+            j
+            for j in range(n)
             if p.getJointInfo(self.body, j, physicsClientId=self.client)[2] != p.JOINT_FIXED
         ]
         self._fingers = np.full(len(self._movable) - ARM_JOINTS, cfg.robot.gripper_max_width / 2)
@@ -56,8 +57,9 @@ class Kinematics:
                 p.resetJointState(self.body, j, fingers, physicsClientId=self.client)
 
     def _link_pose(self, link: int) -> np.ndarray:
-        st = p.getLinkState(self.body, link, computeForwardKinematics=True,
-                            physicsClientId=self.client)
+        st = p.getLinkState(
+            self.body, link, computeForwardKinematics=True, physicsClientId=self.client
+        )
         T = np.eye(4)
         T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
         T[:3, 3] = st[4]
@@ -72,8 +74,15 @@ class Kinematics:
         """6x7 geometric Jacobian (linear over angular, world frame) of `frame` at q."""
         full = [*map(float, q), *self._fingers]
         zeros = [0.0] * len(full)
-        lin, ang = p.calculateJacobian(self.body, getattr(self.links, frame), [0, 0, 0], full,
-                                       zeros, zeros, physicsClientId=self.client)
+        lin, ang = p.calculateJacobian(
+            self.body,
+            getattr(self.links, frame),
+            [0, 0, 0],
+            full,
+            zeros,
+            zeros,
+            physicsClientId=self.client,
+        )
         return np.vstack([np.asarray(lin)[:, :ARM_JOINTS], np.asarray(ang)[:, :ARM_JOINTS]])
 
     # -- limits and collisions ---------------------------------------------------------------
@@ -87,7 +96,8 @@ class Kinematics:
         c, b = self.client, self.body
         lk = self.links
         has_shape = [-1] + [
-            j for j in range(p.getNumJoints(b, physicsClientId=c))
+            j
+            for j in range(p.getNumJoints(b, physicsClientId=c))
             if p.getCollisionShapeData(b, j, physicsClientId=c)
         ]
         hand = {lk.palm, lk.camera}  # rigid with link 7 through the flange
@@ -113,12 +123,19 @@ class Kinematics:
         return [pr for pr in pairs if pr not in touching]
 
     def _pair_distance(self, pair: tuple[int, int], margin: float) -> float | None:
-        pts = p.getClosestPoints(self.body, self.body, margin, linkIndexA=pair[0],
-                                 linkIndexB=pair[1], physicsClientId=self.client)
+        pts = p.getClosestPoints(
+            self.body,
+            self.body,
+            margin,
+            linkIndexA=pair[0],
+            linkIndexB=pair[1],
+            physicsClientId=self.client,
+        )
         return min(pt[8] for pt in pts) if pts else None
 
-    def self_collision(self, q: Sequence[float] | np.ndarray,
-                       gripper_width: float | None = None) -> list[tuple[str, str]]:
+    def self_collision(
+        self, q: Sequence[float] | np.ndarray, gripper_width: float | None = None
+    ) -> list[tuple[str, str]]:
         """Names of link pairs closer than the margin at q (empty: collision-free)."""
         half = None if gripper_width is None else gripper_width / 2
         self._set(q, half)
@@ -132,9 +149,14 @@ class Kinematics:
         return p.getJointInfo(self.body, link, physicsClientId=self.client)[12].decode()
 
     # -- inverse kinematics ------------------------------------------------------------------
-    def ik(self, target: np.ndarray, seed: Sequence[float] | np.ndarray,
-           frame: str = "tcp", accept: Callable[[np.ndarray], bool] | None = None,
-           extra_seeds: Sequence[Sequence[float]] = ()) -> np.ndarray:
+    def ik(
+        self,
+        target: np.ndarray,
+        seed: Sequence[float] | np.ndarray,
+        frame: str = "tcp",
+        accept: Callable[[np.ndarray], bool] | None = None,
+        extra_seeds: Sequence[Sequence[float]] = (),
+    ) -> np.ndarray:
         """Joint positions reaching the 4x4 `target` pose of `frame`, closest to `seed`.
 
         With `accept`, solutions it rejects (e.g. self-colliding ones) are passed over and
@@ -156,10 +178,15 @@ class Kinematics:
                 break
         if not candidates:
             if rejected:
-                raise MotionError("self_collision", "every joint solution reaching the pose makes "
-                                  "the arm hit itself")
-            raise MotionError("unreachable", "no joint solution reaches the pose within "
-                              f"{IK_POS_TOL * 1e3:.1f} mm / {math.degrees(IK_ROT_TOL):.1f} deg")
+                raise MotionError(
+                    "self_collision",
+                    "every joint solution reaching the pose makes the arm hit itself",
+                )
+            raise MotionError(
+                "unreachable",
+                "no joint solution reaches the pose within "
+                f"{IK_POS_TOL * 1e3:.1f} mm / {math.degrees(IK_ROT_TOL):.1f} deg",
+            )
         return min(candidates, key=lambda q: float(np.sum((q - seed_q) ** 2)))
 
     def _seeds(self, target: np.ndarray, seed: np.ndarray, frame: str) -> list[np.ndarray]:
@@ -184,11 +211,17 @@ class Kinematics:
         for _ in range(4):
             self._set(q, float(self._fingers[0]))
             sol = p.calculateInverseKinematics(
-                self.body, link, list(target[:3, 3]), list(quat),
+                self.body,
+                link,
+                list(target[:3, 3]),
+                list(quat),
                 lowerLimits=[*self.lower, 0.0, 0.0][: len(self._movable)],
                 upperLimits=[*self.upper, *self._fingers][: len(self._movable)],
-                jointRanges=ranges, restPoses=[*start, *self._fingers],
-                maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self.client,
+                jointRanges=ranges,
+                restPoses=[*start, *self._fingers],
+                maxNumIterations=100,
+                residualThreshold=1e-6,
+                physicsClientId=self.client,
             )
             q = np.clip(np.asarray(sol[:ARM_JOINTS]), self.lower, self.upper)
             dp, dr = pose_error(self.fk(q, frame), target)
@@ -201,9 +234,15 @@ class Kinematics:
         dp, dr = pose_error(self.fk(q, frame), target)
         return q if dp < IK_POS_TOL and dr < IK_ROT_TOL and self.within_limits(q) else None
 
-    def refine(self, target: np.ndarray, q0: Sequence[float] | np.ndarray, frame: str = "tcp",
-               tol: float = 5e-8, iterations: int = 12, limit_margin: float = 0.0
-               ) -> np.ndarray | None:
+    def refine(
+        self,
+        target: np.ndarray,
+        q0: Sequence[float] | np.ndarray,
+        frame: str = "tcp",
+        tol: float = 5e-8,
+        iterations: int = 12,
+        limit_margin: float = 0.0,
+    ) -> np.ndarray | None:
         """Damped least-squares Newton from q0 to the target pose (minimal joint motion).
 
         Joints at a limit are frozen while the step would push them out; with
@@ -213,8 +252,9 @@ class Kinematics:
         best, best_err = q, math.inf
         for _ in range(iterations):
             T = self.fk(q, frame)
-            err = np.concatenate([target[:3, 3] - T[:3, 3],
-                                  T[:3, :3] @ rotation_log(T[:3, :3].T @ target[:3, :3])])
+            err = np.concatenate(
+                [target[:3, 3] - T[:3, 3], T[:3, :3] @ rotation_log(T[:3, :3].T @ target[:3, :3])]
+            )
             norm = float(np.linalg.norm(err))
             if norm >= best_err and norm < 1e-6:
                 break  # at pybullet's numeric floor
@@ -226,8 +266,9 @@ class Kinematics:
         dp, dr = pose_error(self.fk(best, frame), target)
         return best if dp < IK_POS_TOL and dr < IK_ROT_TOL else None
 
-    def _step(self, q: np.ndarray, err: np.ndarray, norm: float, frame: str,
-              limit_margin: float) -> np.ndarray:
+    def _step(
+        self, q: np.ndarray, err: np.ndarray, norm: float, frame: str, limit_margin: float
+    ) -> np.ndarray:
         """One Newton step with joints at their limits frozen, plus limit avoidance."""
         J = self.jacobian(q, frame)
         lam = 1e-8 if norm < 1e-2 else 1e-4

@@ -180,7 +180,7 @@ class SimPeer:
             self.robot.begin_move_joints(np.asarray(req.joints), req.speed)
         else:
             assert req.pose is not None
-            self.robot.begin_move_pose(np.asarray(req.pose), req.linear, req.speed)
+            self.robot.begin_move_pose(np.asarray(req.pose), req.linear, req.speed, req.free_yaw)
         self._action = _Action("move", query, req.record, self.world.sim_time)
 
     def _on_gripper(self, query: zenoh.Query) -> None:

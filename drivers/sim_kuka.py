@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -86,8 +87,9 @@ class SimKuka(Robot):
             raise MotionError("not_connected", "the world has no robot (reset it with load_kuka)")
         self.body = self.world.robot.body
         self.links = robot_links(self.world.client, self.body)
-        self.gripper = SimGripper(self.world.client, self.body, self.links.fingers,
-                                  self.cfg.robot, self.world.dt)
+        self.gripper = SimGripper(
+            self.world.client, self.body, self.links.fingers, self.cfg.robot, self.world.dt
+        )
         q, _ = self._measured()
         self._cmd = (q, np.zeros(7), np.zeros(7))
         self._setpoints, self._index, self._log = None, 0, []
@@ -151,8 +153,12 @@ class SimKuka(Robot):
 
     def camera_pose_true(self) -> np.ndarray:
         """True OpenCV camera pose in the world (flange x mount), for rendering only."""
-        st = p.getLinkState(self.body, self.links.camera, computeForwardKinematics=True,
-                            physicsClientId=self.world.client)
+        st = p.getLinkState(
+            self.body,
+            self.links.camera,
+            computeForwardKinematics=True,
+            physicsClientId=self.world.client,
+        )
         T = np.eye(4)
         T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
         T[:3, 3] = st[4]
@@ -164,8 +170,10 @@ class SimKuka(Robot):
         if not self._log:
             z = np.zeros((0, 7))
             return np.zeros(0), z, z, z
-        return (np.array([r[0] for r in self._log]),
-                *(np.array([r[i] for r in self._log]) for i in (1, 2, 3)))  # type: ignore[return-value]
+        return (
+            np.array([r[0] for r in self._log]),
+            *(np.array([r[i] for r in self._log]) for i in (1, 2, 3)),
+        )  # type: ignore[return-value]
 
     def last_trajectory_dict(self) -> dict[str, list[Any]]:
         """`last_trajectory` as JSON-ready lists {t, q, qd, qdd}."""
@@ -185,8 +193,11 @@ class SimKuka(Robot):
         ws = self.cfg.robot.workspace
         xyz = T[:3, 3]
         if np.any(xyz < np.asarray(ws.min) - 1e-9) or np.any(xyz > np.asarray(ws.max) + 1e-9):
-            raise MotionError("outside_workspace", f"{what} TCP {np.round(xyz, 4).tolist()} "
-                              f"outside the workspace box {ws.min}..{ws.max}")
+            raise MotionError(
+                "outside_workspace",
+                f"{what} TCP {np.round(xyz, 4).tolist()} "
+                f"outside the workspace box {ws.min}..{ws.max}",
+            )
 
     def _check_collision(self, kin: Kinematics, q: np.ndarray, what: str) -> None:
         assert self.gripper is not None
@@ -194,8 +205,9 @@ class SimKuka(Robot):
         if hits:
             raise MotionError("self_collision", f"{what} collides: {hits[0][0]} with {hits[0][1]}")
 
-    def _validate_path(self, kin: Kinematics, qs: np.ndarray,
-                       poses: Sequence[np.ndarray] | None = None) -> None:
+    def _validate_path(
+        self, kin: Kinematics, qs: np.ndarray, poses: Sequence[np.ndarray] | None = None
+    ) -> None:
         """Limits, workspace (every sample) and self-collision (every few samples) of a path."""
         check_positions(qs, self.limits, "trajectory")
         for i in range(1, len(qs)):
@@ -224,20 +236,54 @@ class SimKuka(Robot):
         logger.debug("joint move %.3f s", traj.duration)
         return self._start(samples)
 
-    def begin_move_pose(self, pose: Sequence[float] | np.ndarray, linear: bool = False,
-                        speed: float = 1.0) -> float:
-        """Validate and start a TCP move (joint-interpolated or straight line); returns duration."""
-        kin = self._ready()
+    def begin_move_pose(
+        self,
+        pose: Sequence[float] | np.ndarray,
+        linear: bool = False,
+        speed: float = 1.0,
+        free_yaw: bool = False,
+    ) -> float:
+        """Validate and start a TCP move (joint-interpolated or straight line); returns duration.
+
+        With `free_yaw` the tool may turn about its own axis (a symmetric tool and part):
+        the yaw nearest the current one that can be reached is used.
+        """
+        if not free_yaw:
+            return self._move_pose(_parse_pose(pose), linear, speed)
         T = _parse_pose(pose)
+        now = self._ready().fk(self._cmd[0])
+        spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
+        last: MotionError | None = None
+        for off in sorted(np.radians(np.arange(-180, 180, 30)), key=lambda a: abs(_wrap(a - spin))):
+            c, s_ = math.cos(off), math.sin(off)
+            Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            Tc = T.copy()
+            Tc[:3, :3] = T[:3, :3] @ Rz
+            try:
+                return self._move_pose(Tc, linear, speed)
+            except MotionError as exc:
+                if exc.code in ("invalid", "estop", "outside_workspace"):
+                    raise
+                last = exc
+        assert last is not None
+        raise last
+
+    def _move_pose(self, T: np.ndarray, linear: bool, speed: float) -> float:
+        kin = self._ready()
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
-            q = kin.ik(T, self._cmd[0], accept=lambda q: not kin.self_collision(q),
-                       extra_seeds=[self.cfg.robot.home])
+            q = kin.ik(
+                T,
+                self._cmd[0],
+                accept=lambda q: not kin.self_collision(q),
+                extra_seeds=[self.cfg.robot.home],
+            )
             return self.begin_move_joints(q, speed)
         T0 = kin.fk(self._cmd[0])
-        traj, poses = plan_linear_move(T0, T, self._cmd[0], kin.refine, self.limits,
-                                       self.linear_limits, speed, self.world.dt)
+        traj, poses = plan_linear_move(
+            T0, T, self._cmd[0], kin.refine, self.limits, self.linear_limits, speed, self.world.dt
+        )
         samples = (np.arange(len(traj.q)) * self.world.dt, traj.q, traj.qd, traj.qdd)
         self._validate_path(kin, traj.q, poses)
         return self._start(samples)
@@ -264,8 +310,9 @@ class SimKuka(Robot):
             t, bq, bqd, bqdd = brake.sample_all(self.world.dt)
             t0 = self._log[-1][0] if self._log else 0.0
             # Drop the first brake sample: it equals the last commanded setpoint.
-            self._setpoints = (t[1:] + t0, bq[1:], bqd[1:], bqdd[1:]) if len(t) > 1 else (
-                t + t0, bq, bqd, bqdd)
+            self._setpoints = (
+                (t[1:] + t0, bq[1:], bqd[1:], bqdd[1:]) if len(t) > 1 else (t + t0, bq, bqd, bqdd)
+            )
             self._index, self._after_end = 0, 0.0
             self.motion_error = MotionError("estop", f"motion stopped by e-stop {reason}".strip())
             logger.warning("e-stop while moving: braking in %.3f s", brake.duration)
@@ -302,23 +349,31 @@ class SimKuka(Robot):
         if self._setpoints is not None and self._index >= len(self._setpoints[0]):
             self._after_end += self.world.dt
             q_meas, qd_meas = self._measured()
-            settled = (np.max(np.abs(q_meas - self._cmd[0])) < self.cfg.robot.settle_tolerance
-                       and np.max(np.abs(qd_meas)) < 1e-2)
+            settled = (
+                np.max(np.abs(q_meas - self._cmd[0])) < self.cfg.robot.settle_tolerance
+                and np.max(np.abs(qd_meas)) < 1e-2
+            )
             if settled or self._after_end >= SETTLE_TIMEOUT:
                 if not settled:
                     logger.warning("arm did not settle within %.1f s", SETTLE_TIMEOUT)
                     self.fault = True
-                    self.motion_error = MotionError("fault", "the arm did not reach the target "
-                                                    "(blocked?)")
+                    self.motion_error = MotionError(
+                        "fault", "the arm did not reach the target (blocked?)"
+                    )
                 self._setpoints = None
         return not self.busy
 
     def _apply_arm(self) -> None:
         q, qd, _ = self._cmd
         p.setJointMotorControlArray(
-            self.body, list(self.links.arm), p.POSITION_CONTROL, targetPositions=list(q),
-            targetVelocities=list(qd), forces=[ARM_FORCE] * 7,
-            positionGains=[POSITION_GAIN] * 7, velocityGains=[VELOCITY_GAIN] * 7,
+            self.body,
+            list(self.links.arm),
+            p.POSITION_CONTROL,
+            targetPositions=list(q),
+            targetVelocities=list(qd),
+            forces=[ARM_FORCE] * 7,
+            positionGains=[POSITION_GAIN] * 7,
+            velocityGains=[VELOCITY_GAIN] * 7,
             physicsClientId=self.world.client,
         )
 
@@ -342,3 +397,8 @@ def _parse_pose(pose: Sequence[float] | np.ndarray) -> np.ndarray:
     if np.linalg.norm(a[3:]) < 1e-6:
         raise MotionError("invalid", "pose quaternion has zero norm")
     return pose_to_matrix(a)
+
+
+def _wrap(a: float) -> float:
+    """An angle wrapped into (-π, π]."""
+    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -61,7 +61,7 @@ class Context:
             self.events(kind, **fields)
 
 
-class Failure(Exception):
+class Failure(Exception):  # noqa: N818 (a stage failure, not a programming error)
     """A stage cannot go on; code and message go to the blackboard's /errors."""
 
     def __init__(self, code: str, message: str) -> None:

@@ -70,5 +70,7 @@ class Calibrate(py_trees.behaviour.Behaviour):
             self.bb.set("/errors/stage", self.name)
             self.feedback_message = f"calibration failed: {self._result}"
             return Status.FAILURE
-        self.bb.set("/cell/calibration", {"rms_px": self._result.rms_px, "views": self._result.views})
+        self.bb.set(
+            "/cell/calibration", {"rms_px": self._result.rms_px, "views": self._result.views}
+        )
         return Status.SUCCESS

@@ -21,8 +21,17 @@ from scipy.spatial.transform import Rotation
 from cell.config import CellConfig
 from cell.geometry import view_tcp
 from trees.common import (
-    APPROACH_DZ, DESCENT_SPEED, SAFE_Z, STANDING_GRIP_DOWN, Compute, Condition, Emit, base_yaw, down,
+    APPROACH_DZ,
+    DESCENT_SPEED,
+    SAFE_Z,
+    STANDING_GRIP_DOWN,
+    Compute,
+    Condition,
+    Emit,
+    base_yaw,
+    down,
     get,
+    view,
 )
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Pose, Segment
@@ -68,8 +77,11 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         tool = R[:, 2]
         place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
         above = place + np.array([0, 0, APPROACH_DZ]) - tool * 0.02
-        return [down(cx, cy, max(SAFE_Z, top + 0.12), yaw), _pose(above, R),
-                _pose(place, R, linear=True, speed=DESCENT_SPEED)]
+        return [
+            down(cx, cy, max(SAFE_Z, top + 0.12), yaw),
+            _pose(above, R),
+            _pose(place, R, linear=True, speed=DESCENT_SPEED),
+        ]
 
     def retreat(bb: Any) -> list[dict[str, Any]]:
         held = bb.get("/plan/held")
@@ -80,19 +92,36 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         return [_pose(back, R, linear=True), _pose(back + [0, 0, 0.08], R, linear=True)]
 
     def look(bb: Any) -> list[dict[str, Any]]:
-        return [{"pose": view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05)}]
+        return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
 
     def regrasp(bb: Any) -> list[dict[str, Any]]:
         g = bb.get("/plan/regrasp")
-        return [down(g["x"], g["y"], g["z"] + APPROACH_DZ, g["yaw"]),
-                down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED)]
+        free = bool(g.get("upright"))
+        return [
+            down(g["x"], g["y"], g["z"] + APPROACH_DZ, g["yaw"], free_yaw=free),
+            down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED, free_yaw=free),
+        ]
 
     def lift(bb: Any) -> list[dict[str, Any]]:
         g = bb.get("/plan/regrasp")
-        return [down(g["x"], g["y"], max(SAFE_Z, top + 0.12), g["yaw"], linear=True)]
+        return [
+            down(
+                g["x"],
+                g["y"],
+                max(SAFE_Z, top + 0.12),
+                g["yaw"],
+                linear=True,
+                free_yaw=bool(g.get("upright")),
+            )
+        ]
 
-    return {"to_pedestal": to_pedestal, "retreat": retreat, "look": look, "regrasp": regrasp,
-            "lift": lift}
+    return {
+        "to_pedestal": to_pedestal,
+        "retreat": retreat,
+        "look": look,
+        "regrasp": regrasp,
+        "lift": lift,
+    }
 
 
 def decide_regrasp(cfg: CellConfig) -> Any:
@@ -102,18 +131,27 @@ def decide_regrasp(cfg: CellConfig) -> Any:
     L, d = cfg.pellet.length, cfg.pellet.diameter
 
     def fn(bb: Any) -> str | None:
-        dets = [p for p in get(bb, "/perception/detections", []) if np.hypot(p["position"][0] - cx, p["position"][1] - cy) < 0.07]
+        dets = [
+            p
+            for p in get(bb, "/perception/detections", [])
+            if np.hypot(p["position"][0] - cx, p["position"][1] - cy) < 0.07
+        ]
         if not dets:
             return "changeover_lost: no pellet seen on the change-over pedestal"
         p = min(dets, key=lambda q: np.hypot(q["position"][0] - cx, q["position"][1] - cy))
         x, y = p["position"][:2]
         if p["state"] == "standing":
             yaw = base_yaw(cfg, cx, cy)
-            bb.set("/plan/regrasp", {"x": x, "y": y, "z": top + L - STANDING_GRIP_DOWN, "yaw": yaw, "upright": True})
+            bb.set(
+                "/plan/regrasp",
+                {"x": x, "y": y, "z": top + L - STANDING_GRIP_DOWN, "yaw": yaw, "upright": True},
+            )
             bb.set("/plan/held", {"upright": True, "incl": math.pi / 2, "sign": 1.0})
         else:
             yaw = float(p["yaw"] or 0.0)
-            bb.set("/plan/regrasp", {"x": x, "y": y, "z": top + d / 2, "yaw": yaw, "upright": False})
+            bb.set(
+                "/plan/regrasp", {"x": x, "y": y, "z": top + d / 2, "yaw": yaw, "upright": False}
+            )
             bb.set("/plan/held", {"upright": False, "incl": 0.0, "sign": 1.0})
         return None
 
@@ -122,31 +160,50 @@ def decide_regrasp(cfg: CellConfig) -> Any:
 
 def _upright(bb: Any) -> str | None:
     held = get(bb, "/plan/held", {})
-    return None if held.get("upright") else "changeover_lying: the pellet lay down on the pedestal; trying again"
+    return (
+        None
+        if held.get("upright")
+        else "changeover_lying: the pellet lay down on the pedestal; trying again"
+    )
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """ChangeOver: skipped for pellets already held upright."""
     t = make_targets(cfg)
     force = cfg.robot.gripper_default_force
-    attempt = py_trees.composites.Sequence("ChangeOverAttempt", memory=True, children=[
-        Moves("ToPedestal", t["to_pedestal"], reads=("/plan/held",)),
-        Gripper("Release", "open"),
-        Moves("Retreat", t["retreat"], reads=("/plan/held",)),
-        Moves("LookAtPedestal", t["look"]),
-        Capture("CapturePedestal", view="changeover"),
-        Segment("SegmentPedestal"),
-        Pose("PosePedestal"),
-        Compute("DecideRegrasp", decide_regrasp(cfg), reads=("/perception/detections",),
-                writes=("/plan/regrasp", "/plan/held")),
-        Moves("Regrasp", t["regrasp"], reads=("/plan/regrasp",)),
-        Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
-        Moves("LiftFromPedestal", t["lift"], reads=("/plan/regrasp",)),
-        Compute("HeldUpright", _upright, reads=("/plan/held",)),
-        Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),
-    ])
-    return py_trees.composites.Selector("ChangeOver", memory=True, children=[
-        Condition("AlreadyUpright", lambda bb: bool(get(bb, "/plan/held", {}).get("upright")),
-                  reads=("/plan/held",)),
-        py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
-    ])
+    attempt = py_trees.composites.Sequence(
+        "ChangeOverAttempt",
+        memory=True,
+        children=[
+            Moves("ToPedestal", t["to_pedestal"], reads=("/plan/held",)),
+            Gripper("Release", "open"),
+            Moves("Retreat", t["retreat"], reads=("/plan/held",)),
+            Moves("LookAtPedestal", t["look"]),
+            Capture("CapturePedestal", view="changeover"),
+            Segment("SegmentPedestal"),
+            Pose("PosePedestal"),
+            Compute(
+                "DecideRegrasp",
+                decide_regrasp(cfg),
+                reads=("/perception/detections",),
+                writes=("/plan/regrasp", "/plan/held"),
+            ),
+            Moves("Regrasp", t["regrasp"], reads=("/plan/regrasp",)),
+            Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
+            Moves("LiftFromPedestal", t["lift"], reads=("/plan/regrasp",)),
+            Compute("HeldUpright", _upright, reads=("/plan/held",)),
+            Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),
+        ],
+    )
+    return py_trees.composites.Selector(
+        "ChangeOver",
+        memory=True,
+        children=[
+            Condition(
+                "AlreadyUpright",
+                lambda bb: bool(get(bb, "/plan/held", {}).get("upright")),
+                reads=("/plan/held",),
+            ),
+            py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
+        ],
+    )

@@ -24,21 +24,45 @@ def base_yaw(cfg: CellConfig, x: float, y: float) -> float:
     return math.atan2(y - by, x - bx)
 
 
-def down(x: float, y: float, z: float, yaw: float, linear: bool = False, speed: float = 1.0) -> dict[str, Any]:
-    """A robot/move body: the TCP straight down at (x, y, z) with a yaw."""
+def down(
+    x: float,
+    y: float,
+    z: float,
+    yaw: float,
+    linear: bool = False,
+    speed: float = 1.0,
+    free_yaw: bool = False,
+) -> dict[str, Any]:
+    """A robot/move body: the TCP straight down at (x, y, z) with a yaw.
+
+    `free_yaw` lets the driver turn the tool about its axis to reach (an upright pellet,
+    or a camera view, does not care).
+    """
     body: dict[str, Any] = {"pose": tool_down(x, y, z, yaw)}
     if linear:
         body["linear"] = True
     if speed < 1.0:
         body["speed"] = speed
+    if free_yaw:
+        body["free_yaw"] = True
     return body
+
+
+def view(pose: list[float]) -> dict[str, Any]:
+    """A robot/move body to a camera view (the camera may turn about its axis)."""
+    return {"pose": pose, "free_yaw": True}
 
 
 class Compute(py_trees.behaviour.Behaviour):
     """A pure step on the blackboard (no bus): `fn(bb)` returns None, or an error message."""
 
-    def __init__(self, name: str, fn: Callable[[Any], str | None], reads: tuple[str, ...] = (),
-                 writes: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        name: str,
+        fn: Callable[[Any], str | None],
+        reads: tuple[str, ...] = (),
+        writes: tuple[str, ...] = (),
+    ) -> None:
         super().__init__(name)
         self.fn = fn
         self.bb = self.attach_blackboard_client(name=name)
@@ -85,8 +109,13 @@ class Condition(py_trees.behaviour.Behaviour):
 class Emit(py_trees.behaviour.Behaviour):
     """Publishes an event built from the blackboard, then succeeds."""
 
-    def __init__(self, name: str, kind: str, fields: Callable[[Any], dict[str, Any]],
-                 reads: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        name: str,
+        kind: str,
+        fields: Callable[[Any], dict[str, Any]],
+        reads: tuple[str, ...] = (),
+    ) -> None:
         super().__init__(name)
         self.kind = kind
         self.fields = fields

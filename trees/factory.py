@@ -10,7 +10,7 @@ from cell.config import CellConfig
 from cell.geometry import view_tcp
 from trees import changeover, pick, placement
 from trees.calibrate import Calibrate
-from trees.common import Compute, Condition, get
+from trees.common import Compute, Condition, get, view
 from trees.loop import UntilClear, WaitForPeers
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Pose, Segment
@@ -22,7 +22,7 @@ def _home(cfg: CellConfig) -> Any:
 
 
 def _view(cfg: CellConfig) -> Any:
-    return lambda bb: [{"pose": view_tcp(cfg, 0.0, 0.0)}]
+    return lambda bb: [view(view_tcp(cfg, 0.0, 0.0))]
 
 
 def _clear_or_stuck(bb: Any) -> bool:
@@ -31,36 +31,55 @@ def _clear_or_stuck(bb: Any) -> bool:
 
 def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """One pick cycle: capture → segment → pose → plan → push → pick → change over → place."""
-    work = py_trees.composites.Sequence("PickAndPlace", memory=True, children=[
-        pick.create(cfg),
-        changeover.create(cfg),
-        placement.create(cfg),
-        Compute("Verify", finish_cycle, reads=("/plan/pick", "/robot/holding"),
-                writes=("/cell/placed",)),
-    ])
-    act = py_trees.composites.Selector("PickOrDone", memory=True, children=[
-        Condition("ClearOrStuck", _clear_or_stuck, reads=("/cell/clear", "/cell/stuck")),
-        work,
-    ])
-    return py_trees.composites.Sequence("Cycle", memory=True, children=[
-        WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
-        Moves("ToPickView", _view(cfg)),
-        Capture("Capture", view="pick_area"),
-        Segment("Segment"),
-        Pose("Pose"),
-        PlanPick("Plan", cfg),
-        act,
-    ])
+    work = py_trees.composites.Sequence(
+        "PickAndPlace",
+        memory=True,
+        children=[
+            pick.create(cfg),
+            changeover.create(cfg),
+            placement.create(cfg),
+            Compute(
+                "Verify",
+                finish_cycle,
+                reads=("/plan/pick", "/robot/holding"),
+                writes=("/cell/placed",),
+            ),
+        ],
+    )
+    act = py_trees.composites.Selector(
+        "PickOrDone",
+        memory=True,
+        children=[
+            Condition("ClearOrStuck", _clear_or_stuck, reads=("/cell/clear", "/cell/stuck")),
+            work,
+        ],
+    )
+    return py_trees.composites.Sequence(
+        "Cycle",
+        memory=True,
+        children=[
+            WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
+            Moves("ToPickView", _view(cfg)),
+            Capture("Capture", view="pick_area"),
+            Segment("Segment"),
+            Pose("Pose"),
+            PlanPick("Plan", cfg),
+            act,
+        ],
+    )
 
 
 def create_root(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """The cell's tree: calibrate once, then cycles until the pick area is clear."""
-    return py_trees.composites.Sequence("Cell", memory=True, children=[
-        WaitForPeers("DriverUp", ["driver"], cfg.tree.timeout_s),
-        Gripper("OpenAtStart", "open"),
-        Moves("Home", _home(cfg)),
-        Calibrate("Calibrate"),
-        UntilClear("UntilClear", create_cycle(cfg), cfg.tree.retries),
-        Moves("HomeAtEnd", _home(cfg)),
-    ])
-
+    return py_trees.composites.Sequence(
+        "Cell",
+        memory=True,
+        children=[
+            WaitForPeers("DriverUp", ["driver"], cfg.tree.timeout_s),
+            Gripper("OpenAtStart", "open"),
+            Moves("Home", _home(cfg)),
+            Calibrate("Calibrate"),
+            UntilClear("UntilClear", create_cycle(cfg), cfg.tree.retries),
+            Moves("HomeAtEnd", _home(cfg)),
+        ],
+    )

@@ -31,7 +31,13 @@ class UntilClear(py_trees.decorators.Decorator):
         self.failures = 0
         self.ctx: Context | None = None
         self.bb = self.attach_blackboard_client(name=name)
-        for key in ("/cell/clear", "/cell/stuck", "/errors/code", "/errors/message", "/errors/stage"):
+        for key in (
+            "/cell/clear",
+            "/cell/stuck",
+            "/errors/code",
+            "/errors/message",
+            "/errors/stage",
+        ):
             self.bb.register_key(key, access=Access.READ)
         self.bb.register_key("/cell/cycles", access=Access.WRITE)
         self.bb.register_key("/cell/retries", access=Access.WRITE)
@@ -64,13 +70,23 @@ class UntilClear(py_trees.decorators.Decorator):
         if self.failures > self.retries:
             self.feedback_message = f"gave up after {self.failures} failed cycles: {stage}: {code}"
             if self.ctx is not None:
-                self.ctx.emit("error", stage=stage, code="retries_exhausted",
-                              message=f"{self.failures} failed cycles in a row; last {code}: {message}")
+                self.ctx.emit(
+                    "error",
+                    stage=stage,
+                    code="retries_exhausted",
+                    message=f"{self.failures} failed cycles in a row; last {code}: {message}",
+                )
             return Status.FAILURE
         self.feedback_message = f"retry {self.failures}/{self.retries} after {stage}: {code}"
         if self.ctx is not None:
-            self.ctx.emit("retry", attempt=self.failures, of=self.retries, stage=stage, code=code,
-                          message=message)
+            self.ctx.emit(
+                "retry",
+                attempt=self.failures,
+                of=self.retries,
+                stage=stage,
+                code=code,
+                message=message,
+            )
         return Status.RUNNING
 
 

@@ -44,7 +44,10 @@ class Moves(BusAction):
 
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
-        self.bb.set("/robot/last_move_s", float(self.bb.get("/robot/last_move_s")) + float(body.get("duration", 0.0)))
+        self.bb.set(
+            "/robot/last_move_s",
+            float(self.bb.get("/robot/last_move_s")) + float(body.get("duration", 0.0)),
+        )
         return self._next() if self._queue else None
 
     def _next(self) -> Request:
@@ -58,8 +61,13 @@ class Moves(BusAction):
 class Gripper(BusAction):
     """Opens, or closes with a force; `expect_holding` makes an empty close a failure."""
 
-    def __init__(self, name: str, command: str, force: float | None = None,
-                 expect_holding: bool | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        command: str,
+        force: float | None = None,
+        expect_holding: bool | None = None,
+    ) -> None:
         super().__init__(name)
         self.command = command
         self.force = force
@@ -78,7 +86,9 @@ class Gripper(BusAction):
         holding = bool(body.get("holding"))
         self.bb.set("/robot/holding", holding)
         if self.expect_holding is True and not holding:
-            raise Failure("grasp_failed", f"the gripper closed on nothing (width {body.get('width')})")
+            raise Failure(
+                "grasp_failed", f"the gripper closed on nothing (width {body.get('width')})"
+            )
         if self.expect_holding is False and holding:
             raise Failure("still_holding", "the gripper still holds something")
         return None

@@ -49,8 +49,9 @@ class Segment(BusAction):
         self.bb.register_key("segment_ms", access=Access.WRITE)
 
     def first_request(self) -> Request:
-        return Request(keys.PERCEPTION_SEGMENT, self.bb.frame, encode(self.bb.header),
-                       PERCEPTION_TIMEOUT_S)
+        return Request(
+            keys.PERCEPTION_SEGMENT, self.bb.frame, encode(self.bb.header), PERCEPTION_TIMEOUT_S
+        )
 
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
@@ -95,8 +96,9 @@ class Holes(BusAction):
         self.bb.register_key("holes", access=Access.WRITE)
 
     def first_request(self) -> Request:
-        return Request(keys.PERCEPTION_HOLES, self.bb.frame, encode(self.bb.header),
-                       PERCEPTION_TIMEOUT_S)
+        return Request(
+            keys.PERCEPTION_HOLES, self.bb.frame, encode(self.bb.header), PERCEPTION_TIMEOUT_S
+        )
 
     def on_reply(self, reply: Reply) -> Request | None:
         holes = (reply.body or {}).get("holes", [])

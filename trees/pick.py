@@ -49,17 +49,31 @@ def lift_targets(bb: Any) -> list[dict[str, Any]]:
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """PushHurdles → Pick."""
     force = cfg.robot.gripper_default_force
-    push = py_trees.composites.Sequence("PushHurdles", memory=True, children=[
-        Gripper("OpenGripper", "open"),
-        Moves("Approach", approach_targets, reads=("/plan/pick",)),
-        Emit("PushEvent", "push", lambda bb: {"case": get(bb, "/plan/pick", {}).get("case"),
-                                              "path": get(bb, "/plan/pick", {}).get("path")},
-             reads=("/plan/pick",)),
-        Moves("Sweep", push_targets, reads=("/plan/pick",)),
-    ])
-    pick = py_trees.composites.Sequence("Pick", memory=True, children=[
-        Gripper("Close", "close", force=force, expect_holding=True),
-        Moves("Lift", lift_targets, reads=("/plan/pick",)),
-        Gripper("StillHolding", "close", force=force, expect_holding=True),
-    ])
+    push = py_trees.composites.Sequence(
+        "PushHurdles",
+        memory=True,
+        children=[
+            Gripper("OpenGripper", "open"),
+            Moves("Approach", approach_targets, reads=("/plan/pick",)),
+            Emit(
+                "PushEvent",
+                "push",
+                lambda bb: {
+                    "case": get(bb, "/plan/pick", {}).get("case"),
+                    "path": get(bb, "/plan/pick", {}).get("path"),
+                },
+                reads=("/plan/pick",),
+            ),
+            Moves("Sweep", push_targets, reads=("/plan/pick",)),
+        ],
+    )
+    pick = py_trees.composites.Sequence(
+        "Pick",
+        memory=True,
+        children=[
+            Gripper("Close", "close", force=force, expect_holding=True),
+            Moves("Lift", lift_targets, reads=("/plan/pick",)),
+            Gripper("StillHolding", "close", force=force, expect_holding=True),
+        ],
+    )
     return py_trees.composites.Sequence("PushAndPick", memory=True, children=[push, pick])

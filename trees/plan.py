@@ -45,8 +45,16 @@ class PlanPick(py_trees.behaviour.Behaviour):
         self.ctx: Any = None
         self.bb = self.attach_blackboard_client(name=name)
         self.bb.register_key("/perception/detections", access=Access.READ)
-        for key in ("/plan/pick", "/plan/held", "/cell/clear", "/cell/stuck", "/cell/stuck_reasons",
-                    "/errors/code", "/errors/message", "/errors/stage"):
+        for key in (
+            "/plan/pick",
+            "/plan/held",
+            "/cell/clear",
+            "/cell/stuck",
+            "/cell/stuck_reasons",
+            "/errors/code",
+            "/errors/message",
+            "/errors/stage",
+        ):
             self.bb.register_key(key, access=Access.WRITE)
         self.bb.set("/cell/clear", False)
         self.bb.set("/cell/stuck", False)
@@ -58,7 +66,11 @@ class PlanPick(py_trees.behaviour.Behaviour):
     def update(self) -> Status:
         """Plan once per cycle."""
         dets = [d for d in get(self.bb, "/perception/detections", []) if in_pick_area(self.cfg, d)]
-        ids = self.ctx.tracker.observe(dets) if self.ctx and self.ctx.tracker else list(range(len(dets)))
+        ids = (
+            self.ctx.tracker.observe(dets)
+            if self.ctx and self.ctx.tracker
+            else list(range(len(dets)))
+        )
         if not dets:
             self.bb.set("/cell/clear", True)
             self.feedback_message = "pick area clear"
@@ -86,9 +98,15 @@ class PlanPick(py_trees.behaviour.Behaviour):
         self.bb.set("/plan/held", held_from(target, yaw))
         self.feedback_message = f"{target['state']} pellet, case {pick['case']}"
         if self.ctx:
-            self.ctx.emit("pick.started", track=ids[pick["index"]], state=target["state"],
-                          case=pick["case"], position=target["position"],
-                          pushes=len(pick["pushes"]), reason=pick.get("reason", ""))
+            self.ctx.emit(
+                "pick.started",
+                track=ids[pick["index"]],
+                state=target["state"],
+                case=pick["case"],
+                position=target["position"],
+                pushes=len(pick["pushes"]),
+                reason=pick.get("reason", ""),
+            )
         return Status.SUCCESS
 
 
@@ -104,8 +122,15 @@ def plan_dict(plan: Any, dets: list[dict[str, Any]]) -> dict[str, Any]:
     yaw = fold_yaw(float(g["closing_yaw"]) - math.pi / 2)
     grasp = {"x": float(g["x"]), "y": float(g["y"]), "z": float(g["z"]), "yaw": yaw}
     path = [[float(w["xy"][0]), float(w["xy"][1])] for w in d.get("path", [])]
-    return {"index": index, "target": dets[index], "case": d["case"], "grasp": grasp,
-            "path": path, "pushes": list(d.get("hurdles", [])), "reason": d.get("reason", "")}
+    return {
+        "index": index,
+        "target": dets[index],
+        "case": d["case"],
+        "grasp": grasp,
+        "path": path,
+        "pushes": list(d.get("hurdles", [])),
+        "reason": d.get("reason", ""),
+    }
 
 
 def finish_cycle(bb: Any) -> str | None:

@@ -16,6 +16,13 @@ nearer end e, then in to the centre: s -> corner(s, e) -> e -> 0, i.e. 2->5->3, 
 and with our mirrored corners 2->7->1, 4->8->1 when 1 is the nearer end. If the nearer
 end or its corner is in the rim (walls cannot be pushed) the farther end is used; if both
 are, there is no path.
+
+Case 3b: the paper's parenthesis "(if (2&4), then nearer->center)" is copied from 3c; its
+path text says "Center of the detected pellet", which we follow (the long sides, where the
+fingers go down, are free).
+
+Walls: a section reaching into the tray's rim is occupied for the classification but is
+never a place to come down in or push through.
 """
 
 from __future__ import annotations
@@ -103,7 +110,7 @@ def swept_sections(sections: tuple[int, ...]) -> tuple[int, ...]:
     """Sections the fingers travel through after coming down (an end -> 0 leg sweeps 2, 4)."""
     if len(sections) < 2:
         return ()
-    out = [s for s in sections[1:-1]]
+    out = list(sections[1:-1])
     out += [s for s in LONG_EDGES if s not in out]
     return tuple(out)
 

@@ -85,7 +85,7 @@ class Evaluation:
             text += f"; path {route}"
         if self.hurdles:
             text += f"; pushes pellets {list(self.hurdles)}"
-        if self.blocked:
+        if self.blocked and self.case is not Case.C5:
             text += f"; not pickable: {self.blocked}"
         return text
 

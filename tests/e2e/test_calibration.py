@@ -1,4 +1,4 @@
-"""Calibration acceptance: `cell calibrate` over the bus against `cell sim`, checked with sim/truth."""
+"""Calibration acceptance: `cell calibrate` over the bus against `cell sim`, checked by truth."""
 
 from __future__ import annotations
 

@@ -19,10 +19,14 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     z = BIN_WALL_TOP + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:
-        return [down(x, y, z, base_yaw(cfg, x, y))]
+        return [down(x, y, z, base_yaw(cfg, x, y), free_yaw=True)]
 
-    return py_trees.composites.Sequence("PlaceInBin", memory=True, children=[
-        Moves("OverBin", over_bin),
-        Gripper("Drop", "open", expect_holding=False),
-        Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
-    ])
+    return py_trees.composites.Sequence(
+        "PlaceInBin",
+        memory=True,
+        children=[
+            Moves("OverBin", over_bin),
+            Gripper("Drop", "open", expect_holding=False),
+            Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
+        ],
+    )

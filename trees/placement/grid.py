@@ -9,7 +9,14 @@ from py_trees.common import Access, Status
 
 from cell.config import CellConfig
 from trees.common import (
-    APPROACH_DZ, DESCENT_SPEED, SAFE_Z, STANDING_GRIP_DOWN, Compute, Emit, down, get,
+    APPROACH_DZ,
+    DESCENT_SPEED,
+    SAFE_Z,
+    STANDING_GRIP_DOWN,
+    Compute,
+    Emit,
+    down,
+    get,
 )
 from trees.motion import Gripper, Moves
 
@@ -60,22 +67,33 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     def targets(bb: Any) -> list[dict[str, Any]]:
         x, y = slot_xy(cfg, bb.get("/place/slot"))
         z = z_floor + L - STANDING_GRIP_DOWN + 0.002
-        return [down(x, y, z + APPROACH_DZ, 0.0), down(x, y, z, 0.0, linear=True, speed=DESCENT_SPEED)]
+        return [
+            down(x, y, z + APPROACH_DZ, 0.0, free_yaw=True),
+            down(x, y, z, 0.0, linear=True, speed=DESCENT_SPEED, free_yaw=True),
+        ]
 
     def up(bb: Any) -> list[dict[str, Any]]:
         x, y = slot_xy(cfg, bb.get("/place/slot"))
-        return [down(x, y, SAFE_Z, 0.0, linear=True)]
+        return [down(x, y, SAFE_Z, 0.0, linear=True, free_yaw=True)]
 
     def mark(bb: Any) -> str | None:
         bb.set("/place/filled", [*get(bb, "/place/filled", []), bb.get("/place/slot")])
         return None
 
-    return py_trees.composites.Sequence("PlaceInGrid", memory=True, children=[
-        NextSlot("NextSlot", cfg),
-        Moves("IntoPocket", targets, reads=("/place/slot",)),
-        Gripper("Release", "open", expect_holding=False),
-        Moves("Up", up, reads=("/place/slot",)),
-        Compute("MarkFilled", mark, reads=("/place/slot",), writes=("/place/filled",)),
-        Emit("PlacedEvent", "place.done", lambda bb: {"mode": "grid", "slot": bb.get("/place/slot")},
-             reads=("/place/slot",)),
-    ])
+    return py_trees.composites.Sequence(
+        "PlaceInGrid",
+        memory=True,
+        children=[
+            NextSlot("NextSlot", cfg),
+            Moves("IntoPocket", targets, reads=("/place/slot",)),
+            Gripper("Release", "open", expect_holding=False),
+            Moves("Up", up, reads=("/place/slot",)),
+            Compute("MarkFilled", mark, reads=("/place/slot",), writes=("/place/filled",)),
+            Emit(
+                "PlacedEvent",
+                "place.done",
+                lambda bb: {"mode": "grid", "slot": bb.get("/place/slot")},
+                reads=("/place/slot",),
+            ),
+        ],
+    )
