@@ -80,7 +80,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         return [
             down(cx, cy, max(SAFE_Z, top + 0.12), yaw),
             _pose(above, R),
-            _pose(place, R, linear=True, speed=DESCENT_SPEED),
+            _pose(place, R, speed=DESCENT_SPEED),  # a short joint move: no wrist singularity
         ]
 
     def retreat(bb: Any) -> list[dict[str, Any]]:
@@ -89,7 +89,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         R = place_orientation(held, yaw)
         place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
         back = place - R[:, 2] * RETREAT
-        return [_pose(back, R, linear=True), _pose(back + [0, 0, 0.08], R, linear=True)]
+        return [_pose(back, R, speed=DESCENT_SPEED), _pose(back + [0, 0, 0.08], R)]
 
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]

@@ -49,8 +49,12 @@ def down(
 
 
 def view(pose: list[float]) -> dict[str, Any]:
-    """A robot/move body to a camera view (the camera may turn about its axis)."""
-    return {"pose": pose, "free_yaw": True}
+    """A robot/move body to a camera view.
+
+    Not `free_yaw`: the camera sits beside the tool axis, so turning about that axis
+    would swing the view away.
+    """
+    return {"pose": pose}
 
 
 class Compute(py_trees.behaviour.Behaviour):

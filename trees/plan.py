@@ -65,7 +65,9 @@ class PlanPick(py_trees.behaviour.Behaviour):
 
     def update(self) -> Status:
         """Plan once per cycle."""
-        dets = [d for d in get(self.bb, "/perception/detections", []) if in_pick_area(self.cfg, d)]
+        seen = get(self.bb, "/perception/detections", [])
+        dets = [d for d in seen if in_pick_area(self.cfg, d)]
+        logger.info("plan: %d detections, %d in the pick area", len(seen), len(dets))
         ids = (
             self.ctx.tracker.observe(dets)
             if self.ctx and self.ctx.tracker

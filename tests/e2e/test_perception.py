@@ -1,0 +1,217 @@
+"""`cell perception` as a separate process beside `cell sim`: detect, segment, overlay, errors."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+from scipy.optimize import linear_sum_assignment
+
+from cell.bus.client import request, request_json, wait_alive
+from cell.bus.codec import decode_object, encode
+from cell.config import load_config
+from cell.geometry import pose7, tcp_for_camera
+from sim.render import capture_pose
+from tests.e2e.conftest import ROOT, Cell, start_cell, stop_cell
+
+pytestmark = pytest.mark.e2e
+logger = logging.getLogger(__name__)
+
+CELL_ID = "perc"
+
+
+@dataclass
+class Shot:
+    """One captured frame with its header and the sim's true camera."""
+
+    pixels: bytes
+    header: dict[str, Any]
+    camera: dict[str, Any]
+    truth: list[dict[str, Any]]
+
+    def attachment(self, **extra: Any) -> bytes:
+        """The FrameHeader with the true camera as override, plus extra fields."""
+        return encode({**self.header, "camera": self.camera, **extra})
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
+    """`cell sim` with a few seeded pellets and one `cell perception` worker beside it."""
+    tmp = tmp_path_factory.mktemp("perception")
+    sim = start_cell(tmp, "sim", "sim.pellets=5", "sim.seed=2", cell_id=CELL_ID)
+    log = tmp / "perception.log"
+    args = [
+        sys.executable, "-m", "cell.cli", "perception",
+        "--set", f"cell.id={json.dumps(CELL_ID)}",
+        "--set", "bus.listen=[]",
+        "--set", f"bus.connect=[{json.dumps(sim.endpoint)}]",
+        # no calibration file: the worker must answer from the camera override only
+        "--set", f"perception.calibration_path={json.dumps(str(tmp / 'none.json'))}",
+        "--set", f"perception.overlay_dir={json.dumps(str(tmp / 'overlays'))}",
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    worker = subprocess.Popen(
+        args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env
+    )
+    try:
+        if not wait_alive(sim.session, sim.key("alive/perception/0"), timeout=60):
+            raise RuntimeError(f"perception worker never came up; log:\n{log.read_text()[-3000:]}")
+        yield sim
+    finally:
+        worker.terminate()
+        try:
+            worker.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            worker.kill()
+            worker.wait(timeout=5)
+        stop_cell(sim)
+
+
+@pytest.fixture(scope="module")
+def shot(cell: Cell) -> Shot:
+    """A frame from the capture pose over the pick area and the truth at that moment."""
+    cfg = load_config(sets=[f"cell.id={json.dumps(CELL_ID)}"])
+    tcp = pose7(tcp_for_camera(cfg, capture_pose(cfg)))
+    assert request_json(cell.session, cell.key("robot/move"), {"pose": tcp}, timeout=60)["ok"]
+    raw = request(cell.session, cell.key("camera/capture"))
+    assert raw.attachment is not None
+    header = decode_object(raw.attachment)
+    truth = request_json(cell.session, cell.key("sim/truth"), {})
+    camera = {"K": truth["camera"]["K"], "dist": [0.0] * 5,
+              "T_world_camera": truth["camera"]["T_world_camera"]}
+    pellets = [t for t in truth["pellets"] if t["location"] == "pick_area"]
+    return Shot(raw.payload, header, camera, pellets)
+
+
+def ask(
+    cell: Cell, service: str, payload: bytes | None, attachment: bytes | None
+) -> dict[str, Any]:
+    """One perception request; the reply is always a JSON object."""
+    raw = request(cell.session, cell.key(f"perception/{service}"), payload, attachment, timeout=30)
+    return decode_object(raw.payload)
+
+
+class OverlayWatch:
+    """Keeps the last overlay PNG published on perception/overlay."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.png: bytes | None = None
+        self.frame_id: int | None = None
+        self.arrived = threading.Event()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        self.png = sample.payload.to_bytes()
+        if sample.attachment is not None:
+            self.frame_id = decode_object(sample.attachment.to_bytes()).get("frame_id")
+        self.arrived.set()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def test_detect_matches_truth_and_publishes_overlay(cell: Cell, shot: Shot) -> None:
+    watch = OverlayWatch(cell.session, cell.key("perception/overlay"))
+    try:
+        reply = ask(cell, "detect", shot.pixels, shot.attachment())
+        assert watch.arrived.wait(10), "no overlay published"
+    finally:
+        watch.close()
+    assert "error" not in reply, reply
+    assert reply["frame_id"] == shot.header["frame_id"]
+    assert reply["timing_ms"] > 0 and set(reply["stages_ms"]) == {"segment", "pose"}
+    found = np.array([d["position"] for d in reply["pellets"]])
+    true = np.array([t["position"] for t in shot.truth])
+    assert len(found) >= len(true) - 1, (len(found), len(true))
+    cost = np.linalg.norm(found[:, None, :2] - true[None, :, :2], axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    errors_mm = 1000 * cost[rows, cols]
+    logger.info("detect: %d found, %d true, errors %s mm", len(found), len(true),
+                errors_mm.round(2))
+    assert np.median(errors_mm) < 4.0, errors_mm
+    assert (errors_mm < 8.0).sum() >= len(true) - 1, errors_mm
+    assert watch.png is not None and watch.frame_id == shot.header["frame_id"]
+    image = cv2.imdecode(np.frombuffer(watch.png, np.uint8), cv2.IMREAD_COLOR)
+    assert image is not None and image.shape == (shot.header["height"], shot.header["width"], 3)
+
+
+def test_segment_returns_regions_with_contours(cell: Cell, shot: Shot) -> None:
+    reply = ask(cell, "segment", shot.pixels, shot.attachment())
+    assert "error" not in reply, reply
+    assert reply["frame_id"] == shot.header["frame_id"] and reply["timing_ms"] > 0
+    assert reply["regions"], "no regions"
+    for region in reply["regions"]:
+        contour = np.asarray(region["contour"])
+        assert contour.ndim == 2 and contour.shape[1] == 2 and len(contour) >= 3
+        assert region["area_px"] > 0 and isinstance(region["cluster"], bool)
+
+
+def test_pose_reuses_sent_regions(cell: Cell, shot: Shot) -> None:
+    seg = ask(cell, "segment", shot.pixels, shot.attachment())
+    reply = ask(cell, "pose", shot.pixels, shot.attachment(regions=seg["regions"]))
+    assert "error" not in reply, reply
+    assert len(reply["pellets"]) >= len(shot.truth) - 1
+
+
+def _header(shot: Shot, **changes: Any) -> dict[str, Any]:
+    header = {**shot.header, "camera": shot.camera}
+    header.update(changes)
+    return {k: v for k, v in header.items() if v is not None}
+
+
+BAD = {
+    "no attachment": ("detect", "pixels", None, "missing_header"),
+    "attachment not JSON": ("detect", "pixels", b"{frame_id: 1", "malformed"),
+    "attachment a JSON array": ("detect", "pixels", b"[1, 2, 3]", "malformed"),
+    "header without frame_id": ("detect", "pixels", {"frame_id": None}, "missing_field"),
+    "NaN in T_world_flange": ("detect", "pixels", "nan", "malformed"),
+    "size not the payload's": ("detect", "pixels", {"width": 320, "height": 240}, "bad_frame"),
+    "empty payload": ("segment", "empty", {}, "bad_frame"),
+    "wrong encoding": ("detect", "pixels", {"encoding": "bgr8"}, "invalid"),
+    "K of 5 numbers": ("detect", "pixels", {"camera": {"K": [1, 2, 3, 4, 5],
+                                                        "T_world_camera": list(np.eye(4).flat)}},
+                       "invalid"),
+    "no calibration, no override": ("detect", "pixels", {"camera": None}, "no_calibration"),
+    "camera not an object": ("segment", "pixels", {"camera": [1, 2]}, "invalid"),
+    "top_z not a number": ("holes", "pixels", {"top_z": "high"}, "invalid"),
+    "regions not a list": ("pose", "pixels", {"regions": {"contour": []}}, "invalid"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_request_gets_structured_error(cell: Cell, shot: Shot, case: str) -> None:
+    service, payload_kind, att, code = BAD[case]
+    payload = {"pixels": shot.pixels, "empty": b""}[payload_kind]
+    if att == "nan":  # JSON with a bare NaN: not valid JSON, sent as raw bytes
+        text = encode(_header(shot)).decode()
+        flange = encode(shot.header["T_world_flange"]).decode()
+        attachment: bytes | None = text.replace(flange, "[NaN," + flange.split(",", 1)[1]).encode()
+        assert b"[NaN," in attachment
+    elif isinstance(att, dict):
+        attachment = encode(_header(shot, **att))
+    else:
+        attachment = att
+    reply = ask(cell, service, payload, attachment)
+    assert reply.get("ok") is False, reply
+    assert reply["error"]["code"] == code, reply
+    assert reply["error"]["message"]
+    # the worker keeps serving: a good request right after gets a good answer
+    good = ask(cell, "segment", shot.pixels, shot.attachment())
+    assert "error" not in good and good["regions"], good
+
+
+def test_holes_answers(cell: Cell, shot: Shot) -> None:
+    reply = ask(cell, "holes", shot.pixels, shot.attachment(top_z=0.04))
+    assert "error" not in reply, reply
+    assert isinstance(reply["holes"], list) and reply["timing_ms"] >= 0
