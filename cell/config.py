@@ -92,8 +92,8 @@ class StationLayout(_Model):
     pick_area_size: PosFloat = 0.26
     changeover: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.20, 0.30]
     bin: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.33]
-    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.25, -0.30]
-    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, -0.31]
+    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.16, -0.31]
+    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.08, -0.31]
     # between the robot base and the tray: a camera above it stays within reach
     checkerboard: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.31, 0.0]
 
