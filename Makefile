@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/cell sim $(ARGS)
+	$(BIN)/cell run $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m ruff check cell trees drivers sim tests

@@ -74,10 +74,19 @@ class MoveRequest(Message):
 
 
 class GripperRequest(Message):
-    """`robot/gripper`: open, or close with a force in newtons."""
+    """`robot/gripper`: open (to a width, default fully), or close with a force in newtons."""
 
     command: Literal["open", "close"]
     force: Annotated[float, Field(gt=0)] | None = None
+    width: Annotated[float, Field(gt=0)] | None = Field(
+        None, description="open only: finger opening in m (default robot.gripper_max_width)"
+    )
+
+    @model_validator(mode="after")
+    def _width_for_open(self) -> GripperRequest:
+        if self.width is not None and self.command != "open":
+            raise ValueError("'width' goes with command 'open'")
+        return self
 
 
 class EstopMessage(Message):

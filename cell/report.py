@@ -82,6 +82,10 @@ class Tracker:
                 ids[k] = t.id
         return ids
 
+    def pushes_of(self, track: int) -> int:
+        """How many times hurdles were pushed away from this pellet."""
+        return self.tracks[track].pushes if 0 <= track < len(self.tracks) else 0
+
     def on_event(self, event: dict[str, Any], bb: Any = None) -> None:
         """Update the tracks from one event."""
         kind = event["kind"]
@@ -94,9 +98,14 @@ class Tracker:
             self.current = int(event["track"])
             t = self.tracks[self.current]
             t.attempts += 1
-            t.pushes += int(event.get("pushes", 0))
             if t.started_sim is None:
                 t.started_sim = self.sim_time
+        elif kind == "push" and event.get("track") is not None and event.get("path"):
+            track = int(event["track"])
+            if 0 <= track < len(self.tracks):
+                self.tracks[track].pushes += 1
+                if self.tracks[track].started_sim is None:
+                    self.tracks[track].started_sim = self.sim_time
         elif kind == "changeover" and t is not None:
             t.changeover = True
         elif kind == "place.done" and t is not None:

@@ -33,8 +33,12 @@ class Device(ABC):
         self.connect()
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.disconnect()
 
 
@@ -54,13 +58,20 @@ class Robot(Device):
         """Start a joint move; returns its planned duration (s)."""
 
     @abstractmethod
-    def begin_move_pose(self, pose: Sequence[float] | np.ndarray, linear: bool = False,
-                        speed: float = 1.0, free_yaw: bool = False) -> float:
+    def begin_move_pose(
+        self,
+        pose: Sequence[float] | np.ndarray,
+        linear: bool = False,
+        speed: float = 1.0,
+        free_yaw: bool = False,
+    ) -> float:
         """Start a move of the TCP to [x, y, z, qx, qy, qz, qw]; returns the planned duration."""
 
     @abstractmethod
-    def begin_gripper(self, command: str, force: float | None = None) -> float:
-        """Start opening or closing the gripper; returns the force actually applied (N)."""
+    def begin_gripper(
+        self, command: str, force: float | None = None, width: float | None = None
+    ) -> float:
+        """Start opening (to `width`, default fully) or closing; returns the force applied (N)."""
 
     @abstractmethod
     def step(self) -> bool:

@@ -5,8 +5,16 @@ from __future__ import annotations
 from typing import Literal
 
 ErrorCode = Literal[
-    "out_of_limits", "unreachable", "outside_workspace", "self_collision", "invalid",
-    "estop", "busy", "not_connected", "fault",
+    "out_of_limits",
+    "out_of_range",
+    "unreachable",
+    "outside_workspace",
+    "self_collision",
+    "invalid",
+    "estop",
+    "busy",
+    "not_connected",
+    "fault",
 ]
 
 

@@ -45,8 +45,14 @@ class RobotLinks:
     camera: int
 
 
-def _box_link(name: str, size: tuple[float, float, float], xyz: tuple[float, float, float],
-              mass: float, rgba: str, collide: bool = True) -> str:
+def _box_link(
+    name: str,
+    size: tuple[float, float, float],
+    xyz: tuple[float, float, float],
+    mass: float,
+    rgba: str,
+    collide: bool = True,
+) -> str:
     """URDF text of a link made of one box."""
     sx, sy, sz = size
     ix = mass * (sy * sy + sz * sz) / 12
@@ -71,8 +77,13 @@ def _frame_link(name: str) -> str:
     )
 
 
-def _fixed(name: str, parent: str, child: str, xyz: tuple[float, ...],
-           rpy: tuple[float, ...] = (0.0, 0.0, 0.0)) -> str:
+def _fixed(
+    name: str,
+    parent: str,
+    child: str,
+    xyz: tuple[float, ...],
+    rpy: tuple[float, ...] = (0.0, 0.0, 0.0),
+) -> str:
     """URDF text of a fixed joint."""
     return (
         f'<joint name="{name}" type="fixed"><parent link="{parent}"/><child link="{child}"/>'
@@ -96,23 +107,36 @@ def gripper_urdf(cfg: CellConfig) -> str:
         fy = sign * (PAD_THICKNESS + FINGER_THICKNESS / 2)
         py = sign * PAD_THICKNESS / 2
         parts += [
-            _box_link(f"finger_{side}", (FINGER_DEPTH, FINGER_THICKNESS, FINGER_LENGTH),
-                      (0, fy, FINGER_LENGTH / 2), 0.05, "0.6 0.6 0.62 1"),
+            _box_link(
+                f"finger_{side}",
+                (FINGER_DEPTH, FINGER_THICKNESS, FINGER_LENGTH),
+                (0, fy, FINGER_LENGTH / 2),
+                0.05,
+                "0.6 0.6 0.62 1",
+            ),
             f'<joint name="finger_{side}_joint" type="prismatic"><parent link="gripper_palm"/>'
             f'<child link="finger_{side}"/><origin xyz="0 0 {palm_z}" rpy="0 0 0"/>'
             f'<axis xyz="0 {sign} 0"/><limit effort="{r.gripper_max_force}" lower="0" '
             f'upper="{half}" velocity="{r.gripper_speed}"/><dynamics damping="0.0"/></joint>',
-            _box_link(f"pad_{side}", (FINGER_DEPTH, PAD_THICKNESS, PAD_HEIGHT),
-                      (0, py, 0), 0.01, "0.1 0.3 0.1 1"),
-            _fixed(f"pad_{side}_joint", f"finger_{side}", f"pad_{side}",
-                   (0, 0, FINGER_LENGTH - PAD_HEIGHT / 2)),
+            _box_link(
+                f"pad_{side}",
+                (FINGER_DEPTH, PAD_THICKNESS, PAD_HEIGHT),
+                (0, py, 0),
+                0.01,
+                "0.1 0.3 0.1 1",
+            ),
+            _fixed(
+                f"pad_{side}_joint",
+                f"finger_{side}",
+                f"pad_{side}",
+                (0, 0, FINGER_LENGTH - PAD_HEIGHT / 2),
+            ),
         ]
     parts += [_frame_link("tcp"), _fixed("tcp_joint", "flange", "tcp", (0, 0, r.tcp_offset))]
     # Camera housing: a box just behind the eye (camera +z is the view direction).
     cam = cfg.camera
     parts += [
-        _box_link("camera", CAMERA_BOX, (0, 0, -CAMERA_BOX[2] / 2 - 0.002), 0.1,
-                  "0.1 0.1 0.12 1"),
+        _box_link("camera", CAMERA_BOX, (0, 0, -CAMERA_BOX[2] / 2 - 0.002), 0.1, "0.1 0.1 0.12 1"),
         _fixed("camera_joint", "flange", "camera", tuple(cam.mount_xyz), tuple(cam.mount_rpy)),
     ]
     return "\n".join(parts)
@@ -153,8 +177,11 @@ def robot_links(client: int, body: int) -> RobotLinks:
 def load_robot_body(client: int, cfg: CellConfig, base_xy: tuple[float, float]) -> int:
     """Load the combined URDF with a fixed base at (x, y, 0)."""
     return p.loadURDF(
-        str(robot_urdf_path(cfg)), basePosition=[base_xy[0], base_xy[1], 0.0],
-        useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client,
+        str(robot_urdf_path(cfg)),
+        basePosition=[base_xy[0], base_xy[1], 0.0],
+        useFixedBase=True,
+        flags=p.URDF_USE_INERTIA_FROM_FILE,
+        physicsClientId=client,
     )
 
 
@@ -166,21 +193,49 @@ def load_kuka(client: int, cfg: CellConfig) -> RobotHandle:
     half = cfg.robot.gripper_max_width / 2
     for j, q in zip(links.arm, cfg.robot.home, strict=True):
         p.resetJointState(body, j, q, physicsClientId=client)
-        p.setJointMotorControl2(body, j, p.POSITION_CONTROL, targetPosition=q, force=500.0,
-                                physicsClientId=client)
+        p.setJointMotorControl2(
+            body, j, p.POSITION_CONTROL, targetPosition=q, force=500.0, physicsClientId=client
+        )
     for j in links.fingers:
         p.resetJointState(body, j, half, physicsClientId=client)
-        p.setJointMotorControl2(body, j, p.POSITION_CONTROL, targetPosition=half,
-                                force=cfg.robot.gripper_default_force, physicsClientId=client)
+        p.setJointMotorControl2(
+            body,
+            j,
+            p.POSITION_CONTROL,
+            targetPosition=half,
+            force=cfg.robot.gripper_default_force,
+            physicsClientId=client,
+        )
     # The fingers are coupled like a rack-and-pinion gripper: they always stay centred.
-    gear = p.createConstraint(body, links.fingers[0], body, links.fingers[1], p.JOINT_GEAR,
-                              [0, 1, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client)
-    p.changeConstraint(gear, gearRatio=GEAR_RATIO, maxForce=2 * cfg.robot.gripper_max_force,
-                       erp=0.2, physicsClientId=client)
+    gear = p.createConstraint(
+        body,
+        links.fingers[0],
+        body,
+        links.fingers[1],
+        p.JOINT_GEAR,
+        [0, 1, 0],
+        [0, 0, 0],
+        [0, 0, 0],
+        physicsClientId=client,
+    )
+    p.changeConstraint(
+        gear,
+        gearRatio=GEAR_RATIO,
+        maxForce=2 * cfg.robot.gripper_max_force,
+        erp=0.2,
+        physicsClientId=client,
+    )
     for link in links.pads:
         # A friction anchor stops the held pellet creeping along the pads during fast moves.
-        p.changeDynamics(body, link, lateralFriction=PAD_FRICTION, spinningFriction=0.01,
-                         rollingFriction=0.001, frictionAnchor=True, physicsClientId=client)
+        p.changeDynamics(
+            body,
+            link,
+            lateralFriction=PAD_FRICTION,
+            spinningFriction=0.01,
+            rollingFriction=0.001,
+            frictionAnchor=True,
+            physicsClientId=client,
+        )
     for link in (*links.fingers, links.palm):
         p.changeDynamics(body, link, lateralFriction=0.5, physicsClientId=client)
     logger.debug("loaded iiwa body %d at (%.3f, %.3f)", body, bx, by)
@@ -191,8 +246,14 @@ def load_kuka(client: int, cfg: CellConfig) -> RobotHandle:
 def rpy_matrix(rpy: list[float] | tuple[float, ...]) -> np.ndarray:
     """Rotation matrix of URDF roll-pitch-yaw (fixed axes x, y, z)."""
     r, pi, y = rpy
-    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(pi), math.sin(pi),
-                              math.cos(y), math.sin(y))
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(pi),
+        math.sin(pi),
+        math.cos(y),
+        math.sin(y),
+    )
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])

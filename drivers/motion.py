@@ -40,15 +40,29 @@ class JointLimits:
     @classmethod
     def from_config(cls, robot: RobotSection) -> JointLimits:
         """Limits of the robot section of the config."""
-        return cls(*(np.asarray(v, dtype=float) for v in (
-            robot.min_position, robot.max_position, robot.max_velocity,
-            robot.max_acceleration, robot.max_jerk)))
+        return cls(
+            *(
+                np.asarray(v, dtype=float)
+                for v in (
+                    robot.min_position,
+                    robot.max_position,
+                    robot.max_velocity,
+                    robot.max_acceleration,
+                    robot.max_jerk,
+                )
+            )
+        )
 
     def scaled(self, speed: float) -> JointLimits:
         """Limits for a speed factor: velocity * s, acceleration * s^2, jerk * s^3."""
         check_speed(speed)
-        return JointLimits(self.lower, self.upper, self.velocity * speed,
-                           self.acceleration * speed**2, self.jerk * speed**3)
+        return JointLimits(
+            self.lower,
+            self.upper,
+            self.velocity * speed,
+            self.acceleration * speed**2,
+            self.jerk * speed**3,
+        )
 
 
 @dataclass(frozen=True)
@@ -65,9 +79,14 @@ class LinearLimits:
     @classmethod
     def from_config(cls, robot: RobotSection) -> LinearLimits:
         """Linear limits of the robot section of the config."""
-        return cls(robot.max_linear_velocity, robot.max_linear_acceleration,
-                   robot.max_linear_jerk, robot.max_angular_velocity,
-                   robot.max_angular_acceleration, robot.max_angular_jerk)
+        return cls(
+            robot.max_linear_velocity,
+            robot.max_linear_acceleration,
+            robot.max_linear_jerk,
+            robot.max_angular_velocity,
+            robot.max_angular_acceleration,
+            robot.max_angular_jerk,
+        )
 
 
 class Trajectory(ABC):
@@ -105,8 +124,9 @@ class SampledTrajectory(Trajectory):
 
     def __init__(self, dt: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
         self.dt = dt
-        self.q, self.qd, self.qdd = (np.atleast_2d(np.asarray(a, dtype=float))
-                                     for a in (q, qd, qdd))
+        self.q, self.qd, self.qdd = (
+            np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, qd, qdd)
+        )
         self.duration = (len(self.q) - 1) * dt
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -143,8 +163,11 @@ def check_positions(q: np.ndarray, limits: JointLimits, what: str = "target") ->
     bad = (a < limits.lower - 1e-9) | (a > limits.upper + 1e-9)
     if np.any(bad):
         row, joint = (int(v[0]) for v in np.nonzero(bad))
-        raise MotionError("out_of_limits", f"{what}: joint {joint + 1} at {a[row, joint]:.4f} rad "
-                          f"outside [{limits.lower[joint]:.3f}, {limits.upper[joint]:.3f}]")
+        raise MotionError(
+            "out_of_limits",
+            f"{what}: joint {joint + 1} at {a[row, joint]:.4f} rad "
+            f"outside [{limits.lower[joint]:.3f}, {limits.upper[joint]:.3f}]",
+        )
 
 
 def finite_differences(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -179,10 +202,15 @@ def _calculate(inp: InputParameter, dofs: int) -> RuckigTrajectory:
     return RuckigTrajectory(traj)
 
 
-def plan_joint_move(q0: Sequence[float] | np.ndarray, q1: Sequence[float] | np.ndarray,
-                    limits: JointLimits, speed: float = 1.0, dt: float | None = None,
-                    qd0: np.ndarray | None = None, qdd0: np.ndarray | None = None
-                    ) -> RuckigTrajectory:
+def plan_joint_move(
+    q0: Sequence[float] | np.ndarray,
+    q1: Sequence[float] | np.ndarray,
+    limits: JointLimits,
+    speed: float = 1.0,
+    dt: float | None = None,
+    qd0: np.ndarray | None = None,
+    qdd0: np.ndarray | None = None,
+) -> RuckigTrajectory:
     """Time-optimal jerk-limited move q0 -> q1 (rest at the end) within the scaled limits.
 
     With dt, every sample at that period is checked against the position limits too.
@@ -199,22 +227,29 @@ def plan_joint_move(q0: Sequence[float] | np.ndarray, q1: Sequence[float] | np.n
     inp.target_velocity = [0.0] * n
     inp.target_acceleration = [0.0] * n
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
-        list(lim.velocity), list(lim.acceleration), list(lim.jerk))
+        list(lim.velocity),
+        list(lim.acceleration),
+        list(lim.jerk),
+    )
     traj = _calculate(inp, n)
     if dt is not None:
         check_positions(traj.sample_all(dt)[1], limits, "trajectory")
     return traj
 
 
-def plan_brake(q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
-               limits: JointLimits) -> RuckigTrajectory:
+def plan_brake(
+    q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, limits: JointLimits
+) -> RuckigTrajectory:
     """Shortest jerk-limited stop from (q, qd, qdd) to standstill (velocity interface)."""
     n = len(q)
     inp = InputParameter(n)
     inp.control_interface = ControlInterface.Velocity
     inp.synchronization = Synchronization.No  # every joint stops as fast as it can
     inp.current_position, inp.current_velocity, inp.current_acceleration = (
-        list(map(float, q)), list(map(float, qd)), list(map(float, qdd)))
+        list(map(float, q)),
+        list(map(float, qd)),
+        list(map(float, qdd)),
+    )
     inp.target_velocity = [0.0] * n
     inp.target_acceleration = [0.0] * n
     inp.max_velocity = list(np.maximum(limits.velocity, np.abs(qd)))
@@ -231,9 +266,16 @@ def _profile_1d(limits: tuple[float, float, float]) -> RuckigTrajectory:
     return _calculate(inp, 1)
 
 
-def plan_linear_move(T0: np.ndarray, T1: np.ndarray, q0: np.ndarray, ik: IkStep,
-                     limits: JointLimits, linear: LinearLimits, speed: float, dt: float
-                     ) -> tuple[SampledTrajectory, list[np.ndarray]]:
+def plan_linear_move(
+    T0: np.ndarray,
+    T1: np.ndarray,
+    q0: np.ndarray,
+    ik: IkStep,
+    limits: JointLimits,
+    linear: LinearLimits,
+    speed: float,
+    dt: float,
+) -> tuple[SampledTrajectory, list[np.ndarray]]:
     """Straight TCP line T0 -> T1 (lerp + slerp along a Ruckig s(t)), joints by IK per sample,
     stretched in time until every joint's sampled velocity, acceleration and jerk fit.
 
@@ -248,9 +290,11 @@ def plan_linear_move(T0: np.ndarray, T1: np.ndarray, q0: np.ndarray, ik: IkStep,
         z = np.zeros((1, len(q_start)))
         return SampledTrajectory(dt, q_start[None, :], z, z), [T0]
     s_lim = []
-    for lin, ang, power in ((linear.velocity, linear.angular_velocity, 1),
-                            (linear.acceleration, linear.angular_acceleration, 2),
-                            (linear.jerk, linear.angular_jerk, 3)):
+    for lin, ang, power in (
+        (linear.velocity, linear.angular_velocity, 1),
+        (linear.acceleration, linear.angular_acceleration, 2),
+        (linear.jerk, linear.angular_jerk, 3),
+    ):
         cands = [lin * speed**power / length] if length > 1e-9 else []
         cands += [ang * speed**power / angle] if angle > 1e-9 else []
         s_lim.append(min(cands))
@@ -266,22 +310,28 @@ def plan_linear_move(T0: np.ndarray, T1: np.ndarray, q0: np.ndarray, ik: IkStep,
                 continue
             q = ik(poses[-1], path[-1])
             if q is None:
-                raise MotionError("unreachable", f"the line leaves the reachable space at "
-                                  f"{np.round(poses[-1][:3, 3], 3).tolist()}")
+                raise MotionError(
+                    "unreachable",
+                    f"the line leaves the reachable space at "
+                    f"{np.round(poses[-1][:3, 3], 3).tolist()}",
+                )
             path.append(np.asarray(q, dtype=float))
         qs = np.array(path)
         check_positions(qs, limits, "linear path")
         ratio = limit_ratio(qs, dt, jl)
         if ratio <= 1.0:
             qd, qdd = _central_derivatives(qs, dt)
-            logger.debug("linear move %.3f m, %.2f rad: %.3f s (time scale %.2f)",
-                         length, angle, n * dt, k)
+            logger.debug(
+                "linear move %.3f m, %.2f rad: %.3f s (time scale %.2f)", length, angle, n * dt, k
+            )
             return SampledTrajectory(dt, qs, qd, qdd), poses
         k *= ratio * 1.02
         if k > MAX_TIME_SCALE:
             break
-    raise MotionError("unreachable", "the line passes too close to a singularity to be "
-                      "followed within the joint limits")
+    raise MotionError(
+        "unreachable",
+        "the line passes too close to a singularity to be followed within the joint limits",
+    )
 
 
 def _central_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -291,4 +341,3 @@ def _central_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarr
         qd[1:-1] = (q[2:] - q[:-2]) / (2 * dt)
         qdd[1:-1] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
     return qd, qdd
-

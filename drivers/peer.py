@@ -192,7 +192,7 @@ class SimPeer:
                 f"force: {force} N exceeds robot.gripper_max_force "
                 f"{self.cfg.robot.gripper_max_force} N",
             )
-        self.robot.begin_gripper(req.command, force)
+        self.robot.begin_gripper(req.command, force, req.width)
         self._action = _Action("gripper", query, False, self.world.sim_time)
 
     def _on_capture(self, query: zenoh.Query) -> None:

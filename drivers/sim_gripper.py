@@ -21,8 +21,9 @@ STALL_STEPS = 12  # consecutive stalled control periods that end a close
 class SimGripper:
     """Force-controlled fingers of the sim robot; width and holding from measured joints."""
 
-    def __init__(self, client: int, body: int, joints: tuple[int, int], cfg: RobotSection,
-                 dt: float) -> None:
+    def __init__(
+        self, client: int, body: int, joints: tuple[int, int], cfg: RobotSection, dt: float
+    ) -> None:
         self.client, self.body, self.joints, self.cfg, self.dt = client, body, joints, cfg, dt
         self.command: GripperCommand = "open"
         self.force = cfg.gripper_default_force
@@ -30,11 +31,19 @@ class SimGripper:
         self._elapsed = 0.0
         self._stalled = 0
         self._hold: np.ndarray | None = None  # finger positions held after a cancelled open
+        self.open_width = cfg.gripper_max_width
 
-    def begin(self, command: str, force: float | None = None) -> float:
-        """Start opening or closing; returns the force actually applied (clamped to the max)."""
+    def begin(self, command: str, force: float | None = None, width: float | None = None) -> float:
+        """Start opening (to `width`, default fully) or closing; returns the force applied."""
         if command not in ("open", "close"):
             raise MotionError("invalid", f"gripper command must be open or close: {command!r}")
+        if width is not None and not (0.0 < width <= self.cfg.gripper_max_width):
+            raise MotionError(
+                "out_of_range",
+                f"width: {width} m is not in (0, "
+                f"{self.cfg.gripper_max_width}] (robot.gripper_max_width)",
+            )
+        self.open_width = self.cfg.gripper_max_width if width is None else float(width)
         f = self.cfg.gripper_default_force if force is None else force
         if not isinstance(f, int | float) or not math.isfinite(f) or f <= 0:
             raise MotionError("invalid", f"gripper force must be a positive number, got {force!r}")
@@ -68,20 +77,36 @@ class SimGripper:
 
     def apply(self) -> None:
         """Send this period's finger setpoints (call before the physics step)."""
-        half = self.cfg.gripper_max_width / 2
+        half = self.open_width / 2
         for k, j in enumerate(self.joints):
             if self._hold is not None:
-                p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL,
-                                        targetPosition=float(self._hold[k]), force=self.force,
-                                        physicsClientId=self.client)
+                p.setJointMotorControl2(
+                    self.body,
+                    j,
+                    p.POSITION_CONTROL,
+                    targetPosition=float(self._hold[k]),
+                    force=self.force,
+                    physicsClientId=self.client,
+                )
             elif self.command == "close":
-                p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL,
-                                        targetVelocity=-self.cfg.gripper_speed, force=self.force,
-                                        physicsClientId=self.client)
+                p.setJointMotorControl2(
+                    self.body,
+                    j,
+                    p.VELOCITY_CONTROL,
+                    targetVelocity=-self.cfg.gripper_speed,
+                    force=self.force,
+                    physicsClientId=self.client,
+                )
             else:
-                p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=half,
-                                        maxVelocity=self.cfg.gripper_speed, force=self.force,
-                                        physicsClientId=self.client)
+                p.setJointMotorControl2(
+                    self.body,
+                    j,
+                    p.POSITION_CONTROL,
+                    targetPosition=half,
+                    maxVelocity=self.cfg.gripper_speed,
+                    force=self.force,
+                    physicsClientId=self.client,
+                )
 
     def update(self) -> bool:
         """Advance the action's bookkeeping after a physics step; True when it has finished."""
@@ -90,7 +115,7 @@ class SimGripper:
         self._elapsed += self.dt
         pos, vel = self._joint_states()
         if self.command == "open":
-            done = bool(np.all(pos > self.cfg.gripper_max_width / 2 - 5e-4))
+            done = bool(np.all(np.abs(pos - self.open_width / 2) < 5e-4))
         else:
             self._stalled = self._stalled + 1 if np.all(np.abs(vel) < STALL_SPEED) else 0
             done = self._stalled >= STALL_STEPS and self._elapsed > 0.05

@@ -288,13 +288,15 @@ class SimKuka(Robot):
         self._validate_path(kin, traj.q, poses)
         return self._start(samples)
 
-    def begin_gripper(self, command: str, force: float | None = None) -> float:
+    def begin_gripper(
+        self, command: str, force: float | None = None, width: float | None = None
+    ) -> float:
         """Start opening or closing the gripper; returns the force actually applied (N)."""
         self._require()
         if self.estop:
             raise MotionError("estop", "e-stop engaged")
         assert self.gripper is not None
-        return self.gripper.begin(command, force)
+        return self.gripper.begin(command, force, width)
 
     def cancel_gripper(self) -> None:
         """Stop a gripper action in flight (a close keeps squeezing, an open stops)."""

@@ -1,12 +1,16 @@
 """Change-over (paper §3.3.1): set a lying pellet down standing, look, re-grasp it upright.
 
 A sleeping pellet is held across its diameter with its axis along the TCP's x axis.
-Turning the tool by φ about the closing axis (TCP y) stands the axis up; for a slant
-pellet of inclination θ held with its upper end towards ±TCP x, φ = ±(π/2 − θ). The
-tool then points sideways, away from the robot base, over the change-over pedestal.
-After release a fresh capture of the pedestal tells (Hough circles of the top face)
-whether the pellet stands or lies; a standing one is gripped upright, a lying one is
-gripped as it lies and the change-over is tried again (bounded).
+Turning the tool a quarter turn about the closing axis (TCP y) stands the axis up; the
+tool then points sideways (`tree.changeover_tool_yaw_deg`) over the change-over
+pedestal. A slant pellet is held at its (estimated) inclination: like the paper, which
+lays an inclined pellet down "horizontally like a Sleeping pellet" when it is not near
+upright, it is first laid flat on the pedestal with the tool down, so the second
+attempt stands it up as a sleeping one — turning by the estimated π/2 − θ instead
+would carry the estimate's error into the standing pellet. After each release a fresh
+capture of the pedestal tells (Hough circles of the top face) whether the pellet stands
+or lies; a standing one is gripped upright, a lying one as it lies, and the change-over
+is tried again (bounded).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from trees.common import (
     base_yaw,
     down,
     get,
+    release_width,
     view,
 )
 from trees.motion import Gripper, Moves
@@ -41,18 +46,35 @@ PLACE_GAP = 0.002  # m above the pedestal when the pellet is let go
 ATTEMPTS = 3
 
 
+LAY_DOWN_ABOVE = math.radians(10.0)  # held inclinations above this are laid flat first
+
+
+def lays_down(held: dict[str, Any]) -> bool:
+    """A slant pellet is laid flat on the pedestal before it is stood up."""
+    return float(held.get("incl", 0.0)) > LAY_DOWN_ABOVE
+
+
 def place_orientation(held: dict[str, Any], transport_yaw: float) -> np.ndarray:
-    """TCP rotation that stands the held pellet up (tool sideways along the transport yaw)."""
-    s = float(held.get("sign", 1.0))
-    phi = s * (math.pi / 2 - float(held.get("incl", 0.0)))
+    """TCP rotation at the pedestal: a quarter turn stands a lying pellet up; none lays one."""
+    phi = 0.0 if lays_down(held) else float(held.get("sign", 1.0)) * math.pi / 2
     R_down = Rotation.from_euler("z", transport_yaw) * Rotation.from_euler("x", math.pi)
     return (R_down * Rotation.from_euler("y", phi)).as_matrix()
 
 
+def place_point(cfg: CellConfig, held: dict[str, Any]) -> np.ndarray:
+    """Where the TCP lets go: the pellet's lower end (or side) just above the pedestal."""
+    cx, cy = cfg.sim.layout.changeover
+    top = cfg.sim.changeover_height
+    L, d = cfg.pellet.length, cfg.pellet.diameter
+    if lays_down(held):
+        incl = float(held["incl"])
+        return np.array([cx, cy, top + L / 2 * math.sin(incl) + d / 2 * math.cos(incl) + PLACE_GAP])
+    return np.array([cx, cy, top + L / 2 + PLACE_GAP])
+
+
 def _transport_yaw(cfg: CellConfig, held: dict[str, Any]) -> float:
     """TCP yaw while carrying, so the tool ends up pointing along `changeover_tool_yaw_deg`."""
-    tool = math.radians(cfg.tree.changeover_tool_yaw_deg)
-    return tool if float(held.get("sign", 1.0)) > 0 else tool + math.pi
+    return math.radians(cfg.tree.changeover_tool_yaw_deg)
 
 
 def _pose(p: np.ndarray, R: np.ndarray, linear: bool = False, speed: float = 1.0) -> dict[str, Any]:
@@ -68,15 +90,14 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
     """The target functions of the change-over moves, closed over the config."""
     cx, cy = cfg.sim.layout.changeover
     top = cfg.sim.changeover_height
-    L = cfg.pellet.length
 
     def to_pedestal(bb: Any) -> list[dict[str, Any]]:
         held = bb.get("/plan/held")
         yaw = _transport_yaw(cfg, held)
         R = place_orientation(held, yaw)
         tool = R[:, 2]
-        place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
-        above = place + np.array([0, 0, APPROACH_DZ]) - tool * 0.02
+        place = place_point(cfg, held)
+        above = place + np.array([0, 0, APPROACH_DZ]) - tool * (0.0 if lays_down(held) else 0.02)
         return [
             down(cx, cy, max(SAFE_Z, top + 0.12), yaw),
             _pose(above, R),
@@ -87,7 +108,9 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         held = bb.get("/plan/held")
         yaw = _transport_yaw(cfg, held)
         R = place_orientation(held, yaw)
-        place = np.array([cx, cy, top + L / 2 + PLACE_GAP])
+        place = place_point(cfg, held)
+        if lays_down(held):  # the tool points down: straight up
+            return [_pose(place + [0, 0, 0.10], R, speed=DESCENT_SPEED)]
         back = place - R[:, 2] * RETREAT
         return [_pose(back, R, speed=DESCENT_SPEED), _pose(back + [0, 0, 0.08], R)]
 
@@ -176,7 +199,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             Moves("ToPedestal", t["to_pedestal"], reads=("/plan/held",)),
-            Gripper("Release", "open"),
+            Gripper("Release", "open", width=release_width(cfg)),
             Moves("Retreat", t["retreat"], reads=("/plan/held",)),
             Moves("LookAtPedestal", t["look"]),
             Capture("CapturePedestal", view="changeover"),

@@ -16,6 +16,19 @@ SAFE_Z = 0.16  # m: TCP height for transit over the cell
 APPROACH_DZ = 0.06  # m: above a grasp or place pose before the straight-line descent
 DESCENT_SPEED = 0.5
 STANDING_GRIP_DOWN = 0.013  # m: TCP below the top of an upright pellet when held
+RELEASE_MARGIN = 0.006  # m per side: how far the fingers open to let go of a pellet
+
+
+def release_width(cfg: CellConfig) -> float:
+    """Finger opening that lets go without reaching neighbours (grid pockets, pipes)."""
+    return cfg.pellet.diameter + 2 * RELEASE_MARGIN
+
+
+def grasp_width(cfg: CellConfig) -> float:
+    """Finger opening for a grasp: the span the planner's sections assume."""
+    from cell.planning.model import PlanParams
+
+    return PlanParams.from_config(cfg).open_span
 
 
 def base_yaw(cfg: CellConfig, x: float, y: float) -> float:

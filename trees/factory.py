@@ -51,6 +51,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             Condition("ClearOrStuck", _clear_or_stuck, reads=("/cell/clear", "/cell/stuck")),
+            pick.create_push_only(cfg),
             work,
         ],
     )

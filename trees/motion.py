@@ -67,10 +67,12 @@ class Gripper(BusAction):
         command: str,
         force: float | None = None,
         expect_holding: bool | None = None,
+        width: float | None = None,
     ) -> None:
         super().__init__(name)
         self.command = command
         self.force = force
+        self.width = width
         self.expect_holding = expect_holding
         self.bb = self.attach_blackboard_client(name=name)
         self.bb.register_key("/robot/holding", access=Access.WRITE)
@@ -79,6 +81,8 @@ class Gripper(BusAction):
         body: dict[str, Any] = {"command": self.command}
         if self.force is not None:
             body["force"] = self.force
+        if self.width is not None:
+            body["width"] = self.width
         return Request.json(keys.ROBOT_GRIPPER, body, timeout=15.0)
 
     def on_reply(self, reply: Reply) -> Request | None:

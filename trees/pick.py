@@ -7,7 +7,16 @@ from typing import Any
 import py_trees
 
 from cell.config import CellConfig
-from trees.common import APPROACH_DZ, DESCENT_SPEED, SAFE_Z, Emit, down, get
+from trees.common import (
+    APPROACH_DZ,
+    DESCENT_SPEED,
+    SAFE_Z,
+    Condition,
+    Emit,
+    down,
+    get,
+    grasp_width,
+)
 from trees.motion import Gripper, Moves
 
 PUSH_Z = 0.012  # m: TCP height while sweeping hurdles (fingertips 4 mm above the table)
@@ -46,34 +55,57 @@ def lift_targets(bb: Any) -> list[dict[str, Any]]:
     return [down(g["x"], g["y"], SAFE_Z, g["yaw"], linear=True)]
 
 
-def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """PushHurdles → Pick."""
-    force = cfg.robot.gripper_default_force
-    push = py_trees.composites.Sequence(
-        "PushHurdles",
+def _push_event(bb: Any) -> dict[str, Any]:
+    plan = get(bb, "/plan/pick", {})
+    return {"case": plan.get("case"), "path": plan.get("path"), "track": plan.get("track")}
+
+
+def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
+    return py_trees.composites.Sequence(
+        name,
         memory=True,
         children=[
-            Gripper("OpenGripper", "open"),
-            Moves("Approach", approach_targets, reads=("/plan/pick",)),
-            Emit(
-                "PushEvent",
-                "push",
-                lambda bb: {
-                    "case": get(bb, "/plan/pick", {}).get("case"),
-                    "path": get(bb, "/plan/pick", {}).get("path"),
-                },
-                reads=("/plan/pick",),
-            ),
-            Moves("Sweep", push_targets, reads=("/plan/pick",)),
+            Gripper(f"{name}Open", "open", width=grasp_width(cfg)),
+            Moves(f"{name}Approach", approach_targets, reads=("/plan/pick",)),
+            Emit(f"{name}Event", "push", _push_event, reads=("/plan/pick",)),
+            Moves(f"{name}Path", push_targets, reads=("/plan/pick",)),
         ],
     )
-    pick = py_trees.composites.Sequence(
+
+
+def create_push_only(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """PushHurdles and back up: the next cycle looks again before it picks."""
+    return py_trees.composites.Sequence(
+        "PushThenLook",
+        memory=True,
+        children=[
+            Condition(
+                "PushFirst",
+                lambda bb: bool(get(bb, "/plan/pick", {}).get("push_only")),
+                reads=("/plan/pick",),
+            ),
+            _sweep(cfg, "PushHurdles"),
+            Moves("BackUp", lift_targets, reads=("/plan/pick",)),
+        ],
+    )
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Pick: straight down (or along the path, when pushing first did not clear it), close, lift."""
+    force = cfg.robot.gripper_default_force
+    return py_trees.composites.Sequence(
         "Pick",
         memory=True,
         children=[
+            _sweep(cfg, "Descend"),
             Gripper("Close", "close", force=force, expect_holding=True),
             Moves("Lift", lift_targets, reads=("/plan/pick",)),
             Gripper("StillHolding", "close", force=force, expect_holding=True),
+            Emit(
+                "PickedEvent",
+                "pick.done",
+                lambda bb: {"track": get(bb, "/plan/pick", {}).get("track")},
+                reads=("/plan/pick",),
+            ),
         ],
     )
-    return py_trees.composites.Sequence("PushAndPick", memory=True, children=[push, pick])

@@ -17,6 +17,8 @@ from trees.common import get
 
 logger = logging.getLogger(__name__)
 
+PUSHES_BEFORE_PICK = 2
+
 
 def in_pick_area(cfg: CellConfig, det: dict[str, Any]) -> bool:
     """A detection inside the tray (others are stations or the table)."""
@@ -94,11 +96,19 @@ class PlanPick(py_trees.behaviour.Behaviour):
                 self.ctx.emit("stuck", left=len(dets), reasons=reasons)
             return Status.SUCCESS
         pick = plan_dict(plan, dets)
+        pick["track"] = ids[pick["index"]]
+        # push hurdles aside and look again before picking; after two pushes for the
+        # same pellet, push and pick in one go (the paper's way)
+        pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0
+        pick["push_only"] = bool(pick["path"]) and pushed < PUSHES_BEFORE_PICK
         target = pick["target"]
         yaw = pick["grasp"]["yaw"]
         self.bb.set("/plan/pick", pick)
         self.bb.set("/plan/held", held_from(target, yaw))
         self.feedback_message = f"{target['state']} pellet, case {pick['case']}"
+        if pick["push_only"]:
+            self.feedback_message += ": push first, then look again"
+            return Status.SUCCESS
         if self.ctx:
             self.ctx.emit(
                 "pick.started",

@@ -17,6 +17,7 @@ from trees.common import (
     Emit,
     down,
     get,
+    release_width,
 )
 from trees.motion import Gripper, Moves
 
@@ -86,7 +87,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             NextSlot("NextSlot", cfg),
             Moves("IntoPocket", targets, reads=("/place/slot",)),
-            Gripper("Release", "open", expect_holding=False),
+            Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             Moves("Up", up, reads=("/place/slot",)),
             Compute("MarkFilled", mark, reads=("/place/slot",), writes=("/place/filled",)),
             Emit(

@@ -18,6 +18,7 @@ from trees.common import (
     base_yaw,
     down,
     get,
+    release_width,
     view,
 )
 from trees.motion import Gripper, Moves
@@ -82,7 +83,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                 writes=("/place/hole",),
             ),
             Moves("Insert", insert, reads=("/place/hole",)),
-            Gripper("Release", "open", expect_holding=False),
+            Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             Moves("Up", up, reads=("/place/hole",)),
             Compute(
                 "MarkUsed",

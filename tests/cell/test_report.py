@@ -1,0 +1,172 @@
+"""The Tracker: pellet tracks across captures, events into results, the report and metrics."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+
+from cell.config import CellConfig
+from cell.report import Tracker
+
+
+def det(x: float, y: float, state: str = "sleeping") -> dict[str, Any]:
+    """A detection as perception/pose gives it (only what the tracker reads)."""
+    return {"state": state, "position": [x, y, 0.01], "yaw": 0.0, "inclination": 0.0}
+
+
+def event(kind: str, **fields: Any) -> dict[str, Any]:
+    """An event as cell/control.py publishes it."""
+    return {"stamp": 0.0, "kind": kind, **fields}
+
+
+@pytest.fixture()
+def tracker() -> Tracker:
+    """A tracker of the default config."""
+    return Tracker(CellConfig())
+
+
+def test_a_pellet_moved_a_centimetre_keeps_its_id(tracker: Tracker) -> None:
+    assert tracker.observe([det(0.0, 0.0), det(0.05, 0.0, "standing")]) == [0, 1]
+    # order of detections does not matter; a 1 cm push is the same pellet
+    assert tracker.observe([det(0.05, 0.0, "standing"), det(0.01, 0.0)]) == [1, 0]
+    assert tracker.tracks[0].position[:2] == [0.01, 0.0]
+    assert [t.initial_state for t in tracker.tracks] == ["sleeping", "standing"]
+
+
+def test_a_new_pellet_gets_a_new_id(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0)])
+    assert tracker.observe([det(0.0, 0.0), det(0.08, 0.08)]) == [0, 1]
+    assert tracker.observe([det(0.1, -0.1)]) == [2]  # beyond the match gate of every track
+
+
+def test_a_pellet_unseen_twice_is_failed(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0)])
+    assert tracker.tracks[1].result == "pending"  # unseen once: maybe hidden
+    tracker.observe([det(0.0, 0.0)])
+    assert tracker.tracks[1].result == "failed"
+    assert tracker.tracks[1].detail == "no longer seen in the pick area"
+    assert tracker.tracks[0].result == "pending"
+
+
+def test_the_pellet_in_the_gripper_is_not_failed_for_being_unseen(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.on_event(event("pick.started", track=1, state="sleeping", case=1, pushes=0))
+    tracker.observe([det(0.0, 0.0)])
+    tracker.observe([det(0.0, 0.0)])
+    assert tracker.tracks[1].result == "pending"
+    tracker.on_event(event("place.done", mode="bin"))
+    assert tracker.tracks[1].result == "placed"
+
+
+def test_events_drive_the_results_and_cycle_times(tracker: Tracker) -> None:
+    tracker.on_state(100.0)
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05, "slant"), det(-0.05, 0.05)])
+    tracker.on_state(102.0)
+    tracker.on_event(event("push", case=2, path=[[0.05, 0.0]], track=1))  # push, look again
+    tracker.on_event(event("push", case=2, path=[[0.05, 0.0]], track=1))
+    tracker.on_event(event("pick.started", track=1, state="slant", case=2, pushes=1))
+    tracker.on_event(event("push", case=2, path=[], track=1))  # a straight descent
+    tracker.on_event(event("pick.done", track=1))
+    tracker.on_event(event("changeover", upright=True))
+    tracker.on_state(109.5)
+    tracker.on_event(event("place.done", mode="grid", slot=0))
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("error", stage="Close", code="grasp_failed", message="empty"))
+    tracker.on_event(event("retry", attempt=1, of=3, stage="Close", code="grasp_failed"))
+    tracker.on_event(event("push", case=1, path=[[0.0, 0.02]], track=0))
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=1))
+    tracker.on_state(120.0)
+    tracker.on_event(event("stuck", left=2, reasons=["surrounded"]))
+    tracker.on_event(event("done", status="SUCCESS"))
+
+    placed, retried, left = tracker.tracks[1], tracker.tracks[0], tracker.tracks[2]
+    assert (placed.result, placed.attempts, placed.pushes, placed.changeover) == (
+        "placed",
+        1,
+        2,
+        True,
+    )
+    assert placed.cycle_time_s == pytest.approx(7.5)  # from its first push
+    assert tracker.pushes_of(1) == 2 and tracker.pushes_of(99) == 0
+    assert (retried.attempts, retried.pushes, retried.result) == (2, 1, "skipped")
+    assert left.result == "skipped" and "case 5" in left.detail
+    assert tracker.retries == 1 and tracker.errors == {"grasp_failed": 1}
+
+
+def test_done_fails_what_is_still_pending(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0)])
+    tracker.on_event(event("done", status="FAILURE"))
+    assert tracker.tracks[0].result == "failed"
+    assert tracker.tracks[0].detail == "not placed when the run ended"
+
+
+def test_the_report(tracker: Tracker) -> None:
+    tracker.on_state(10.0)
+    tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
+    tracker.on_event(event("pick.started", track=0, state="standing", case=1, pushes=0))
+    tracker.on_state(14.0)
+    tracker.on_event(event("place.done", mode="bin"))
+    tracker.on_event(event("done", status="FAILURE"))
+    report = json.loads(json.dumps(tracker.report()))  # plain JSON
+
+    assert report["placement"] == "bin"
+    first = report["pellets"][0]
+    assert {
+        "id",
+        "initial_state",
+        "attempts",
+        "pushes",
+        "changeover",
+        "result",
+        "cycle_time_s",
+    } <= set(first)
+    assert "started_sim" not in first and "missing" not in first
+    assert (first["id"], first["initial_state"], first["result"]) == (0, "standing", "placed")
+    assert first["cycle_time_s"] == pytest.approx(4.0)
+    assert report["pellets"][1]["result"] == "failed"
+    totals = report["totals"]
+    assert {k: totals[k] for k in ("present", "placed", "failed", "skipped")} == {
+        "present": 2,
+        "placed": 1,
+        "failed": 1,
+        "skipped": 0,
+    }
+    assert totals["sim_time_s"] == pytest.approx(4.0)
+    assert totals["wall_time_s"] >= 0.0
+
+
+def test_the_report_names_a_custom_placement() -> None:
+    cfg = CellConfig.model_validate({"placement": {"custom": "mypkg.mymodule:create"}})
+    assert Tracker(cfg).report()["placement"] == "mypkg.mymodule:create"
+
+
+def test_the_metrics(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.on_event(event("push", case=1, path=[[0.0, 0.02]], track=0))
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=1))
+    tracker.on_event(event("changeover", upright=True))
+    tracker.on_event(event("place.done", mode="bin"))
+    m = json.loads(json.dumps(tracker.metrics(wall_s=3.21)))
+    assert {
+        "stamp",
+        "present",
+        "placed",
+        "failed",
+        "skipped",
+        "pending",
+        "attempts",
+        "pushes",
+        "changeovers",
+        "retries",
+        "errors",
+        "sim_time_s",
+        "wall_time_s",
+        "cycle_time_s",
+        "perception_ms",
+    } <= set(m)
+    counts = ("present", "placed", "pending", "attempts", "pushes", "changeovers")
+    assert [m[k] for k in counts] == [2, 1, 1, 1, 1, 1]
+    assert m["wall_time_s"] == 3.21

@@ -1,0 +1,266 @@
+"""Fixtures: two real Zenoh sessions on loopback and a driver-like peer serving the robot keys.
+
+The controller side of every test is the real behaviour ticked by py_trees; the other side
+is a queryable that validates requests with `cell.messages` and answers the way
+`drivers/peer.py` does (`{"ok": true, "duration", "state"}`, `{"ok": true, "width",
+"holding"}`, or `{"ok": false, "error": {...}}`), with scripted delays, errors or silence.
+"""
+
+from __future__ import annotations
+
+import re
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import py_trees
+import pytest
+import zenoh
+from py_trees.common import Status
+
+from cell.bus import keys
+from cell.bus.client import wait_alive
+from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
+from cell.bus.session import open_session
+from cell.config import BusSection, CellConfig
+from cell.messages import GripperRequest, MoveRequest, parse
+from trees.bus_action import Context
+
+HOME = [0.0, 0.35, 0.0, -1.6, 0.0, 1.2, 0.0]
+FRAME_W, FRAME_H = 8, 6  # a tiny frame: the fake camera's pixels are never looked at
+
+
+@dataclass
+class Bus:
+    """Two peers on loopback: `driver` listens (like `cell sim`), `control` connects."""
+
+    driver: zenoh.Session
+    control: zenoh.Session
+
+
+@dataclass
+class Answer:
+    """How the fake driver answers one request (scripted per key, in order)."""
+
+    delay: float = 0.0  # s before the reply
+    error: str | None = None  # answer {"ok": false, "error": {"code": error, ...}}
+    message: str = "scripted failure"
+    duration: float | None = None  # robot/move: the reply's duration (default move_s)
+    silent: bool = False  # never answer (the query is held until the driver closes)
+
+
+@dataclass
+class FakeDriver:
+    """Serves robot/move, robot/gripper and camera/capture like the sim driver peer."""
+
+    session: zenoh.Session
+    cfg: CellConfig
+    move_s: float = 0.25
+    hold_on_close: bool = True
+    moves: list[dict[str, Any]] = field(default_factory=list)  # every robot/move body received
+    grips: list[dict[str, Any]] = field(default_factory=list)  # every robot/gripper body
+    captures: int = 0
+    holding: bool = False
+    _script: dict[str, deque[Answer]] = field(default_factory=dict)
+    _held: list[zenoh.Query] = field(default_factory=list)
+    _timers: list[threading.Timer] = field(default_factory=list)
+    _decls: list[Any] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def start(self) -> FakeDriver:
+        """Declare the queryables, then the `alive/driver` token (as the driver does)."""
+        k = lambda suffix: keys.key(self.cfg.cell.id, suffix)  # noqa: E731
+        for suffix, handler in (
+            (keys.ROBOT_MOVE, self._on_move),
+            (keys.ROBOT_GRIPPER, self._on_gripper),
+            (keys.CAMERA_CAPTURE, self._on_capture),
+        ):
+            self._decls.append(self.session.declare_queryable(k(suffix), self._serving(handler)))
+        self._decls.append(
+            self.session.liveliness().declare_token(keys.alive(self.cfg.cell.id, "driver"))
+        )
+        return self
+
+    def script(self, suffix: str, *answers: Answer) -> None:
+        """Answer the next requests on `suffix` as given (then normally)."""
+        with self._lock:
+            self._script.setdefault(suffix, deque()).extend(answers)
+
+    def close(self) -> None:
+        """Let pending replies go, drop held queries, undeclare."""
+        for t in self._timers:
+            t.join(timeout=2.0)
+        for q in self._held:
+            q.drop()
+        self._held.clear()
+        for d in reversed(self._decls):
+            d.undeclare()
+
+    # -- serving -------------------------------------------------------------------------
+    def _serving(self, handler: Any) -> Callable[[zenoh.Query], None]:
+        return lambda query: self._serve(query, handler)
+
+    def _serve(self, query: zenoh.Query, handler: Any) -> None:
+        suffix = str(query.key_expr).split("/", 2)[2]
+        with self._lock:
+            queue = self._script.get(suffix)
+            answer = queue.popleft() if queue else Answer()
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        received = {keys.ROBOT_MOVE: self.moves, keys.ROBOT_GRIPPER: self.grips}.get(suffix)
+        if received is not None and payload:
+            received.append(decode_object(payload))
+        if answer.silent:
+            self._held.append(query)
+            return
+        try:
+            body = (
+                error_reply(answer.error, answer.message)
+                if answer.error
+                else handler(payload, answer)
+            )
+        except BusError as exc:
+            body = exc.reply()
+        reply = (encode(body), None) if isinstance(body, dict) else body
+        if answer.delay <= 0:
+            self._reply(query, reply)
+            return
+        timer = threading.Timer(answer.delay, self._reply, args=(query, reply))
+        self._timers.append(timer)
+        timer.start()
+
+    @staticmethod
+    def _reply(query: zenoh.Query, reply: tuple[bytes, bytes | None]) -> None:
+        payload, attachment = reply
+        if attachment is None:
+            query.reply(query.key_expr, payload, encoding=JSON)
+        else:
+            query.reply(query.key_expr, payload, attachment=attachment)
+        query.drop()
+
+    def _state(self) -> dict[str, Any]:
+        width = self.cfg.robot.gripper_max_width if not self.holding else self.cfg.pellet.diameter
+        return {
+            "stamp": time.monotonic(),
+            "q": HOME,
+            "qd": [0.0] * 7,
+            "tcp": [0.0, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0],
+            "gripper": {"width": width, "holding": self.holding},
+            "mode": "idle",
+        }
+
+    def _on_move(self, payload: bytes | None, answer: Answer) -> dict[str, Any]:
+        req = parse(MoveRequest, payload)  # refuses what the real driver refuses
+        if req.pose is not None:
+            box = self.cfg.robot.workspace
+            inside = zip(box.min, req.pose[:3], box.max, strict=True)
+            if not all(lo <= v <= hi for lo, v, hi in inside):
+                raise BusError("outside_workspace", f"pose: {req.pose[:3]} is outside the box")
+        duration = self.move_s if answer.duration is None else answer.duration
+        return {"ok": True, "duration": duration, "state": self._state()}
+
+    def _on_gripper(self, payload: bytes | None, answer: Answer) -> dict[str, Any]:
+        req = parse(GripperRequest, payload)
+        self.holding = req.command == "close" and self.hold_on_close
+        width = self.cfg.pellet.diameter if self.holding else 0.0
+        if req.command == "open":
+            width = self.cfg.robot.gripper_max_width
+        return {"ok": True, "width": width, "holding": self.holding}
+
+    def _on_capture(self, payload: bytes | None, answer: Answer) -> tuple[bytes, bytes]:
+        header = {
+            "frame_id": self.captures,
+            "stamp": time.monotonic(),
+            "width": FRAME_W,
+            "height": FRAME_H,
+            "encoding": "rgb8",
+            "T_world_flange": [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0.5, 0, 0, 0, 1.0],
+        }
+        self.captures += 1
+        return bytes(FRAME_W * FRAME_H * 3), encode(header)
+
+
+def free_port() -> int:
+    """A TCP port free on loopback right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="package")
+def bus() -> Iterator[Bus]:
+    """Two real Zenoh peers on a free loopback port, shared by the tests of tests/trees."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    driver = open_session(BusSection(listen=[endpoint]), listen=True)
+    control = open_session(BusSection(listen=[], connect=[endpoint]))
+    yield Bus(driver, control)
+    control.close()
+    driver.close()
+
+
+@pytest.fixture(autouse=True)
+def blackboard() -> Iterator[None]:
+    """A clean blackboard for every test (py_trees keeps one per process)."""
+    py_trees.blackboard.Blackboard.clear()
+    yield
+    py_trees.blackboard.Blackboard.clear()
+
+
+@pytest.fixture()
+def cfg(request: pytest.FixtureRequest) -> CellConfig:
+    """The default config with a cell id of this test's own: no two tests share a key."""
+    cell_id = re.sub(r"[^A-Za-z0-9_\-]", "_", request.node.name)[:60]
+    return CellConfig.model_validate({"cell": {"id": cell_id}})
+
+
+@pytest.fixture()
+def events() -> list[dict[str, Any]]:
+    """Every event the behaviours emit, in order."""
+    return []
+
+
+@pytest.fixture()
+def ctx(bus: Bus, cfg: CellConfig, events: list[dict[str, Any]]) -> Context:
+    """The controller side's Context: the connecting session, the config, an event sink."""
+    return Context(bus.control, cfg, events=lambda kind, **f: events.append({"kind": kind, **f}))
+
+
+@pytest.fixture()
+def driver(bus: Bus, cfg: CellConfig) -> Iterator[FakeDriver]:
+    """A driver-like peer on the listening session; the controller side sees its token."""
+    drv = FakeDriver(bus.driver, cfg).start()
+    assert wait_alive(bus.control, keys.alive(cfg.cell.id, "driver"), timeout=5.0)
+    yield drv
+    drv.close()
+
+
+def make_tree(root: py_trees.behaviour.Behaviour, ctx: Context) -> py_trees.trees.BehaviourTree:
+    """A tree set up the way cell/control.py sets it up."""
+    tree = py_trees.trees.BehaviourTree(root)
+    tree.setup(timeout=5.0, context=ctx)
+    return tree
+
+
+def tick_until_done(
+    tree: py_trees.trees.BehaviourTree, timeout: float = 5.0, period: float = 0.005
+) -> Status:
+    """Tick until the root leaves RUNNING; fail the test past `timeout`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        tree.tick()
+        if tree.root.status != Status.RUNNING:
+            return tree.root.status
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{tree.root.name} still RUNNING after {timeout} s")
+        time.sleep(period)
+
+
+def bb_get(key: str) -> Any:
+    """A blackboard value by absolute key (None when unset)."""
+    try:
+        return py_trees.blackboard.Blackboard.get(key)
+    except KeyError:
+        return None

@@ -1,0 +1,85 @@
+"""The whole tree from config, its snapshot form, and `cell tree --render`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import py_trees
+import pytest
+
+from cell.config import CellConfig
+from cell.control import tree_dict
+from trees import placement
+from trees.factory import create_root
+from trees.placement import load_custom
+
+ROOT = Path(__file__).resolve().parents[2]
+CUSTOM = "tests.trees.custom_placement:create"
+
+
+def cell_tree(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run `cell tree ARGS` from the repository root."""
+    return subprocess.run(
+        [sys.executable, "-m", "cell.cli", "tree", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.parametrize("mode", ["bin", "grid", "hole"])
+def test_create_root_builds_the_cell_tree_for_every_mode(mode: str) -> None:
+    cfg = CellConfig.model_validate({"placement": {"mode": mode}})
+    root = create_root(cfg)
+    subtree = placement.create(cfg).name
+    names = [b.name for b in root.iterate()]
+    assert root.name == "Cell"
+    assert subtree in names
+    assert isinstance(root, py_trees.composites.Sequence)
+
+
+def test_the_snapshot_tree_is_plain_data() -> None:
+    node = tree_dict(create_root(CellConfig()))
+    json.dumps(node)
+    assert set(node) == {"name", "type", "status", "feedback", "children"}
+    assert node["name"] == "Cell" and node["type"] == "Sequence" and node["status"] == "INVALID"
+
+    def leaves(n: dict[str, Any]) -> list[dict[str, Any]]:
+        return [x for c in n.get("children", []) for x in leaves(c)] if "children" in n else [n]
+
+    assert all("children" not in leaf for leaf in leaves(node))
+    assert {"Moves", "Gripper", "Capture", "Pose", "UntilClear"} <= {
+        n["type"] for n in _walk(node)
+    }
+
+
+def _walk(node: dict[str, Any]) -> list[dict[str, Any]]:
+    return [node, *[x for c in node.get("children", []) for x in _walk(c)]]
+
+
+def test_cell_tree_render_prints_text_and_dot() -> None:
+    out = cell_tree("--render", "--set", f"placement.custom={json.dumps(CUSTOM)}")
+    assert out.returncode == 0, out.stderr
+    text, _, dot = out.stdout.partition("digraph")
+    assert text.splitlines()[0].endswith("Cell")
+    assert "LowerIntoBin" in text and "UntilClear" in text
+    assert dot.strip().endswith("}")
+    assert "LowerIntoBin" in dot and "Cell ->" in dot
+
+
+def test_cell_tree_without_render_prints_only_text() -> None:
+    out = cell_tree("--set", 'placement.mode="grid"')
+    assert out.returncode == 0, out.stderr
+    assert "digraph" not in out.stdout
+    assert "UntilClear" in out.stdout
+
+
+def test_load_custom_returns_the_factory() -> None:
+    from tests.trees import custom_placement
+
+    assert load_custom(CUSTOM) is custom_placement.create

@@ -1,0 +1,148 @@
+"""Placement subtrees from config (bin, grid, hole, custom), built and run against a peer."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import py_trees
+import pytest
+import zenoh
+from py_trees.common import Status
+
+from cell.bus import keys
+from cell.bus.codec import JSON, encode
+from cell.config import CellConfig
+from tests.trees.conftest import Bus, FakeDriver, bb_get, make_tree, tick_until_done
+from trees import placement
+from trees.bus_action import Context
+from trees.motion import Gripper
+
+CUSTOM = "tests.trees.custom_placement:create"
+
+
+def with_placement(cfg: CellConfig, **placement_fields: Any) -> CellConfig:
+    """The test's config with other `placement.*` values."""
+    data = cfg.model_dump()
+    data["placement"].update(placement_fields)
+    return CellConfig.model_validate(data)
+
+
+def grippers(root: py_trees.behaviour.Behaviour) -> list[Gripper]:
+    """The Gripper stages of a tree, in tick order."""
+    return [b for b in root.iterate() if isinstance(b, Gripper)]
+
+
+@pytest.mark.parametrize("mode", ["bin", "grid", "hole"])
+def test_each_mode_builds_a_tree_that_ends_with_the_gripper_open(
+    cfg: CellConfig, mode: str
+) -> None:
+    root = placement.create(with_placement(cfg, mode=mode))
+    assert isinstance(root, py_trees.behaviour.Behaviour)
+    assert grippers(root) and grippers(root)[-1].command == "open"
+    assert root is not placement.create(with_placement(cfg, mode=mode))  # a fresh tree each time
+
+
+def test_the_modes_build_different_subtrees(cfg: CellConfig) -> None:
+    names = {placement.create(with_placement(cfg, mode=m)).name for m in ("bin", "grid", "hole")}
+    assert len(names) == 3
+
+
+def test_custom_loads_a_factory_from_a_module(cfg: CellConfig) -> None:
+    root = placement.create(with_placement(cfg, mode="grid", custom=CUSTOM))
+    assert root.name == "LowerIntoBin"  # custom wins over mode
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "tests.trees.custom_placement",  # no ':factory'
+        ":create",
+        "tests.trees.custom_placement:",
+        "tests.trees.no_such_module:create",
+        "tests.trees.custom_placement:no_such_factory",
+        "tests.trees.custom_placement:NOT_CALLABLE",
+    ],
+)
+def test_a_bad_custom_spec_raises_naming_the_field(cfg: CellConfig, spec: str) -> None:
+    with pytest.raises(ValueError, match=r"^placement\.custom: "):
+        placement.create(with_placement(cfg, custom=spec))
+
+
+@pytest.fixture()
+def holes_worker(bus: Bus, cfg: CellConfig) -> Iterator[list[list[float]]]:
+    """A perception/holes queryable answering two pipe openings of the hole plate."""
+    hx, hy = cfg.sim.layout.holes
+    top = cfg.perception.hole_top_z
+    found = [[hx + 0.03, hy, top], [hx - 0.03, hy, top]]
+
+    def on_holes(query: zenoh.Query) -> None:
+        holes = [{"pixel": [4, 3], "radius_px": 2.0, "position": p} for p in found]
+        body = {"frame_id": 0, "holes": holes, "timing_ms": 1.0}
+        query.reply(query.key_expr, encode(body), encoding=JSON)
+        query.drop()
+
+    q = bus.driver.declare_queryable(keys.key(cfg.cell.id, keys.PERCEPTION_HOLES), on_holes)
+    yield found
+    q.undeclare()
+
+
+def test_bin_placement_runs_through(
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    driver.holding = True
+    tree = make_tree(placement.create(ctx.cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert driver.moves and all("pose" in m for m in driver.moves)
+    assert driver.grips[-1]["command"] == "open" and not driver.holding
+    assert events == [{"kind": "place.done", "mode": "bin"}]
+
+
+def test_grid_placement_fills_the_next_free_slot(
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="grid")), ctx)
+    for _ in range(2):
+        assert tick_until_done(tree) == Status.SUCCESS
+    assert bb_get("/place/filled") == [0, 1]
+    assert [(e["kind"], e["mode"], e["slot"]) for e in events] == [
+        ("place.done", "grid", 0),
+        ("place.done", "grid", 1),
+    ]
+    assert driver.grips[-1]["command"] == "open"
+
+
+def test_grid_placement_fails_grid_full(driver: FakeDriver, ctx: Context) -> None:
+    cfg = with_placement(ctx.cfg, mode="grid")
+    py_trees.blackboard.Blackboard.set("/place/filled", list(range(12)))
+    tree = make_tree(placement.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert bb_get("/errors/code") == "grid_full"
+    assert driver.moves == []
+
+
+def test_hole_placement_uses_each_hole_once(
+    driver: FakeDriver,
+    holes_worker: list[list[float]],
+    ctx: Context,
+    events: list[dict[str, Any]],
+) -> None:
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
+    for _ in range(2):
+        assert tick_until_done(tree) == Status.SUCCESS
+    assert driver.captures == 2
+    used = sorted(holes_worker)  # the lowest (x, y) first
+    assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
+    assert bb_get("/place/holes_used") == used
+    assert tick_until_done(tree) == Status.FAILURE
+    assert bb_get("/errors/code") == "holes_full"
+
+
+def test_a_custom_placement_runs_through(
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    tree = make_tree(placement.create(with_placement(ctx.cfg, custom=CUSTOM)), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert len(driver.moves) == 3
+    assert driver.grips == [{"command": "open"}]
+    assert events == [{"kind": "place.done", "mode": "lowered_into_bin"}]
