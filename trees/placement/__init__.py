@@ -19,10 +19,11 @@ Factory = Callable[[CellConfig], py_trees.behaviour.Behaviour]
 
 def factories() -> dict[str, Factory]:
     """The built-in placement subtrees by mode."""
-    from trees.placement import bin as bin_mode
-    from trees.placement import grid, hole
+    from trees.placement.bin import create as bin_create
+    from trees.placement.grid import create as grid_create
+    from trees.placement.hole import create as hole_create
 
-    return {"bin": bin_mode.create, "grid": grid.create, "hole": hole.create}
+    return {"bin": bin_create, "grid": grid_create, "hole": hole_create}
 
 
 def load_custom(spec: str) -> Factory:
