@@ -68,7 +68,7 @@ class Controller:
             k(f"{keys.ALIVE}/**"), self._on_alive, history=True
         )
         self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, "controller"))
-        self._last_text = ""
+        self._last_snapshot: tuple[str, bool] = ("", False)
         self._started = time.monotonic()
         self.tree.setup(timeout=30.0, context=self.ctx)
 
@@ -102,9 +102,9 @@ class Controller:
 
     def _snapshot(self, halted: bool) -> None:
         text = py_trees.display.unicode_tree(self.root, show_status=True)
-        if text == self._last_text:
+        if (text, halted) == self._last_snapshot:
             return
-        self._last_text = text
+        self._last_snapshot = (text, halted)
         self._snapshots.put(
             encode(
                 {
@@ -150,9 +150,9 @@ class Controller:
             next_tick += period
             time.sleep(max(0.0, next_tick - time.monotonic()))
             next_tick = max(next_tick, time.monotonic() - period)
-        self._publish_metrics()
         status = self.root.status
         self.emit("done", status=status.value)
+        self._publish_metrics()
         return status
 
     def close(self) -> None:

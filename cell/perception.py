@@ -58,7 +58,7 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
     return OrientationModel.load(path)
 
 
-EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z")
+EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z")
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -69,9 +69,11 @@ def _check_extra(extra: dict[str, Any]) -> None:
         raise BusError("invalid", "regions: expected a list of {contour: [[u, v], ...]}")
     if "save_overlay" in extra and not isinstance(extra["save_overlay"], bool):
         raise BusError("invalid", "save_overlay: expected true or false")
-    top_z = extra.get("top_z", 0.0)
-    if isinstance(top_z, bool) or not isinstance(top_z, int | float) or not math.isfinite(top_z):
-        raise BusError("invalid", "top_z: expected a finite number (m)")
+    for name in ("top_z", "plane_z"):
+        value = extra.get(name, 0.0)
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not number or not math.isfinite(value):
+            raise BusError("invalid", f"{name}: expected a finite number (m)")
 
 
 class Frame:
@@ -99,7 +101,7 @@ class PerceptionWorker:
         self._reload_calibration()
         self.model = load_model(cfg) if cfg.perception.isolated == "pca_svr" else None
         k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
-        self._queryables = {s: session.declare_queryable(k(s)) for s in SERVICES}
+        self._queryables = {s: session.declare_queryable(k(s), complete=True) for s in SERVICES}
         self._overlay = session.declare_publisher(k(keys.PERCEPTION_OVERLAY), encoding="image/png")
         self._token = session.liveliness().declare_token(
             keys.alive(cfg.cell.id, f"perception/{name}")
@@ -192,7 +194,13 @@ class PerceptionWorker:
                 f"needs {expected}",
             )
         rgb = np.frombuffer(data, np.uint8).reshape(header.height, header.width, 3)
-        return Frame(rgb, header, self._camera(header, extra), extra)
+        cam = self._camera(header, extra)
+        plane_z = float(extra.get("plane_z", 0.0))
+        if plane_z:  # pellets stand on a surface at plane_z (a pedestal): shift the camera
+            T = cam.T_world_camera.copy()
+            T[2, 3] -= plane_z
+            cam = CameraModel(cam.K, cam.dist, T)
+        return Frame(rgb, header, cam, extra)
 
     def _camera(self, header: FrameHeader, extra: dict[str, Any]) -> CameraModel:
         override = extra.get("camera")
@@ -257,6 +265,9 @@ class PerceptionWorker:
             frame.rgb, result, frame.cam, self.spec, self.cfg.perception.isolated, self.model
         )
         pose_ms = (time.perf_counter() - t0) * 1000
+        plane_z = float(frame.extra.get("plane_z", 0.0))
+        for det in result.pellets:  # back from the shifted camera to the world
+            det.position = (det.position[0], det.position[1], det.position[2] + plane_z)
         self._publish_overlay(
             frame, draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec)
         )

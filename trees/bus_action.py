@@ -191,7 +191,7 @@ class BusAction(py_trees.behaviour.Behaviour):
 
 
 def _json_object(data: bytes) -> dict[str, Any] | None:
-    if not data or data[:1] not in (b"{", b" "):
+    if not data or data.lstrip()[:1] != b"{":
         return None
     try:
         obj = decode(data)

@@ -203,8 +203,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Moves("Retreat", t["retreat"], reads=("/plan/held",)),
             Moves("LookAtPedestal", t["look"]),
             Capture("CapturePedestal", view="changeover"),
-            Segment("SegmentPedestal"),
-            Pose("PosePedestal"),
+            Segment("SegmentPedestal", plane_z=cfg.sim.changeover_height),
+            Pose("PosePedestal", plane_z=cfg.sim.changeover_height),
             Compute(
                 "DecideRegrasp",
                 decide_regrasp(cfg),

@@ -31,14 +31,10 @@ class UntilClear(py_trees.decorators.Decorator):
         self.failures = 0
         self.ctx: Context | None = None
         self.bb = self.attach_blackboard_client(name=name)
-        for key in (
-            "/cell/clear",
-            "/cell/stuck",
-            "/errors/code",
-            "/errors/message",
-            "/errors/stage",
-        ):
+        for key in ("/cell/clear", "/cell/stuck"):
             self.bb.register_key(key, access=Access.READ)
+        for key in ("/errors/code", "/errors/message", "/errors/stage"):
+            self.bb.register_key(key, access=Access.WRITE)
         self.bb.register_key("/cell/cycles", access=Access.WRITE)
         self.bb.register_key("/cell/retries", access=Access.WRITE)
 
@@ -61,12 +57,14 @@ class UntilClear(py_trees.decorators.Decorator):
                 return Status.SUCCESS
             return Status.RUNNING  # next tick re-initialises the cycle: a fresh capture
         code = _get(self.bb, "/errors/code") or "unknown"
+        message = _get(self.bb, "/errors/message") or ""
+        stage = _get(self.bb, "/errors/stage") or "?"
+        for key in ("/errors/code", "/errors/message", "/errors/stage"):
+            self.bb.set(key, None)  # read once: a later failure must write its own
         if code in NOT_COUNTED:
             return Status.RUNNING
         self.failures += 1
         self.bb.set("/cell/retries", self.bb.get("/cell/retries") + 1)
-        message = _get(self.bb, "/errors/message") or ""
-        stage = _get(self.bb, "/errors/stage") or "?"
         if self.failures > self.retries:
             self.feedback_message = f"gave up after {self.failures} failed cycles: {stage}: {code}"
             if self.ctx is not None:
@@ -99,6 +97,8 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
         self.timeout = timeout
         self.bb = self.attach_blackboard_client(name=name)
         self.bb.register_key("/cell/alive", access=Access.READ)
+        for key in ("/errors/code", "/errors/message", "/errors/stage"):
+            self.bb.register_key(key, access=Access.WRITE)
         self._deadline = 0.0
 
     def initialise(self) -> None:
@@ -114,6 +114,9 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
             return Status.SUCCESS
         self.feedback_message = f"waiting for {', '.join(missing)}"
         if time.monotonic() > self._deadline:
+            self.bb.set("/errors/code", "peers_missing")
+            self.bb.set("/errors/message", f"no liveliness token from {', '.join(missing)}")
+            self.bb.set("/errors/stage", self.name)
             return Status.FAILURE
         return Status.RUNNING
 

@@ -40,8 +40,9 @@ class Capture(BusAction):
 class Segment(BusAction):
     """perception/segment of the last frame: /perception/regions."""
 
-    def __init__(self, name: str = "Segment") -> None:
+    def __init__(self, name: str = "Segment", plane_z: float = 0.0) -> None:
         super().__init__(name)
+        self.plane_z = plane_z
         self.bb = self.attach_blackboard_client(name=name, namespace="perception")
         self.bb.register_key("frame", access=Access.READ)
         self.bb.register_key("header", access=Access.READ)
@@ -49,9 +50,10 @@ class Segment(BusAction):
         self.bb.register_key("segment_ms", access=Access.WRITE)
 
     def first_request(self) -> Request:
-        return Request(
-            keys.PERCEPTION_SEGMENT, self.bb.frame, encode(self.bb.header), PERCEPTION_TIMEOUT_S
-        )
+        header: dict[str, Any] = dict(self.bb.header)
+        if self.plane_z:
+            header["plane_z"] = self.plane_z
+        return Request(keys.PERCEPTION_SEGMENT, self.bb.frame, encode(header), PERCEPTION_TIMEOUT_S)
 
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
@@ -62,10 +64,14 @@ class Segment(BusAction):
 
 
 class Pose(BusAction):
-    """perception/pose reusing the regions: /perception/detections (world frame)."""
+    """perception/pose reusing the regions: /perception/detections (world frame).
 
-    def __init__(self, name: str = "Pose") -> None:
+    `plane_z` is the height of the surface the pellets lie on (0: the table).
+    """
+
+    def __init__(self, name: str = "Pose", plane_z: float = 0.0) -> None:
         super().__init__(name)
+        self.plane_z = plane_z
         self.bb = self.attach_blackboard_client(name=name, namespace="perception")
         for key in ("frame", "header", "regions"):
             self.bb.register_key(key, access=Access.READ)
@@ -75,6 +81,8 @@ class Pose(BusAction):
     def first_request(self) -> Request:
         header: dict[str, Any] = dict(self.bb.header)
         header["regions"] = self.bb.regions
+        if self.plane_z:
+            header["plane_z"] = self.plane_z
         return Request(keys.PERCEPTION_POSE, self.bb.frame, encode(header), PERCEPTION_TIMEOUT_S)
 
     def on_reply(self, reply: Reply) -> Request | None:

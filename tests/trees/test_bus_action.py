@@ -10,7 +10,6 @@ import pytest
 from py_trees.common import Status
 
 from cell.bus import keys
-from cell.config import CellConfig
 from tests.trees.conftest import Answer, FakeDriver, bb_get, make_tree, tick_until_done
 from trees import motion
 from trees.bus_action import Context
@@ -66,7 +65,7 @@ def test_a_request_the_driver_refuses_is_a_failure_with_its_code(
     assert "linear" in bb_get("/errors/message")
 
 
-def test_nobody_serving_fails_no_reply_at_once(bus: Any, cfg: CellConfig, ctx: Context) -> None:
+def test_nobody_serving_fails_no_reply_at_once(ctx: Context) -> None:
     started = time.monotonic()
     assert tick_until_done(make_tree(three_moves(), ctx), timeout=2.0) == Status.FAILURE
     assert time.monotonic() - started < 1.0

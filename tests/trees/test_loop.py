@@ -6,7 +6,6 @@ import time
 from typing import Any
 
 import py_trees
-import pytest
 import zenoh
 from py_trees.common import Access, Status
 
@@ -81,11 +80,6 @@ def test_until_clear_does_not_count_estop_failures(
     assert [e["code"] for e in events] == ["estop"] * 4  # each cut-short stage still reports
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: UntilClear reads a stale /errors/code; a stage that fails without writing "
-    "one (WaitForPeers) after an e-stop failure is never counted and the loop never ends",
-)
 def test_a_failure_after_an_estop_is_counted(driver: FakeDriver, ctx: Context) -> None:
     driver.script(keys.ROBOT_GRIPPER, Answer(error="estop"))
     cycle = py_trees.composites.Sequence(
