@@ -144,7 +144,44 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         "look": look,
         "regrasp": regrasp,
         "lift": lift,
+        "quarter_turn": quarter_turn,
     }
+
+
+def quarter_turn(bb: Any) -> list[dict[str, Any]]:
+    """The TCP where it is, turned 90° about the tool axis (to centre an upright pellet)."""
+    tcp = bb.get("/robot/state")["tcp"]
+    R = Rotation.from_quat(tcp[3:7]) * Rotation.from_euler("z", math.pi / 2)
+    return [{"pose": [*tcp[:3], *R.as_quat().tolist()], "speed": DESCENT_SPEED}]
+
+
+def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Close, open, turn a quarter, close again: the fingers centre the pellet both ways.
+
+    One parallel grip centres a pellet only across the fingers; the pedestal's detection
+    can be a few mm off along them, too much for a pocket or a pipe.
+    """
+    force = cfg.robot.gripper_default_force
+    return py_trees.composites.Selector(
+        "CentreIfUpright",
+        memory=True,
+        children=[
+            Condition(
+                "Lying",
+                lambda bb: not get(bb, "/plan/regrasp", {}).get("upright"),
+                reads=("/plan/regrasp",),
+            ),
+            py_trees.composites.Sequence(
+                "Centre",
+                memory=True,
+                children=[
+                    Gripper("OpenToTurn", "open", width=release_width(cfg)),
+                    Moves("QuarterTurn", quarter_turn, reads=("/robot/state",)),
+                    Gripper("CloseCentred", "close", force=force, expect_holding=True),
+                ],
+            ),
+        ],
+    )
 
 
 def decide_regrasp(cfg: CellConfig) -> Any:
@@ -213,6 +250,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             ),
             Moves("Regrasp", t["regrasp"], reads=("/plan/regrasp",)),
             Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
+            centre_upright(cfg),
             Moves("LiftFromPedestal", t["lift"], reads=("/plan/regrasp",)),
             Compute("HeldUpright", _upright, reads=("/plan/held",)),
             Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),

@@ -6,6 +6,7 @@ import logging
 import math
 from typing import Any
 
+import numpy as np
 import py_trees
 from py_trees.common import Access, Status
 
@@ -18,6 +19,8 @@ from trees.common import get
 logger = logging.getLogger(__name__)
 
 PUSHES_BEFORE_PICK = 2
+MAX_NUDGES = 2
+NUDGE_Z = 0.012  # m: TCP height of a nudge (fingertips 4 mm above the table)
 
 
 def in_pick_area(cfg: CellConfig, det: dict[str, Any]) -> bool:
@@ -60,6 +63,7 @@ class PlanPick(py_trees.behaviour.Behaviour):
             self.bb.register_key(key, access=Access.WRITE)
         self.bb.set("/cell/clear", False)
         self.bb.set("/cell/stuck", False)
+        self.nudges = 0
 
     def setup(self, **kwargs: Any) -> None:
         """Keep the context (events, tracker)."""
@@ -88,6 +92,18 @@ class PlanPick(py_trees.behaviour.Behaviour):
             self.bb.set("/errors/message", str(exc))
             self.bb.set("/errors/stage", self.name)
             return Status.FAILURE
+        if plan is None and self.nudges < MAX_NUDGES:
+            # every pellet left is blocked (case 5) or waits for one that is: stir the
+            # clutter once towards the tray centre and look again before giving up
+            self.nudges += 1
+            nudge = nudge_plan(self.cfg, dets, self.nudges)
+            self.bb.set("/plan/pick", nudge)
+            self.feedback_message = (
+                f"all blocked: nudge {self.nudges}/{MAX_NUDGES}, then look again"
+            )
+            if self.ctx:
+                self.ctx.emit("nudge", attempt=self.nudges, path=nudge["path"], reasons=reasons)
+            return Status.SUCCESS
         if plan is None:
             self.bb.set("/cell/stuck", True)
             self.bb.set("/cell/stuck_reasons", reasons)
@@ -95,6 +111,7 @@ class PlanPick(py_trees.behaviour.Behaviour):
             if self.ctx:
                 self.ctx.emit("stuck", left=len(dets), reasons=reasons)
             return Status.SUCCESS
+        self.nudges = 0
         pick = plan_dict(plan, dets)
         pick["track"] = ids[pick["index"]]
         # push hurdles aside and look again before picking; after two pushes for the
@@ -120,6 +137,35 @@ class PlanPick(py_trees.behaviour.Behaviour):
                 reason=pick.get("reason", ""),
             )
         return Status.SUCCESS
+
+
+def nudge_plan(cfg: CellConfig, dets: list[dict[str, Any]], attempt: int) -> dict[str, Any]:
+    """A sweep through the blocked clutter towards the tray centre (push only, no pick).
+
+    It starts 45 mm beyond the pellets' centroid on the far side from the centre (or,
+    for clutter at the centre, along a direction that turns with each attempt) and ends
+    past the centroid, so the pellets are spread apart and away from the rim.
+    """
+    xy = np.array([d["position"][:2] for d in dets], dtype=float)
+    c = xy.mean(axis=0)
+    r = float(np.linalg.norm(c))
+    u = -c / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
+    reach = float(np.max(np.abs((xy - c) @ u))) + 0.045
+    half = cfg.sim.layout.pick_area_size / 2 - 0.02
+    start = np.clip(c - u * reach, -half, half)
+    end = np.clip(c + u * 0.5 * reach, -half, half)
+    yaw = math.atan2(u[1], u[0])
+    return {
+        "index": -1,
+        "target": None,
+        "case": "nudge",
+        "track": None,
+        "push_only": True,
+        "grasp": {"x": float(end[0]), "y": float(end[1]), "z": NUDGE_Z, "yaw": fold_yaw(yaw)},
+        "path": [[float(start[0]), float(start[1])]],
+        "pushes": [],
+        "reason": "nudge",
+    }
 
 
 def plan_dict(plan: Any, dets: list[dict[str, Any]]) -> dict[str, Any]:
