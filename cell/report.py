@@ -29,6 +29,7 @@ class Track:
     cycle_time_s: float | None = None
     started_sim: float | None = None
     missing: int = 0
+    seen: int = 1
     detail: str = ""
 
 
@@ -69,6 +70,7 @@ class Tracker:
                     ids[r] = live[c].id
                     live[c].position = list(detections[r]["position"])
                     live[c].missing = 0
+                    live[c].seen += 1
         seen = set(ids)
         for t in live:
             if t.id not in seen:
@@ -139,8 +141,9 @@ class Tracker:
 
     def counts(self) -> dict[str, int]:
         """Pellets by result."""
-        out = {"present": len(self.tracks), "placed": 0, "failed": 0, "skipped": 0, "pending": 0}
-        for t in self.tracks:
+        tracks = self.confirmed()
+        out = {"present": len(tracks), "placed": 0, "failed": 0, "skipped": 0, "pending": 0}
+        for t in tracks:
             out[t.result] = out.get(t.result, 0) + 1
         return out
 
@@ -164,23 +167,32 @@ class Tracker:
             else None,
         }
 
+    def confirmed(self) -> list[Track]:
+        """Tracks that were real pellets: seen in two captures, or acted on."""
+        return [
+            t for t in self.tracks if t.seen >= 2 or t.attempts or t.pushes or t.result == "placed"
+        ]
+
     def report(self) -> dict[str, Any]:
-        """The run report (`--report FILE`)."""
-        c = self.counts()
+        """The run report (`--report FILE`); a detection seen once and never again is left out."""
+        tracks = self.confirmed()
+        c = {"placed": 0, "failed": 0, "skipped": 0, "pending": 0}
         pellets = []
-        for t in self.tracks:
+        for t in tracks:
+            c[t.result] = c.get(t.result, 0) + 1
             d = asdict(t)
-            d.pop("started_sim")
-            d.pop("missing")
+            for key in ("started_sim", "missing", "seen"):
+                d.pop(key)
             pellets.append(d)
         return {
             "placement": self.cfg.placement.custom or self.cfg.placement.mode,
             "pellets": pellets,
             "totals": {
-                "present": c["present"],
+                "present": len(tracks),
                 "placed": c["placed"],
                 "failed": c["failed"] + c["pending"],
                 "skipped": c["skipped"],
+                "unconfirmed": len(self.tracks) - len(tracks),
                 "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
                 "wall_time_s": round(time.monotonic() - self.wall_start, 3),
                 "retries": self.retries,

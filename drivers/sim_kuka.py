@@ -32,6 +32,8 @@ from sim.world import World
 
 logger = logging.getLogger(__name__)
 
+WRIST_CLEARANCE = 0.25  # rad: |A6| below this is near the wrist singularity
+
 __all__ = ["MotionError", "SimKuka", "load_kuka"]
 
 ARM_FORCE = 400.0  # N m: motor force limit of each arm joint
@@ -273,12 +275,18 @@ class SimKuka(Robot):
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
-            q = kin.ik(
-                T,
-                self._cmd[0],
-                accept=lambda q: not kin.self_collision(q),
-                extra_seeds=[self.cfg.robot.home],
-            )
+            seeds = [self.cfg.robot.home]
+            try:  # keep A6 off its singularity, so later straight-line moves can follow
+                q = kin.ik(
+                    T,
+                    self._cmd[0],
+                    extra_seeds=seeds,
+                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE and not kin.self_collision(q),
+                )
+            except MotionError:
+                q = kin.ik(
+                    T, self._cmd[0], accept=lambda q: not kin.self_collision(q), extra_seeds=seeds
+                )
             return self.begin_move_joints(q, speed)
         T0 = kin.fk(self._cmd[0])
         traj, poses = plan_linear_move(

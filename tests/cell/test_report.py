@@ -106,6 +106,7 @@ def test_done_fails_what_is_still_pending(tracker: Tracker) -> None:
 def test_the_report(tracker: Tracker) -> None:
     tracker.on_state(10.0)
     tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])  # seen in two captures: confirmed pellets
     tracker.on_event(event("pick.started", track=0, state="standing", case=1, pushes=0))
     tracker.on_state(14.0)
     tracker.on_event(event("place.done", mode="bin"))
@@ -145,6 +146,7 @@ def test_the_report_names_a_custom_placement() -> None:
 
 def test_the_metrics(tracker: Tracker) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])  # seen in two captures: confirmed pellets
     tracker.on_event(event("push", case=1, path=[[0.0, 0.02]], track=0))
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=1))
     tracker.on_event(event("changeover", upright=True))
@@ -170,3 +172,12 @@ def test_the_metrics(tracker: Tracker) -> None:
     counts = ("present", "placed", "pending", "attempts", "pushes", "changeovers")
     assert [m[k] for k in counts] == [2, 1, 1, 1, 1, 1]
     assert m["wall_time_s"] == 3.21
+
+
+def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0)])
+    tracker.observe([det(0.0, 0.0)])
+    report = tracker.report()
+    assert [p["id"] for p in report["pellets"]] == [0]
+    assert report["totals"]["present"] == 1 and report["totals"]["unconfirmed"] == 1
