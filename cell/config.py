@@ -110,7 +110,8 @@ class SimSection(_Model):
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
     grid_pitch: PosFloat = 0.045
-    holes: Annotated[int, Field(ge=1, le=12)] = 4
+    holes: Annotated[int, Field(ge=1, le=24)] = 4
+    hole_cols: Annotated[int, Field(ge=1, le=12)] = 4  # pipes per row; more holes, more rows
     hole_pitch: PosFloat = 0.06
     hole_clearance: PosFloat = 0.002
     pipe_height: PosFloat = 0.03

@@ -195,22 +195,24 @@ def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
 
 
 def _hole_plate(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any], list[int]]:
-    """A dark plate with a row (along x) of light upright pipes."""
+    """A dark plate with rows (along x) of light upright pipes, `sim.hole_cols` per row."""
     sim = cfg.sim
     hx, hy = sim.layout.holes
-    n, pitch = sim.holes, sim.hole_pitch
+    n, pitch, cols = sim.holes, sim.hole_pitch, min(sim.hole_cols, sim.holes)
+    rows = math.ceil(n / cols)
     inner_d = cfg.pellet.diameter + sim.hole_clearance
-    ex = n * pitch
+    ex, ey = cols * pitch, max(HOLE_PLATE_DEPTH, rows * pitch + 0.03)
     t = HOLE_PLATE_THICKNESS
-    plate = _compound(client, [((ex / 2, HOLE_PLATE_DEPTH / 2, t / 2), (0, 0, t / 2), _Q0)],
+    plate = _compound(client, [((ex / 2, ey / 2, t / 2), (0, 0, t / 2), _Q0)],
                       HOLE_PLATE_RGBA, (hx, hy, 0))
-    centres = [[hx + (k - (n - 1) / 2) * pitch, hy, t + sim.pipe_height] for k in range(n)]
+    centres = [[hx + (k % cols - (cols - 1) / 2) * pitch, hy + (k // cols - (rows - 1) / 2) * pitch,
+                t + sim.pipe_height] for k in range(n)]
     pipes = [_compound(client, _pipe(inner_d / 2, sim.pipe_height, t), PIPE_RGBA,
                        (c[0], c[1], 0)) for c in centres]
     return plate, {"center": [hx, hy, t], "count": n, "pitch": pitch, "inner_diameter": inner_d,
                    "pipe_height": sim.pipe_height, "bottom_z": t,
-                   "outer_diameter": inner_d + 2 * PIPE_WALL,
-                   "size": [ex, HOLE_PLATE_DEPTH], "holes": centres}, pipes
+                   "outer_diameter": inner_d + 2 * PIPE_WALL, "rows": rows, "cols": cols,
+                   "size": [ex, ey], "holes": centres}, pipes
 
 
 def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]]:

@@ -106,7 +106,7 @@ def test_done_fails_what_is_still_pending(tracker: Tracker) -> None:
 def test_the_report(tracker: Tracker) -> None:
     tracker.on_state(10.0)
     tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
-    tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])  # seen in two captures: confirmed pellets
+    tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
     tracker.on_event(event("pick.started", track=0, state="standing", case=1, pushes=0))
     tracker.on_state(14.0)
     tracker.on_event(event("place.done", mode="bin"))
@@ -146,7 +146,7 @@ def test_the_report_names_a_custom_placement() -> None:
 
 def test_the_metrics(tracker: Tracker) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
-    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])  # seen in two captures: confirmed pellets
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("push", case=1, path=[[0.0, 0.02]], track=0))
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=1))
     tracker.on_event(event("changeover", upright=True))
