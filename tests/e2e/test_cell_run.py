@@ -1,0 +1,81 @@
+"""`cell run` end to end: the cell clears a seeded scene into its placement (checked on truth)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.e2e.conftest import ROOT, free_port
+
+pytestmark = pytest.mark.e2e
+
+SEED = 3
+PELLETS = 8
+RUN_TIMEOUT_S = 600
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One calibration file shared by the runs of this module (the first run makes it)."""
+    return tmp_path_factory.mktemp("cal") / "calibration.json"
+
+
+def run_cell(tmp: Path, calibration: Path, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run `cell run` on the seeded scene; return the report and the final sim/truth."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = [
+        sys.executable, "-m", "cell.cli", "run",
+        "--set", f"placement.mode={mode}",
+        "--set", f"sim.pellets={PELLETS}",
+        "--set", f"sim.seed={SEED}",
+        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
+        "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
+        "--report", str(tmp / "report.json"),
+        "--truth", str(tmp / "truth.json"),
+        "--logs", str(tmp / "logs"),
+    ]
+    proc = subprocess.run(args, cwd=tmp, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    control = tmp / "logs" / "control.log"
+    tail = control.read_text()[-4000:] if control.exists() else proc.stderr[-4000:]
+    assert proc.returncode == 0, f"cell run failed ({proc.returncode}):\n{tail}"
+    report = json.loads((tmp / "report.json").read_text())
+    return report, json.loads((tmp / "truth.json").read_text())
+
+
+def check_report(report: dict[str, Any], mode: str, placed: int) -> None:
+    assert report["placement"] == mode
+    totals = report["totals"]
+    for key in ("present", "placed", "failed", "skipped", "sim_time_s", "wall_time_s"):
+        assert key in totals
+    assert totals["placed"] == placed
+    for pellet in report["pellets"]:
+        for key in ("id", "initial_state", "attempts", "pushes", "changeover", "result",
+                    "cycle_time_s"):
+            assert key in pellet
+        assert pellet["result"] in ("placed", "failed", "skipped")
+    assert sum(p["result"] == "placed" for p in report["pellets"]) == placed
+
+
+def test_bin(tmp_path: Path, calibration: Path) -> None:
+    report, truth = run_cell(tmp_path, calibration, "bin")
+    locations = [p["location"] for p in truth["pellets"]]
+    assert len(locations) == PELLETS
+    assert locations == ["bin"] * PELLETS, locations
+    check_report(report, "bin", PELLETS)
+
+
+def test_grid(tmp_path: Path, calibration: Path) -> None:
+    report, truth = run_cell(tmp_path, calibration, "grid")
+    pellets = truth["pellets"]
+    assert [p["location"] for p in pellets] == ["grid"] * PELLETS, pellets
+    assert all(p["state"] == "standing" for p in pellets), [p["state"] for p in pellets]
+    slots = [p["slot"] for p in pellets]
+    assert len(set(slots)) == PELLETS, slots
+    check_report(report, "grid", PELLETS)
