@@ -25,6 +25,15 @@ class ConfigError(ValueError):
         self.message = message
 
 
+def finite(value: Any) -> Any:
+    """A pydantic field check: NaN and infinity (also inside lists) are refused."""
+    values = value if isinstance(value, list) else [value]
+    for v in values:
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError("must be a finite number")
+    return value
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
@@ -32,11 +41,7 @@ class _Model(BaseModel):
     @classmethod
     def _finite(cls, value: Any) -> Any:
         """Reject NaN and infinity anywhere in the config."""
-        values = value if isinstance(value, list) else [value]
-        for v in values:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError("must be a finite number")
-        return value
+        return finite(value)
 
 
 class CellSection(_Model):

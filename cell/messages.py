@@ -9,6 +9,7 @@ from typing import Annotated, Any, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cell.bus.codec import BusError, decode_object
+from cell.config import finite
 
 Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
 Mat16 = Annotated[list[float], Field(min_length=16, max_length=16)]
@@ -22,11 +23,7 @@ class Message(BaseModel):
     @field_validator("*", mode="after")
     @classmethod
     def _finite(cls, value: Any) -> Any:
-        values = value if isinstance(value, list) else [value]
-        for v in values:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError("must be a finite number")
-        return value
+        return finite(value)
 
 
 class Reply(Message):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ import pybullet as p
 import pybullet_data
 
 from cell.config import CellConfig
+from cell.geometry import camera_down, flange_to_tcp, nominal_mount
 from sim.world import RobotHandle
 
 logger = logging.getLogger(__name__)
@@ -243,48 +243,19 @@ def load_kuka(client: int, cfg: CellConfig) -> RobotHandle:
 
 
 # -- frames ------------------------------------------------------------------------------------
-def rpy_matrix(rpy: list[float] | tuple[float, ...]) -> np.ndarray:
-    """Rotation matrix of URDF roll-pitch-yaw (fixed axes x, y, z)."""
-    r, pi, y = rpy
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(pi),
-        math.sin(pi),
-        math.cos(y),
-        math.sin(y),
-    )
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return rz @ ry @ rx
-
-
 def mount_transform(cfg: CellConfig) -> np.ndarray:
     """The camera mount (OpenCV camera frame in the flange frame), 4x4."""
-    T = np.eye(4)
-    T[:3, :3] = rpy_matrix(cfg.camera.mount_rpy)
-    T[:3, 3] = cfg.camera.mount_xyz
-    return T
+    return nominal_mount(cfg)
 
 
 def tcp_transform(cfg: CellConfig) -> np.ndarray:
     """The TCP in the flange frame, 4x4 (a pure offset along the tool axis)."""
-    T = np.eye(4)
-    T[2, 3] = cfg.robot.tcp_offset
-    return T
+    return flange_to_tcp(cfg)
 
 
 def capture_camera_pose(cfg: CellConfig) -> np.ndarray:
     """Camera pose of the capture view: straight down, capture_height above the origin."""
-    x_mount = rpy_matrix(cfg.camera.mount_rpy)[:, 0]
-    yaw = math.atan2(x_mount[1], x_mount[0])  # keep the mount's yaw, drop its tilt
-    R_down = np.diag([-1.0, 1.0, -1.0])  # tool down, flange x towards -x (as at home)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = R_down @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    T[:3, 3] = [0.0, 0.0, cfg.camera.capture_height]
-    return T
+    return camera_down(cfg, 0.0, 0.0, cfg.camera.capture_height)
 
 
 def capture_flange_pose(cfg: CellConfig) -> np.ndarray:
