@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError, Synchronization
 from ruckig import Trajectory as _RuckigTrajectory
 
@@ -24,6 +25,8 @@ logger = logging.getLogger(__name__)
 
 Samples = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # t, q, qd, qdd
 IkStep = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]  # (pose 4x4, seed) -> q
+KNOT_M = 0.002  # m between IK knots of a straight-line move
+KNOT_RAD = 0.02  # rad between IK knots of its rotation
 MAX_TIME_SCALE = 25.0  # a line needing more stretch than this passes too near a singularity
 
 
@@ -299,25 +302,32 @@ def plan_linear_move(
         cands += [ang * speed**power / angle] if angle > 1e-9 else []
         s_lim.append(min(cands))
     profile = _profile_1d((s_lim[0], s_lim[1], s_lim[2]))
+    # Joints along the line by IK at knots every KNOT_M (and KNOT_RAD), once; the samples of
+    # every time scaling are interpolated between knots (deviation from the line ~µm).
+    m = max(2, math.ceil(length / KNOT_M), math.ceil(angle / KNOT_RAD))
+    s_knots = np.linspace(0.0, 1.0, m + 1)
+    q_knots = [q_start]
+    for s_k in s_knots[1:]:
+        q = ik(interpolate_pose(T0, T1, float(s_k)), q_knots[-1])
+        if q is None:
+            at = interpolate_pose(T0, T1, float(s_k))[:3, 3]
+            raise MotionError(
+                "unreachable", f"the line leaves the reachable space at {np.round(at, 3).tolist()}"
+            )
+        q_knots.append(np.asarray(q, dtype=float))
+    Q = np.array(q_knots)
+    check_positions(Q, limits, "linear path")
+    spline = CubicSpline(s_knots, Q, axis=0)  # C2 in s, so sampled jerk stays finite
     k = 1.0
     for _ in range(8):
         n = max(1, math.ceil(profile.duration * k / dt - 1e-9))
-        poses, path = [], [q_start]
-        for i in range(n + 1):
-            s = float(profile.sample(min(i * dt / k, profile.duration))[0][0])
-            poses.append(interpolate_pose(T0, T1, min(max(s, 0.0), 1.0)))
-            if i == 0:
-                continue
-            q = ik(poses[-1], path[-1])
-            if q is None:
-                raise MotionError(
-                    "unreachable",
-                    f"the line leaves the reachable space at "
-                    f"{np.round(poses[-1][:3, 3], 3).tolist()}",
-                )
-            path.append(np.asarray(q, dtype=float))
-        qs = np.array(path)
-        check_positions(qs, limits, "linear path")
+        s_samples = np.array([
+            min(max(float(profile.sample(min(i * dt / k, profile.duration))[0][0]), 0.0), 1.0)
+            for i in range(n + 1)
+        ])
+        qs = spline(s_samples)
+        qs[0] = q_start
+        poses = [interpolate_pose(T0, T1, float(s)) for s in s_samples]
         ratio = limit_ratio(qs, dt, jl)
         if ratio <= 1.0:
             qd, qdd = _central_derivatives(qs, dt)

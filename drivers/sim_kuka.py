@@ -256,7 +256,9 @@ class SimKuka(Robot):
         now = self._ready().fk(self._cmd[0])
         spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
         last: MotionError | None = None
-        for off in sorted(np.radians(np.arange(-180, 180, 30)), key=lambda a: abs(_wrap(a - spin))):
+        # the current yaw first (a pure translation needs no wrist turn), then 30° steps away
+        steps = sorted(range(-5, 7), key=lambda k: (abs(k), -k))
+        for off in (spin + math.radians(30 * k) for k in steps):
             c, s_ = math.cos(off), math.sin(off)
             Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             Tc = T.copy()
