@@ -26,7 +26,9 @@ def calibration(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("cal") / "calibration.json"
 
 
-def run_cell(tmp: Path, calibration: Path, mode: str) -> tuple[dict[str, Any], dict[str, Any]]:
+def run_cell(
+    tmp: Path, calibration: Path, mode: str, *sets: str
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run `cell run` on the seeded scene; return the report and the final sim/truth."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     args = [
@@ -36,6 +38,7 @@ def run_cell(tmp: Path, calibration: Path, mode: str) -> tuple[dict[str, Any], d
         "--set", f"sim.seed={SEED}",
         "--set", f"bus.listen=[{json.dumps(endpoint)}]",
         "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
+        *[a for s in sets for a in ("--set", s)],
         "--report", str(tmp / "report.json"),
         "--truth", str(tmp / "truth.json"),
         "--logs", str(tmp / "logs"),
@@ -79,3 +82,13 @@ def test_grid(tmp_path: Path, calibration: Path) -> None:
     slots = [p["slot"] for p in pellets]
     assert len(set(slots)) == PELLETS, slots
     check_report(report, "grid", PELLETS)
+
+
+def test_hole(tmp_path: Path, calibration: Path) -> None:
+    # a plate of 8 pipes (two rows) for the 8 pellets
+    report, truth = run_cell(tmp_path, calibration, "hole", "sim.holes=8", "sim.hole_pitch=0.05")
+    pellets = truth["pellets"]
+    assert [p["location"] for p in pellets] == ["hole"] * PELLETS, pellets
+    slots = [p["slot"] for p in pellets]
+    assert len(set(slots)) == PELLETS, slots
+    check_report(report, "hole", PELLETS)
