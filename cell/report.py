@@ -25,7 +25,8 @@ class Track:
     attempts: int = 0
     pushes: int = 0
     changeover: bool = False
-    result: str = "pending"  # placed | failed | skipped (pending while the run goes on)
+    # placed | failed | skipped; pending while the run goes on; unconfirmed = a false detection
+    result: str = "pending"
     cycle_time_s: float | None = None
     started_sim: float | None = None
     missing: int = 0
@@ -120,6 +121,12 @@ class Tracker:
         elif kind == "error":
             code = str(event.get("code", "error"))
             self.errors[code] = self.errors.get(code, 0) + 1
+        elif kind == "clear":
+            # the pick area was seen empty: a track never acted on and no longer seen was a
+            # false detection (a pellet knocked out of the tray is the bench's to find)
+            for tr in self.tracks:
+                if tr.result in ("pending", "failed") and not tr.attempts and not tr.pushes:
+                    tr.result = "unconfirmed"
         elif kind == "stuck":
             for tr in self.tracks:
                 if tr.result == "pending":
@@ -170,7 +177,9 @@ class Tracker:
     def confirmed(self) -> list[Track]:
         """Tracks that were real pellets: seen in two captures, or acted on."""
         return [
-            t for t in self.tracks if t.seen >= 2 or t.attempts or t.pushes or t.result == "placed"
+            t for t in self.tracks
+            if t.result != "unconfirmed"
+            and (t.seen >= 2 or t.attempts or t.pushes or t.result == "placed")
         ]
 
     def report(self) -> dict[str, Any]:

@@ -181,3 +181,15 @@ def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Tracker) -> No
     report = tracker.report()
     assert [p["id"] for p in report["pellets"]] == [0]
     assert report["totals"]["present"] == 1 and report["totals"]["unconfirmed"] == 1
+
+
+def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("place.done", mode="bin"))
+    tracker.observe([])
+    tracker.on_event(event("clear"))
+    report = tracker.report()
+    assert [(p["id"], p["result"]) for p in report["pellets"]] == [(0, "placed")]
+    assert report["totals"]["failed"] == 0 and report["totals"]["unconfirmed"] == 1
