@@ -256,7 +256,7 @@ class SimPeer:
             return
         if msg.engaged:
             logger.warning("e-stop engaged%s", f": {msg.reason}" if msg.reason else "")
-            self.robot.engage_estop()
+            self.robot.engage_estop(msg.reason or "")
             if self._action is not None and self._action.kind == "gripper":
                 self.robot.cancel_gripper()
                 action, self._action = self._action, None

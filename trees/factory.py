@@ -35,6 +35,9 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         "PickAndPlace",
         memory=True,
         children=[
+            # a push-only plan whose push failed must fail the cycle, not fall through to a pick
+            Condition("PickPlanned", lambda bb: not get(bb, "/plan/pick", {}).get("push_only"),
+                      reads=("/plan/pick",)),
             pick.create(cfg),
             changeover.create(cfg),
             placement.create(cfg),
