@@ -86,3 +86,16 @@ def sim_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     cell = start_cell(tmp_path_factory.mktemp("sim"), "sim", "sim.pellets=4", "sim.seed=1")
     yield cell
     stop_cell(cell)
+
+
+def cell_run_args(tmp: Path, endpoint: str, calibration: Path, *sets: str) -> list[str]:
+    """`cell run` on `endpoint` with a shared calibration, saving report, truth and logs in tmp."""
+    return [
+        sys.executable, "-m", "cell.cli", "run",
+        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
+        "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
+        *[a for s in sets for a in ("--set", s)],
+        "--report", str(tmp / "report.json"),
+        "--truth", str(tmp / "truth.json"),
+        "--logs", str(tmp / "logs"),
+    ]  # fmt: skip

@@ -5,13 +5,12 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from tests.e2e.conftest import ROOT, free_port
+from tests.e2e.conftest import ROOT, cell_run_args, free_port
 
 pytestmark = pytest.mark.e2e
 
@@ -31,18 +30,8 @@ def run_cell(
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run `cell run` on the seeded scene; return the report and the final sim/truth."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = [
-        sys.executable, "-m", "cell.cli", "run",
-        "--set", f"placement.mode={mode}",
-        "--set", f"sim.pellets={PELLETS}",
-        "--set", f"sim.seed={SEED}",
-        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
-        "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
-        *[a for s in sets for a in ("--set", s)],
-        "--report", str(tmp / "report.json"),
-        "--truth", str(tmp / "truth.json"),
-        "--logs", str(tmp / "logs"),
-    ]
+    args = cell_run_args(tmp, endpoint, calibration, f"placement.mode={mode}",
+                         f"sim.pellets={PELLETS}", f"sim.seed={SEED}", *sets)
     proc = subprocess.run(args, cwd=tmp, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
                           env={**os.environ, "PYTHONPATH": str(ROOT)})
     control = tmp / "logs" / "control.log"

@@ -18,7 +18,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -33,7 +32,7 @@ import zenoh
 
 from cell.bus.session import open_session
 from cell.config import BusSection
-from tests.e2e.conftest import ROOT, free_port
+from tests.e2e.conftest import ROOT, cell_run_args, free_port
 
 pytestmark = pytest.mark.e2e
 
@@ -227,18 +226,8 @@ def cell_run(
     """Start `cell run` (bin mode, the seeded scene) and a session subscribed to its keys."""
     cell_id = f"{cell_id}-{os.getpid()}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    args = [
-        sys.executable, "-m", "cell.cli", "run",
-        "--set", f"cell.id={json.dumps(cell_id)}",
-        "--set", "placement.mode=bin",
-        "--set", f"sim.pellets={PELLETS}",
-        "--set", f"sim.seed={SEED}",
-        "--set", f"bus.listen=[{json.dumps(endpoint)}]",
-        "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
-        "--report", str(tmp / "report.json"),
-        "--truth", str(tmp / "truth.json"),
-        "--logs", str(tmp / "logs"),
-    ]  # fmt: skip
+    args = cell_run_args(tmp, endpoint, calibration, f"cell.id={json.dumps(cell_id)}",
+                         "placement.mode=bin", f"sim.pellets={PELLETS}", f"sim.seed={SEED}")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     with (tmp / "launcher.out").open("wb") as out:
         proc = subprocess.Popen(
