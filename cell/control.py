@@ -96,7 +96,7 @@ class Controller:
     def emit(self, kind: str, **fields: Any) -> None:
         """Publish one event and let the tracker see it."""
         event = {"stamp": time.time(), "kind": kind, **fields}
-        self.tracker.on_event(event, self.bb)
+        self.tracker.on_event(event)
         self._events.put(encode(event))
         logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})
 

@@ -89,7 +89,7 @@ class Tracker:
         """How many times hurdles were pushed away from this pellet."""
         return self.tracks[track].pushes if 0 <= track < len(self.tracks) else 0
 
-    def on_event(self, event: dict[str, Any], bb: Any = None) -> None:
+    def on_event(self, event: dict[str, Any]) -> None:
         """Update the tracks from one event."""
         kind = event["kind"]
         t = (

@@ -11,6 +11,7 @@ import py_trees
 from py_trees.common import Access, Status
 
 from trees.bus_action import Context
+from trees.common import get
 
 logger = logging.getLogger(__name__)
 
@@ -53,12 +54,12 @@ class UntilClear(py_trees.decorators.Decorator):
         if status == Status.SUCCESS:
             self.failures = 0
             self.bb.set("/cell/cycles", self.bb.get("/cell/cycles") + 1)
-            if _get(self.bb, "/cell/clear") or _get(self.bb, "/cell/stuck"):
+            if get(self.bb, "/cell/clear") or get(self.bb, "/cell/stuck"):
                 return Status.SUCCESS
             return Status.RUNNING  # next tick re-initialises the cycle: a fresh capture
-        code = _get(self.bb, "/errors/code") or "unknown"
-        message = _get(self.bb, "/errors/message") or ""
-        stage = _get(self.bb, "/errors/stage") or "?"
+        code = get(self.bb, "/errors/code") or "unknown"
+        message = get(self.bb, "/errors/message") or ""
+        stage = get(self.bb, "/errors/stage") or "?"
         for key in ("/errors/code", "/errors/message", "/errors/stage"):
             self.bb.set(key, None)  # read once: a later failure must write its own
         if code in NOT_COUNTED:
@@ -107,7 +108,7 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
 
     def update(self) -> Status:
         """SUCCESS when all are alive, FAILURE past the timeout."""
-        alive = _get(self.bb, "/cell/alive") or set()
+        alive = get(self.bb, "/cell/alive") or set()
         missing = [p for p in self.peers if not any(a == p or a.startswith(p + "/") for a in alive)]
         if not missing:
             self.feedback_message = "all peers alive"
@@ -119,10 +120,3 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
             self.bb.set("/errors/stage", self.name)
             return Status.FAILURE
         return Status.RUNNING
-
-
-def _get(bb: Any, key: str) -> Any:
-    try:
-        return bb.get(key)
-    except KeyError:
-        return None

@@ -18,21 +18,6 @@ def axis_vector(yaw: float, inclination: float) -> np.ndarray:
     return np.array([c * math.cos(yaw), c * math.sin(yaw), math.sin(inclination)])
 
 
-def cylinder_rims(
-    center: np.ndarray, axis: np.ndarray, diameter: float, length: float, n: int = RIM_POINTS
-) -> np.ndarray:
-    """Points (2n, 3) on the two end rims of a cylinder."""
-    ax, ay, az = np.asarray(axis, np.float64) / math.sqrt(float(np.dot(axis, axis)))
-    # u = axis x helper, v = axis x u (written out: np.cross is slow on tiny arrays)
-    u = np.array([ay, -ax, 0.0]) if abs(az) < 0.9 else np.array([0.0, az, -ay])
-    u /= math.sqrt(float(u @ u))
-    v = np.array([ay * u[2] - az * u[1], az * u[0] - ax * u[2], ax * u[1] - ay * u[0]])
-    cs = _circle(n)
-    ring = (cs[:, :1] * u + cs[:, 1:] * v) * (diameter / 2)
-    half = np.array([ax, ay, az]) * (length / 2)
-    return np.vstack([center + half + ring, center - half + ring])
-
-
 _CIRCLES: dict[int, np.ndarray] = {}
 
 
@@ -47,8 +32,7 @@ def silhouette(
     cam: CameraModel, center: np.ndarray, axis: np.ndarray, diameter: float, length: float
 ) -> np.ndarray:
     """Image polygon (M, 2) of a cylinder's silhouette: the hull of its projected rims."""
-    px = cam.project(cylinder_rims(center, axis, diameter, length))
-    return cv2.convexHull(px.astype(np.float32)).reshape(-1, 2)
+    return silhouettes(cam, center, axis, diameter, length)[0]
 
 
 def silhouettes(
