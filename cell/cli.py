@@ -8,6 +8,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from cell.config import CellConfig, ConfigError, load_config
 
@@ -81,7 +82,27 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
     import json
     from pathlib import Path
 
-    if args.suite == "perception":
+    if args.suite == "cell":
+        from rich.console import Console
+
+        from cell.bench import format_markdown, run_cell_bench
+
+        console = Console(stderr=True)
+
+        def progress(done: int, total: int, run: dict[str, Any]) -> None:
+            totals = (run.get("report") or {}).get("totals") or {}
+            console.print(f"scene {done}/{total}: {run['mode']} seed {run['seed']}: "
+                          f"{totals.get('placed', '?')}/{run['pellets']} placed by the report, "
+                          f"{run['wall_s']:.0f} s wall")
+
+        preset = "full" if args.full else "quick"
+        modes = tuple(args.modes.split(",")) if args.modes else None
+        result = run_cell_bench(cfg, preset=preset, seed=args.bench_seed, scenes=args.scenes,
+                                out_dir=Path(args.out), config=args.config, sets=args.sets,
+                                baselines=not args.no_baselines, modes=modes,
+                                progress=progress)
+        report = format_markdown(result) + f"\nresults: {args.out}/ (bench.md, bench.json, plots)"
+    elif args.suite == "perception":
         from cell.vision.bench import format_report, run_perception_bench
 
         scenes = args.scenes if args.scenes is not None else 10 if args.quick else 50
@@ -181,13 +202,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     _common(p)
-    p.add_argument("suite", nargs="?", default="sim", choices=["sim", "perception"],
-                   help="what to measure: sim (physics, render) or perception (issue 3)")
-    p.add_argument("--scenes", metavar="N", type=int, help="perception: seeded scenes (default 50)")
+    p.add_argument("suite", nargs="?", default="cell", choices=["cell", "sim", "perception"],
+                   help="what to measure: cell (the whole cell end to end, the default), "
+                        "sim (physics, render) or perception (static frames)")
+    p.add_argument("--scenes", metavar="N", type=int,
+                   help="cell: scenes per placement mode; perception: scenes (default 50)")
     p.add_argument("--seed", dest="bench_seed", metavar="S", type=int, default=0,
-                   help="perception: first scene seed")
-    p.add_argument("--quick", action="store_true",
-                   help="perception: 10 scenes, 3 dense ones (a smoke run)")
+                   help="first scene seed")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true",
+                      help="cell (default): >= 100 pellets in three modes, < 15 min; "
+                           "perception: 10 scenes, 3 dense ones")
+    size.add_argument("--full", action="store_true", help="cell: >= 1000 pellets")
+    p.add_argument("--modes", metavar="M,M", help="cell: only these placement modes")
+    p.add_argument("--out", metavar="DIR", default="bench-results",
+                   help="cell: results folder (markdown, JSON, plots, run logs)")
+    p.add_argument("--no-baselines", action="store_true",
+                   help="cell: skip the perception baselines")
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
     p.set_defaults(func=cmd_bench)
 

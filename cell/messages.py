@@ -119,6 +119,7 @@ class RobotState(Message):
 class MoveReply(Message):
     ok: Literal[True] = True
     duration: float
+    min_duration: float | None = None  # s: the same motion at full speed (Ruckig minimum time)
     state: RobotState
     trajectory: dict[str, list[Any]] | None = None
 

@@ -46,6 +46,8 @@ class Tracker:
     wall_start: float = field(default_factory=time.monotonic)
     perception_ms: list[float] = field(default_factory=list)
     motion_s: float = 0.0
+    min_motion_s: float = 0.0
+    moves: int = 0
     retries: int = 0
     errors: dict[str, int] = field(default_factory=dict)
 
@@ -140,6 +142,24 @@ class Tracker:
                     tr.result = "failed"
                     tr.detail = tr.detail or "not placed when the run ended"
 
+    def on_motion(self, duration: float, min_duration: float) -> None:
+        """Count one finished arm motion: its time and Ruckig's minimum time for it."""
+        self.moves += 1
+        self.motion_s += duration
+        self.min_motion_s += min_duration
+
+    def timing(self) -> dict[str, Any]:
+        """Arm motion and perception figures of the run so far."""
+        return {
+            "moves": self.moves,
+            "motion_s": round(self.motion_s, 3),
+            "min_motion_s": round(self.min_motion_s, 3),
+            "perception_ms": round(float(np.median(self.perception_ms)), 2)
+            if self.perception_ms
+            else None,
+            "frames": len(self.perception_ms),
+        }
+
     def on_state(self, stamp: float) -> None:
         """Follow simulation (robot) time from robot/state."""
         if self.sim_start is None:
@@ -169,9 +189,7 @@ class Tracker:
             "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
             "wall_time_s": round(wall_s, 3),
             "cycle_time_s": round(float(np.mean(placed_times)), 3) if placed_times else None,
-            "perception_ms": round(float(np.median(self.perception_ms)), 2)
-            if self.perception_ms
-            else None,
+            **self.timing(),
         }
 
     def confirmed(self) -> list[Track]:
@@ -205,5 +223,6 @@ class Tracker:
                 "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
                 "wall_time_s": round(time.monotonic() - self.wall_start, 3),
                 "retries": self.retries,
+                **self.timing(),
             },
         }

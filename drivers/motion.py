@@ -269,6 +269,24 @@ def _profile_1d(limits: tuple[float, float, float]) -> RuckigTrajectory:
     return _calculate(inp, 1)
 
 
+def linear_min_duration(T0: np.ndarray, T1: np.ndarray, linear: LinearLimits) -> float:
+    """Ruckig's minimum time of a straight TCP move T0 -> T1 at full speed (the TCP limits)."""
+    length = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    angle = rotation_angle(T0[:3, :3].T @ T1[:3, :3])
+    if length < 1e-6 and angle < 1e-6:
+        return 0.0
+    s_lim = []
+    for lin, ang in (
+        (linear.velocity, linear.angular_velocity),
+        (linear.acceleration, linear.angular_acceleration),
+        (linear.jerk, linear.angular_jerk),
+    ):
+        cands = [lin / length] if length > 1e-9 else []
+        cands += [ang / angle] if angle > 1e-9 else []
+        s_lim.append(min(cands))
+    return float(_profile_1d((s_lim[0], s_lim[1], s_lim[2])).duration)
+
+
 def plan_linear_move(
     T0: np.ndarray,
     T1: np.ndarray,

@@ -164,6 +164,7 @@ class SimPeer:
             reply: dict[str, Any] = {
                 "ok": True,
                 "duration": self.world.sim_time - action.started_sim,
+                "min_duration": round(self.robot.min_duration, 4),
                 "state": state,
             }
             if action.record:

@@ -22,6 +22,7 @@ from drivers.motion import (
     as_joint_vector,
     check_positions,
     check_speed,
+    linear_min_duration,
     plan_brake,
     plan_joint_move,
     plan_linear_move,
@@ -61,6 +62,7 @@ class SimKuka(Robot):
         self._log: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         self._cmd = (np.zeros(7), np.zeros(7), np.zeros(7))
         self.max_tracking_error = 0.0  # rad, of the current or last motion
+        self.min_duration = 0.0  # s: the last motion at full speed (Ruckig's minimum time)
         self.gripper: SimGripper | None = None
 
     # -- connection ----------------------------------------------------------------------------
@@ -218,8 +220,9 @@ class SimKuka(Robot):
         for i in [*range(COLLISION_CHECK_EVERY, len(qs), COLLISION_CHECK_EVERY), len(qs) - 1]:
             self._check_collision(kin, qs[i], f"trajectory sample {i}")
 
-    def _start(self, samples: Samples) -> float:
+    def _start(self, samples: Samples, min_duration: float) -> float:
         self._setpoints, self._index, self._after_end = samples, 0, 0.0
+        self.min_duration = min_duration
         self._log, self.motion_error, self.fault = [], None, False
         self.max_tracking_error = 0.0
         return float(samples[0][-1])
@@ -236,7 +239,8 @@ class SimKuka(Robot):
         samples = traj.sample_all(self.world.dt)
         self._validate_path(kin, samples[1])
         logger.debug("joint move %.3f s", traj.duration)
-        return self._start(samples)
+        fastest = traj if speed >= 1.0 else plan_joint_move(self._cmd[0], target, self.limits)
+        return self._start(samples, fastest.duration)
 
     def begin_move_pose(
         self,
@@ -296,7 +300,7 @@ class SimKuka(Robot):
         )
         samples = (np.arange(len(traj.q)) * self.world.dt, traj.q, traj.qd, traj.qdd)
         self._validate_path(kin, traj.q, poses)
-        return self._start(samples)
+        return self._start(samples, linear_min_duration(T0, T, self.linear_limits))
 
     def begin_gripper(
         self, command: str, force: float | None = None, width: float | None = None

@@ -105,6 +105,8 @@ class Compute(py_trees.behaviour.Behaviour):
         self.bb.set("/errors/message", message)
         self.bb.set("/errors/stage", self.name)
         self.feedback_message = error
+        if self.ctx is not None:
+            self.ctx.emit("error", stage=self.name, code=code, message=message)
         return Status.FAILURE
 
 

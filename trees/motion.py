@@ -44,10 +44,10 @@ class Moves(BusAction):
 
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
-        self.bb.set(
-            "/robot/last_move_s",
-            float(self.bb.get("/robot/last_move_s")) + float(body.get("duration", 0.0)),
-        )
+        duration = float(body.get("duration", 0.0))
+        self.bb.set("/robot/last_move_s", float(self.bb.get("/robot/last_move_s")) + duration)
+        if self.ctx is not None and self.ctx.tracker is not None:
+            self.ctx.tracker.on_motion(duration, float(body.get("min_duration") or 0.0))
         return self._next() if self._queue else None
 
     def _next(self) -> Request:

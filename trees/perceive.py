@@ -9,6 +9,7 @@ from py_trees.common import Access
 from cell.bus import keys
 from cell.bus.codec import decode_object, encode
 from trees.bus_action import BusAction, Failure, Reply, Request
+from trees.common import get
 
 PERCEPTION_TIMEOUT_S = 10.0
 
@@ -73,7 +74,7 @@ class Pose(BusAction):
         super().__init__(name)
         self.plane_z = plane_z
         self.bb = self.attach_blackboard_client(name=name, namespace="perception")
-        for key in ("frame", "header", "regions"):
+        for key in ("frame", "header", "regions", "segment_ms"):
             self.bb.register_key(key, access=Access.READ)
         self.bb.register_key("detections", access=Access.WRITE)
         self.bb.register_key("pose_ms", access=Access.WRITE)
@@ -89,6 +90,9 @@ class Pose(BusAction):
         body = reply.body or {}
         self.bb.detections = body.get("pellets", [])
         self.bb.pose_ms = float(body.get("timing_ms", 0.0))
+        if self.ctx is not None and self.ctx.tracker is not None:
+            frame_ms = float(get(self.bb, "segment_ms", 0.0)) + self.bb.pose_ms
+            self.ctx.tracker.perception_ms.append(frame_ms)
         self.feedback_message = f"{len(self.bb.detections)} pellets"
         return None
 

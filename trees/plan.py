@@ -79,6 +79,8 @@ class PlanPick(py_trees.behaviour.Behaviour):
             if self.ctx and self.ctx.tracker
             else list(range(len(dets)))
         )
+        if self.ctx:
+            self.ctx.emit("perceived", pellets=dets, tracks=ids)
         if not dets:
             self.bb.set("/cell/clear", True)
             self.feedback_message = "pick area clear"
@@ -133,6 +135,8 @@ class PlanPick(py_trees.behaviour.Behaviour):
                 state=target["state"],
                 case=pick["case"],
                 position=target["position"],
+                yaw=target.get("yaw"),
+                inclination=target.get("inclination"),
                 pushes=len(pick["pushes"]),
                 reason=pick.get("reason", ""),
             )

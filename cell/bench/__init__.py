@@ -1,0 +1,115 @@
+"""`cell bench`: the paper's figures and the baselines, measured end to end on seeded scenes.
+
+Each scene is one `cell run` (sim + driver, one perception worker, the controller, as
+separate processes on loopback) of a seeded clutter into one placement mode; the bench
+listens on the run's bus (`cell.bench.runner`) and scores it against `sim/truth`
+(`cell.bench.metrics`). The perception baselines (Otsu against reflectance ratios; SVD,
+PCA+SVR and the occlusion heuristic; the database approach of the paper's reference [10])
+are measured in the same invocation on seeded static frames of the same sim.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cell.bench.metrics import aggregate, run_metrics
+from cell.bench.report import format_markdown, write_plots
+from cell.bench.runner import Scene, run_scenes
+from cell.config import CellConfig
+
+logger = logging.getLogger(__name__)
+
+# the hole plate of the bench: 8 pipes in two rows (the default plate has 4)
+HOLE_PLATE = ("sim.holes=8", "sim.hole_pitch=0.05")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How much work a bench does: scenes per mode and pellets per scene."""
+
+    scenes: dict[str, int]
+    pellets: dict[str, int]
+    baseline_scenes: int
+
+
+PRESETS = {
+    # ≥ 100 pellets across the three modes in under 15 minutes on 2 cores
+    "quick": Preset({"bin": 3, "grid": 3, "hole": 5}, {"bin": 12, "grid": 12, "hole": 8}, 10),
+    # ≥ 1000 pellets
+    "full": Preset({"bin": 28, "grid": 28, "hole": 42}, {"bin": 12, "grid": 12, "hole": 8}, 50),
+    # the test's: two scenes
+    "tiny": Preset({"bin": 1, "hole": 1}, {"bin": 3, "hole": 3}, 1),
+}
+
+
+def plan_scenes(preset: Preset, seed: int, scenes: int | None = None,
+                modes: tuple[str, ...] | None = None) -> list[Scene]:
+    """The scenes of a bench: seeds seed, seed+1, ... per mode (`scenes` overrides the count)."""
+    out = []
+    for mode, n in preset.scenes.items():
+        if modes and mode not in modes:
+            continue
+        extra = HOLE_PLATE if mode == "hole" else ()
+        for k in range(scenes if scenes is not None else n):
+            out.append(Scene(mode, seed + k, preset.pellets[mode], extra))
+    return out
+
+
+def perception_baselines(cfg: CellConfig, scenes: int, seed: int) -> dict[str, Any]:
+    """Otsu vs reflectance ratios, SVD vs PCA+SVR vs the heuristic, and the database [10]."""
+    from cell.vision.bench import run_perception_bench
+    from cell.vision.bench_database import format_database_report, run_database_bench
+
+    res = run_perception_bench(cfg, scenes=scenes, seed=seed, dense_scenes=0, holes=False)
+    main = res["main"]
+    seg = {m: {"iou_mean": v["iou"]["mean"], "iou_min": v["iou"]["min"], "ms": v["ms"]["median"]}
+           for m, v in main["segmentation"].items()}
+    orient: dict[str, Any] = {}
+    for name, stats in main["pose"].items():
+        iso, clu = stats["isolated"], stats["clustered"]
+        orient[name] = {
+            "isolated": iso["axis_deg"]["sleeping"], "clustered": clu["axis_deg"]["sleeping"],
+            "position_mm_isolated": iso["position_mm"]["all"]["mean"],
+            "position_mm_clustered": clu["position_mm"]["all"]["mean"],
+            "ms": stats["pose_ms"]["median"],
+        }
+    db = run_database_bench(cfg, scenes=scenes, seed=seed)
+    return {"segmentation": seg, "orientation": orient, "database": db,
+            "database_table": format_database_report(db),
+            "scenes": scenes, "seed": seed}
+
+
+def run_cell_bench(cfg: CellConfig, preset: str = "quick", seed: int = 0,
+                   scenes: int | None = None, out_dir: Path | None = None,
+                   config: str | None = None, sets: list[str] | None = None,
+                   baselines: bool = True, modes: tuple[str, ...] | None = None,
+                   progress: Any = None) -> dict[str, Any]:
+    """Run the bench; returns its JSON (also written with the markdown and plots to out_dir)."""
+    p = PRESETS[preset]
+    t0 = time.monotonic()
+    plan = plan_scenes(p, seed, scenes, modes)
+    folder = out_dir or Path("bench-results")
+    folder.mkdir(parents=True, exist_ok=True)
+    runs = run_scenes(plan, list(sets or []), config, folder / "runs", progress)
+    per_run = [run_metrics(r, cfg.pellet.length) for r in runs]
+    result = aggregate(per_run)
+    by_mode: dict[str, int] = {}
+    for r in per_run:
+        by_mode[r["mode"]] = by_mode.get(r["mode"], 0) + r["present"]
+    result.update({
+        "preset": preset, "seed": seed, "scenes": len(plan), "pellets_by_mode": by_mode,
+        "runs": [{k: v for k, v in r.items() if k not in ("pairs",)} for r in per_run],
+        "timed_out": sum(bool(r["timed_out"]) for r in runs),
+    })
+    result["baselines"] = (perception_baselines(cfg, p.baseline_scenes, seed)
+                           if baselines else {})
+    result["wall_time_s"] = time.monotonic() - t0
+    (folder / "bench.json").write_text(json.dumps(result, indent=1) + "\n")
+    (folder / "bench.md").write_text(format_markdown(result))
+    result["plots"] = [str(x) for x in write_plots(result, folder)]
+    return result

@@ -1,0 +1,319 @@
+"""Figures of the whole-cell bench from recorded runs (pure functions over plain data).
+
+Definitions (ground truth = the simulator's `sim/truth`):
+
+- pick attempt: a `pick.started` (the gripper goes down on a chosen pellet); it succeeds
+  when the truth right after the lift (`pick.done`) has a pellet in the gripper.
+  Pick-up efficiency = successful attempts / attempts (the paper's figure).
+- clearance: pellets at their target at the end / pellets present at the start.
+  At its target: in the bin; upright in a grid slot no other pellet shares; upright
+  and fully inside a pipe (resting at its bottom) no other pellet shares.
+- hole insertion efficiency: pellets fully inside a pipe / insertion attempts (a
+  `place.done` of the hole placement, or a failure in its Insert or Release stage).
+- perception: every pick-area capture's detections against the truth of that moment
+  (Hungarian on xy, 15 mm gate): axis error of sleeping and slant pellets (modulo π),
+  position error, state classification accuracy; also the aimed pellet of every pick.
+- cycle time per mode: simulated seconds of the runs / pellets placed; motion share:
+  arm-motion seconds / simulated seconds; limit ratio: simulated seconds / the sum of
+  Ruckig's minimum-time durations of the motions commanded (1 = the arm at its limits
+  all the time, nothing else).
+- every pellet not at its target and every failed pick attempt gets one cause.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from cell.vision.evaluate import axis_diff_deg, true_yaw
+
+MATCH_GATE_M = 0.015
+UPRIGHT_MIN_DEG = 70.0
+SEATED_TOL_M = 0.004  # a pellet resting on the pipe bottom: centre within this of bottom + L/2
+# a detection this far off the truth misjudged the pellet (a grasp on it is perception's fault)
+MISJUDGED_MM = 4.0
+MISJUDGED_DEG = 10.0
+
+
+def stats(values: Sequence[float]) -> dict[str, float | int | None]:
+    """n, mean, median, p95, max of a list (None when empty)."""
+    if not values:
+        return {"n": 0, "mean": None, "median": None, "p95": None, "max": None}
+    a = np.asarray(values, dtype=float)
+    return {"n": int(a.size), "mean": float(a.mean()), "median": float(np.median(a)),
+            "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def ratio(num: int, den: int) -> float | None:
+    """num / den, None when nothing was tried."""
+    return num / den if den else None
+
+
+# -- perception -------------------------------------------------------------------------
+def score_detections(dets: Sequence[dict[str, Any]], truth: Sequence[dict[str, Any]]
+                     ) -> tuple[list[dict[str, Any]], int, int]:
+    """Pair detections (bus JSON) with the pick-area truth; (pairs, missed, false)."""
+    area = [t for t in truth if t["location"] == "pick_area"]
+    if not dets or not area:
+        return [], len(area), len(dets)
+    D = np.array([[math.hypot(d["position"][0] - t["position"][0],
+                              d["position"][1] - t["position"][1]) for t in area] for d in dets])
+    rows, cols = linear_sum_assignment(D)
+    pairs = []
+    for r, c in zip(rows, cols, strict=True):
+        if D[r, c] > MATCH_GATE_M:
+            continue
+        d, t = dets[r], area[c]
+        pos = float(np.linalg.norm(np.subtract(d["position"], t["position"])) * 1000)
+        yaw = None
+        if t["state"] != "standing" and d.get("yaw") is not None:
+            yaw = axis_diff_deg(float(d["yaw"]), true_yaw(t["quat"]))
+        pairs.append({"truth_id": int(t["id"]), "true_state": t["state"],
+                      "state": d["state"], "position_mm": pos, "yaw_err_deg": yaw,
+                      "true_yaw_deg": math.degrees(true_yaw(t["quat"])),
+                      "yaw_deg": None if d.get("yaw") is None else math.degrees(float(d["yaw"])),
+                      "touching": bool(t.get("touching"))})
+    return pairs, len(area) - len(pairs), len(dets) - len(pairs)
+
+
+def misjudged(pair: dict[str, Any] | None) -> bool:
+    """A detection far enough off its pellet that acting on it can fail."""
+    if pair is None:
+        return True
+    if pair["state"] != pair["true_state"]:
+        return True
+    return pair["position_mm"] > MISJUDGED_MM or (pair["yaw_err_deg"] or 0.0) > MISJUDGED_DEG
+
+
+# -- one run ----------------------------------------------------------------------------
+def _upright(t: dict[str, Any]) -> bool:
+    return math.degrees(float(t["inclination"])) >= UPRIGHT_MIN_DEG
+
+
+def at_target(t: dict[str, Any], mode: str, layout: dict[str, Any],
+              shared: set[tuple[str, int]], length: float) -> bool:
+    """The pellet ended where its placement mode puts it (a pipe: seated on its bottom)."""
+    loc = t["location"]
+    if mode == "bin":
+        return loc == "bin"
+    if loc != mode or (loc, t.get("slot")) in shared or not _upright(t):
+        return False
+    if mode == "hole":
+        seat = float(layout["holes"]["bottom_z"]) + length / 2
+        return float(t["position"][2]) <= seat + SEATED_TOL_M
+    return True
+
+
+def _shared_slots(final: Sequence[dict[str, Any]]) -> set[tuple[str, int]]:
+    c = Counter((t["location"], t["slot"]) for t in final if t.get("slot") is not None)
+    return {k for k, n in c.items() if n > 1}
+
+
+def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None) -> str:
+    code = (error or {}).get("code", "no_pick_done")
+    stage = (error or {}).get("stage", "")
+    if code in ("grasp_failed", "still_holding") or stage.startswith(("Close", "StillHolding")):
+        if misjudged(pair):
+            return "perception misjudged the pellet"
+        return "grasp slipped" if stage.startswith("StillHolding") else "grasp missed"
+    if code in ("unreachable", "self_collision", "outside_workspace"):
+        return f"motion refused ({code})"
+    if code == "estop":
+        return "e-stop"
+    return f"pick failed ({code})"
+
+
+def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
+    """Everything one recorded run says: picks, placement, perception, timing, failures."""
+    mode = run["mode"]
+    records = run["records"]
+    initial = (run.get("initial") or {}).get("pellets") or []
+    final_truth = run.get("final") or {}
+    final = final_truth.get("pellets") or []
+    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
+    present = [t for t in initial if t["location"] == "pick_area"]
+    failures: Counter[str] = Counter()
+
+    # perception, over every pick-area capture
+    pairs_all: list[dict[str, Any]] = []
+    missed = false = 0
+    last_seen: set[int] = set()
+    for rec in records:
+        if rec["event"].get("kind") == "perceived" and "truth" in rec:
+            pairs, m, f = score_detections(rec["event"].get("pellets", []),
+                                           rec["truth"]["pellets"])
+            pairs_all += pairs
+            missed += m
+            false += f
+            last_seen = {p["truth_id"] for p in pairs}
+
+    shared = _shared_slots(final)
+    by_id = {int(t["id"]): t for t in final}
+
+    def seated(pid: int | None) -> bool:
+        return pid is not None and pid in by_id and at_target(by_id[pid], mode, layout, shared,
+                                                              length)
+
+    # pick attempts and insertions, in event order
+    attempts: list[dict[str, Any]] = []
+    held_ids: list[int] = []
+    open_attempt: dict[str, Any] | None = None
+    insertions: list[int] = []
+    for rec in records:
+        ev = rec["event"]
+        kind = ev.get("kind")
+        if kind == "pick.started":
+            if open_attempt is not None:
+                attempts.append(open_attempt)
+            pair = None
+            if "truth" in rec:
+                ps, _, _ = score_detections(
+                    [{"position": ev["position"], "state": ev["state"], "yaw": ev.get("yaw")}],
+                    rec["truth"]["pellets"])
+                pair = ps[0] if ps else None
+            open_attempt = {"state": ev["state"], "pair": pair, "ok": False, "error": None}
+        elif kind == "pick.done" and open_attempt is not None:
+            held = [t["id"] for t in rec.get("truth", {}).get("pellets", [])
+                    if t["location"] == "gripper"]
+            open_attempt["ok"] = bool(held) if "truth" in rec else True
+            if held:
+                held_ids.append(int(held[0]))
+            attempts.append(open_attempt)
+            open_attempt = None
+        elif kind == "error" and open_attempt is not None and open_attempt["error"] is None:
+            open_attempt["error"] = ev
+        elif kind in ("retry", "done", "stuck") and open_attempt is not None:
+            attempts.append(open_attempt)
+            open_attempt = None
+        if mode == "hole" and kind == "place.done":
+            insertions.append(int(seated(held_ids[-1] if held_ids else None)))
+        elif mode == "hole" and kind == "error" and str(ev.get("stage", "")).startswith(
+                ("Insert", "Release")):
+            insertions.append(0)
+    if open_attempt is not None:
+        attempts.append(open_attempt)
+    for a in attempts:
+        if not a["ok"]:
+            a["cause"] = _cause_of_attempt(a["error"], a["pair"])
+            failures[f"pick: {a['cause']}"] += 1
+
+    # where every pellet ended
+    placed = 0
+    stuck = any(r["event"].get("kind") == "stuck" for r in records)
+    errors = [r["event"] for r in records if r["event"].get("kind") == "error"]
+    for t0 in present:
+        t = by_id.get(int(t0["id"]))
+        if t is None:
+            failures["no final truth"] += 1
+            continue
+        was_held = int(t["id"]) in held_ids
+        if at_target(t, mode, layout, shared, length):
+            placed += 1
+            continue
+        loc = t["location"]
+        if loc in ("table", "floor"):
+            cause = "pellet dropped on the way" if was_held else "knocked off the tray (push)"
+        elif loc == "gripper":
+            cause = "still in the gripper at the end"
+        elif loc == "changeover":
+            cause = "left on the change-over plate"
+        elif loc == "pick_area":
+            if int(t["id"]) not in last_seen:
+                cause = "perception missed the pellet"
+            elif stuck:
+                cause = "case 5: left surrounded"
+            elif run.get("timed_out"):
+                cause = "run timed out"
+            else:
+                last = errors[-1]["code"] if errors else "unknown"
+                cause = f"run gave up ({last})"
+        elif mode == "hole" and loc == "hole":
+            cause = "insertion jammed (not seated)"
+        elif mode == "grid" and loc == "grid":
+            cause = "not upright in a free slot"
+        else:
+            cause = f"ended in {loc}"
+        failures[f"pellet: {cause}"] += 1
+
+    report = run.get("report") or {}
+    totals = report.get("totals") or {}
+    ok_picks = sum(a["ok"] for a in attempts)
+    return {
+        "mode": mode, "seed": run["seed"], "present": len(present), "placed": placed,
+        "attempts": len(attempts), "picks_ok": ok_picks, "insertions": insertions,
+        "pairs": pairs_all, "missed": missed, "false": false,
+        "pick_yaw_err_deg": [a["pair"]["yaw_err_deg"] for a in attempts
+                             if a["pair"] and a["pair"]["yaw_err_deg"] is not None],
+        "sim_time_s": float(totals.get("sim_time_s") or 0.0),
+        "motion_s": float(totals.get("motion_s") or 0.0),
+        "min_motion_s": float(totals.get("min_motion_s") or 0.0),
+        "perception_ms": totals.get("perception_ms"),
+        "wall_s": float(run.get("wall_s") or 0.0),
+        "report_placed": int(totals.get("placed") or 0),
+        "failures": dict(failures),
+    }
+
+
+# -- the whole bench --------------------------------------------------------------------
+def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """The bench's figures over per-run metrics (see the module docstring)."""
+    runs = list(runs)
+    pairs = [p for r in runs for p in r["pairs"]]
+    yaw = [p["yaw_err_deg"] for p in pairs if p["yaw_err_deg"] is not None]
+    by_state = {s: stats([p["yaw_err_deg"] for p in pairs
+                          if p["true_state"] == s and p["yaw_err_deg"] is not None])
+                for s in ("sleeping", "slant")}
+    failures: Counter[str] = Counter()
+    for r in runs:
+        failures.update(r["failures"])
+    modes = sorted({r["mode"] for r in runs})
+    cycle, pph = {}, {}
+    for m in modes:
+        rs = [r for r in runs if r["mode"] == m]
+        placed = sum(r["placed"] for r in rs)
+        sim = sum(r["sim_time_s"] for r in rs)
+        cycle[m] = sim / placed if placed else None
+        pph[m] = 3600.0 * placed / sim if sim else None
+    sim_all = sum(r["sim_time_s"] for r in runs)
+    placed_all = sum(r["placed"] for r in runs)
+    motion = sum(r["motion_s"] for r in runs)
+    min_motion = sum(r["min_motion_s"] for r in runs)
+    perc = [float(r["perception_ms"]) for r in runs if r["perception_ms"] is not None]
+    attempts = sum(r["attempts"] for r in runs)
+    hole_runs = [r for r in runs if r["mode"] == "hole"]
+    return {
+        "pellets": sum(r["present"] for r in runs),
+        "placed": placed_all,
+        "pick_attempts": attempts,
+        "pick_efficiency": ratio(sum(r["picks_ok"] for r in runs), attempts),
+        "clearance": ratio(placed_all, sum(r["present"] for r in runs)),
+        "hole_insertion_efficiency": ratio(sum(sum(r["insertions"]) for r in hole_runs),
+                                           sum(len(r["insertions"]) for r in hole_runs)),
+        "insertion_attempts": sum(len(r["insertions"]) for r in hole_runs),
+        "orientation_error_deg": {**stats(yaw), "by_state": by_state},
+        "position_error_mm": stats([p["position_mm"] for p in pairs]),
+        "classification_accuracy": ratio(sum(p["state"] == p["true_state"] for p in pairs),
+                                         len(pairs)),
+        "detections": {"matched": len(pairs), "missed": sum(r["missed"] for r in runs),
+                       "false": sum(r["false"] for r in runs)},
+        "cycle_time_s": cycle,
+        "picks_per_hour": {"all": 3600.0 * placed_all / sim_all if sim_all else None, **pph},
+        "motion_share": motion / sim_all if sim_all else None,
+        "limit_ratio": sim_all / min_motion if min_motion else None,
+        "perception_ms": {"median": float(np.median(perc)) if perc else None,
+                          "runs": len(perc)},
+        "sim_time_s": sim_all,
+        "wall_time_s": sum(r["wall_s"] for r in runs),
+        "failures": dict(failures.most_common()),
+        "trials": {
+            "pick_yaw_err_deg": [e for r in runs for e in r["pick_yaw_err_deg"]],
+            "yaw_true_vs_pred_deg": [[p["true_yaw_deg"], p["yaw_deg"]] for p in pairs
+                                     if p["yaw_err_deg"] is not None],
+            "insertions": [i for r in hole_runs for i in r["insertions"]],
+        },
+    }

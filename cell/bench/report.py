@@ -1,0 +1,155 @@
+"""The whole-cell bench's markdown table and PNG plots (paper Figs 7–8, 27 and 28)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+PAPER = {"pick_efficiency": 0.9733, "hole_insertion_efficiency": 0.946,
+         "orientation_error_deg": 1.67}
+AIM = {"pick_efficiency": 0.995, "hole_insertion_efficiency": 0.99,
+       "orientation_error_deg": 0.5}
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:.2f} %"
+
+
+def _num(v: float | None, fmt: str = ".2f") -> str:
+    return "–" if v is None else format(v, fmt)
+
+
+def format_markdown(result: dict[str, Any]) -> str:
+    """The bench's figures as markdown: beside the paper's, then timing, failures, baselines."""
+    r = result
+    o, p = r["orientation_error_deg"], r["position_error_mm"]
+    modes = ", ".join(f"{m}: {n}" for m, n in r["pellets_by_mode"].items())
+    lines = [
+        f"cell bench ({r['preset']}): {r['scenes']} scenes, seed {r['seed']}, "
+        f"{r['pellets']} pellets ({modes}); wall {r['wall_time_s']:.0f} s",
+        "",
+        "| figure | monopick | paper | aim |",
+        "|---|---|---|---|",
+        f"| pick-up efficiency (successful picks / attempts) | {_pct(r['pick_efficiency'])} "
+        f"({r['pick_attempts']} attempts) | 97.33 % | ≥ 99.5 % |",
+        f"| clearance (pellets placed / present) | {_pct(r['clearance'])} "
+        f"({r['placed']}/{r['pellets']}) | – | 100 % |",
+        f"| hole insertion (seated in a pipe / attempts) | "
+        f"{_pct(r['hole_insertion_efficiency'])} ({r['insertion_attempts']} attempts) "
+        f"| 94.6 % | ≥ 99 % |",
+        f"| orientation error, sleeping + slant (mean / p95) | {_num(o['mean'])}° / "
+        f"{_num(o['p95'])}° (n {o['n']}) | 1.67° | ≤ 0.5° |",
+        f"| position error (mean / p95) | {_num(p['mean'])} mm / {_num(p['p95'])} mm "
+        "| – | ≤ 1 mm |",
+        f"| state classification accuracy | {_pct(r['classification_accuracy'])} | – | – |",
+        "",
+        "| placement | cycle time per placed pellet (sim s) | picks per hour |",
+        "|---|---|---|",
+    ]
+    for m, c in r["cycle_time_s"].items():
+        lines.append(f"| {m} | {_num(c, '.1f')} | {_num(r['picks_per_hour'].get(m), '.0f')} |")
+    lines += [
+        f"| all | {_num(r['sim_time_s'] / r['placed'] if r['placed'] else None, '.1f')} | "
+        f"{_num(r['picks_per_hour']['all'], '.0f')} |",
+        "",
+        f"Arm moving: {_pct(r['motion_share'])} of the cycle; cycle / Ruckig minimum-time "
+        f"motion: {_num(r['limit_ratio'])}×; perception {_num(r['perception_ms']['median'], '.1f')}"
+        f" ms per frame (median of the runs' medians); detections matched "
+        f"{r['detections']['matched']}, missed {r['detections']['missed']}, "
+        f"false {r['detections']['false']}.",
+        "",
+        "Sleeping / slant axis error: " + ", ".join(
+            f"{s} {_num(v['mean'])}° mean, {_num(v['p95'])}° p95 (n {v['n']})"
+            for s, v in o["by_state"].items()),
+        "",
+        "### Failures by cause",
+        "",
+        "| cause | count |",
+        "|---|---|",
+    ]
+    lines += [f"| {k} | {v} |" for k, v in r["failures"].items()] or ["| none | 0 |"]
+    base = r.get("baselines") or {}
+    if base:
+        lines += ["", "### Baselines (same run)", ""]
+        seg = base.get("segmentation") or {}
+        if seg:
+            lines += ["| segmentation | IoU mean | IoU min | ms per frame |", "|---|---|---|---|"]
+            lines += [f"| {k} | {_num(v['iou_mean'], '.3f')} | {_num(v['iou_min'], '.3f')} | "
+                      f"{_num(v['ms'], '.1f')} |" for k, v in seg.items()]
+            lines.append("")
+        orient = base.get("orientation") or {}
+        if orient:
+            lines += ["| sleeping-pellet axis | isolated ° mean / p95 (n) | clustered ° mean / p95 "
+                      "(n) | position mm (isolated / clustered) | ms per frame | model bytes |",
+                      "|---|---|---|---|---|---|"]
+            for k, v in orient.items():
+                iso, clu = v.get("isolated") or {}, v.get("clustered") or {}
+                lines.append(
+                    f"| {k} | {_num(iso.get('mean'))} / {_num(iso.get('p95'))} "
+                    f"({iso.get('n', 0)}) | {_num(clu.get('mean'))} / {_num(clu.get('p95'))} "
+                    f"({clu.get('n', 0)}) | {_num(v.get('position_mm_isolated'))} / "
+                    f"{_num(v.get('position_mm_clustered'))} | {_num(v.get('ms'), '.1f')} | "
+                    f"{v.get('memory_bytes', '–')} |")
+        if base.get("database_table"):
+            lines += ["", str(base["database_table"])]
+    return "\n".join(lines) + "\n"
+
+
+def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
+    """Orientation error per trial (Fig 28), actual vs predicted (Figs 7–8), holes (Fig 27)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    out: list[Path] = []
+    trials = result.get("trials") or {}
+
+    err = trials.get("pick_yaw_err_deg") or []
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(range(1, len(err) + 1), err, "o-", ms=3, lw=0.8, label="monopick")
+    ax.axhline(PAPER["orientation_error_deg"], color="r", ls="--", lw=1,
+               label="paper mean 1.67°")
+    ax.set(xlabel="pick trial (sleeping and slant pellets)", ylabel="axis error (°)",
+           title="Orientation error per pick (cf. paper Fig 28)")
+    ax.legend()
+    out.append(folder / "orientation_error_per_trial.png")
+    fig.tight_layout()
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+
+    pts = trials.get("yaw_true_vs_pred_deg") or []
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    if pts:
+        xs, ys = zip(*pts, strict=True)
+        ax.scatter(xs, ys, s=6)
+    ax.plot([0, 180], [0, 180], "k--", lw=0.8)
+    ax.set(xlim=(0, 180), ylim=(0, 180), xlabel="actual axis yaw (°)",
+           ylabel="predicted axis yaw (°)", title="Actual vs predicted (cf. Figs 7–8)")
+    out.append(folder / "orientation_actual_vs_predicted.png")
+    fig.tight_layout()
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+
+    holes = trials.get("insertions") or []
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    if holes:
+        cum = [sum(holes[: k + 1]) / (k + 1) * 100 for k in range(len(holes))]
+        ax.bar(range(1, len(holes) + 1), [100 * h for h in holes], color="tab:green",
+               alpha=0.4, label="seated (1) / not (0)")
+        ax.plot(range(1, len(holes) + 1), cum, "b-", label="running success rate")
+    ax.axhline(100 * PAPER["hole_insertion_efficiency"], color="r", ls="--", lw=1,
+               label="paper 94.6 %")
+    ax.set(xlabel="insertion trial", ylabel="%", ylim=(0, 105),
+           title="Hole insertion (cf. paper Fig 27)")
+    ax.legend(loc="lower right")
+    out.append(folder / "hole_insertion.png")
+    fig.tight_layout()
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+    logger.info("plots: %s", ", ".join(str(p) for p in out))
+    return out
