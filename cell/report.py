@@ -32,6 +32,7 @@ class Track:
     missing: int = 0
     seen: int = 1
     detail: str = ""
+    failed_picks: int = 0  # picks of this pellet that failed before it was held
 
 
 @dataclass
@@ -50,6 +51,7 @@ class Tracker:
     moves: int = 0
     retries: int = 0
     errors: dict[str, int] = field(default_factory=dict)
+    held: bool = False  # the current pellet is in the gripper (pick.done seen)
 
     def observe(self, detections: list[dict[str, Any]]) -> list[int]:
         """Match a capture's detections to the live tracks; new pellets get new tracks."""
@@ -101,6 +103,7 @@ class Tracker:
         )
         if kind == "pick.started":
             self.current = int(event["track"])
+            self.held = False
             t = self.tracks[self.current]
             t.attempts += 1
             if t.started_sim is None:
@@ -111,6 +114,8 @@ class Tracker:
                 self.tracks[track].pushes += 1
                 if self.tracks[track].started_sim is None:
                     self.tracks[track].started_sim = self.sim_time
+        elif kind == "pick.done":
+            self.held = True
         elif kind == "changeover" and t is not None:
             t.changeover = True
         elif kind == "place.done" and t is not None:
@@ -123,6 +128,9 @@ class Tracker:
         elif kind == "error":
             code = str(event.get("code", "error"))
             self.errors[code] = self.errors.get(code, 0) + 1
+            if t is not None and not self.held and code != "estop":
+                t.failed_picks += 1
+                t.detail = f"last failed pick: {code}: {event.get('message', '')}"
         elif kind == "clear":
             # the pick area was seen empty: a track never acted on and no longer seen was a
             # false detection (a pellet knocked out of the tray is the bench's to find)
@@ -131,7 +139,10 @@ class Tracker:
                     tr.result = "unconfirmed"
         elif kind == "stuck":
             for tr in self.tracks:
-                if tr.result == "pending":
+                if tr.result == "pending" and tr.failed_picks >= self.cfg.tree.retries:
+                    tr.result = "failed"
+                    tr.detail = f"given up after {tr.failed_picks} failed picks; {tr.detail}"
+                elif tr.result == "pending":
                     tr.result, tr.detail = (
                         "skipped",
                         "surrounded on all sides (Algorithm 3, case 5)",
@@ -208,7 +219,7 @@ class Tracker:
         for t in tracks:
             c[t.result] = c.get(t.result, 0) + 1
             d = asdict(t)
-            for key in ("started_sim", "missing", "seen"):
+            for key in ("started_sim", "missing", "seen", "failed_picks"):
                 d.pop(key)
             pellets.append(d)
         return {

@@ -87,8 +87,13 @@ class PlanPick(py_trees.behaviour.Behaviour):
             if self.ctx:
                 self.ctx.emit("clear")
             return Status.SUCCESS
+        tracks = self.ctx.tracker.tracks if self.ctx and self.ctx.tracker else []
+        failed = {i: tracks[t].failed_picks for i, t in enumerate(ids) if 0 <= t < len(tracks)}
+        # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
+        exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
         try:
-            plan, reasons = policy.plan_next_pick(dets, self.params)
+            plan, reasons = policy.plan_next_pick(dets, self.params, failed=failed,
+                                                  exclude=exclude)
         except ValueError as exc:
             self.bb.set("/errors/code", "bad_detections")
             self.bb.set("/errors/message", str(exc))
@@ -116,6 +121,11 @@ class PlanPick(py_trees.behaviour.Behaviour):
         self.nudges = 0
         pick = plan_dict(plan, dets)
         pick["track"] = ids[pick["index"]]
+        if failed.get(pick["index"], 0) % 2:
+            # the last pick of this pellet failed: come in with the wrist turned half a turn
+            # (the same grasp for a symmetric gripper, another arm configuration)
+            g = pick["grasp"]
+            g["yaw"] = g["yaw"] + math.pi if g["yaw"] <= 0 else g["yaw"] - math.pi
         # push hurdles aside and look again before picking; after two pushes for the
         # same pellet, push and pick in one go (the paper's way)
         pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0

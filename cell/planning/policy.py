@@ -19,7 +19,7 @@ Policy, applied in this order:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -185,20 +185,30 @@ def _plan(ev: Evaluation, params: PlanParams) -> PickPlan:
 
 def plan_next_pick(detections: Sequence[Detection] | Mapping[str, Any],
                    params: PlanParams | None = None,
-                   reference: Point = (0.0, 0.0)) -> tuple[PickPlan | None, list[str]]:
+                   reference: Point = (0.0, 0.0),
+                   failed: Mapping[int, int] | None = None,
+                   exclude: Collection[int] = ()) -> tuple[PickPlan | None, list[str]]:
     """The next pick and why the others are not picked now; (None, reasons) if none can be.
 
     (None, []) means there was nothing to pick. `reference` is the point "nearer" is
     measured from (the tray centre unless the controller passes the gripper's xy).
+    `failed` counts earlier failed picks per detection index: a pellet whose pick failed
+    goes after every pellet with fewer failures (a retry tries another pellet first, and
+    the scene may change under it); `exclude` are never chosen (they still occupy sections).
     """
     params = PlanParams() if params is None else params
     observations = observations_from(detections)
     ranked = _rank(observations, params, reference)
-    ready = {ev.index for ev in ranked.order}
-    reasons = [_why_not(ev, ranked.waiting) for ev in ranked.evaluations if ev.index not in ready]
-    if not ranked.order:
+    fails = failed or {}
+    order = sorted((ev for ev in ranked.order if ev.index not in exclude),
+                   key=lambda ev: fails.get(ev.index, 0))  # stable: the rank within a count
+    ready = {ev.index for ev in order}
+    reasons = [_why_not(ev, ranked.waiting) if ev.index not in exclude
+               else f"pellet {ev.index} ({ev.obs.state}): given up after failed picks"
+               for ev in ranked.evaluations if ev.index not in ready]
+    if not order:
         return None, reasons
-    return _plan(ranked.order[0], params), reasons
+    return _plan(order[0], params), reasons
 
 
 def pick_order_report(detections: Sequence[Detection] | Mapping[str, Any],

@@ -103,6 +103,34 @@ def test_done_fails_what_is_still_pending(tracker: Tracker) -> None:
     assert tracker.tracks[0].detail == "not placed when the run ended"
 
 
+def test_failed_picks_count_until_the_pellet_is_held(tracker: Tracker) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("error", stage="DescendPath", code="unreachable", message="no IK"))
+    tracker.on_event(event("retry", attempt=1, of=3, stage="DescendPath", code="unreachable"))
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("pick.done", track=0))
+    tracker.on_event(event("error", stage="Insert", code="holes_full", message=""))
+    assert tracker.tracks[0].failed_picks == 1  # an error once held is not a failed pick
+    assert "unreachable" in tracker.tracks[0].detail
+    tracker.on_event(event("pick.started", track=1, state="sleeping", case=1, pushes=0))
+    for _ in range(3):
+        tracker.on_event(event("error", stage="Close", code="grasp_failed", message="empty"))
+    tracker.on_event(event("stuck", left=2, reasons=[]))
+    assert tracker.tracks[1].result == "failed" and "3 failed picks" in tracker.tracks[1].detail
+    assert tracker.tracks[0].result == "skipped"
+
+
+def test_motion_and_perception_timing(tracker: Tracker) -> None:
+    tracker.on_motion(2.0, 1.5)
+    tracker.on_motion(1.0, 0.5)
+    tracker.perception_ms += [30.0, 10.0, 20.0]
+    t = tracker.timing()
+    assert t == {"moves": 2, "motion_s": 3.0, "min_motion_s": 2.0, "perception_ms": 20.0,
+                 "frames": 3}
+    assert tracker.report()["totals"]["min_motion_s"] == 2.0
+
+
 def test_the_report(tracker: Tracker) -> None:
     tracker.on_state(10.0)
     tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])

@@ -87,6 +87,20 @@ def test_pick_order_on_a_small_scene() -> None:
     assert len(reasons) == 1 and "pellet 4" in reasons[0]
 
 
+def test_a_pellet_whose_pick_failed_goes_after_the_others_and_can_be_given_up() -> None:
+    # order without failures: [1, 0, 5, 3, 2]
+    plan, _ = plan_next_pick(_scene(), PARAMS, failed={1: 1})
+    assert plan is not None and plan.index == 0  # the next in rank, not the failed one
+    plan, _ = plan_next_pick(_scene(), PARAMS, failed={1: 2, 0: 1, 5: 1, 3: 1, 2: 1})
+    assert plan is not None and plan.index == 0  # fewest failures first, rank within them
+    plan, reasons = plan_next_pick(_scene(), PARAMS, exclude={1, 0, 5, 3, 2})
+    assert plan is None
+    assert sum("given up after failed picks" in r for r in reasons) == 5
+    # an excluded pellet still occupies its place: pellet 3 stays the hurdle of pellet 2
+    plan, _ = plan_next_pick(_scene(), PARAMS, exclude={1, 0, 5, 3})
+    assert plan is not None and plan.index == 2 and plan.case == "2b" and plan.hurdles == (3,)
+
+
 def test_pellet_is_picked_once_the_slant_one_is_gone() -> None:
     scene = _scene()[4:5]  # the pellet that was under the slant one, alone
     plan, _ = plan_next_pick(scene, PARAMS)
