@@ -251,6 +251,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"cell: invalid configuration: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    if cfg.placement.custom and args.func in (cmd_run, cmd_control, cmd_tree):
+        from trees.placement import load_custom
+
+        try:  # a plug-in that cannot be loaded is a config error, before anything starts
+            load_custom(cfg.placement.custom)
+        except ValueError as exc:
+            print(f"cell: invalid configuration: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
     func: Callable[[argparse.Namespace, CellConfig], int] = args.func
     return func(args, cfg)
 

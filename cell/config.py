@@ -235,7 +235,8 @@ class HolePlacement(_Model):
 
 class PlacementSection(_Model):
     mode: Literal["bin", "grid", "hole"] = "bin"
-    custom: str | None = None  # "package.module:factory" building a subtree of your own
+    # "package.module:factory" building a subtree of your own
+    custom: Annotated[str, Field(pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")] | None = None
     bin: BinPlacement = BinPlacement()
     grid: GridPlacement = GridPlacement()
     hole: HolePlacement = HolePlacement()

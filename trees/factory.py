@@ -11,7 +11,7 @@ from cell.geometry import view_tcp
 from trees import changeover, pick, placement
 from trees.calibrate import Calibrate
 from trees.common import Compute, Condition, get, view
-from trees.loop import UntilClear, WaitForPeers
+from trees.loop import EstopTolerant, UntilClear, WaitForPeers
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Pose, Segment
 from trees.plan import PlanPick, finish_cycle
@@ -80,10 +80,10 @@ def create_root(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             WaitForPeers("DriverUp", ["driver"], cfg.tree.timeout_s),
-            Gripper("OpenAtStart", "open"),
-            Moves("Home", _home(cfg)),
+            EstopTolerant(Gripper("OpenAtStart", "open")),
+            EstopTolerant(Moves("Home", _home(cfg))),
             Calibrate("Calibrate"),
             UntilClear("UntilClear", create_cycle(cfg), cfg.tree.retries),
-            Moves("HomeAtEnd", _home(cfg)),
+            EstopTolerant(Moves("HomeAtEnd", _home(cfg))),
         ],
     )

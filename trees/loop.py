@@ -89,6 +89,28 @@ class UntilClear(py_trees.decorators.Decorator):
         return Status.RUNNING
 
 
+class EstopTolerant(py_trees.decorators.Decorator):
+    """Runs its child again when the e-stop cut it short (outside the cycle loop, e.g. homing).
+
+    The controller does not tick while the e-stop is engaged, so the child starts again
+    on the first tick after release; any other failure passes through.
+    """
+
+    def __init__(self, child: py_trees.behaviour.Behaviour) -> None:
+        super().__init__(name=f"{child.name}~", child=child)
+        self.bb = self.attach_blackboard_client(name=self.name)
+        self.bb.register_key("/errors/code", access=Access.WRITE)
+
+    def update(self) -> Status:
+        """RUNNING again after an e-stop failure, else the child's status."""
+        status = self.decorated.status
+        if status == Status.FAILURE and get(self.bb, "/errors/code") == "estop":
+            self.bb.set("/errors/code", None)
+            self.feedback_message = "cut short by the e-stop: again after release"
+            return Status.RUNNING
+        return status
+
+
 class WaitForPeers(py_trees.behaviour.Behaviour):
     """Waits (bounded) until the peers the cycle needs hold their liveliness tokens."""
 

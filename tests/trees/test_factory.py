@@ -83,3 +83,14 @@ def test_load_custom_returns_the_factory() -> None:
     from tests.trees import custom_placement
 
     assert load_custom(CUSTOM) is custom_placement.create
+
+
+@pytest.mark.parametrize(
+    ("spec", "says"),
+    [("no_colon", "should match pattern"), ("nope.missing:create", "cannot load"),
+     ("tests.trees.custom_placement:absent", "cannot load")],
+)
+def test_a_custom_placement_that_cannot_load_is_a_config_error(spec: str, says: str) -> None:
+    out = cell_tree("--set", f"placement.custom={json.dumps(spec)}")
+    assert out.returncode == 2
+    assert "invalid configuration: placement.custom" in out.stderr and says in out.stderr

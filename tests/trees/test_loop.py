@@ -13,7 +13,7 @@ from cell.bus import keys
 from tests.trees.conftest import Answer, Bus, FakeDriver, bb_get, make_tree, tick_until_done
 from trees.bus_action import Context
 from trees.common import Compute, get
-from trees.loop import UntilClear, WaitForPeers
+from trees.loop import EstopTolerant, UntilClear, WaitForPeers
 from trees.motion import Gripper
 
 
@@ -92,6 +92,22 @@ def test_a_failure_after_an_estop_is_counted(driver: FakeDriver, ctx: Context) -
     )
     tree = make_tree(UntilClear("UntilClear", cycle, retries=1), ctx)
     assert tick_until_done(tree, timeout=1.0) == Status.FAILURE
+
+
+def test_estop_tolerant_runs_its_child_again_after_an_estop(driver: FakeDriver, ctx: Context
+                                                           ) -> None:
+    cut = Answer(error="estop", message="motion interrupted by e-stop; the arm braked to rest")
+    driver.script(keys.ROBOT_GRIPPER, cut, cut)
+    tree = make_tree(EstopTolerant(Gripper("OpenAtStart", "open")), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert len(driver.grips) == 3
+
+
+def test_estop_tolerant_passes_other_failures(driver: FakeDriver, ctx: Context) -> None:
+    driver.script(keys.ROBOT_GRIPPER, Answer(error="busy"))
+    tree = make_tree(EstopTolerant(Gripper("OpenAtStart", "open")), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert len(driver.grips) == 1
 
 
 def alive_writer() -> py_trees.blackboard.Client:
