@@ -114,11 +114,12 @@ class SimGripper:
             return True
         self._elapsed += self.dt
         pos, vel = self._joint_states()
-        if self.command == "open":
-            done = bool(np.all(np.abs(pos - self.open_width / 2) < 5e-4))
+        self._stalled = self._stalled + 1 if np.all(np.abs(vel) < STALL_SPEED) else 0
+        stalled = self._stalled >= STALL_STEPS and self._elapsed > 0.05
+        if self.command == "open":  # there, or held back by something (waiting won't help)
+            done = bool(np.all(np.abs(pos - self.open_width / 2) < 5e-4)) or stalled
         else:
-            self._stalled = self._stalled + 1 if np.all(np.abs(vel) < STALL_SPEED) else 0
-            done = self._stalled >= STALL_STEPS and self._elapsed > 0.05
+            done = stalled
         if done or self._elapsed >= self.cfg.gripper_timeout:
             if not done:
                 logger.info("gripper %s timed out at width %.4f m", self.command, float(pos.sum()))

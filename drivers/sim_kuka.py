@@ -41,6 +41,8 @@ ARM_FORCE = 400.0  # N m: motor force limit of each arm joint
 POSITION_GAIN = 0.6
 VELOCITY_GAIN = 1.0
 SETTLE_TIMEOUT = 1.0  # s after a trajectory's end before the move is declared done anyway
+BLOCKED_AFTER = 0.15  # s at rest short of the target after the end: blocked, done at once
+REST_SPEED = 1e-3  # rad/s: every joint slower than this is at rest
 COLLISION_CHECK_EVERY = 4  # control samples between self-collision checks along a path
 
 
@@ -369,9 +371,13 @@ class SimKuka(Robot):
                 np.max(np.abs(q_meas - self._cmd[0])) < self.cfg.robot.settle_tolerance
                 and np.max(np.abs(qd_meas)) < 1e-2
             )
-            if settled or self._after_end >= SETTLE_TIMEOUT:
+            blocked = self._after_end >= BLOCKED_AFTER and np.max(np.abs(qd_meas)) < REST_SPEED
+            if settled or blocked or self._after_end >= SETTLE_TIMEOUT:
                 if not settled:
-                    logger.warning("arm did not settle within %.1f s", SETTLE_TIMEOUT)
+                    logger.warning(
+                        "arm did not settle (%.3f rad short after %.2f s)",
+                        float(np.max(np.abs(q_meas - self._cmd[0]))), self._after_end,
+                    )
                     self.fault = True
                     self.motion_error = MotionError(
                         "fault", "the arm did not reach the target (blocked?)"

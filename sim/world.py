@@ -133,6 +133,8 @@ class World:
         p.changeDynamics(
             body, -1, lateralFriction=PELLET_FRICTION, spinningFriction=0.002,
             rollingFriction=0.002, restitution=0.0, linearDamping=0.04, angularDamping=0.04,
+            # a pellet at rest sleeps (no solver work) until something touches its island
+            activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
             physicsClientId=c,
         )
         return body
