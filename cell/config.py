@@ -262,6 +262,9 @@ class TreeSection(_Model):
     changeover_tool_yaw_deg: float = 330.0
     retries: Annotated[int, Field(ge=0, le=10)] = 3
     timeout_s: PosFloat = 30.0
+    # sweeps of a pellet's hurdles followed by a fresh look before its pick; after that
+    # (and with 0 from the start: the paper's way) the sweep and the pick are one motion
+    looks_after_push: Annotated[int, Field(ge=0, le=5)] = 2
 
 
 class CellConfig(_Model):

@@ -18,7 +18,6 @@ from trees.common import get
 
 logger = logging.getLogger(__name__)
 
-PUSHES_BEFORE_PICK = 2
 MAX_NUDGES = 2
 NUDGE_Z = 0.012  # m: TCP height of a nudge (fingertips 4 mm above the table)
 
@@ -129,7 +128,7 @@ class PlanPick(py_trees.behaviour.Behaviour):
         # push hurdles aside and look again before picking; after two pushes for the
         # same pellet, push and pick in one go (the paper's way)
         pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0
-        pick["push_only"] = bool(pick["path"]) and pushed < PUSHES_BEFORE_PICK
+        pick["push_only"] = bool(pick["path"]) and pushed < self.cfg.tree.looks_after_push
         target = pick["target"]
         yaw = pick["grasp"]["yaw"]
         self.bb.set("/plan/pick", pick)

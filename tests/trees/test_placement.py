@@ -9,6 +9,7 @@ import py_trees
 import pytest
 import zenoh
 from py_trees.common import Status
+from pydantic import ValidationError
 
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
@@ -56,9 +57,6 @@ def test_custom_loads_a_factory_from_a_module(cfg: CellConfig) -> None:
 @pytest.mark.parametrize(
     "spec",
     [
-        "tests.trees.custom_placement",  # no ':factory'
-        ":create",
-        "tests.trees.custom_placement:",
         "tests.trees.no_such_module:create",
         "tests.trees.custom_placement:no_such_factory",
         "tests.trees.custom_placement:NOT_CALLABLE",
@@ -67,6 +65,14 @@ def test_custom_loads_a_factory_from_a_module(cfg: CellConfig) -> None:
 def test_a_bad_custom_spec_raises_naming_the_field(cfg: CellConfig, spec: str) -> None:
     with pytest.raises(ValueError, match=r"^placement\.custom: "):
         placement.create(with_placement(cfg, custom=spec))
+
+
+@pytest.mark.parametrize(
+    "spec", ["tests.trees.custom_placement", ":create", "tests.trees.custom_placement:"]
+)
+def test_a_malformed_custom_spec_is_refused_by_the_config(cfg: CellConfig, spec: str) -> None:
+    with pytest.raises(ValidationError, match=r"placement\.custom"):
+        with_placement(cfg, custom=spec)
 
 
 @pytest.fixture()
