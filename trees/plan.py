@@ -18,7 +18,7 @@ from trees.common import get
 
 logger = logging.getLogger(__name__)
 
-MAX_NUDGES = 2
+MAX_NUDGES = 4
 NUDGE_Z = 0.012  # m: TCP height of a nudge (fingertips 4 mm above the table)
 
 
@@ -155,14 +155,18 @@ class PlanPick(py_trees.behaviour.Behaviour):
 def nudge_plan(cfg: CellConfig, dets: list[dict[str, Any]], attempt: int) -> dict[str, Any]:
     """A sweep through the blocked clutter towards the tray centre (push only, no pick).
 
-    It starts 45 mm beyond the pellets' centroid on the far side from the centre (or,
-    for clutter at the centre, along a direction that turns with each attempt) and ends
-    past the centroid, so the pellets are spread apart and away from the rim.
+    The first starts 45 mm beyond the pellets' centroid on the far side from the centre
+    (for clutter at the centre, along a direction that turns with each attempt) and ends
+    past the centroid, so the pellets are spread apart and away from the rim; each later
+    attempt comes in turned (a quarter each way, then an eighth), never outwards.
     """
     xy = np.array([d["position"][:2] for d in dets], dtype=float)
     c = xy.mean(axis=0)
     r = float(np.linalg.norm(c))
-    u = -c / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
+    turns = (0.0, math.pi / 2, -math.pi / 2, math.pi / 4)  # never outwards, to the rim
+    turn = (math.atan2(-c[1], -c[0]) + turns[(attempt - 1) % len(turns)] if r > 0.02
+            else attempt * 2.1)
+    u = np.array([math.cos(turn), math.sin(turn)])
     reach = float(np.max(np.abs((xy - c) @ u))) + 0.045
     half = cfg.sim.layout.pick_area_size / 2 - 0.02
     start = np.clip(c - u * reach, -half, half)

@@ -299,6 +299,9 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "position_error_mm": stats([p["position_mm"] for p in pairs]),
         "classification_accuracy": ratio(sum(p["state"] == p["true_state"] for p in pairs),
                                          len(pairs)),
+        "classification_confusion": {
+            s: dict(Counter(p["state"] for p in pairs if p["true_state"] == s))
+            for s in ("standing", "sleeping", "slant")},
         "detections": {"matched": len(pairs), "missed": sum(r["missed"] for r in runs),
                        "false": sum(r["false"] for r in runs)},
         "cycle_time_s": cycle,

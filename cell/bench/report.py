@@ -65,6 +65,10 @@ def format_markdown(result: dict[str, Any]) -> str:
             f"{s} {_num(v['mean'])}° mean, {_num(v['p95'])}° p95 (n {v['n']})"
             for s, v in o["by_state"].items()),
         "",
+        "State classification (true → detected): " + "; ".join(
+            f"{t}: " + ", ".join(f"{d} {n}" for d, n in sorted(row.items()))
+            for t, row in r.get("classification_confusion", {}).items()),
+        "",
         "### Failures by cause",
         "",
         "| cause | count |",

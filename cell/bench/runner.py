@@ -157,6 +157,7 @@ def run_scene(scene: Scene, base_sets: list[str], config: str | None, workdir: P
         if proc.poll() is None:
             proc.kill()
     wall = time.monotonic() - t0
+    (out / "probe.json").write_text(json.dumps({"initial": initial, "records": records}))
 
     def load(name: str) -> Any:
         path = out / name
