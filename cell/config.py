@@ -264,7 +264,7 @@ class TreeSection(_Model):
     timeout_s: PosFloat = 30.0
     # sweeps of a pellet's hurdles followed by a fresh look before its pick; after that
     # (and with 0 from the start: the paper's way) the sweep and the pick are one motion
-    looks_after_push: Annotated[int, Field(ge=0, le=5)] = 2
+    looks_after_push: Annotated[int, Field(ge=0, le=5)] = 0
 
 
 class CellConfig(_Model):

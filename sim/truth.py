@@ -59,7 +59,8 @@ def locate(pos: Sequence[float], layout: dict[str, Any], length: float) -> tuple
         if _in_box(pos, c, [grid["slot_size"]] * 2, 0.002) and pos[2] <= c[2] + length * 0.75:
             return "grid", k
     b = layout["bin"]
-    if _in_box(pos, b["center"], b["inner_size"]) and pos[2] <= b["wall_height"]:
+    if _in_box(pos, b["center"], b["inner_size"]) and pos[2] <= b["wall_height"] + length:
+        # inside the walls, or on a pile of pellets in the bin
         return "bin", None
     ch = layout["changeover"]
     if _in_box(pos, ch["center"], ch["size"]) and pos[2] <= ch["top_z"] + length * 0.75:

@@ -1,4 +1,8 @@
-"""Bin dropping (paper §3.4.1): over the bin, open."""
+"""Bin dropping (paper §3.4.1): over the bin, open.
+
+Drops go round a pattern of nine points over the bin floor, so the pellets spread out
+instead of piling up in the middle (a pellet dropped on a pile can bounce out).
+"""
 
 from __future__ import annotations
 
@@ -7,10 +11,12 @@ from typing import Any
 import py_trees
 
 from cell.config import CellConfig
-from trees.common import Emit, base_yaw, down
+from trees.common import Emit, base_yaw, down, get
 from trees.motion import Gripper, Moves
 
 BIN_WALL_TOP = 0.08
+SPREAD = 0.035  # m from the bin centre: 9 drop points, a pellet length inside the walls
+PATTERN = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1), (1, 0), (-1, 0), (0, 1), (0, -1))
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -19,13 +25,15 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     z = BIN_WALL_TOP + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:
-        return [down(x, y, z, base_yaw(cfg, x, y), free_yaw=True)]
+        i, j = PATTERN[int(get(bb, "/cell/placed", 0)) % len(PATTERN)]
+        px, py = x + i * SPREAD, y + j * SPREAD
+        return [down(px, py, z, base_yaw(cfg, px, py), free_yaw=True)]
 
     return py_trees.composites.Sequence(
         "PlaceInBin",
         memory=True,
         children=[
-            Moves("OverBin", over_bin),
+            Moves("OverBin", over_bin, reads=("/cell/placed",)),
             Gripper("Drop", "open", expect_holding=False),
             Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
         ],
