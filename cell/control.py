@@ -95,7 +95,8 @@ class Controller:
     # -- publishing --------------------------------------------------------------------------
     def emit(self, kind: str, **fields: Any) -> None:
         """Publish one event and let the tracker see it."""
-        event = {"stamp": time.time(), "kind": kind, **fields}
+        event = {"stamp": time.time(), "sim_time": round(self.tracker.sim_time, 4), "kind": kind,
+                 **fields}
         self.tracker.on_event(event)
         self._events.put(encode(event))
         logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})

@@ -64,9 +64,10 @@ class View:
                 self.metrics = data
             elif key.endswith(keys.EVENTS):
                 stamp = time.strftime("%H:%M:%S", time.localtime(data.get("stamp", time.time())))
-                extra = {
-                    k: v for k, v in data.items() if k not in ("stamp", "kind", "path", "reasons")
-                }
+                skip = ("stamp", "sim_time", "kind", "path", "reasons", "pellets", "tracks")
+                extra = {k: v for k, v in data.items() if k not in skip}
+                if isinstance(data.get("pellets"), list):
+                    extra["pellets"] = len(data["pellets"])
                 self.events.appendleft(f"{stamp} {data.get('kind')} {json.dumps(extra)[:120]}")
 
     def on_alive(self, sample: zenoh.Sample, prefix: str) -> None:
