@@ -6,10 +6,10 @@ calibrated camera is tested separately). Ground truth is the sim's: the pellet m
 the segmentation buffer, pellet poses and contacts from `World.truth_pellets()`.
 
 Pose is measured per pipeline configuration (`CONFIGS`): the isolated-pellet method and
-the cluster method. SVD and PCA+SVR pose isolated regions only; clustered regions (and,
-with `cluster="fit"`, single regions one pellet does not explain) go to the cluster
-method, so figures are split by true pellet (isolated / touching another) and by the
-`Detection.method` that produced them. The result is plain data (JSON-able); see
+the cluster method. SVD and PCA+SVR pose isolated regions only; clustered regions (and
+single regions one pellet does not explain) go to the cluster method, so figures are
+split by true pellet (isolated / touching another) and by the `Detection.method` that
+produced them. The result is plain data (JSON-able); see
 `cell.vision.bench_report.format_report` for the tables.
 """
 

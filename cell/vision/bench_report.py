@@ -155,8 +155,8 @@ def format_report(result: dict[str, Any]) -> str:
         "", "### Pose accuracy (by true pellet)", "", *_accuracy(main),
         "", "### Position error by true state", "", *_position(main),
         "", "### By Detection.method (which method posed what)", "",
-        "SVD and PCA+SVR pose single regions only; clusters (and, with fit, single regions "
-        "one pellet's silhouette does not explain: IoU < 0.85) go to the cluster method; "
+        "SVD and PCA+SVR pose single regions only; clusters (and single regions one "
+        "pellet's silhouette does not explain: IoU < 0.85) go to the cluster method; "
         "'hough' = isolated standing.", "", *_methods(main),
         "", "### State confusion (true × detected)", "", *_confusion(main),
         "", "### Latency (median ms per frame, single-threaded)", "", *_latency(result),

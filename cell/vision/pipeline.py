@@ -73,10 +73,13 @@ def pose_regions(
             yaw = image_angle_to_yaw(cam, centroid + [x, y], angle, spec.diameter / 2)
             method = "pca_svr"
         det = isolated_pose(gray, result.mask, region, cam, spec, yaw, method)
-        if det.score < ISOLATED_MIN_IOU and cluster == "fit":
+        if det.score < ISOLATED_MIN_IOU:
             # one pellet does not explain this blob: touching pellets, treat it as a cluster
             region.cluster = True
-            out.extend(fit_cluster(gray, region.mask, region.bbox, cam, spec))
+            if cluster == "fit":
+                out.extend(fit_cluster(gray, region.mask, region.bbox, cam, spec))
+            else:
+                out.extend(cluster_poses(gray, region, cam, spec) or [det])
             continue
         out.append(det)
     return out

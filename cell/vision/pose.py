@@ -7,21 +7,45 @@ projected back into the image as cylinder silhouettes and the one that overlaps 
 blob best wins; the winner's position is refined so its predicted silhouette centroid
 meets the observed one, which removes the perspective bias of a centroid.
 
-Clusters (paper §3.2, Algorithm 2): the contour is approximated by a polygon
-(Douglas–Peucker); its longest edge is taken as the long side of one pellet, refined by
-a line fit to the contour points along it. If a vertex of that edge lies within about a
-radius of a Hough circle, the pellet is a standing one at the circle's centre. Otherwise
-the centre is found in two stages: half a pellet length along the edge from its corner
-vertex, then half a diameter across the edge, towards the side the mask says is inside.
-A longest edge shorter than a pellet marks a slant pellet; its inclination θ solves
-L·cos θ + d·sin θ = ℓ (the foreshortened length ℓ). The found pellet's silhouette is
-removed from the cluster and the search repeats on what is left.
+Clusters (paper §3.2, Algorithm 2), as hypothesise-and-verify. One pellet at a time:
+
+1. Polygon. The unexplained part of the cluster's mask is traced and approximated by a
+   polygon (Douglas–Peucker); its longest edges (`EDGES_TRIED`), each refined by a line
+   fit to the contour points along it, are taken in turn as the long side of a pellet.
+   Pieces of the mask that a pellet lying across another cut apart are joined by their
+   convex hull, so the pellet underneath still shows its sides.
+2. Edge hypotheses, two-stage centre. From either end of an edge: where the pellet ends
+   (the extreme of the outline in the pellet's strip near the vertex), then half a
+   pellet along the edge and a radius across it, towards the inside. This is done in the
+   world (`register_to_edge`): the side generator's ends are put on the edge, each at its
+   own height, and the pellet slides along the edge until its predicted end meets the
+   observed one, so perspective and a raised end's magnification are modelled. Each end
+   proposes a sleeping pellet and slant ones rising away from or towards it, at a few
+   inclinations and at the one the foreshortened edge gives (a side L·cos θ long).
+3. Hough correction. A Hough circle in the unexplained mask proposes a standing pellet
+   whose top face (or, far from the image centre, bottom face) it is; its centre is
+   refitted to the outline around it when that outline is a face's radius.
+4. Verification. Every hypothesis is projected as a cylinder silhouette and scored
+   against the mask: unexplained pixels it covers, minus twice its pixels outside the
+   mask, minus a little for pixels an earlier pellet explained, minus the mask pixels it
+   leaves uncovered at the end it was registered to (a flat end's corners, a slant's
+   rounded cap). A hypothesis with more than `MAX_OUTSIDE` of its silhouette outside the
+   mask is rejected, e.g. a slant's raised end face that Hough takes for a standing
+   pellet. A slant must lean on something (the mask reaches out from under its upper
+   half) and explain clearly more than the best flat hypothesis.
+5. The best hypothesis is kept, its silhouette removed from the mask, and the search
+   repeats until what is left is too small or nothing explains it.
+
+Last, the found pellets are made physically consistent (`_ClusterView.settle`): two
+lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
+and a slant resting on a sleeping pellet touches it: its axis passes one diameter from
+the support's axis, which fixes its inclination far better than its silhouette does.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -32,6 +56,7 @@ from cell.vision.geometry import (
     image_angle_to_yaw,
     polygon_centroid,
     silhouette,
+    silhouettes,
     wrap_pi,
 )
 from cell.vision.segmentation import Region
@@ -97,7 +122,14 @@ def hough_circles(
     gray: np.ndarray, mask: np.ndarray, radius_px: float
 ) -> list[tuple[float, float, float]]:
     """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient)."""
-    img = cv2.GaussianBlur(np.where(mask > 0, gray, 255).astype(np.uint8), (5, 5), 1.2)
+    bx, by, bw, bh = cv2.boundingRect((mask > 0).astype(np.uint8))
+    if bw == 0 or bh == 0:
+        return []
+    m = int(math.ceil(2 * radius_px)) + 8  # the crop keeps every edge the blur can reach
+    x0, y0 = max(bx - m, 0), max(by - m, 0)
+    x1, y1 = min(bx + bw + m, mask.shape[1]), min(by + bh + m, mask.shape[0])
+    sub_mask, sub_gray = mask[y0:y1, x0:x1], gray[y0:y1, x0:x1]
+    img = cv2.GaussianBlur(np.where(sub_mask > 0, sub_gray, 255).astype(np.uint8), (5, 5), 1.2)
     found = cv2.HoughCircles(
         img,
         cv2.HOUGH_GRADIENT,
@@ -113,8 +145,8 @@ def hough_circles(
     out = []
     for u, v, r in found[0]:
         iu, iv = int(round(u)), int(round(v))
-        if 0 <= iv < mask.shape[0] and 0 <= iu < mask.shape[1] and mask[iv, iu]:
-            out.append((float(u), float(v), float(r)))
+        if 0 <= iv < sub_mask.shape[0] and 0 <= iu < sub_mask.shape[1] and sub_mask[iv, iu]:
+            out.append((float(u) + x0, float(v) + y0, float(r)))
     return out
 
 
@@ -125,13 +157,6 @@ def silhouette_iou(mask: np.ndarray, poly: np.ndarray) -> float:
     a, b = mask > 0, pred > 0
     union = np.count_nonzero(a | b)
     return float(np.count_nonzero(a & b) / union) if union else 0.0
-
-
-def _pellet_center(spec: PelletSpec, state: str, xy: np.ndarray, inclination: float) -> np.ndarray:
-    if state == "standing":
-        return np.array([xy[0], xy[1], spec.length / 2])
-    z = spec.diameter / 2 * math.cos(inclination) + spec.length / 2 * math.sin(inclination)
-    return np.array([xy[0], xy[1], z])
 
 
 def _refine_centroid(
@@ -195,12 +220,709 @@ def isolated_pose(
 
 
 # -- clusters (Algorithm 2) ----------------------------------------------------------------
-def _corner_score(poly: np.ndarray, i: int) -> float:
-    """How close the polygon's interior angle at vertex i is to a right angle (1 = 90°)."""
-    p0, p1, p2 = poly[i - 1], poly[i], poly[(i + 1) % len(poly)]
-    a, b = p0 - p1, p2 - p1
-    cos = abs(float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9))
-    return float(1.0 - cos)
+_UP = np.array([0.0, 0.0, 1.0])
+EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step
+PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried
+SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
+SLANT_MIN = math.radians(10.0)  # below this inclination a lying pellet is sleeping
+OUTSIDE_WEIGHT = 2.0  # a predicted pixel outside the blob costs two explained ones
+OVERLAP_WEIGHT = 0.1  # re-covering a pixel an earlier pellet explained costs a little
+END_WEIGHT = 1.0  # a blob pixel left uncovered at the registered end costs one explained
+END_BOX = (-2.0, 1.0)  # the end region: from 2 px beyond the tip to a radius inside
+MAX_OUTSIDE = 0.12  # share of a silhouette allowed outside the blob
+MIN_GAIN = 0.2  # × one pellet's image area: a weaker best hypothesis ends the search
+SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
+CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
+
+
+@dataclass
+class EdgeEnd:
+    """One end of a polygon edge: where a pellet along it ends (crop pixels).
+
+    `tip` is on the edge line, `d` the unit direction along the edge into the pellet, `n`
+    the unit normal into the blob; `blob` marks the blob pixels of the end region (from
+    just beyond the tip to a radius inside, a diameter wide), `pixels` counts them.
+    """
+
+    tip: np.ndarray
+    d: np.ndarray
+    n: np.ndarray
+    blob: np.ndarray  # the end region's blob pixels, a sub-image of the crop at `origin`
+    origin: tuple[int, int]
+    pixels: int
+
+
+@dataclass
+class PoseHypothesis:
+    """A pellet proposed by a polygon edge or a Hough circle, with how well it explains the blob.
+
+    `axis` points from the edge's anchor end to its far end (for a standing pellet: +z);
+    `rise_yaw` is the direction the axis rises (slant only).
+    """
+
+    state: str  # standing | lying
+    center: np.ndarray
+    axis: np.ndarray
+    inclination: float = 0.0
+    rise_yaw: float | None = None
+    gain: float = -math.inf
+    inside: float = 0.0  # share of the predicted silhouette inside the blob
+    away: bool = True  # the axis rises away from the edge's end (lying pellets)
+    end: EdgeEnd | None = None  # the edge end it was registered to
+
+
+def strip_extreme(
+    points: np.ndarray,
+    origin: np.ndarray,
+    d: np.ndarray,
+    n: np.ndarray,
+    across: tuple[float, float],
+    window: tuple[float, float] = (-math.inf, math.inf),
+) -> float | None:
+    """Smallest coordinate along `d` of the points whose coordinate along `n` is in `across`.
+
+    Coordinates are measured from `origin`; only points whose coordinate along `d` lies in
+    `window` count. None when no point is in the strip.
+    """
+    rel = np.asarray(points, np.float64) - origin
+    t, s = rel @ d, rel @ n
+    sel = (s >= across[0]) & (s <= across[1]) & (t >= window[0]) & (t <= window[1])
+    return float(t[sel].min()) if np.any(sel) else None
+
+
+def segment_distance(
+    p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest distances between segments p0p1 (N, 3) and one segment q0q1 (3,).
+
+    Returns (distance, s, t), each (N,): the closest points are p0 + s·(p1 − p0) and
+    q0 + t·(q1 − q0), s and t in [0, 1] (after Ericson, Real-Time Collision Detection,
+    §5.1.9; segments of non-zero length).
+    """
+    p0, p1 = np.atleast_2d(p0), np.atleast_2d(p1)
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = (d1 * d1).sum(axis=1), float(d2 @ d2), r @ d2
+    c, b = (d1 * r).sum(axis=1), d1 @ d2
+    denom = a * e - b * b
+    s = np.where(denom > 1e-18, np.clip((b * f - c * e) / np.maximum(denom, 1e-18), 0, 1), 0.0)
+    t = (b * s + f) / e
+    s = np.where(t < 0, np.clip(-c / a, 0, 1), np.where(t > 1, np.clip((b - c) / a, 0, 1), s))
+    t = np.clip(t, 0, 1)
+    gap = p0 + d1 * s[:, None] - (q0 + d2 * t[:, None])
+    return np.linalg.norm(gap, axis=1), s, t
+
+
+def align_to_outline(
+    poly: np.ndarray, outline: np.ndarray, near: float
+) -> np.ndarray | None:
+    """Translation (2,) that best lays a convex polygon's boundary on outline points.
+
+    Outline points within `near` pixels of the boundary count, each by its distance along
+    the boundary's normal there (least squares, point to line). None when the points do
+    not fix both directions (fewer than 8, or all along one line).
+    """
+    lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
+    outline = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+    q = densify(poly, 1.0)
+    e = np.roll(q, -1, axis=0) - np.roll(q, 1, axis=0)  # tangents of the densified boundary
+    normals = np.c_[e[:, 1], -e[:, 0]] / np.maximum(np.hypot(*e.T), 1e-12)[:, None]
+    d2 = ((outline[:, None, :] - q[None]) ** 2).sum(axis=2)
+    nearest = d2.argmin(axis=1)
+    keep = d2[np.arange(len(outline)), nearest] < near * near
+    if np.count_nonzero(keep) < 8:
+        return None
+    nn = normals[nearest[keep]]
+    res = ((outline[keep] - q[nearest[keep]]) * nn).sum(axis=1)
+    A = nn.T @ nn
+    if np.linalg.eigvalsh(A)[0] < 0.025 * len(nn):  # the normals must span both directions
+        return None
+    return np.asarray(np.linalg.solve(A, nn.T @ res), np.float64)
+
+
+def densify(poly: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """Points along a closed polygon's edges, at most `step` apart."""
+    p = np.asarray(poly, np.float64)
+    q = np.roll(p, -1, axis=0)
+    k = np.maximum(np.ceil(np.hypot(*(q - p).T) / step).astype(int), 1)
+    f = np.concatenate([np.arange(m) / m for m in k])
+    i = np.repeat(np.arange(len(p)), k)
+    return p[i] + (q[i] - p[i]) * f[:, None]
+
+
+_RIM = 24
+_RIM_COS = np.cos(np.linspace(0, 2 * math.pi, _RIM, endpoint=False))[None, :, None]
+_RIM_SIN = np.sin(np.linspace(0, 2 * math.pi, _RIM, endpoint=False))[None, :, None]
+
+
+def rim_points(centers: np.ndarray, axes: np.ndarray, spec: PelletSpec) -> np.ndarray:
+    """World points (N, 48, 3) on the two end rims of lying pellets (axes not vertical)."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    a = np.asarray(axes, np.float64).reshape(-1, 3)
+    u = np.stack([-a[:, 1], a[:, 0], np.zeros(len(a))], axis=1)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(a, u)
+    ring = spec.diameter / 2 * (_RIM_COS * u[:, None] + _RIM_SIN * v[:, None])
+    half = (a * spec.length / 2)[:, None]
+    return np.concatenate([c[:, None] + half + ring, c[:, None] - half + ring], axis=1)
+
+
+def register_to_edge(
+    cam: CameraModel,
+    spec: PelletSpec,
+    tips: np.ndarray,
+    d: np.ndarray,
+    n: np.ndarray,
+    inclination: np.ndarray,
+    rising_away: np.ndarray,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (N, 3) and axes (N, 3) of lying pellets whose silhouette side and end meet edges.
+
+    Each edge is the line through `tips[k]` (pixels) along the unit `d[k]`; the pellet lies
+    on the side of the unit normal `n[k]`, its end is at the tip and it extends along
+    `d[k]`; its axis rises at `inclination[k]` away from the tip (or towards it where
+    `rising_away[k]` is false). This is the paper's two-stage centre (half a pellet along
+    the edge from its end, then a radius across) done in the world, so perspective and a
+    raised end's magnification are modelled: the side generator's two ends are put on the
+    edge, each at its own height, and the pellet is slid along the edge until its
+    predicted end (the extreme of its rims inside its own strip) meets the tip.
+    """
+    tips = np.asarray(tips, np.float64).reshape(-1, 2)
+    d, n = np.asarray(d, np.float64).reshape(-1, 2), np.asarray(n, np.float64).reshape(-1, 2)
+    th = np.asarray(inclination, np.float64).reshape(-1)
+    away = np.asarray(rising_away, bool).reshape(-1)
+    r, L = spec.diameter / 2, spec.length
+    lo, hi = r * np.cos(th), r * np.cos(th) + L * np.sin(th)
+    z_a, z_f = np.where(away, lo, hi), np.where(away, hi, lo)
+    rise = np.where(away, np.sin(th), -np.sin(th))
+    f_px = cam.focal() / np.maximum(cam.center[2] - z_a, 1e-6)
+    r_px = r * f_px
+    q_a, q_f = tips.copy(), tips + d * (L * np.cos(th) * f_px)[:, None]
+    m = len(tips)
+    center, axis = np.zeros((m, 3)), np.zeros((m, 3))
+    sign = np.ones((m, 1))
+    for it in range(iterations):
+        P = cam.pixel_to_plane(np.vstack([q_a, q_f]), np.concatenate([z_a, z_f]))
+        A, F = P[:m], P[m:]
+        w = (F - A)[:, :2]
+        w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+        perp = np.stack([-w[:, 1], w[:, 0], np.zeros(m)], axis=1)
+        if it == 0:  # which horizontal normal the image normal n is (the view is from above)
+            g = cam.project(np.vstack([A, A + perp * r]))
+            sign = np.where(np.einsum("ij,ij->i", g[m:] - g[:m], n) < 0, -1.0, 1.0)[:, None]
+        perp *= sign
+        axis = np.concatenate([w * np.cos(th)[:, None], rise[:, None]], axis=1)
+        center = A + perp * r + axis * L / 2
+        rims = rim_points(center, axis, spec)
+        px = cam.project(np.vstack([rims.reshape(-1, 3), A, A + axis * L]))
+        k = rims.shape[1]
+        rel = px[: m * k].reshape(m, k, 2) - tips[:, None]
+        t = np.einsum("ijk,ik->ij", rel, d)
+        s = np.einsum("ijk,ik->ij", rel, n)
+        strip = (s >= 0.3 * r_px[:, None]) & (s <= 1.7 * r_px[:, None])
+        t_end = np.where(strip.any(axis=1), np.where(strip, t, np.inf).min(axis=1), 0.0)
+        g_a, g_f = px[m * k : m * k + m], px[m * k + m :]
+        shift = -t_end[:, None] * d
+        q_a = g_a - np.einsum("ij,ij->i", g_a - tips, n)[:, None] * n + shift
+        q_f = g_f - np.einsum("ij,ij->i", g_f - tips, n)[:, None] * n + shift
+    return center, axis
+
+
+class _ClusterView:
+    """One cluster blob (a padded crop of the frame) and the pellets found in it so far."""
+
+    PAD = 6
+
+    def __init__(self, gray: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec):
+        x, y, w, h = region.bbox
+        p = self.PAD
+        self.cam, self.spec = cam, spec
+        self.off = np.array([x - p, y - p], np.float64)
+        self.mask = cv2.copyMakeBorder(region.mask, p, p, p, p, cv2.BORDER_CONSTANT, value=0) > 0
+        self.remaining = self.mask.copy()
+        self.explained = np.zeros_like(self.mask)
+        f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
+        self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
+        self.single = spec.diameter * spec.length * f_px**2
+        full = np.zeros(gray.shape, np.uint8)
+        full[y : y + h, x : x + w] = region.mask
+        centroid = blob_axis(region.mask)[0] + [x, y]
+        self.r_top = top_radius_px(cam, spec, centroid)
+        found = hough_circles(gray, full, self.r_top)
+        self.circles = [(u - self.off[0], v - self.off[1], rr) for u, v, rr in found]
+        contours, _ = cv2.findContours(
+            self.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        self.outline = np.vstack([np.zeros((0, 2))] + [c.reshape(-1, 2) for c in contours])
+        grid = np.indices(self.mask.shape, np.float32)
+        self._xx: np.ndarray = grid[1]
+        self._yy: np.ndarray = grid[0]
+        self._label = self.mask.astype(np.uint8)
+        self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
+        self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
+
+    # -- verification ----------------------------------------------------------------------
+    def score(self, hyp: PoseHypothesis, poly: np.ndarray | None = None) -> PoseHypothesis:
+        """Fill in how well the hypothesis' silhouette explains the blob (its gain).
+
+        gain = unexplained blob pixels it covers − 2 × its pixels outside the blob
+        − 0.1 × blob pixels an earlier pellet explained − the blob pixels it leaves
+        uncovered at the end it was registered to (there the blob is this pellet's own:
+        a flat end's corners, a slant's rounded cap).
+        """
+        if poly is None:
+            poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        poly = poly - self.off
+        x0, y0 = np.floor(poly.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(poly.max(axis=0)).astype(int) + 1
+        h, w = self.mask.shape
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        area = float(cv2.contourArea(poly.astype(np.float32)))
+        if x1 <= x0 or y1 <= y0 or area <= 0:
+            hyp.gain, hyp.inside = -math.inf, 0.0
+            return hyp
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        pts = np.round((poly - [x0, y0]) * 4).astype(np.int32)
+        cv2.fillPoly(sub, [pts], 1, shift=2)
+        s = sub > 0
+        # 0: outside the blob, 1: unexplained blob, 2: explained by an earlier pellet, 3: blob
+        # pixels the last removal's opening dropped (neither)
+        out_px, new, again, _ = np.bincount(self._label[y0:y1, x0:x1][s], minlength=4)
+        drawn = int(np.count_nonzero(s))
+        outside = int(out_px) + max(area - drawn, 0.0)
+        missed = 0
+        if hyp.end is not None:
+            e = hyp.end
+            ex0, ey0 = e.origin
+            ex1, ey1 = ex0 + e.blob.shape[1], ey0 + e.blob.shape[0]
+            ix0, iy0, ix1, iy1 = max(x0, ex0), max(y0, ey0), min(x1, ex1), min(y1, ey1)
+            covered = 0
+            if ix1 > ix0 and iy1 > iy0:
+                covered = int(
+                    np.count_nonzero(
+                        s[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                        & e.blob[iy0 - ey0 : iy1 - ey0, ix0 - ex0 : ix1 - ex0]
+                    )
+                )
+            missed = e.pixels - covered
+        hyp.gain = new - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * again - END_WEIGHT * missed
+        hyp.inside = 1.0 - outside / max(area, 1.0)
+        return hyp
+
+    def edge_end(self, tip: np.ndarray, d: np.ndarray, n: np.ndarray) -> EdgeEnd:
+        """An edge's end, with the blob pixels a pellet ending there must cover."""
+        r = self.radius_px
+        along = (END_BOX[0], END_BOX[1] * r)
+        corners = np.array([tip + d * t + n * s for t in along for s in (-1.0, 2 * r + 1)])
+        h, w = self.mask.shape
+        x0, y0 = (int(v) for v in np.clip(np.floor(corners.min(axis=0)), 0, [w, h]))
+        x1, y1 = (int(v) for v in np.clip(np.ceil(corners.max(axis=0)) + 1, 0, [w, h]))
+        xx, yy = self._xx[y0:y1, x0:x1] - tip[0], self._yy[y0:y1, x0:x1] - tip[1]
+        t, a = xx * d[0] + yy * d[1], xx * n[0] + yy * n[1]
+        box = (t >= along[0]) & (t <= along[1]) & (a >= -1.0) & (a <= 2 * r + 1)
+        blob = box & self.mask[y0:y1, x0:x1]
+        return EdgeEnd(tip, d, n, blob, (x0, y0), int(np.count_nonzero(blob)))
+
+    def remove(self, hyp: PoseHypothesis) -> None:
+        """Mark a found pellet's silhouette (a little enlarged) as explained."""
+        poly = silhouette(
+            self.cam, hyp.center, hyp.axis, self.spec.diameter * 1.05, self.spec.length * 1.02
+        )
+        drawn = np.zeros(self.mask.shape, np.uint8)
+        cv2.fillPoly(drawn, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
+        self.explained |= (drawn > 0) & self.mask
+        left = (self.remaining & (drawn == 0)).astype(np.uint8)
+        self.remaining = cv2.morphologyEx(left, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+        self._label = np.where(self.remaining, 1, np.where(self.explained, 2, 3)).astype(np.uint8)
+        self._label[~self.mask] = 0
+
+    # -- hypotheses ------------------------------------------------------------------------
+    def edges(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """The longest edges of the unexplained blob's polygon(s), as (a, b, p0, u, n) lines.
+
+        Each Douglas–Peucker edge a→b is refined by a line fit (p0, unit u) to the contour
+        points along its middle; n is its normal into the polygon. Pieces of the blob that
+        a pellet lying across another left apart are also joined by their convex hull, so
+        the pellet underneath still shows its long edges.
+        """
+        contours, _ = cv2.findContours(
+            self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        pieces = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= 0.08 * self.single]
+        shapes = [c for c in pieces if cv2.contourArea(c) >= 0.2 * self.single]
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                gap = np.min(np.hypot(*(pieces[i][:, None] - pieces[j][None]).transpose(2, 0, 1)))
+                if gap < self.length_px:
+                    hull = cv2.convexHull(np.vstack([pieces[i], pieces[j]])).reshape(-1, 2)
+                    shapes.append(densify(hull).round().astype(np.int32))
+        found = []
+        for contour in shapes:
+            eps = max(2.0, 0.12 * self.radius_px)
+            poly = cv2.approxPolyDP(contour.reshape(-1, 1, 2), eps, True)
+            poly = poly.reshape(-1, 2).astype(np.float64)
+            if len(poly) < 3:
+                continue
+            x, y = poly[:, 0], poly[:, 1]
+            sign = 1.0 if float(x @ np.roll(y, -1) - np.roll(x, -1) @ y) > 0 else -1.0
+            pts = contour.reshape(-1, 2).astype(np.float64)
+            for i in range(len(poly)):
+                a, b = poly[i], poly[(i + 1) % len(poly)]
+                if np.hypot(*(b - a)) >= 1.6 * self.radius_px:
+                    found.append((float(np.hypot(*(b - a))), a, b, pts, sign))
+        found.sort(key=lambda e: -e[0])
+        out = []
+        for _, a, b, pts, sign in found[:EDGES_TRIED]:
+            p0, u = _fit_edge(pts, a, b)
+            out.append((a, b, p0, u, sign * np.array([-u[1], u[0]])))
+        return out
+
+    def tip(
+        self, pts: np.ndarray, p0: np.ndarray, d: np.ndarray, n: np.ndarray, vertex: np.ndarray
+    ) -> np.ndarray:
+        """Where the pellet seen along an edge ends, near the edge's vertex (on the edge line).
+
+        The extreme of the blob's outline inside the pellet's strip near the vertex: a
+        sleeping pellet's flat end, a slant pellet's rounded cap, or the vertex itself when
+        a neighbour hides the end.
+        """
+        t_v = float((vertex - p0) @ d)
+        r = self.radius_px
+        t = strip_extreme(pts, p0, d, n, (0.3 * r, 1.7 * r), (t_v - 1.3 * r, t_v + 0.6 * r))
+        return p0 + d * (t_v if t is None else t)
+
+    def lying(self, wanted: list[tuple[EdgeEnd, float, bool]]) -> list[PoseHypothesis]:
+        """Lying pellets registered to edge ends, scored against the blob.
+
+        `wanted` lists (edge end, inclination, rising away from the end) to try.
+        """
+        if not wanted:
+            return []
+        keys = [
+            (*np.round(e.tip, 3), *np.round(e.d, 5), *np.round(e.n, 5), round(th, 5), aw)
+            for e, th, aw in wanted
+        ]
+        todo = [i for i, key in enumerate(keys) if key not in self._registered]
+        if todo:  # registration depends on the edge end only: edges a removal left alone recur
+            e = [wanted[i][0] for i in todo]
+            centers, axes = register_to_edge(
+                self.cam, self.spec, np.array([x.tip for x in e]) + self.off,
+                np.array([x.d for x in e]), np.array([x.n for x in e]),
+                np.array([wanted[i][1] for i in todo]), np.array([wanted[i][2] for i in todo]),
+            )
+            polys = silhouettes(self.cam, centers, axes, self.spec.diameter, self.spec.length)
+            for i, c, a, poly in zip(todo, centers, axes, polys, strict=True):
+                self._registered[keys[i]] = (c, a, poly)
+        out = []
+        for key, (end, th, aw) in zip(keys, wanted, strict=True):
+            c, a, poly = self._registered[key]
+            rise = None
+            if th > 0:
+                rise = math.atan2(a[1], a[0]) if aw else math.atan2(-a[1], -a[0])
+            hyp = PoseHypothesis("lying", c, a, th, rise, away=aw, end=end)
+            out.append(self.score(hyp, poly))
+        return out
+
+    def standing(self) -> list[PoseHypothesis]:
+        """Standing pellets at the Hough circles in the unexplained blob (the paper's step 3).
+
+        The circles' radii are within 20 % of a top face's (`hough_circles`). A circle is
+        a standing pellet's top face or, far from the image centre where the pellet's side
+        shows, its bottom face: both are proposed. One whose silhouette is mostly in the
+        blob is slid on the table until its outline meets the blob's where the blob's is
+        free (`align_to_outline`). Like every hypothesis, it is then scored against the blob.
+        """
+        out = []
+        remaining = self.remaining.astype(np.uint8)
+        for k, (cu, cv_, _cr) in enumerate(self.circles):
+            if not _mask_at(remaining, np.array([cu, cv_])):
+                continue
+            for center, poly in self._standing_at(k):
+                out.append(self.score(PoseHypothesis("standing", center, _UP, math.pi / 2), poly))
+        return out
+
+    def _standing_at(self, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(centre, silhouette) of the standing pellets circle k may be (cached per cluster)."""
+        if k in self._standing:
+            return self._standing[k]
+        u, v = self.circles[k][:2]
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for z in (self.spec.length, 0.0):
+            face = self.cam.pixel_to_plane(np.array([[u, v]]) + self.off, z)[0]
+            center = np.array([face[0], face[1], self.spec.length / 2])
+            poly = silhouette(self.cam, center, _UP, self.spec.diameter, self.spec.length)
+            if out and np.hypot(*(self.cam.project(center[None])[0] - out[0][2])) < 1.0:
+                break  # near the image centre both faces are seen at the same place
+            if self.score(PoseHypothesis("standing", center, _UP), poly).inside >= 0.75:
+                for _ in range(3):
+                    shift = align_to_outline(poly - self.off, self.outline, 2.5)
+                    if shift is None or np.hypot(*shift) < 0.02:
+                        break
+                    top = self.cam.project((center + _UP * self.spec.length / 2)[None])
+                    a, b = self.cam.pixel_to_plane(np.vstack([top, top + shift]), self.spec.length)
+                    center[:2] += (b - a)[:2]
+                    poly = silhouette(self.cam, center, _UP, self.spec.diameter, self.spec.length)
+            out.append((center, poly, self.cam.project(center[None])[0]))
+        self._standing[k] = [(c, p) for c, p, _ in out]
+        return self._standing[k]
+
+    def best(self) -> PoseHypothesis | None:
+        """The hypothesis that explains most of the unexplained blob.
+
+        Each of the longest edges proposes, from each of its ends, a sleeping pellet and
+        slant ones (two-stage centre); the ends whose proposals explain most get the full
+        inclination search. Hough circles propose standing pellets. A slant must lean on
+        another pellet and explain clearly more than the best flat hypothesis.
+        """
+        edges = self.edges()
+        contours, _ = cv2.findContours(
+            self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        if not contours:
+            return None
+        pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
+        ends: list[EdgeEnd] = []
+        for a, b, p0, u, n in edges:
+            for vertex, d in ((a, u), (b, -u)):
+                ends.append(self.edge_end(self.tip(pts, p0, d, n, vertex), d, n))
+        mid = SLANT_GRID[len(SLANT_GRID) // 2]
+        hyps = self.lying([(e, th, True) for e in ends for th in (0.0, mid)])
+        # the slant inclinations in full, for the edge ends that explain most
+        ranked: list[int] = []
+        for k in sorted(range(len(hyps)), key=lambda k: -hyps[k].gain):
+            if k // 2 not in ranked:
+                ranked.append(k // 2)
+        wanted = [
+            (ends[i], th, away)
+            for i in ranked[:PAIRS_REFINED]
+            for th in (*SLANT_GRID, self.foreshortened(edges[i // 2]))
+            for away in (True, False)
+            if (th != mid or not away) and th >= SLANT_MIN
+        ]
+        hyps += self.lying(wanted)
+        hyps += self.standing()
+        ok = sorted((h for h in hyps if h.inside >= 1 - MAX_OUTSIDE), key=lambda h: -h.gain)
+        flat = max((h.gain for h in ok if h.inclination == 0), default=-math.inf)
+        for top in ok:
+            slant = top.state == "lying" and top.inclination > 0
+            # a slant must lean on something, and explain clearly more than lying flat
+            if slant and (top.gain < flat + SLANT_MARGIN * self.single or not self.supported(top)):
+                continue
+            return top
+        return None
+
+    def supported(self, hyp: PoseHypothesis) -> bool:
+        """Whether another pellet shows under a slant hypothesis' upper half (it leans on one).
+
+        The blob must reach out of the silhouette's upper half: a band half a radius wide
+        around it must hold at least a quarter of a pellet's width × the band in blob pixels.
+        """
+        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        poly = poly - self.off
+        band = max(int(round(0.5 * self.radius_px)), 2)
+        x0, y0 = np.floor(poly.min(axis=0)).astype(int) - band
+        x1, y1 = np.ceil(poly.max(axis=0)).astype(int) + band + 1
+        h, w = self.mask.shape
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return False
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(sub, [np.round((poly - [x0, y0]) * 4).astype(np.int32)], 1, shift=2)
+        shell = cv2.dilate(sub, np.ones((5, 5), np.uint8))  # the segmentation's own slack
+        ring = (cv2.dilate(sub, np.ones((2 * band + 5, 2 * band + 5), np.uint8)) > 0) & (shell == 0)
+        up = hyp.axis if hyp.axis[2] > 0 else -hyp.axis
+        ends = self.cam.project(np.vstack([hyp.center, hyp.center + up * self.spec.length / 2]))
+        ends -= self.off
+        xx, yy = self._xx[y0:y1, x0:x1] - ends[0][0], self._yy[y0:y1, x0:x1] - ends[0][1]
+        upper = xx * (ends[1][0] - ends[0][0]) + yy * (ends[1][1] - ends[0][1]) > 0
+        held = np.count_nonzero(ring & upper & self.mask[y0:y1, x0:x1])
+        return bool(held >= 0.25 * 2 * self.radius_px * band)
+
+    def foreshortened(self, edge: tuple[np.ndarray, ...]) -> float:
+        """Inclination θ at which a pellet's side, L·cos θ long, is as long as the edge.
+
+        The paper's slant cue: a side edge shorter than a pellet is a pellet rising out of
+        the table plane. 0 when the edge is a pellet long or longer.
+        """
+        ends = self.cam.pixel_to_plane(np.vstack(edge[:2]) + self.off, self.spec.diameter / 2)
+        seen = float(np.hypot(*(ends[1] - ends[0])[:2]))
+        return math.acos(min(seen / self.spec.length, 1.0))
+
+    # -- consistency -----------------------------------------------------------------------
+    def raster(self, hyp: PoseHypothesis) -> np.ndarray:
+        """A hypothesis' silhouette as a crop-sized boolean image."""
+        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        img = np.zeros(self.mask.shape, np.uint8)
+        cv2.fillPoly(img, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
+        return img > 0
+
+    def contact(self, end: EdgeEnd, away: bool, support: PoseHypothesis) -> PoseHypothesis | None:
+        """The slant registered to `end` that rests on a lying `support` pellet, if any.
+
+        It leans on the support where its axis passes one diameter from the support's axis
+        (the two cylinders touch); the inclination is the smallest at which that happens
+        with the contact well away from the slant's lower end (beyond 30 % of its length).
+        """
+        half = self.spec.length / 2
+        s0, s1 = support.center - support.axis * half, support.center + support.axis * half
+
+        def gaps(th: np.ndarray) -> np.ndarray:
+            m = len(th)
+            centers, axes = register_to_edge(
+                self.cam, self.spec, np.tile(end.tip + self.off, (m, 1)),
+                np.tile(end.d, (m, 1)), np.tile(end.n, (m, 1)), th, np.full(m, away),
+            )
+            up = axes * np.where(axes[:, 2:] >= 0, 1.0, -1.0)
+            dist, s, _ = segment_distance(centers - up * half, centers + up * half, s0, s1)
+            return np.where(s > 0.3, dist - self.spec.diameter, math.inf)
+
+        grid = np.radians(np.arange(5.0, 75.1, 5.0))
+        g = gaps(grid)
+        for k in range(len(grid) - 1):
+            if g[k] < 0 <= g[k + 1] < math.inf:
+                lo, hi, glo, ghi = grid[k], grid[k + 1], g[k], g[k + 1]
+                th = lo + glo / (glo - ghi) * (hi - lo)
+                gm = gaps(np.array([th]))[0]  # one regula falsi step more
+                if gm < 0:
+                    lo, glo = th, gm
+                elif gm < math.inf:
+                    hi, ghi = th, gm
+                th = lo + glo / (glo - ghi) * (hi - lo)
+                return self.lying([(end, float(th), away)])[0]
+        return None
+
+    def settle(self, hyps: list[PoseHypothesis]) -> list[PoseHypothesis]:
+        """Make the found pellets physically consistent, each against all the others.
+
+        Two lying pellets whose silhouettes overlap cannot both lie flat: one leans on the
+        other. So each slant, and each flat pellet that overlaps another flat one, is
+        found again with the others fixed (which also undoes the greedy order's mistakes),
+        and offered as flat (unless that overlaps a flat pellet) and as a slant resting on
+        each flat pellet it overlaps (`contact`). The offer that best explains what the
+        others leave of the blob is kept; lying flat wins unless a slant explains clearly
+        more (`SLANT_MARGIN`). Ends the view's search: its bookkeeping is reused.
+        """
+        hyps = list(hyps)
+        for _ in range(2):
+            changed = False
+            masks = [self.raster(h) for h in hyps]
+            for k, h in enumerate(hyps):
+                top = self._resettle(k, hyps, masks)
+                if top is not None and (
+                    top.state != h.state
+                    or np.linalg.norm(top.center - h.center) > 1e-4
+                    or abs(top.inclination - h.inclination) > 0.01
+                ):
+                    hyps[k], masks[k], changed = top, self.raster(top), True
+            if not changed:
+                break
+        return hyps
+
+    def _flat_overlap(self, px: np.ndarray, k: int, hyps: list[PoseHypothesis],
+                      masks: list[np.ndarray]) -> list[tuple[int, int]]:
+        """(index, overlapping pixels) of the flat lying pellets other than k."""
+        return [
+            (j, int(np.count_nonzero(px & masks[j])))
+            for j, o in enumerate(hyps)
+            if j != k and o.state == "lying" and o.inclination < SLANT_MIN
+        ]
+
+    def _resettle(
+        self, k: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]
+    ) -> PoseHypothesis | None:
+        """Pellet k again, consistent with the others; None to keep it as it is."""
+        h = hyps[k]
+        if h.state != "lying" or h.end is None:
+            return None
+        limit = CONFLICT * self.single
+        if h.inclination < SLANT_MIN and all(
+            v <= limit for _, v in self._flat_overlap(masks[k], k, hyps, masks)
+        ):
+            return None  # a flat pellet with room to lie flat
+        others = np.zeros(self.mask.shape, bool)
+        for j, mk in enumerate(masks):
+            if j != k:
+                others |= mk
+        self.remaining = self.mask & ~others
+        self.explained = self.mask & others
+        self._label = np.where(others, 2, 1).astype(np.uint8)
+        self._label[~self.mask] = 0
+        options = self._offers(h, k, hyps, masks)
+        if not any(o.inclination >= SLANT_MIN for o in options):
+            # no support for it: find it again with the others fixed (a standing pellet the
+            # greedy order took for a slant, a pellet it registered to the wrong edge)
+            again = self.best()
+            if again is not None and again.state == "standing":
+                options.append(again)
+            elif again is not None:
+                options += self._offers(again, k, hyps, masks)
+        return max(options, key=lambda o: o.gain) if options else None
+
+    def _offers(
+        self, seed: PoseHypothesis, k: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]
+    ) -> list[PoseHypothesis]:
+        """Pellet k from a lying seed's edge end: flat if it has room, resting on a support."""
+        assert seed.end is not None
+        options: list[PoseHypothesis] = []
+        flat = seed if seed.inclination < SLANT_MIN else self.lying([(seed.end, 0.0, True)])[0]
+        flat_px = self.raster(flat)
+        for j, v in self._flat_overlap(flat_px | self.raster(seed), k, hyps, masks):
+            if v:
+                # the support is under the upper part: beyond the middle, it rises away
+                mid = self.cam.project(flat.center[None])[0] - self.off
+                there = self.cam.project(hyps[j].center[None])[0] - self.off
+                c = self.contact(seed.end, bool((there - mid) @ seed.end.d > 0), hyps[j])
+                if c is not None and c.inside >= 1 - MAX_OUTSIDE:
+                    options.append(c)
+        limit = CONFLICT * self.single
+        if all(v <= limit for _, v in self._flat_overlap(flat_px, k, hyps, masks)):
+            flat = self.score(replace(flat))  # lying flat is the simpler story: a slant
+            flat.gain += SLANT_MARGIN * self.single  # must beat it clearly
+            options.append(flat)
+        return options
+
+    def detection(self, hyp: PoseHypothesis) -> Detection:
+        """A found pellet as a Detection (world frame)."""
+        px = self.cam.project(hyp.center[None])[0]
+        if hyp.state == "standing":
+            return Detection(
+                "standing", (px[0], px[1]), tuple(hyp.center), None, math.pi / 2, True,
+                "heuristic", hyp.inside,
+            )
+        slant = hyp.inclination >= SLANT_MIN
+        yaw = math.atan2(hyp.axis[1], hyp.axis[0])
+        return Detection(
+            "slant" if slant else "sleeping",
+            (px[0], px[1]),
+            tuple(hyp.center),
+            wrap_pi(yaw),
+            hyp.inclination if slant else 0.0,
+            True,
+            "heuristic",
+            hyp.inside,
+            hyp.rise_yaw % (2 * math.pi) if slant and hyp.rise_yaw is not None else None,
+        )
+
+
+def cluster_poses(
+    gray: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec, max_pellets: int = 12
+) -> list[Detection]:
+    """Pellets in a cluster region by the longest-edge heuristic, one after another.
+
+    Pure function of the frame's grey image, the region, the camera and the pellet size;
+    see the module docstring for the formulation. At most `max_pellets` are found.
+    """
+    view = _ClusterView(gray, region, cam, spec)
+    found: list[PoseHypothesis] = []
+    for _ in range(max_pellets):
+        if np.count_nonzero(view.remaining) < 0.35 * view.single:
+            break
+        hyp = view.best()
+        if hyp is None or hyp.gain < MIN_GAIN * view.single:
+            break
+        found.append(hyp)
+        view.remove(hyp)
+    return [view.detection(h) for h in view.settle(found)]
 
 
 def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -225,138 +947,8 @@ def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.nda
     return a2, u2
 
 
-def cluster_poses(
-    gray: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec, max_pellets: int = 6
-) -> list[Detection]:
-    """Pellets in a cluster region by the longest-edge heuristic, one after another."""
-    x, y, w, h = region.bbox
-    pad = 4
-    mask = cv2.copyMakeBorder(region.mask, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
-    off = np.array([x - pad, y - pad], np.float64)
-    sub_gray = gray[max(y - pad, 0) : y + h + pad, max(x - pad, 0) : x + w + pad]
-    sub_gray = _pad_to(sub_gray, mask.shape)
-    full = np.zeros(gray.shape, np.uint8)
-    full[y : y + h, x : x + w] = region.mask
-    centroid = blob_axis(region.mask)[0] + [x, y]
-    r_top = top_radius_px(cam, spec, centroid)
-    circles = [(u - off[0], v - off[1], r) for u, v, r in hough_circles(gray, full, r_top)]
-    f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
-    length_px, radius_px = spec.length * f_px, spec.diameter / 2 * f_px
-    single = spec.diameter * spec.length * f_px**2
-    out: list[Detection] = []
-    remaining = mask.copy()
-    for _ in range(max_pellets):
-        if np.count_nonzero(remaining) < 0.45 * single:
-            break
-        det = _longest_edge_pellet(
-            remaining, sub_gray, circles, off, cam, spec, length_px, radius_px
-        )
-        if det is None:
-            break
-        out.append(det)
-        c = np.asarray(det.position)
-        axis = np.array([0, 0, 1.0]) if det.yaw is None else axis_vector(det.yaw, det.inclination)
-        poly = silhouette(cam, c, axis, spec.diameter * 1.15, spec.length * 1.05) - off
-        cv2.fillPoly(remaining, [np.round(poly).astype(np.int32)], 0)
-        remaining = cv2.morphologyEx(remaining, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    return out
-
-
-def _pad_to(img: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    out = np.full(shape[:2], 255, img.dtype)
-    out[: img.shape[0], : img.shape[1]] = img[: shape[0], : shape[1]]
-    return out
-
-
-def _longest_edge_pellet(
-    mask: np.ndarray,
-    gray: np.ndarray,
-    circles: list[tuple[float, float, float]],
-    off: np.ndarray,
-    cam: CameraModel,
-    spec: PelletSpec,
-    length_px: float,
-    radius_px: float,
-) -> Detection | None:
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return None
-    contour = max(contours, key=cv2.contourArea)
-    poly = (
-        cv2.approxPolyDP(contour, max(2.0, 0.12 * radius_px), True)
-        .reshape(-1, 2)
-        .astype(np.float64)
-    )
-    if len(poly) < 3:
-        return None
-    pts = contour.reshape(-1, 2).astype(np.float64)
-    edges = [(i, (i + 1) % len(poly)) for i in range(len(poly))]
-    i, j = max(edges, key=lambda e: float(np.linalg.norm(poly[e[1]] - poly[e[0]])))
-    # 3. a vertex of the longest edge on a standing pellet's circle: take the circle
-    for cu, cv_, cr in circles:
-        for k in (i, j):
-            if np.hypot(poly[k][0] - cu, poly[k][1] - cv_) < 1.6 * cr and mask[int(cv_), int(cu)]:
-                top = cam.pixel_to_plane(np.array([[cu + off[0], cv_ + off[1]]]), spec.length)[0]
-                c_top = (top[0], top[1], spec.length / 2)
-                circles.remove((cu, cv_, cr))
-                return Detection(
-                    "standing",
-                    (cu + off[0], cv_ + off[1]),
-                    c_top,
-                    None,
-                    math.pi / 2,
-                    True,
-                    "heuristic",
-                    0.8,
-                )
-    # 4. two-stage centre from the corner vertex of the longest edge
-    if _corner_score(poly, j) > _corner_score(poly, i):
-        i, j = j, i
-    a, u = _fit_edge(pts, poly[i], poly[j])
-    edge_len = float(np.linalg.norm(poly[j] - poly[i]))
-    stage1 = a + u * min(length_px, edge_len) / 2
-    n = np.array([-u[1], u[0]])
-    inside = [_mask_at(mask, stage1 + s * n * radius_px) for s in (1.0, -1.0)]
-    side = 1.0 if inside[0] >= inside[1] else -1.0
-    center_px = stage1 + side * n * radius_px
-    z = spec.diameter / 2
-    w0, w1 = cam.pixel_to_plane(np.vstack([poly[i] + off, poly[j] + off]), z)
-    world_len = float(np.linalg.norm(w1[:2] - w0[:2]))
-    inclination = 0.0
-    state = "sleeping"
-    if world_len < 0.85 * spec.length and _corner_score(poly, j) > 0.6:
-        inclination = _slant_from_length(world_len, spec)
-        state = "slant" if inclination > math.radians(8) else "sleeping"
-        center_px = a + u * edge_len / 2 + side * n * radius_px
-    yaw = image_angle_to_yaw(cam, center_px + off, math.atan2(u[1], u[0]), z)
-    plane = cam.pixel_to_plane(np.atleast_2d(center_px + off), z)[0]
-    c = _pellet_center(spec, state, plane[:2], inclination)
-    score = float(min(edge_len / max(length_px, 1e-6), 1.0))
-    return Detection(
-        state,
-        (center_px[0] + off[0], center_px[1] + off[1]),
-        tuple(c),
-        wrap_pi(yaw),
-        inclination,
-        True,
-        "heuristic",
-        score,
-    )
-
-
 def _mask_at(mask: np.ndarray, p: np.ndarray) -> int:
     u, v = int(round(p[0])), int(round(p[1]))
     if 0 <= v < mask.shape[0] and 0 <= u < mask.shape[1]:
         return int(mask[v, u] > 0)
     return 0
-
-
-def _slant_from_length(length_seen: float, spec: PelletSpec) -> float:
-    """Inclination θ with L·cos θ + d·sin θ = ℓ (the pellet's footprint length)."""
-    L, d = spec.length, spec.diameter
-    best, best_err = 0.0, float("inf")
-    for th in np.linspace(0, math.pi / 2, 901):
-        err = abs(L * math.cos(th) + d * math.sin(th) - length_seen)
-        if err < best_err:
-            best, best_err = float(th), err
-    return best

@@ -1,7 +1,8 @@
 """CI-sized perception accuracy: the benchmark core on a few scenes, against the issue-3 gates.
 
-Only the gates that hold today are asserted (segmentation IoU, isolated pellets); the
-clustered figures are measured by `cell bench perception` and reported in BENCHMARKS.md.
+Asserted: segmentation IoU, isolated pellets, and the clustered pellets' sleeping-axis and
+position gates for every configuration (the silhouette fit and the longest-edge heuristic
+alike). The full figures are measured by `cell bench perception` (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -54,6 +55,20 @@ def test_isolated_position_gate(bench: dict[str, Any], config: str) -> None:
     iso = bench["main"]["pose"][config]["isolated"]
     assert iso["recall"] >= 0.95
     assert iso["position_mm"]["all"]["mean"] <= GATES["position_mm"]
+
+
+@pytest.mark.parametrize("config", ["svd+fit", "pca_svr+fit", "svd+heuristic"])
+def test_clustered_gates(bench: dict[str, Any], config: str) -> None:
+    """Pellets touching others: sleeping axis and position within the gates, none lost."""
+    clustered = bench["main"]["pose"][config]["clustered"]
+    axis = clustered["axis_deg"]["sleeping"]
+    assert clustered["recall"] >= 0.9
+    assert axis["n"] >= 8
+    assert axis["mean"] <= GATES["axis_deg"]
+    assert clustered["position_mm"]["all"]["mean"] <= GATES["position_mm"]
+    # clustered regions are posed by the config's cluster method
+    method = config.split("+")[1]
+    assert bench["main"]["pose"][config]["by_method"][method]["clustered"] >= axis["n"]
 
 
 def test_report_and_result_are_plain_data(bench: dict[str, Any]) -> None:
