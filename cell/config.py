@@ -212,6 +212,8 @@ class BoardSection(_Model):
 class PerceptionSection(_Model):
     segmentation: Literal["nayar", "otsu"] = "nayar"
     isolated: Literal["pca_svr", "svd"] = "pca_svr"
+    # touching pellets: Algorithm 2 (hypothesise and verify) or the silhouette fit
+    cluster: Literal["heuristic", "fit"] = "heuristic"
     model_path: str | None = None
     calibration_path: str | None = None
     workers: Annotated[int, Field(ge=1, le=8)] = 1

@@ -262,7 +262,8 @@ class PerceptionWorker:
     def _pose(self, frame: Frame, result: FrameResult, seg_ms: float) -> dict[str, Any]:
         t0 = time.perf_counter()
         result.pellets = pose_regions(
-            frame.rgb, result, frame.cam, self.spec, self.cfg.perception.isolated, self.model
+            frame.rgb, result, frame.cam, self.spec, self.cfg.perception.isolated, self.model,
+            self.cfg.perception.cluster,
         )
         pose_ms = (time.perf_counter() - t0) * 1000
         plane_z = float(frame.extra.get("plane_z", 0.0))

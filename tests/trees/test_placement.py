@@ -136,12 +136,21 @@ def test_hole_placement_uses_each_hole_once(
     tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
     for _ in range(2):
         assert tick_until_done(tree) == Status.SUCCESS
-    assert driver.captures == 2
+    assert driver.captures == 4  # the plate, then a close look at the chosen pipe, each time
     used = sorted(holes_worker)  # the lowest (x, y) first
     assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
     assert bb_get("/place/holes_used") == used
     assert tick_until_done(tree) == Status.FAILURE
     assert bb_get("/errors/code") == "holes_full"
+
+
+def test_openings_off_the_plate_are_ignored(cfg: CellConfig) -> None:
+    from trees.placement.hole import on_plate
+
+    hx, hy = cfg.sim.layout.holes
+    assert on_plate(cfg, [hx + 0.09, hy + 0.01, 0.04])
+    assert not on_plate(cfg, [hx + 0.13, hy, 0.04])  # beyond the last pipe's half pitch
+    assert not on_plate(cfg, [hx, hy - 0.07, 0.04])  # a row that is not there
 
 
 def test_a_custom_placement_runs_through(

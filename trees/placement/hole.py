@@ -1,4 +1,10 @@
-"""Hole insertion (paper §3.4.3): look at the hole plate, find the pipes, insert one per hole."""
+"""Hole insertion (paper §3.4.3): look at the hole plate, find the pipes, insert one per hole.
+
+Openings found outside the plate's footprint (the station layout) are ignored. Before
+each insertion the camera looks straight down at the chosen pipe from closer: the
+opening found there (the nearest within REFINE_GATE) is where the pellet goes, so the
+perspective of the first, wide view does not bias the insertion.
+"""
 
 from __future__ import annotations
 
@@ -27,6 +33,18 @@ from trees.perceive import Capture, Holes
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
 INSERT_SPEED = 0.3
 USED_GAP = 0.01  # m: a detected hole this close to a filled one is that one
+REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
+REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen one
+
+
+def on_plate(cfg: CellConfig, position: list[float]) -> bool:
+    """A detected opening within the hole plate's pipe grid (plus half a pitch around it)."""
+    hx, hy = cfg.sim.layout.holes
+    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
+    rows = math.ceil(cfg.sim.holes / cfg.sim.hole_cols)
+    pitch = cfg.sim.hole_pitch
+    return (abs(position[0] - hx) <= cols * pitch / 2
+            and abs(position[1] - hy) <= rows * pitch / 2)
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -42,7 +60,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         free = [
             h["position"]
             for h in get(bb, "/perception/holes", [])
-            if all(
+            if on_plate(cfg, h["position"])
+            and all(
                 math.hypot(h["position"][0] - u[0], h["position"][1] - u[1]) > USED_GAP
                 for u in used
             )
@@ -50,6 +69,20 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         if not free:
             return "holes_full: no free hole left on the plate"
         bb.set("/place/hole", min(free, key=lambda p: (p[0], p[1])))
+        return None
+
+    def close_look(bb: Any) -> list[dict[str, Any]]:
+        x, y, _ = bb.get("/place/hole")
+        return [view(view_tcp(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))]
+
+    def refine(bb: Any) -> str | None:
+        chosen = bb.get("/place/hole")
+        near = [h["position"] for h in get(bb, "/perception/holes", [])
+                if math.hypot(h["position"][0] - chosen[0], h["position"][1] - chosen[1])
+                <= REFINE_GATE]
+        if near:  # else the wide view's opening stands
+            bb.set("/place/hole", min(near, key=lambda p: math.hypot(p[0] - chosen[0],
+                                                                      p[1] - chosen[1])))
         return None
 
     def insert(bb: Any) -> list[dict[str, Any]]:
@@ -82,6 +115,11 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                 reads=("/perception/holes", "/place/holes_used"),
                 writes=("/place/hole",),
             ),
+            Moves("LookAtHole", close_look, reads=("/place/hole",)),
+            Capture("CaptureHole", view="hole"),
+            Holes("FindHole"),
+            Compute("RefineHole", refine, reads=("/perception/holes", "/place/hole"),
+                    writes=("/place/hole",)),
             Moves("Insert", insert, reads=("/place/hole",)),
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             Moves("Up", up, reads=("/place/hole",)),
