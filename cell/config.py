@@ -265,7 +265,8 @@ class TreeSection(_Model):
     retries: Annotated[int, Field(ge=0, le=10)] = 3
     timeout_s: PosFloat = 30.0
     # sweeps of a pellet's hurdles followed by a fresh look before its pick; after that
-    # (and with 0 from the start: the paper's way) the sweep and the pick are one motion
+    # (and with 0 from the start: the paper's way) the sweep and the pick are one motion;
+    # a slant pellet (it leans on others) always gets at least one look after a push
     looks_after_push: Annotated[int, Field(ge=0, le=5)] = 0
 
 

@@ -128,7 +128,11 @@ class PlanPick(py_trees.behaviour.Behaviour):
         # push hurdles aside and look again before picking; after two pushes for the
         # same pellet, push and pick in one go (the paper's way)
         pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0
-        pick["push_only"] = bool(pick["path"]) and pushed < self.cfg.tree.looks_after_push
+        # a slant pellet leans on others: pushing them moves it, so look again first
+        looks = self.cfg.tree.looks_after_push
+        if pick["target"]["state"] == "slant":
+            looks = max(looks, 1)
+        pick["push_only"] = bool(pick["path"]) and pushed < looks
         target = pick["target"]
         yaw = pick["grasp"]["yaw"]
         self.bb.set("/plan/pick", pick)
