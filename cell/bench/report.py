@@ -87,16 +87,15 @@ def format_markdown(result: dict[str, Any]) -> str:
         orient = base.get("orientation") or {}
         if orient:
             lines += ["| sleeping-pellet axis | isolated ° mean / p95 (n) | clustered ° mean / p95 "
-                      "(n) | position mm (isolated / clustered) | ms per frame | model bytes |",
-                      "|---|---|---|---|---|---|"]
+                      "(n) | position mm (isolated / clustered) | pose ms per frame |",
+                      "|---|---|---|---|---|"]
             for k, v in orient.items():
                 iso, clu = v.get("isolated") or {}, v.get("clustered") or {}
                 lines.append(
                     f"| {k} | {_num(iso.get('mean'))} / {_num(iso.get('p95'))} "
                     f"({iso.get('n', 0)}) | {_num(clu.get('mean'))} / {_num(clu.get('p95'))} "
                     f"({clu.get('n', 0)}) | {_num(v.get('position_mm_isolated'))} / "
-                    f"{_num(v.get('position_mm_clustered'))} | {_num(v.get('ms'), '.1f')} | "
-                    f"{v.get('memory_bytes', '–')} |")
+                    f"{_num(v.get('position_mm_clustered'))} | {_num(v.get('ms'), '.1f')} |")
         if base.get("database_table"):
             lines += ["", str(base["database_table"])]
     return "\n".join(lines) + "\n"
