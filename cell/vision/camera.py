@@ -11,39 +11,21 @@ import numpy as np
 
 @dataclass(frozen=True)
 class CameraModel:
-    """Intrinsics K (3x3), distortion and the OpenCV camera pose in the world (4x4)."""
+    """Intrinsics K (3x3), distortion and the OpenCV camera pose in the world (4x4).
+
+    The matrices derived from them (K⁻¹, the world-to-camera transform and their blocks)
+    are computed once per model, on first use: K, dist and T_world_camera must not be
+    changed in place after that.
+    """
 
     K: np.ndarray
     dist: np.ndarray
     T_world_camera: np.ndarray
 
-    @property
+    @cached_property
     def center(self) -> np.ndarray:
         """Camera centre in the world."""
         return self.T_world_camera[:3, 3]
-
-    def undistort(self, pixels: np.ndarray) -> np.ndarray:
-        """Undistorted normalised image coordinates (N, 2) of pixels (N, 2)."""
-        pts = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
-        if not np.any(self.dist):
-            k_inv = np.linalg.inv(self.K)
-            h = np.c_[pts.reshape(-1, 2), np.ones(len(pts))] @ k_inv.T
-            return h[:, :2] / h[:, 2:3]
-        return cv2.undistortPoints(pts, self.K, self.dist).reshape(-1, 2)
-
-    def rays(self, pixels: np.ndarray) -> np.ndarray:
-        """Unit ray directions in the world (N, 3) through pixels (N, 2)."""
-        xy = self.undistort(pixels)
-        d_cam = np.c_[xy, np.ones(len(xy))]
-        d = d_cam @ self.T_world_camera[:3, :3].T
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-    def pixel_to_plane(self, pixels: np.ndarray, z: float | np.ndarray) -> np.ndarray:
-        """World points (N, 3) where the rays of pixels (N, 2) meet the plane(s) z = const."""
-        d = self.rays(np.atleast_2d(pixels))
-        c = self.center
-        s = (np.asarray(z, np.float64) - c[2]) / d[:, 2]
-        return c + d * s[:, None]
 
     @cached_property
     def T_camera_world(self) -> np.ndarray:
@@ -54,14 +36,70 @@ class CameraModel:
     def _distorted(self) -> bool:
         return bool(np.any(self.dist))
 
+    @cached_property
+    def _K_inv_T(self) -> np.ndarray:
+        return np.linalg.inv(self.K).T
+
+    @cached_property
+    def _R_wc_T(self) -> np.ndarray:
+        return self.T_world_camera[:3, :3].T
+
+    @cached_property
+    def _R_cw_T(self) -> np.ndarray:
+        return self.T_camera_world[:3, :3].T
+
+    @cached_property
+    def _t_cw(self) -> np.ndarray:
+        return self.T_camera_world[:3, 3]
+
+    @cached_property
+    def _f_T(self) -> np.ndarray:
+        return self.K[:2, :2].T
+
+    @cached_property
+    def _c(self) -> np.ndarray:
+        return self.K[:2, 2]
+
+    def _normalised(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted homogeneous image coordinates (N, 3), last column 1, of pixels (N, 2)."""
+        pts = np.asarray(pixels, np.float64).reshape(-1, 2)
+        out = np.empty((len(pts), 3))
+        out[:, 2] = 1.0
+        if not self._distorted:
+            h = np.empty((len(pts), 3))
+            h[:, :2] = pts
+            h[:, 2] = 1.0
+            h = h @ self._K_inv_T
+            np.divide(h[:, :2], h[:, 2:3], out=out[:, :2])
+        else:
+            xy = cv2.undistortPoints(pts.reshape(-1, 1, 2), self.K, self.dist)
+            out[:, :2] = xy.reshape(-1, 2)
+        return out
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted normalised image coordinates (N, 2) of pixels (N, 2)."""
+        return self._normalised(pixels)[:, :2]
+
+    def rays(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit ray directions in the world (N, 3) through pixels (N, 2)."""
+        d = self._normalised(pixels) @ self._R_wc_T
+        return d / np.sqrt(np.add.reduce(d * d, axis=1, keepdims=True))
+
+    def pixel_to_plane(self, pixels: np.ndarray, z: float | np.ndarray) -> np.ndarray:
+        """World points (N, 3) where the rays of pixels (N, 2) meet the plane(s) z = const."""
+        d = self.rays(np.atleast_2d(pixels))
+        c = self.center
+        s = (np.asarray(z, np.float64) - c[2]) / d[:, 2]
+        return c + d * s[:, None]
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of world points (N, 3)."""
-        T_cw = self.T_camera_world
         pts = np.atleast_2d(np.asarray(points, np.float64))
         if not self._distorted:
-            pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+            pc = pts @ self._R_cw_T + self._t_cw
             uv = pc[:, :2] / pc[:, 2:3]
-            return uv @ self.K[:2, :2].T + self.K[:2, 2]
+            return uv @ self._f_T + self._c
+        T_cw = self.T_camera_world
         rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
         px, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T_cw[:3, 3], self.K, self.dist)
         return px.reshape(-1, 2)

@@ -48,13 +48,15 @@ def silhouettes(
     a = np.asarray(axes, np.float64).reshape(-1, 3)
     a = a / np.sqrt((a * a).sum(axis=1))[:, None]
     ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
-    zero = np.zeros_like(ax)
     flat = np.abs(az) < 0.9
-    u = np.stack([np.where(flat, ay, zero), np.where(flat, -ax, az), np.where(flat, zero, -ay)], 1)
+    u, v = np.empty_like(a), np.empty_like(a)  # columns filled in place: cheaper than np.stack
+    u[:, 0] = np.where(flat, ay, 0.0)
+    u[:, 1] = np.where(flat, -ax, az)
+    u[:, 2] = np.where(flat, 0.0, -ay)
     u /= np.sqrt((u * u).sum(axis=1))[:, None]
-    v = np.stack(
-        [ay * u[:, 2] - az * u[:, 1], az * u[:, 0] - ax * u[:, 2], ax * u[:, 1] - ay * u[:, 0]], 1
-    )
+    v[:, 0] = ay * u[:, 2] - az * u[:, 1]
+    v[:, 1] = az * u[:, 0] - ax * u[:, 2]
+    v[:, 2] = ax * u[:, 1] - ay * u[:, 0]
     cs = _circle(n) * (diameter / 2)
     ring = cs[None, :, 0, None] * u[:, None, :] + cs[None, :, 1, None] * v[:, None, :]
     half = (a * (length / 2))[:, None, :]

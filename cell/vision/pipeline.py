@@ -8,10 +8,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cell.vision.camera import CameraModel
+from cell.vision.cluster_search import cluster_poses
 from cell.vision.fit import fit_cluster
 from cell.vision.geometry import image_angle_to_yaw, pixel_area_of_pellet
 from cell.vision.learned import OrientationModel, crop_features
-from cell.vision.pose import Detection, PelletSpec, blob_axis, cluster_poses, isolated_pose
+from cell.vision.pose import Detection, PelletSpec, blob_axis, isolated_pose
 from cell.vision.segmentation import RatioParams, Region, segment, to_gray
 
 ISOLATED_MIN_IOU = 0.85

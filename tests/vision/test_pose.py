@@ -13,6 +13,14 @@ import numpy as np
 import pytest
 
 from cell.vision.camera import CameraModel
+from cell.vision.cluster import (
+    align_to_outline,
+    densify,
+    register_to_edge,
+    segment_distance,
+    strip_extreme,
+)
+from cell.vision.cluster_search import cluster_poses
 from cell.vision.geometry import (
     axis_error,
     axis_vector,
@@ -21,17 +29,7 @@ from cell.vision.geometry import (
     silhouettes,
 )
 from cell.vision.pipeline import pose_regions, segment_frame, single_area_px
-from cell.vision.pose import (
-    Detection,
-    PelletSpec,
-    align_to_outline,
-    cluster_poses,
-    densify,
-    isolated_pose,
-    register_to_edge,
-    segment_distance,
-    strip_extreme,
-)
+from cell.vision.pose import Detection, PelletSpec, isolated_pose
 from cell.vision.segmentation import segment
 from sim.render import intrinsics, look_at
 

@@ -1,0 +1,217 @@
+"""Hypotheses of the cluster heuristic and the geometry that proposes them (Algorithm 2).
+
+The data a search step works on (`EdgeEnd`, `PoseHypothesis`) and pure functions on
+points, segments and polygons: the extreme of an outline in a strip, segment distances,
+laying a polygon on an outline, and registering a lying pellet to a polygon edge in the
+world (`register_to_edge`, the paper's two-stage centre). The search itself is
+`cell.vision.cluster_search`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.vision.camera import CameraModel
+from cell.vision.pose import PelletSpec
+
+
+@dataclass
+class EdgeEnd:
+    """One end of a polygon edge: where a pellet along it ends (crop pixels).
+
+    `tip` is on the edge line, `d` the unit direction along the edge into the pellet, `n`
+    the unit normal into the blob; `blob` marks the blob pixels of the end region (from
+    just beyond the tip to a radius inside, a diameter wide), `pixels` counts them.
+    """
+
+    tip: np.ndarray
+    d: np.ndarray
+    n: np.ndarray
+    blob: np.ndarray  # the end region's blob pixels, a sub-image of the crop at `origin`
+    origin: tuple[int, int]
+    pixels: int
+
+
+@dataclass
+class PoseHypothesis:
+    """A pellet proposed by a polygon edge or a Hough circle, with how well it explains the blob.
+
+    `axis` points from the edge's anchor end to its far end (for a standing pellet: +z);
+    `rise_yaw` is the direction the axis rises (slant only).
+    """
+
+    state: str  # standing | lying
+    center: np.ndarray
+    axis: np.ndarray
+    inclination: float = 0.0
+    rise_yaw: float | None = None
+    gain: float = -math.inf
+    inside: float = 0.0  # share of the predicted silhouette inside the blob
+    away: bool = True  # the axis rises away from the edge's end (lying pellets)
+    end: EdgeEnd | None = None  # the edge end it was registered to
+
+
+def strip_extreme(
+    points: np.ndarray,
+    origin: np.ndarray,
+    d: np.ndarray,
+    n: np.ndarray,
+    across: tuple[float, float],
+    window: tuple[float, float] = (-math.inf, math.inf),
+) -> float | None:
+    """Smallest coordinate along `d` of the points whose coordinate along `n` is in `across`.
+
+    Coordinates are measured from `origin`; only points whose coordinate along `d` lies in
+    `window` count. None when no point is in the strip.
+    """
+    rel = np.asarray(points, np.float64) - origin
+    t, s = rel @ d, rel @ n
+    sel = (s >= across[0]) & (s <= across[1]) & (t >= window[0]) & (t <= window[1])
+    return float(t[sel].min()) if np.any(sel) else None
+
+
+def segment_distance(
+    p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest distances between segments p0p1 (N, 3) and one segment q0q1 (3,).
+
+    Returns (distance, s, t), each (N,): the closest points are p0 + s·(p1 − p0) and
+    q0 + t·(q1 − q0), s and t in [0, 1] (after Ericson, Real-Time Collision Detection,
+    §5.1.9; segments of non-zero length).
+    """
+    p0, p1 = np.atleast_2d(p0), np.atleast_2d(p1)
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = (d1 * d1).sum(axis=1), float(d2 @ d2), r @ d2
+    c, b = (d1 * r).sum(axis=1), d1 @ d2
+    denom = a * e - b * b
+    s = np.where(denom > 1e-18, np.clip((b * f - c * e) / np.maximum(denom, 1e-18), 0, 1), 0.0)
+    t = (b * s + f) / e
+    s = np.where(t < 0, np.clip(-c / a, 0, 1), np.where(t > 1, np.clip((b - c) / a, 0, 1), s))
+    t = np.clip(t, 0, 1)
+    gap = p0 + d1 * s[:, None] - (q0 + d2 * t[:, None])
+    return np.linalg.norm(gap, axis=1), s, t
+
+
+def align_to_outline(
+    poly: np.ndarray, outline: np.ndarray, near: float
+) -> np.ndarray | None:
+    """Translation (2,) that best lays a convex polygon's boundary on outline points.
+
+    Outline points within `near` pixels of the boundary count, each by its distance along
+    the boundary's normal there (least squares, point to line). None when the points do
+    not fix both directions (fewer than 8, or all along one line).
+    """
+    lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
+    outline = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+    q = densify(poly, 1.0)
+    e = np.roll(q, -1, axis=0) - np.roll(q, 1, axis=0)  # tangents of the densified boundary
+    normals = np.empty_like(e)
+    normals[:, 0], normals[:, 1] = e[:, 1], -e[:, 0]
+    normals /= np.maximum(np.hypot(*e.T), 1e-12)[:, None]
+    # squared distances, outline point × boundary point (per coordinate: no (M, Q, 2) temporary)
+    d2 = (outline[:, None, 0] - q[None, :, 0]) ** 2 + (outline[:, None, 1] - q[None, :, 1]) ** 2
+    nearest = d2.argmin(axis=1)
+    keep = d2[np.arange(len(outline)), nearest] < near * near
+    if np.count_nonzero(keep) < 8:
+        return None
+    nn = normals[nearest[keep]]
+    res = ((outline[keep] - q[nearest[keep]]) * nn).sum(axis=1)
+    A = nn.T @ nn
+    if np.linalg.eigvalsh(A)[0] < 0.025 * len(nn):  # the normals must span both directions
+        return None
+    return np.asarray(np.linalg.solve(A, nn.T @ res), np.float64)
+
+
+def densify(poly: np.ndarray, step: float = 1.0) -> np.ndarray:
+    """Points along a closed polygon's edges, at most `step` apart."""
+    p = np.asarray(poly, np.float64)
+    q = np.roll(p, -1, axis=0)
+    k = np.maximum(np.ceil(np.hypot(*(q - p).T) / step).astype(int), 1)
+    i = np.repeat(np.arange(len(p)), k)
+    f = (np.arange(len(i)) - (np.cumsum(k) - k)[i]) / k[i]  # j / k for j < k on each edge
+    return p[i] + (q[i] - p[i]) * f[:, None]
+
+
+_RIM = 24
+_RIM_COS = np.cos(np.linspace(0, 2 * math.pi, _RIM, endpoint=False))[None, :, None]
+_RIM_SIN = np.sin(np.linspace(0, 2 * math.pi, _RIM, endpoint=False))[None, :, None]
+
+
+def rim_points(centers: np.ndarray, axes: np.ndarray, spec: PelletSpec) -> np.ndarray:
+    """World points (N, 48, 3) on the two end rims of lying pellets (axes not vertical)."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    a = np.asarray(axes, np.float64).reshape(-1, 3)
+    u = np.stack([-a[:, 1], a[:, 0], np.zeros(len(a))], axis=1)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.empty_like(u)  # a × u, as np.cross computes it, without its overhead
+    v[:, 0] = a[:, 1] * u[:, 2] - a[:, 2] * u[:, 1]
+    v[:, 1] = a[:, 2] * u[:, 0] - a[:, 0] * u[:, 2]
+    v[:, 2] = a[:, 0] * u[:, 1] - a[:, 1] * u[:, 0]
+    ring = spec.diameter / 2 * (_RIM_COS * u[:, None] + _RIM_SIN * v[:, None])
+    half = (a * spec.length / 2)[:, None]
+    return np.concatenate([c[:, None] + half + ring, c[:, None] - half + ring], axis=1)
+
+
+def register_to_edge(
+    cam: CameraModel,
+    spec: PelletSpec,
+    tips: np.ndarray,
+    d: np.ndarray,
+    n: np.ndarray,
+    inclination: np.ndarray,
+    rising_away: np.ndarray,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (N, 3) and axes (N, 3) of lying pellets whose silhouette side and end meet edges.
+
+    Each edge is the line through `tips[k]` (pixels) along the unit `d[k]`; the pellet lies
+    on the side of the unit normal `n[k]`, its end is at the tip and it extends along
+    `d[k]`; its axis rises at `inclination[k]` away from the tip (or towards it where
+    `rising_away[k]` is false). This is the paper's two-stage centre (half a pellet along
+    the edge from its end, then a radius across) done in the world, so perspective and a
+    raised end's magnification are modelled: the side generator's two ends are put on the
+    edge, each at its own height, and the pellet is slid along the edge until its
+    predicted end (the extreme of its rims inside its own strip) meets the tip.
+    """
+    tips = np.asarray(tips, np.float64).reshape(-1, 2)
+    d, n = np.asarray(d, np.float64).reshape(-1, 2), np.asarray(n, np.float64).reshape(-1, 2)
+    th = np.asarray(inclination, np.float64).reshape(-1)
+    away = np.asarray(rising_away, bool).reshape(-1)
+    r, L = spec.diameter / 2, spec.length
+    lo, hi = r * np.cos(th), r * np.cos(th) + L * np.sin(th)
+    z_a, z_f = np.where(away, lo, hi), np.where(away, hi, lo)
+    rise = np.where(away, np.sin(th), -np.sin(th))
+    f_px = cam.focal() / np.maximum(cam.center[2] - z_a, 1e-6)
+    r_px = r * f_px
+    q_a, q_f = tips.copy(), tips + d * (L * np.cos(th) * f_px)[:, None]
+    m = len(tips)
+    center, axis = np.zeros((m, 3)), np.zeros((m, 3))
+    sign = np.ones((m, 1))
+    for it in range(iterations):
+        P = cam.pixel_to_plane(np.vstack([q_a, q_f]), np.concatenate([z_a, z_f]))
+        A, F = P[:m], P[m:]
+        w = (F - A)[:, :2]
+        w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+        perp = np.stack([-w[:, 1], w[:, 0], np.zeros(m)], axis=1)
+        if it == 0:  # which horizontal normal the image normal n is (the view is from above)
+            g = cam.project(np.vstack([A, A + perp * r]))
+            sign = np.where(np.einsum("ij,ij->i", g[m:] - g[:m], n) < 0, -1.0, 1.0)[:, None]
+        perp *= sign
+        axis = np.concatenate([w * np.cos(th)[:, None], rise[:, None]], axis=1)
+        center = A + perp * r + axis * L / 2
+        rims = rim_points(center, axis, spec)
+        px = cam.project(np.vstack([rims.reshape(-1, 3), A, A + axis * L]))
+        k = rims.shape[1]
+        rel = px[: m * k].reshape(m, k, 2) - tips[:, None]
+        t = np.einsum("ijk,ik->ij", rel, d)
+        s = np.einsum("ijk,ik->ij", rel, n)
+        strip = (s >= 0.3 * r_px[:, None]) & (s <= 1.7 * r_px[:, None])
+        t_end = np.where(strip.any(axis=1), np.where(strip, t, np.inf).min(axis=1), 0.0)
+        g_a, g_f = px[m * k : m * k + m], px[m * k + m :]
+        shift = -t_end[:, None] * d
+        q_a = g_a - np.einsum("ij,ij->i", g_a - tips, n)[:, None] * n + shift
+        q_f = g_f - np.einsum("ij,ij->i", g_f - tips, n)[:, None] * n + shift
+    return center, axis

@@ -1,0 +1,598 @@
+"""Pellets in a cluster blob by the longest-edge heuristic (paper §3.2, Algorithm 2).
+
+Hypothesise and verify, one pellet at a time:
+
+1. Polygon. The unexplained part of the cluster's mask is traced and approximated by a
+   polygon (Douglas–Peucker); its longest edges (`EDGES_TRIED`), each refined by a line
+   fit to the contour points along it, are taken in turn as the long side of a pellet.
+   Pieces of the mask that a pellet lying across another cut apart are joined by their
+   convex hull, so the pellet underneath still shows its sides.
+2. Edge hypotheses, two-stage centre. From either end of an edge: where the pellet ends
+   (the extreme of the outline in the pellet's strip near the vertex), then half a
+   pellet along the edge and a radius across it, towards the inside. This is done in the
+   world (`register_to_edge`): the side generator's ends are put on the edge, each at its
+   own height, and the pellet slides along the edge until its predicted end meets the
+   observed one, so perspective and a raised end's magnification are modelled. Each end
+   proposes a sleeping pellet and slant ones rising away from or towards it, at a few
+   inclinations and at the one the foreshortened edge gives (a side L·cos θ long).
+3. Hough correction. A Hough circle in the unexplained mask proposes a standing pellet
+   whose top face (or, far from the image centre, bottom face) it is; its centre is
+   refitted to the outline around it when that outline is a face's radius.
+4. Verification. Every hypothesis is projected as a cylinder silhouette and scored
+   against the mask: unexplained pixels it covers, minus twice its pixels outside the
+   mask, minus a little for pixels an earlier pellet explained, minus the mask pixels it
+   leaves uncovered at the end it was registered to (a flat end's corners, a slant's
+   rounded cap). A hypothesis with more than `MAX_OUTSIDE` of its silhouette outside the
+   mask is rejected, e.g. a slant's raised end face that Hough takes for a standing
+   pellet. A slant must lean on something (the mask reaches out from under its upper
+   half) and explain clearly more than the best flat hypothesis.
+5. The best hypothesis is kept, its silhouette removed from the mask, and the search
+   repeats until what is left is too small or nothing explains it.
+
+Last, the found pellets are made physically consistent (`_ClusterView.settle`): two
+lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
+and a slant resting on a sleeping pellet touches it: its axis passes one diameter from
+the support's axis, which fixes its inclination far better than its silhouette does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from cell.vision.camera import CameraModel
+from cell.vision.cluster import (
+    EdgeEnd,
+    PoseHypothesis,
+    align_to_outline,
+    densify,
+    register_to_edge,
+    segment_distance,
+    strip_extreme,
+)
+from cell.vision.geometry import silhouette, silhouettes, wrap_pi
+from cell.vision.pose import Detection, PelletSpec, blob_axis, hough_circles, top_radius_px
+from cell.vision.segmentation import Region
+
+_UP = np.array([0.0, 0.0, 1.0])
+EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step
+PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried
+SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
+SLANT_MIN = math.radians(10.0)  # below this inclination a lying pellet is sleeping
+OUTSIDE_WEIGHT = 2.0  # a predicted pixel outside the blob costs two explained ones
+OVERLAP_WEIGHT = 0.1  # re-covering a pixel an earlier pellet explained costs a little
+END_WEIGHT = 1.0  # a blob pixel left uncovered at the registered end costs one explained
+END_BOX = (-2.0, 1.0)  # the end region: from 2 px beyond the tip to a radius inside
+MAX_OUTSIDE = 0.12  # share of a silhouette allowed outside the blob
+MIN_GAIN = 0.2  # × one pellet's image area: a weaker best hypothesis ends the search
+SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
+CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
+
+
+class _ClusterView:
+    """One cluster blob (a padded crop of the frame) and the pellets found in it so far."""
+
+    PAD = 6
+
+    def __init__(self, gray: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec):
+        x, y, w, h = region.bbox
+        p = self.PAD
+        self.cam, self.spec = cam, spec
+        self.off = np.array([x - p, y - p], np.float64)
+        self.mask = cv2.copyMakeBorder(region.mask, p, p, p, p, cv2.BORDER_CONSTANT, value=0) > 0
+        self.remaining = self.mask.copy()
+        self.explained = np.zeros_like(self.mask)
+        f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
+        self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
+        self.single = spec.diameter * spec.length * f_px**2
+        full = np.zeros(gray.shape, np.uint8)
+        full[y : y + h, x : x + w] = region.mask
+        centroid = blob_axis(region.mask)[0] + [x, y]
+        self.r_top = top_radius_px(cam, spec, centroid)
+        found = hough_circles(gray, full, self.r_top)
+        self.circles = [(u - self.off[0], v - self.off[1], rr) for u, v, rr in found]
+        contours, _ = cv2.findContours(
+            self.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        self.outline = np.vstack([np.zeros((0, 2))] + [c.reshape(-1, 2) for c in contours])
+        grid = np.indices(self.mask.shape, np.float32)
+        self._xx: np.ndarray = grid[1]
+        self._yy: np.ndarray = grid[0]
+        self._label = self.mask.astype(np.uint8)
+        self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
+        self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
+
+    # -- verification ----------------------------------------------------------------------
+    def score(self, hyp: PoseHypothesis, poly: np.ndarray | None = None) -> PoseHypothesis:
+        """Fill in how well the hypothesis' silhouette explains the blob (its gain).
+
+        gain = unexplained blob pixels it covers − 2 × its pixels outside the blob
+        − 0.1 × blob pixels an earlier pellet explained − the blob pixels it leaves
+        uncovered at the end it was registered to (there the blob is this pellet's own:
+        a flat end's corners, a slant's rounded cap).
+        """
+        if poly is None:
+            poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        poly = poly - self.off
+        x0, y0 = np.floor(poly.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(poly.max(axis=0)).astype(int) + 1
+        h, w = self.mask.shape
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        area = float(cv2.contourArea(poly.astype(np.float32)))
+        if x1 <= x0 or y1 <= y0 or area <= 0:
+            hyp.gain, hyp.inside = -math.inf, 0.0
+            return hyp
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        pts = np.round((poly - [x0, y0]) * 4).astype(np.int32)
+        cv2.fillPoly(sub, [pts], 1, shift=2)
+        s = sub > 0
+        # 0: outside the blob, 1: unexplained blob, 2: explained by an earlier pellet, 3: blob
+        # pixels the last removal's opening dropped (neither)
+        out_px, new, again, _ = np.bincount(self._label[y0:y1, x0:x1][s], minlength=4)
+        drawn = int(np.count_nonzero(s))
+        outside = int(out_px) + max(area - drawn, 0.0)
+        missed = 0
+        if hyp.end is not None:
+            e = hyp.end
+            ex0, ey0 = e.origin
+            ex1, ey1 = ex0 + e.blob.shape[1], ey0 + e.blob.shape[0]
+            ix0, iy0, ix1, iy1 = max(x0, ex0), max(y0, ey0), min(x1, ex1), min(y1, ey1)
+            covered = 0
+            if ix1 > ix0 and iy1 > iy0:
+                covered = int(
+                    np.count_nonzero(
+                        s[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                        & e.blob[iy0 - ey0 : iy1 - ey0, ix0 - ex0 : ix1 - ex0]
+                    )
+                )
+            missed = e.pixels - covered
+        hyp.gain = new - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * again - END_WEIGHT * missed
+        hyp.inside = 1.0 - outside / max(area, 1.0)
+        return hyp
+
+    def edge_end(self, tip: np.ndarray, d: np.ndarray, n: np.ndarray) -> EdgeEnd:
+        """An edge's end, with the blob pixels a pellet ending there must cover."""
+        r = self.radius_px
+        along = (END_BOX[0], END_BOX[1] * r)
+        corners = np.array([tip + d * t + n * s for t in along for s in (-1.0, 2 * r + 1)])
+        h, w = self.mask.shape
+        x0, y0 = (int(v) for v in np.clip(np.floor(corners.min(axis=0)), 0, [w, h]))
+        x1, y1 = (int(v) for v in np.clip(np.ceil(corners.max(axis=0)) + 1, 0, [w, h]))
+        xx, yy = self._xx[y0:y1, x0:x1] - tip[0], self._yy[y0:y1, x0:x1] - tip[1]
+        t, a = xx * d[0] + yy * d[1], xx * n[0] + yy * n[1]
+        box = (t >= along[0]) & (t <= along[1]) & (a >= -1.0) & (a <= 2 * r + 1)
+        blob = box & self.mask[y0:y1, x0:x1]
+        return EdgeEnd(tip, d, n, blob, (x0, y0), int(np.count_nonzero(blob)))
+
+    def remove(self, hyp: PoseHypothesis) -> None:
+        """Mark a found pellet's silhouette (a little enlarged) as explained."""
+        poly = silhouette(
+            self.cam, hyp.center, hyp.axis, self.spec.diameter * 1.05, self.spec.length * 1.02
+        )
+        drawn = np.zeros(self.mask.shape, np.uint8)
+        cv2.fillPoly(drawn, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
+        self.explained |= (drawn > 0) & self.mask
+        left = (self.remaining & (drawn == 0)).astype(np.uint8)
+        self.remaining = cv2.morphologyEx(left, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+        self._label = np.where(self.remaining, 1, np.where(self.explained, 2, 3)).astype(np.uint8)
+        self._label[~self.mask] = 0
+
+    # -- hypotheses ------------------------------------------------------------------------
+    def edges(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """The longest edges of the unexplained blob's polygon(s), as (a, b, p0, u, n) lines.
+
+        Each Douglas–Peucker edge a→b is refined by a line fit (p0, unit u) to the contour
+        points along its middle; n is its normal into the polygon. Pieces of the blob that
+        a pellet lying across another left apart are also joined by their convex hull, so
+        the pellet underneath still shows its long edges.
+        """
+        contours, _ = cv2.findContours(
+            self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        pieces = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= 0.08 * self.single]
+        shapes = [c for c in pieces if cv2.contourArea(c) >= 0.2 * self.single]
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                gap = np.min(np.hypot(*(pieces[i][:, None] - pieces[j][None]).transpose(2, 0, 1)))
+                if gap < self.length_px:
+                    hull = cv2.convexHull(np.vstack([pieces[i], pieces[j]])).reshape(-1, 2)
+                    shapes.append(densify(hull).round().astype(np.int32))
+        found = []
+        for contour in shapes:
+            eps = max(2.0, 0.12 * self.radius_px)
+            poly = cv2.approxPolyDP(contour.reshape(-1, 1, 2), eps, True)
+            poly = poly.reshape(-1, 2).astype(np.float64)
+            if len(poly) < 3:
+                continue
+            x, y = poly[:, 0], poly[:, 1]
+            sign = 1.0 if float(x @ np.roll(y, -1) - np.roll(x, -1) @ y) > 0 else -1.0
+            pts = contour.reshape(-1, 2).astype(np.float64)
+            for i in range(len(poly)):
+                a, b = poly[i], poly[(i + 1) % len(poly)]
+                if np.hypot(*(b - a)) >= 1.6 * self.radius_px:
+                    found.append((float(np.hypot(*(b - a))), a, b, pts, sign))
+        found.sort(key=lambda e: -e[0])
+        out = []
+        for _, a, b, pts, sign in found[:EDGES_TRIED]:
+            p0, u = _fit_edge(pts, a, b)
+            out.append((a, b, p0, u, sign * np.array([-u[1], u[0]])))
+        return out
+
+    def tip(
+        self, pts: np.ndarray, p0: np.ndarray, d: np.ndarray, n: np.ndarray, vertex: np.ndarray
+    ) -> np.ndarray:
+        """Where the pellet seen along an edge ends, near the edge's vertex (on the edge line).
+
+        The extreme of the blob's outline inside the pellet's strip near the vertex: a
+        sleeping pellet's flat end, a slant pellet's rounded cap, or the vertex itself when
+        a neighbour hides the end.
+        """
+        t_v = float((vertex - p0) @ d)
+        r = self.radius_px
+        t = strip_extreme(pts, p0, d, n, (0.3 * r, 1.7 * r), (t_v - 1.3 * r, t_v + 0.6 * r))
+        return p0 + d * (t_v if t is None else t)
+
+    def lying(self, wanted: list[tuple[EdgeEnd, float, bool]]) -> list[PoseHypothesis]:
+        """Lying pellets registered to edge ends, scored against the blob.
+
+        `wanted` lists (edge end, inclination, rising away from the end) to try.
+        """
+        if not wanted:
+            return []
+        keys = [
+            (*np.round(e.tip, 3), *np.round(e.d, 5), *np.round(e.n, 5), round(th, 5), aw)
+            for e, th, aw in wanted
+        ]
+        todo = [i for i, key in enumerate(keys) if key not in self._registered]
+        if todo:  # registration depends on the edge end only: edges a removal left alone recur
+            e = [wanted[i][0] for i in todo]
+            centers, axes = register_to_edge(
+                self.cam, self.spec, np.array([x.tip for x in e]) + self.off,
+                np.array([x.d for x in e]), np.array([x.n for x in e]),
+                np.array([wanted[i][1] for i in todo]), np.array([wanted[i][2] for i in todo]),
+            )
+            polys = silhouettes(self.cam, centers, axes, self.spec.diameter, self.spec.length)
+            for i, c, a, poly in zip(todo, centers, axes, polys, strict=True):
+                self._registered[keys[i]] = (c, a, poly)
+        out = []
+        for key, (end, th, aw) in zip(keys, wanted, strict=True):
+            c, a, poly = self._registered[key]
+            rise = None
+            if th > 0:
+                rise = math.atan2(a[1], a[0]) if aw else math.atan2(-a[1], -a[0])
+            hyp = PoseHypothesis("lying", c, a, th, rise, away=aw, end=end)
+            out.append(self.score(hyp, poly))
+        return out
+
+    def standing(self) -> list[PoseHypothesis]:
+        """Standing pellets at the Hough circles in the unexplained blob (the paper's step 3).
+
+        The circles' radii are within 20 % of a top face's (`hough_circles`). A circle is
+        a standing pellet's top face or, far from the image centre where the pellet's side
+        shows, its bottom face: both are proposed. One whose silhouette is mostly in the
+        blob is slid on the table until its outline meets the blob's where the blob's is
+        free (`align_to_outline`). Like every hypothesis, it is then scored against the blob.
+        """
+        out = []
+        remaining = self.remaining.astype(np.uint8)
+        for k, (cu, cv_, _cr) in enumerate(self.circles):
+            if not _mask_at(remaining, np.array([cu, cv_])):
+                continue
+            for center, poly in self._standing_at(k):
+                out.append(self.score(PoseHypothesis("standing", center, _UP, math.pi / 2), poly))
+        return out
+
+    def _standing_at(self, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(centre, silhouette) of the standing pellets circle k may be (cached per cluster)."""
+        if k in self._standing:
+            return self._standing[k]
+        u, v = self.circles[k][:2]
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for z in (self.spec.length, 0.0):
+            face = self.cam.pixel_to_plane(np.array([[u, v]]) + self.off, z)[0]
+            center = np.array([face[0], face[1], self.spec.length / 2])
+            poly = silhouette(self.cam, center, _UP, self.spec.diameter, self.spec.length)
+            if out and np.hypot(*(self.cam.project(center[None])[0] - out[0][2])) < 1.0:
+                break  # near the image centre both faces are seen at the same place
+            if self.score(PoseHypothesis("standing", center, _UP), poly).inside >= 0.75:
+                for _ in range(3):
+                    shift = align_to_outline(poly - self.off, self.outline, 2.5)
+                    if shift is None or np.hypot(*shift) < 0.02:
+                        break
+                    top = self.cam.project((center + _UP * self.spec.length / 2)[None])
+                    a, b = self.cam.pixel_to_plane(np.vstack([top, top + shift]), self.spec.length)
+                    center[:2] += (b - a)[:2]
+                    poly = silhouette(self.cam, center, _UP, self.spec.diameter, self.spec.length)
+            out.append((center, poly, self.cam.project(center[None])[0]))
+        self._standing[k] = [(c, p) for c, p, _ in out]
+        return self._standing[k]
+
+    def best(self) -> PoseHypothesis | None:
+        """The hypothesis that explains most of the unexplained blob.
+
+        Each of the longest edges proposes, from each of its ends, a sleeping pellet and
+        slant ones (two-stage centre); the ends whose proposals explain most get the full
+        inclination search. Hough circles propose standing pellets. A slant must lean on
+        another pellet and explain clearly more than the best flat hypothesis.
+        """
+        edges = self.edges()
+        contours, _ = cv2.findContours(
+            self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        if not contours:
+            return None
+        pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
+        ends: list[EdgeEnd] = []
+        for a, b, p0, u, n in edges:
+            for vertex, d in ((a, u), (b, -u)):
+                ends.append(self.edge_end(self.tip(pts, p0, d, n, vertex), d, n))
+        mid = SLANT_GRID[len(SLANT_GRID) // 2]
+        hyps = self.lying([(e, th, True) for e in ends for th in (0.0, mid)])
+        # the slant inclinations in full, for the edge ends that explain most
+        ranked: list[int] = []
+        for k in sorted(range(len(hyps)), key=lambda k: -hyps[k].gain):
+            if k // 2 not in ranked:
+                ranked.append(k // 2)
+        wanted = [
+            (ends[i], th, away)
+            for i in ranked[:PAIRS_REFINED]
+            for th in (*SLANT_GRID, self.foreshortened(edges[i // 2]))
+            for away in (True, False)
+            if (th != mid or not away) and th >= SLANT_MIN
+        ]
+        hyps += self.lying(wanted)
+        hyps += self.standing()
+        ok = sorted((h for h in hyps if h.inside >= 1 - MAX_OUTSIDE), key=lambda h: -h.gain)
+        flat = max((h.gain for h in ok if h.inclination == 0), default=-math.inf)
+        for top in ok:
+            slant = top.state == "lying" and top.inclination > 0
+            # a slant must lean on something, and explain clearly more than lying flat
+            if slant and (top.gain < flat + SLANT_MARGIN * self.single or not self.supported(top)):
+                continue
+            return top
+        return None
+
+    def supported(self, hyp: PoseHypothesis) -> bool:
+        """Whether another pellet shows under a slant hypothesis' upper half (it leans on one).
+
+        The blob must reach out of the silhouette's upper half: a band half a radius wide
+        around it must hold at least a quarter of a pellet's width × the band in blob pixels.
+        """
+        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        poly = poly - self.off
+        band = max(int(round(0.5 * self.radius_px)), 2)
+        x0, y0 = np.floor(poly.min(axis=0)).astype(int) - band
+        x1, y1 = np.ceil(poly.max(axis=0)).astype(int) + band + 1
+        h, w = self.mask.shape
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return False
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(sub, [np.round((poly - [x0, y0]) * 4).astype(np.int32)], 1, shift=2)
+        shell = cv2.dilate(sub, np.ones((5, 5), np.uint8))  # the segmentation's own slack
+        ring = (cv2.dilate(sub, np.ones((2 * band + 5, 2 * band + 5), np.uint8)) > 0) & (shell == 0)
+        up = hyp.axis if hyp.axis[2] > 0 else -hyp.axis
+        ends = self.cam.project(np.vstack([hyp.center, hyp.center + up * self.spec.length / 2]))
+        ends -= self.off
+        xx, yy = self._xx[y0:y1, x0:x1] - ends[0][0], self._yy[y0:y1, x0:x1] - ends[0][1]
+        upper = xx * (ends[1][0] - ends[0][0]) + yy * (ends[1][1] - ends[0][1]) > 0
+        held = np.count_nonzero(ring & upper & self.mask[y0:y1, x0:x1])
+        return bool(held >= 0.25 * 2 * self.radius_px * band)
+
+    def foreshortened(self, edge: tuple[np.ndarray, ...]) -> float:
+        """Inclination θ at which a pellet's side, L·cos θ long, is as long as the edge.
+
+        The paper's slant cue: a side edge shorter than a pellet is a pellet rising out of
+        the table plane. 0 when the edge is a pellet long or longer.
+        """
+        ends = self.cam.pixel_to_plane(np.vstack(edge[:2]) + self.off, self.spec.diameter / 2)
+        seen = float(np.hypot(*(ends[1] - ends[0])[:2]))
+        return math.acos(min(seen / self.spec.length, 1.0))
+
+    # -- consistency -----------------------------------------------------------------------
+    def raster(self, hyp: PoseHypothesis) -> np.ndarray:
+        """A hypothesis' silhouette as a crop-sized boolean image."""
+        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        img = np.zeros(self.mask.shape, np.uint8)
+        cv2.fillPoly(img, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
+        return img > 0
+
+    def contact(self, end: EdgeEnd, away: bool, support: PoseHypothesis) -> PoseHypothesis | None:
+        """The slant registered to `end` that rests on a lying `support` pellet, if any.
+
+        It leans on the support where its axis passes one diameter from the support's axis
+        (the two cylinders touch); the inclination is the smallest at which that happens
+        with the contact well away from the slant's lower end (beyond 30 % of its length).
+        """
+        half = self.spec.length / 2
+        s0, s1 = support.center - support.axis * half, support.center + support.axis * half
+
+        def gaps(th: np.ndarray) -> np.ndarray:
+            m = len(th)
+            centers, axes = register_to_edge(
+                self.cam, self.spec, np.tile(end.tip + self.off, (m, 1)),
+                np.tile(end.d, (m, 1)), np.tile(end.n, (m, 1)), th, np.full(m, away),
+            )
+            up = axes * np.where(axes[:, 2:] >= 0, 1.0, -1.0)
+            dist, s, _ = segment_distance(centers - up * half, centers + up * half, s0, s1)
+            return np.where(s > 0.3, dist - self.spec.diameter, math.inf)
+
+        grid = np.radians(np.arange(5.0, 75.1, 5.0))
+        g = gaps(grid)
+        for k in range(len(grid) - 1):
+            if g[k] < 0 <= g[k + 1] < math.inf:
+                lo, hi, glo, ghi = grid[k], grid[k + 1], g[k], g[k + 1]
+                th = lo + glo / (glo - ghi) * (hi - lo)
+                gm = gaps(np.array([th]))[0]  # one regula falsi step more
+                if gm < 0:
+                    lo, glo = th, gm
+                elif gm < math.inf:
+                    hi, ghi = th, gm
+                th = lo + glo / (glo - ghi) * (hi - lo)
+                return self.lying([(end, float(th), away)])[0]
+        return None
+
+    def settle(self, hyps: list[PoseHypothesis]) -> list[PoseHypothesis]:
+        """Make the found pellets physically consistent, each against all the others.
+
+        Two lying pellets whose silhouettes overlap cannot both lie flat: one leans on the
+        other. So each slant, and each flat pellet that overlaps another flat one, is
+        found again with the others fixed (which also undoes the greedy order's mistakes),
+        and offered as flat (unless that overlaps a flat pellet) and as a slant resting on
+        each flat pellet it overlaps (`contact`). The offer that best explains what the
+        others leave of the blob is kept; lying flat wins unless a slant explains clearly
+        more (`SLANT_MARGIN`). Ends the view's search: its bookkeeping is reused.
+        """
+        hyps = list(hyps)
+        for _ in range(2):
+            changed = False
+            masks = [self.raster(h) for h in hyps]
+            for k, h in enumerate(hyps):
+                top = self._resettle(k, hyps, masks)
+                if top is not None and (
+                    top.state != h.state
+                    or np.linalg.norm(top.center - h.center) > 1e-4
+                    or abs(top.inclination - h.inclination) > 0.01
+                ):
+                    hyps[k], masks[k], changed = top, self.raster(top), True
+            if not changed:
+                break
+        return hyps
+
+    def _flat_overlap(self, px: np.ndarray, k: int, hyps: list[PoseHypothesis],
+                      masks: list[np.ndarray]) -> list[tuple[int, int]]:
+        """(index, overlapping pixels) of the flat lying pellets other than k."""
+        return [
+            (j, int(np.count_nonzero(px & masks[j])))
+            for j, o in enumerate(hyps)
+            if j != k and o.state == "lying" and o.inclination < SLANT_MIN
+        ]
+
+    def _resettle(
+        self, k: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]
+    ) -> PoseHypothesis | None:
+        """Pellet k again, consistent with the others; None to keep it as it is."""
+        h = hyps[k]
+        if h.state != "lying" or h.end is None:
+            return None
+        limit = CONFLICT * self.single
+        if h.inclination < SLANT_MIN and all(
+            v <= limit for _, v in self._flat_overlap(masks[k], k, hyps, masks)
+        ):
+            return None  # a flat pellet with room to lie flat
+        others = np.zeros(self.mask.shape, bool)
+        for j, mk in enumerate(masks):
+            if j != k:
+                others |= mk
+        self.remaining = self.mask & ~others
+        self.explained = self.mask & others
+        self._label = np.where(others, 2, 1).astype(np.uint8)
+        self._label[~self.mask] = 0
+        options = self._offers(h, k, hyps, masks)
+        if not any(o.inclination >= SLANT_MIN for o in options):
+            # no support for it: find it again with the others fixed (a standing pellet the
+            # greedy order took for a slant, a pellet it registered to the wrong edge)
+            again = self.best()
+            if again is not None and again.state == "standing":
+                options.append(again)
+            elif again is not None:
+                options += self._offers(again, k, hyps, masks)
+        return max(options, key=lambda o: o.gain) if options else None
+
+    def _offers(
+        self, seed: PoseHypothesis, k: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]
+    ) -> list[PoseHypothesis]:
+        """Pellet k from a lying seed's edge end: flat if it has room, resting on a support."""
+        assert seed.end is not None
+        options: list[PoseHypothesis] = []
+        flat = seed if seed.inclination < SLANT_MIN else self.lying([(seed.end, 0.0, True)])[0]
+        flat_px = self.raster(flat)
+        for j, v in self._flat_overlap(flat_px | self.raster(seed), k, hyps, masks):
+            if v:
+                # the support is under the upper part: beyond the middle, it rises away
+                mid = self.cam.project(flat.center[None])[0] - self.off
+                there = self.cam.project(hyps[j].center[None])[0] - self.off
+                c = self.contact(seed.end, bool((there - mid) @ seed.end.d > 0), hyps[j])
+                if c is not None and c.inside >= 1 - MAX_OUTSIDE:
+                    options.append(c)
+        limit = CONFLICT * self.single
+        if all(v <= limit for _, v in self._flat_overlap(flat_px, k, hyps, masks)):
+            flat = self.score(replace(flat))  # lying flat is the simpler story: a slant
+            flat.gain += SLANT_MARGIN * self.single  # must beat it clearly
+            options.append(flat)
+        return options
+
+    def detection(self, hyp: PoseHypothesis) -> Detection:
+        """A found pellet as a Detection (world frame)."""
+        px = self.cam.project(hyp.center[None])[0]
+        if hyp.state == "standing":
+            return Detection(
+                "standing", (px[0], px[1]), tuple(hyp.center), None, math.pi / 2, True,
+                "heuristic", hyp.inside,
+            )
+        slant = hyp.inclination >= SLANT_MIN
+        yaw = math.atan2(hyp.axis[1], hyp.axis[0])
+        return Detection(
+            "slant" if slant else "sleeping",
+            (px[0], px[1]),
+            tuple(hyp.center),
+            wrap_pi(yaw),
+            hyp.inclination if slant else 0.0,
+            True,
+            "heuristic",
+            hyp.inside,
+            hyp.rise_yaw % (2 * math.pi) if slant and hyp.rise_yaw is not None else None,
+        )
+
+
+def cluster_poses(
+    gray: np.ndarray, region: Region, cam: CameraModel, spec: PelletSpec, max_pellets: int = 12
+) -> list[Detection]:
+    """Pellets in a cluster region by the longest-edge heuristic, one after another.
+
+    Pure function of the frame's grey image, the region, the camera and the pellet size;
+    see the module docstring for the formulation. At most `max_pellets` are found.
+    """
+    view = _ClusterView(gray, region, cam, spec)
+    found: list[PoseHypothesis] = []
+    for _ in range(max_pellets):
+        if np.count_nonzero(view.remaining) < 0.35 * view.single:
+            break
+        hyp = view.best()
+        if hyp is None or hyp.gain < MIN_GAIN * view.single:
+            break
+        found.append(hyp)
+        view.remove(hyp)
+    return [view.detection(h) for h in view.settle(found)]
+
+
+def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Refine a polygon edge a→b by a line fit to the contour points along its middle."""
+    d = b - a
+    length = float(np.linalg.norm(d))
+    u = d / length
+    n = np.array([-u[1], u[0]])
+    rel = contour - a
+    along, across = rel @ u, rel @ n
+    sel = (np.abs(across) < 2.5) & (along > 0.15 * length) & (along < 0.85 * length)
+    if np.count_nonzero(sel) < 6:
+        return a, u
+    vx, vy, x0, y0 = cv2.fitLine(
+        contour[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01
+    ).ravel()
+    u2 = np.array([vx, vy], np.float64)
+    if u2 @ u < 0:
+        u2 = -u2
+    p0 = np.array([x0, y0], np.float64)
+    a2 = p0 + u2 * float((a - p0) @ u2)  # project the vertex onto the fitted line
+    return a2, u2
+
+
+def _mask_at(mask: np.ndarray, p: np.ndarray) -> int:
+    u, v = int(round(p[0])), int(round(p[1]))
+    if 0 <= v < mask.shape[0] and 0 <= u < mask.shape[1]:
+        return int(mask[v, u] > 0)
+    return 0
