@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     cam = CameraModel(K, np.zeros(5), T)
     spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
     rgb = world.render(T)
-    result = detect_frame(rgb, cam, spec)
+    result = detect_frame(rgb, cam, spec, cluster=cfg.perception.cluster)
     cv2.imwrite(args.out, draw(rgb, result.regions, result.pellets, cam, spec))
     world.close()
 
