@@ -45,6 +45,7 @@ __all__ = ["CONFIGS", "GATES", "TARGETS", "format_report", "run_perception_bench
 
 # pipeline configurations: name -> (isolated method, cluster method)
 CONFIGS: dict[str, tuple[str, str]] = {
+    "pca_svr+heuristic": ("pca_svr", "heuristic"),  # the cell's default (perception.*)
     "svd+fit": ("svd", "fit"),
     "pca_svr+fit": ("pca_svr", "fit"),
     "svd+heuristic": ("svd", "heuristic"),
