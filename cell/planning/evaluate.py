@@ -4,7 +4,9 @@ Hurdles are counted exactly: the two open fingers are swept along every leg of t
 (legs run along the pellet's u or v, so a swept finger is again a box) and every other
 pellet whose footprint comes within the safety margin of a swept finger is pushed. The
 selected pellet passes between the fingers. A path whose fingers would reach into the rim
-is refused (walls cannot be pushed).
+is refused (walls cannot be pushed), and so is one that would drive a hurdle into the rim
+(a pellet pushed against a wall this low rides over it): a hurdle a leg meets ends just ahead
+of the fingers' leading edge at the end of that leg.
 
 A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
 and the best kept: a path first, then fewest hurdles, then fewest legs, then the largest
@@ -32,7 +34,9 @@ from cell.planning.shapes import (
     Point,
     Shape,
     distance,
+    half_along,
     hits_wall,
+    moved,
     overlaps,
     wall_clearance,
 )
@@ -106,6 +110,30 @@ def _sweeps(path: Path, frame: SectionFrame) -> list[Shape]:
     return shapes
 
 
+def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+                    params: PlanParams) -> list[int]:
+    """Hurdles a leg of the path would carry into the tray's rim."""
+    out: list[int] = []
+    for (u0, v0), (u1, v1) in _legs(path, frame):
+        x0, y0 = frame.to_world(u0, v0)
+        x1, y1 = frame.to_world(u1, v1)
+        length = math.hypot(x1 - x0, y1 - y0)
+        if length < 1e-9:
+            continue
+        ex, ey = (x1 - x0) / length, (y1 - y0) / length
+        sweep = [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
+        for i, shape in obstacles:
+            if i in out or not any(overlaps(s, shape, params.safety_margin) for s in sweep):
+                continue
+            # it ends just ahead of the fingers' leading edge at the end of the leg
+            lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
+            along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
+            rest = max(0.0, lead + half_along(shape, ex, ey) - along)
+            if wall_clearance(moved(shape, ex * rest, ey * rest), params.tray_size) < 0:
+                out.append(i)
+    return out
+
+
 def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
                     obstacles: Sequence[tuple[int, Shape]], params: PlanParams,
                     reference: Point) -> Evaluation:
@@ -125,6 +153,8 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
     blocked = None
     if any(hits_wall(s, params) for s in sweeps):
         blocked = "the fingers would hit the tray rim"
+    elif over := pushed_into_rim(path, frame, obstacles, params):
+        blocked = f"the path would push pellets {over} into the tray rim"
     return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked)
 
 

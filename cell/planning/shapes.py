@@ -64,6 +64,21 @@ class Disc:
 Shape = Rect | Disc
 
 
+def half_along(shape: Shape, ex: float, ey: float) -> float:
+    """Half the shape's extent along the unit direction (ex, ey)."""
+    if isinstance(shape, Disc):
+        return shape.r
+    (ux, uy), (vx, vy) = shape.axes()
+    return shape.hx * abs(ux * ex + uy * ey) + shape.hy * abs(vx * ex + vy * ey)
+
+
+def moved(shape: Shape, dx: float, dy: float) -> Shape:
+    """The shape translated by (dx, dy)."""
+    if isinstance(shape, Disc):
+        return Disc(shape.cx + dx, shape.cy + dy, shape.r)
+    return Rect(shape.cx + dx, shape.cy + dy, shape.angle, shape.hx, shape.hy)
+
+
 def footprint(obs: Obs, params: PlanParams) -> Shape:
     """A pellet's shadow on the table: a disc if standing, else its projected rectangle."""
     x, y = obs.position[0], obs.position[1]

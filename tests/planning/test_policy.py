@@ -173,3 +173,16 @@ def test_random_clutter_plans_are_consistent() -> None:
         assert len(reasons) == sum(r.rank is None for r in report)
         for w in plan.waypoints:
             assert abs(w.x) < PARAMS.tray_size / 2 and abs(w.y) < PARAMS.tray_size / 2
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) -> None:
+    # the path comes in along the pellet's axis towards the rim and sweeps the standing
+    # pellet beside it along: 6 cm from the rim that is fine, 2.6 cm from it is not
+    free = evaluate_pellet(0, [sleeping(side * 0.07, 0.0, 0.0), standing(side * 0.07, 0.032)],
+                           PARAMS)
+    assert free.pickable and free.hurdles == (1,)
+    near = evaluate_pellet(0, [sleeping(side * 0.104, 0.0, 0.0),
+                               standing(side * 0.104, 0.032)], PARAMS)
+    assert not near.pickable and near.blocked == "the path would push pellets [1] into the tray rim"
+    assert "into the tray rim" in near.summary()
