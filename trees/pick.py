@@ -60,12 +60,35 @@ def _push_event(bb: Any) -> dict[str, Any]:
     return {"case": plan.get("case"), "path": plan.get("path"), "track": plan.get("track")}
 
 
+def _nudging(bb: Any) -> bool:
+    return get(bb, "/plan/pick", {}).get("case") == "nudge"
+
+
+def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
+    """Fingers open to straddle the pellet; closed for a nudge (nothing wedges between them)."""
+    return py_trees.composites.Selector(
+        f"{name}Tool",
+        memory=True,
+        children=[
+            py_trees.composites.Sequence(
+                f"{name}Nudge",
+                memory=True,
+                children=[
+                    Condition(f"{name}IsNudge", _nudging, reads=("/plan/pick",)),
+                    Gripper(f"{name}Closed", "close"),
+                ],
+            ),
+            Gripper(f"{name}Open", "open", width=grasp_width(cfg)),
+        ],
+    )
+
+
 def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
     return py_trees.composites.Sequence(
         name,
         memory=True,
         children=[
-            Gripper(f"{name}Open", "open", width=grasp_width(cfg)),
+            _tool_for_sweep(cfg, name),
             Moves(f"{name}Approach", approach_targets, reads=("/plan/pick",)),
             Emit(f"{name}Event", "push", _push_event, reads=("/plan/pick",)),
             Moves(f"{name}Path", push_targets, reads=("/plan/pick",)),

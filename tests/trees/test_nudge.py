@@ -5,8 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import py_trees
+from py_trees.common import Access, Status
 
 from cell.config import CellConfig
+from tests.trees.conftest import FakeDriver, make_tree, tick_until_done
+from trees.bus_action import Context
 from trees.plan import MAX_NUDGES, nudge_plan
 
 
@@ -27,3 +31,25 @@ def test_nudges_turn_and_never_push_outwards() -> None:
         assert plan["push_only"] and plan["case"] == "nudge"
         dirs.append(math.atan2(u[1], u[0]))
     assert len({round(d, 3) for d in dirs}) == MAX_NUDGES  # each one another way
+
+
+def _push_only_plan(case: str) -> dict[str, object]:
+    return {"index": -1, "target": None, "case": case, "track": None, "push_only": True,
+            "grasp": {"x": 0.0, "y": 0.0, "z": 0.012, "yaw": 0.0},
+            "path": [[-0.05, 0.0]], "pushes": [], "reason": case}
+
+
+def test_a_nudge_sweeps_with_closed_fingers_a_push_with_open_ones(
+    driver: FakeDriver, ctx: Context
+) -> None:
+    from trees.pick import create_push_only
+
+    writer = py_trees.blackboard.Client(name="test-plan")
+    writer.register_key("/plan/pick", access=Access.WRITE)
+    for case, command in (("nudge", "close"), ("2b", "open")):
+        writer.set("/plan/pick", _push_only_plan(case))
+        driver.grips.clear()
+        tree = make_tree(create_push_only(ctx.cfg), ctx)
+        assert tick_until_done(tree) == Status.SUCCESS
+        assert [g["command"] for g in driver.grips] == [command]
+        assert len(driver.moves) >= 3  # approach, the sweep, back up
