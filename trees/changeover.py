@@ -152,7 +152,8 @@ def quarter_turn(bb: Any) -> list[dict[str, Any]]:
     """The TCP where it is, turned 90° about the tool axis (to centre an upright pellet)."""
     tcp = bb.get("/robot/state")["tcp"]
     R = Rotation.from_quat(tcp[3:7]) * Rotation.from_euler("z", math.pi / 2)
-    return [{"pose": [*tcp[:3], *R.as_quat().tolist()], "speed": DESCENT_SPEED}]
+    # a straight-line move: the TCP stays put (a joint move may dip it on the way)
+    return [{"pose": [*tcp[:3], *R.as_quat().tolist()], "linear": True, "speed": DESCENT_SPEED}]
 
 
 def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
