@@ -111,6 +111,31 @@ class EstopTolerant(py_trees.decorators.Decorator):
         return status
 
 
+class RetryOnCode(py_trees.decorators.Decorator):
+    """Runs its child again (at most `attempts` times in all) while it fails with `code`."""
+
+    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, code: str,
+                 attempts: int) -> None:
+        super().__init__(name=name, child=child)
+        self.code, self.attempts, self.tries = code, attempts, 0
+        self.bb = self.attach_blackboard_client(name=name)
+        self.bb.register_key("/errors/code", access=Access.READ)
+
+    def initialise(self) -> None:
+        """A fresh count."""
+        self.tries = 0
+
+    def update(self) -> Status:
+        """RUNNING again after a failure with the code, while attempts remain."""
+        status = self.decorated.status
+        if status == Status.FAILURE and get(self.bb, "/errors/code") == self.code:
+            self.tries += 1
+            if self.tries < self.attempts:
+                self.feedback_message = f"{self.code}: try {self.tries + 1}/{self.attempts}"
+                return Status.RUNNING
+        return status
+
+
 class WaitForPeers(py_trees.behaviour.Behaviour):
     """Waits (bounded) until the peers the cycle needs hold their liveliness tokens."""
 

@@ -140,8 +140,13 @@ def test_hole_placement_uses_each_hole_once(
     used = sorted(holes_worker)  # the lowest (x, y) first
     assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
     assert bb_get("/place/holes_used") == used
+    # the worker sees no third opening: the close look checks the layout's other pipes
+    # (4 on the default plate), each once, before the plate counts as full
     assert tick_until_done(tree) == Status.FAILURE
     assert bb_get("/errors/code") == "holes_full"
+    assert [e["code"] for e in events if e["kind"] == "error"] == ["no_holes", "no_holes",
+                                                                  "holes_full"]
+    assert driver.captures == 4 + 1 + 2  # one wide view, two close looks
 
 
 def test_openings_off_the_plate_are_ignored(cfg: CellConfig) -> None:

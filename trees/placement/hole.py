@@ -27,6 +27,7 @@ from trees.common import (
     release_width,
     view,
 )
+from trees.loop import RetryOnCode
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Holes
 
@@ -47,6 +48,16 @@ def on_plate(cfg: CellConfig, position: list[float]) -> bool:
             and abs(position[1] - hy) <= rows * pitch / 2)
 
 
+def plate_pipes(cfg: CellConfig) -> list[list[float]]:
+    """Where the layout puts the pipe openings (row by row, as the station is built)."""
+    hx, hy = cfg.sim.layout.holes
+    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
+    rows = math.ceil(cfg.sim.holes / cfg.sim.hole_cols)
+    pitch, top = cfg.sim.hole_pitch, cfg.perception.hole_top_z
+    return [[hx + (c - (cols - 1) / 2) * pitch, hy + (r - (rows - 1) / 2) * pitch, top]
+            for r in range(rows) for c in range(cols)][: cfg.sim.holes]
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Capture the plate, choose a free hole, lower the pellet into it and let go."""
     hx, hy = cfg.sim.layout.holes
@@ -55,20 +66,24 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, hx, hy))]
 
+    def unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
+        return [p for p in points
+                if all(math.hypot(p[0] - u[0], p[1] - u[1]) > USED_GAP for u in used)]
+
     def choose(bb: Any) -> str | None:
         used = get(bb, "/place/holes_used", [])
-        free = [
-            h["position"]
-            for h in get(bb, "/perception/holes", [])
-            if on_plate(cfg, h["position"])
-            and all(
-                math.hypot(h["position"][0] - u[0], h["position"][1] - u[1]) > USED_GAP
-                for u in used
-            )
-        ]
+        seen = [h["position"] for h in get(bb, "/perception/holes", [])
+                if on_plate(cfg, h["position"])]
+        free = unused(seen, used)
+        # the wide view can miss an opening at the plate's far edge: then look closely
+        # where the layout has a pipe not filled yet (the close look must confirm it)
+        guess = not free
+        if guess:
+            free = unused(plate_pipes(cfg), used)
         if not free:
             return "holes_full: no free hole left on the plate"
         bb.set("/place/hole", min(free, key=lambda p: (p[0], p[1])))
+        bb.set("/place/hole_guessed", guess)
         return None
 
     def close_look(bb: Any) -> list[dict[str, Any]]:
@@ -83,6 +98,9 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         if near:  # else the wide view's opening stands
             bb.set("/place/hole", min(near, key=lambda p: math.hypot(p[0] - chosen[0],
                                                                       p[1] - chosen[1])))
+        elif get(bb, "/place/hole_guessed"):
+            bb.set("/place/holes_used", [*get(bb, "/place/holes_used", []), chosen])
+            return f"no_holes: no opening seen at the layout's pipe {chosen[:2]}"
         return None
 
     def insert(bb: Any) -> list[dict[str, Any]]:
@@ -109,17 +127,33 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Moves("LookAtHoles", look),
             Capture("CaptureHoles", view="holes"),
             Holes("FindHoles"),
-            Compute(
-                "ChooseHole",
-                choose,
-                reads=("/perception/holes", "/place/holes_used"),
-                writes=("/place/hole",),
+            # a layout pipe the close look does not confirm is marked and the next tried
+            RetryOnCode(
+                "UntilAHoleIsSeen",
+                py_trees.composites.Sequence(
+                    "LocateHole",
+                    memory=True,
+                    children=[
+                        Compute(
+                            "ChooseHole",
+                            choose,
+                            reads=("/perception/holes", "/place/holes_used"),
+                            writes=("/place/hole", "/place/hole_guessed"),
+                        ),
+                        Moves("LookAtHole", close_look, reads=("/place/hole",)),
+                        Capture("CaptureHole", view="hole"),
+                        Holes("FindHole"),
+                        Compute(
+                            "RefineHole",
+                            refine,
+                            reads=("/perception/holes", "/place/hole", "/place/hole_guessed"),
+                            writes=("/place/hole", "/place/holes_used"),
+                        ),
+                    ],
+                ),
+                code="no_holes",
+                attempts=cfg.sim.holes + 1,
             ),
-            Moves("LookAtHole", close_look, reads=("/place/hole",)),
-            Capture("CaptureHole", view="hole"),
-            Holes("FindHole"),
-            Compute("RefineHole", refine, reads=("/perception/holes", "/place/hole"),
-                    writes=("/place/hole",)),
             Moves("Insert", insert, reads=("/place/hole",)),
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             Moves("Up", up, reads=("/place/hole",)),
