@@ -20,6 +20,7 @@ from trees.common import (
 from trees.motion import Gripper, Moves
 
 PUSH_Z = 0.012  # m: TCP height while sweeping hurdles (fingertips 4 mm above the table)
+NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can wedge into
 
 
 def _grasp(bb: Any) -> dict[str, float]:
@@ -65,7 +66,7 @@ def _nudging(bb: Any) -> bool:
 
 
 def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
-    """Fingers open to straddle the pellet; closed for a nudge (nothing wedges between them)."""
+    """Fingers open to straddle the pellet; nearly closed for a nudge (no pellet fits between)."""
     return py_trees.composites.Selector(
         f"{name}Tool",
         memory=True,
@@ -75,7 +76,7 @@ def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
                 memory=True,
                 children=[
                     Condition(f"{name}IsNudge", _nudging, reads=("/plan/pick",)),
-                    Gripper(f"{name}Closed", "close"),
+                    Gripper(f"{name}Narrow", "open", width=NUDGE_GAP),
                 ],
             ),
             Gripper(f"{name}Open", "open", width=grasp_width(cfg)),

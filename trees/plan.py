@@ -157,25 +157,23 @@ class PlanPick(py_trees.behaviour.Behaviour):
 
 
 def nudge_plan(cfg: CellConfig, dets: list[dict[str, Any]], attempt: int) -> dict[str, Any]:
-    """A sweep through the blocked clutter towards the tray centre (push only, no pick).
+    """A sweep that pushes one blocked pellet towards the tray centre (push only, no pick).
 
-    The first starts 45 mm beyond the pellets' centroid on the far side from the centre
-    (for clutter at the centre, along a direction that turns with each attempt) and ends
-    past the centroid, so the pellets are spread apart and away from the rim; each later
-    attempt comes in turned (a quarter each way, then an eighth), never outwards.
+    Attempt k takes the k-th pellet counted from the one farthest from the centre (the
+    rim is what boxes pellets in), comes down 40 mm behind it on its outer side (kept
+    inside the tray) and sweeps 30 mm past it towards the centre, pushing it and what
+    lies before it away from the rim. A pellet at the centre is swept in a direction
+    that turns with each attempt.
     """
-    xy = np.array([d["position"][:2] for d in dets], dtype=float)
-    c = xy.mean(axis=0)
-    r = float(np.linalg.norm(c))
-    turns = (0.0, math.pi / 2, -math.pi / 2, math.pi / 4)  # never outwards, to the rim
-    turn = (math.atan2(-c[1], -c[0]) + turns[(attempt - 1) % len(turns)] if r > 0.02
-            else attempt * 2.1)
-    u = np.array([math.cos(turn), math.sin(turn)])
-    reach = float(np.max(np.abs((xy - c) @ u))) + 0.045
-    half = cfg.sim.layout.pick_area_size / 2 - 0.02
-    start = np.clip(c - u * reach, -half, half)
-    end = np.clip(c + u * 0.5 * reach, -half, half)
-    yaw = math.atan2(u[1], u[0])
+    xy = sorted((np.array(d["position"][:2], dtype=float) for d in dets),
+                key=lambda q: -float(np.linalg.norm(q)))
+    target = xy[(attempt - 1) % len(xy)]
+    r = float(np.linalg.norm(target))
+    u = -target / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
+    half = cfg.sim.layout.pick_area_size / 2 - 0.015
+    start = np.clip(target - u * 0.04, -half, half)
+    end = np.clip(target + u * 0.03, -half, half)
+    yaw = math.atan2(u[1], u[0])  # the fingers side by side across the sweep
     return {
         "index": -1,
         "target": None,
