@@ -125,8 +125,8 @@ class PlanPick(py_trees.behaviour.Behaviour):
             # (the same grasp for a symmetric gripper, another arm configuration)
             g = pick["grasp"]
             g["yaw"] = g["yaw"] + math.pi if g["yaw"] <= 0 else g["yaw"] - math.pi
-        # push hurdles aside and look again before picking; after two pushes for the
-        # same pellet, push and pick in one go (the paper's way)
+        # push hurdles aside and look again before picking (`tree.looks_after_push` times),
+        # then push and pick in one go (the paper's way)
         pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0
         # a slant pellet leans on others: pushing them moves it, so look again first
         looks = self.cfg.tree.looks_after_push

@@ -101,6 +101,14 @@ def format_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
     """Orientation error per trial (Fig 28), actual vs predicted (Figs 7–8), holes (Fig 27)."""
     import matplotlib
@@ -121,9 +129,7 @@ def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
            title="Orientation error per pick (cf. paper Fig 28)")
     ax.legend()
     out.append(folder / "orientation_error_per_trial.png")
-    fig.tight_layout()
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    _save(fig, out[-1])
 
     pts = trials.get("yaw_true_vs_pred_deg") or []
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -134,9 +140,7 @@ def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
     ax.set(xlim=(0, 180), ylim=(0, 180), xlabel="actual axis yaw (°)",
            ylabel="predicted axis yaw (°)", title="Actual vs predicted (cf. Figs 7–8)")
     out.append(folder / "orientation_actual_vs_predicted.png")
-    fig.tight_layout()
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    _save(fig, out[-1])
 
     holes = trials.get("insertions") or []
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -151,8 +155,6 @@ def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
            title="Hole insertion (cf. paper Fig 27)")
     ax.legend(loc="lower right")
     out.append(folder / "hole_insertion.png")
-    fig.tight_layout()
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    _save(fig, out[-1])
     logger.info("plots: %s", ", ".join(str(p) for p in out))
     return out

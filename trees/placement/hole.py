@@ -38,12 +38,16 @@ REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
 REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen one
 
 
+def _pipe_grid(cfg: CellConfig) -> tuple[int, int, float]:
+    """Columns, rows and pitch of the plate's pipes in the layout."""
+    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
+    return cols, math.ceil(cfg.sim.holes / cfg.sim.hole_cols), cfg.sim.hole_pitch
+
+
 def on_plate(cfg: CellConfig, position: list[float]) -> bool:
     """A detected opening within the hole plate's pipe grid (plus half a pitch around it)."""
     hx, hy = cfg.sim.layout.holes
-    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
-    rows = math.ceil(cfg.sim.holes / cfg.sim.hole_cols)
-    pitch = cfg.sim.hole_pitch
+    cols, rows, pitch = _pipe_grid(cfg)
     return (abs(position[0] - hx) <= cols * pitch / 2
             and abs(position[1] - hy) <= rows * pitch / 2)
 
@@ -51,9 +55,8 @@ def on_plate(cfg: CellConfig, position: list[float]) -> bool:
 def plate_pipes(cfg: CellConfig) -> list[list[float]]:
     """Where the layout puts the pipe openings (row by row, as the station is built)."""
     hx, hy = cfg.sim.layout.holes
-    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
-    rows = math.ceil(cfg.sim.holes / cfg.sim.hole_cols)
-    pitch, top = cfg.sim.hole_pitch, cfg.perception.hole_top_z
+    cols, rows, pitch = _pipe_grid(cfg)
+    top = cfg.perception.hole_top_z
     return [[hx + (c - (cols - 1) / 2) * pitch, hy + (r - (rows - 1) / 2) * pitch, top]
             for r in range(rows) for c in range(cols)][: cfg.sim.holes]
 
