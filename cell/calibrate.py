@@ -154,7 +154,7 @@ def run_calibration(
 
 def main(cfg: CellConfig, out: str | None = None, views: int = 30) -> int:
     """Calibrate the cell's camera over the bus and save the result."""
-    from cell.perception import calibration_path
+    from cell.workers.perception import calibration_path
 
     path = Path(out) if out else calibration_path(cfg)
     with open_session(cfg.bus, listen=False) as session:

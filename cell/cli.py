@@ -52,7 +52,7 @@ def cmd_run(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_control(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Run the cell controller (the behaviour tree) against peers on the bus."""
-    from cell.control import main as control_main
+    from trees.control import main as control_main
 
     return control_main(cfg, _stop_on_signals(), args.report)
 
@@ -72,7 +72,7 @@ def cmd_tree(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Start the simulated cell and its KUKA driver peer."""
-    from drivers.peer import main as sim_main
+    from drivers.bullet.peer import main as sim_main
 
     return sim_main(cfg, _stop_on_signals())
 
@@ -103,15 +103,15 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
                                 progress=progress)
         report = format_markdown(result) + f"\nresults: {args.out}/ (bench.md, bench.json, plots)"
     elif args.suite == "perception":
-        from cell.vision.bench import format_report, run_perception_bench
+        from cell.bench.perception import format_report, run_perception_bench
 
         scenes = args.scenes if args.scenes is not None else 10 if args.quick else 50
         result = run_perception_bench(cfg, scenes=scenes, seed=args.bench_seed,
                                       dense_scenes=3 if args.quick else 10)
         report = format_report(result)
     else:
-        from sim.bench import format_report as format_sim
-        from sim.bench import run_sim_bench
+        from cell.bench.sim import format_report as format_sim
+        from cell.bench.sim import run_sim_bench
 
         result = run_sim_bench(cfg)
         report = format_sim(result)
@@ -124,7 +124,7 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_perception(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Run one perception worker."""
-    from cell.perception import main as perception_main
+    from cell.workers.perception import main as perception_main
 
     return perception_main(cfg, _stop_on_signals(), name=args.name)
 
@@ -138,7 +138,7 @@ def cmd_calibrate(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_train(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Train the PCA+SVR orientation model on crops the sim renders."""
-    from cell.train import main as train_main
+    from cell.bench.train import main as train_main
 
     return train_main(cfg, args.out, args.crops, args.seed)
 

@@ -49,7 +49,7 @@ class Context:
     session: zenoh.Session
     cfg: CellConfig
     events: Any = None  # callable(kind, **fields) publishing on `events`
-    tracker: Any = None  # cell.report.Tracker: pellet tracks across captures
+    tracker: Any = None  # trees.tracker.Tracker: pellet tracks across captures
 
     def key(self, suffix: str) -> str:
         """Full key of a suffix."""

@@ -34,7 +34,7 @@ class Calibrate(py_trees.behaviour.Behaviour):
 
     def initialise(self) -> None:
         """Use the saved calibration if it fits, else start calibrating."""
-        from cell.perception import calibration_path
+        from cell.workers.perception import calibration_path
 
         self._result = None
         path = calibration_path(self.ctx.cfg)

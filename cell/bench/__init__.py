@@ -62,8 +62,8 @@ def plan_scenes(preset: Preset, seed: int, scenes: int | None = None,
 
 def perception_baselines(cfg: CellConfig, scenes: int, seed: int) -> dict[str, Any]:
     """Otsu vs reflectance ratios, SVD vs PCA+SVR vs the heuristic, and the database [10]."""
-    from cell.vision.bench import run_perception_bench
-    from cell.vision.bench_database import format_database_report, run_database_bench
+    from cell.bench.database import format_database_report, run_database_bench
+    from cell.bench.perception import run_perception_bench
 
     res = run_perception_bench(cfg, scenes=scenes, seed=seed, dense_scenes=0, holes=False)
     main = res["main"]

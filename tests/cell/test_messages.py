@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from cell.bus.codec import BusError, decode, encode
-from cell.messages import GripperRequest, MoveRequest, json_schemas, parse
+from cell.bus.messages import GripperRequest, MoveRequest, json_schemas, parse
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -54,4 +54,4 @@ def test_codec_round_trip_numpy() -> None:
 
 def test_published_schemas_are_current() -> None:
     on_disk = json.loads((ROOT / "docs" / "bus-schemas.json").read_text())
-    assert on_disk == json.loads(json.dumps(json_schemas())), "run: python -m cell.messages"
+    assert on_disk == json.loads(json.dumps(json_schemas())), "run: python -m cell.bus.messages"

@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from cell.config import CellConfig
-from cell.report import Tracker
+from trees.tracker import Tracker
 
 
 def det(x: float, y: float, state: str = "sleeping") -> dict[str, Any]:

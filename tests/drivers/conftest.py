@@ -8,9 +8,9 @@ from collections.abc import Iterator
 import pytest
 
 from cell.config import CellConfig
-from drivers.kinematics import Kinematics
-from drivers.kuka_model import load_kuka
-from drivers.sim_kuka import SimKuka
+from drivers.bullet.kinematics import Kinematics
+from drivers.bullet.kuka_model import load_kuka
+from drivers.bullet.sim_kuka import SimKuka
 from sim.world import World
 
 

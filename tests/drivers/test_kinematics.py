@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from cell.config import CellConfig
-from drivers.errors import MotionError
-from drivers.kinematics import Kinematics
-from drivers.kuka_model import (
+from drivers.bullet.kinematics import Kinematics
+from drivers.bullet.kuka_model import (
     capture_camera_pose,
     capture_pose,
     mount_transform,
     tcp_transform,
 )
+from drivers.errors import MotionError
 from drivers.transforms import pose_error
 
 

@@ -9,10 +9,10 @@ import pybullet as p
 import pytest
 
 from cell.config import CellConfig
+from drivers.bullet.kuka_model import capture_pose
+from drivers.bullet.sim_kuka import SimKuka
 from drivers.errors import MotionError
-from drivers.kuka_model import capture_pose
 from drivers.motion import JointLimits, finite_differences
-from drivers.sim_kuka import SimKuka
 from drivers.transforms import matrix_to_pose
 from sim.world import World
 

@@ -1,7 +1,7 @@
 """Fixtures: two real Zenoh sessions on loopback and a driver-like peer serving the robot keys.
 
 The controller side of every test is the real behaviour ticked by py_trees; the other side
-is a queryable that validates requests with `cell.messages` and answers the way
+is a queryable that validates requests with `cell.bus.messages` and answers the way
 `drivers/peer.py` does (`{"ok": true, "duration", "state"}`, `{"ok": true, "width",
 "holding"}`, or `{"ok": false, "error": {...}}`), with scripted delays, errors or silence.
 """
@@ -25,9 +25,9 @@ from py_trees.common import Status
 from cell.bus import keys
 from cell.bus.client import wait_alive
 from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
+from cell.bus.messages import GripperRequest, MoveRequest, parse
 from cell.bus.session import open_session
 from cell.config import BusSection, CellConfig
-from cell.messages import GripperRequest, MoveRequest, parse
 from trees.bus_action import Context
 
 HOME = [0.0, 0.35, 0.0, -1.6, 0.0, 1.2, 0.0]

@@ -12,8 +12,8 @@ import py_trees
 import pytest
 
 from cell.config import CellConfig
-from cell.control import tree_dict
 from trees import placement
+from trees.control import tree_dict
 from trees.factory import create_root
 from trees.placement import load_custom
 

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cell.bench.perception import GATES, format_report, run_perception_bench
 from cell.config import CellConfig
-from cell.vision.bench import GATES, format_report, run_perception_bench
 from cell.vision.pipeline import FrameResult, detect_frame, pose_regions, segment_frame
 from cell.vision.pose import PelletSpec
 from tests.vision.conftest import Scene

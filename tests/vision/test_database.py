@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
+from cell.bench.database import METHODS, format_database_report, run_database_bench
 from cell.config import CellConfig
-from cell.vision.bench_database import METHODS, format_database_report, run_database_bench
 from cell.vision.camera import CameraModel
 from cell.vision.database import ViewDatabase, build_database, resample_closed
 from cell.vision.geometry import axis_error, axis_vector, silhouette

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.perception import PACKAGED_MODEL
 from cell.vision.evaluate import true_yaw
 from cell.vision.geometry import axis_error, yaw_to_image_angle
 from cell.vision.learned import CROP, OrientationModel, crop_features
 from cell.vision.pipeline import segment_frame
 from cell.vision.pose import PelletSpec
+from cell.workers.perception import PACKAGED_MODEL
 from tests.vision.conftest import Scene
 
 

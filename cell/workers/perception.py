@@ -16,9 +16,9 @@ from pydantic import ValidationError
 
 from cell.bus import keys
 from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
+from cell.bus.messages import FrameHeader
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.messages import FrameHeader
 from cell.vision.calibration import Calibration, CalibrationError
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes
@@ -36,7 +36,7 @@ SERVICES = (
     keys.PERCEPTION_DETECT,
     keys.PERCEPTION_HOLES,
 )
-PACKAGED_MODEL = Path(__file__).with_name("data") / "orientation.npz"
+PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "data" / "orientation.npz"
 
 
 def default_state_dir() -> Path:

@@ -124,7 +124,7 @@ def train(cfg: CellConfig, out: Path, crops: int = 1500, seed: int = 0) -> dict[
 
 def main(cfg: CellConfig, out: str | None, crops: int, seed: int) -> int:
     """Entry point of `cell train`."""
-    from cell.perception import PACKAGED_MODEL
+    from cell.workers.perception import PACKAGED_MODEL
 
     report = train(cfg, Path(out) if out else PACKAGED_MODEL, crops, seed)
     print(", ".join(f"{k} {v:.3f}" for k, v in report.items()))

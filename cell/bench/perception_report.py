@@ -1,4 +1,4 @@
-"""Markdown tables of a perception benchmark result (`cell.vision.bench`)."""
+"""Markdown tables of a perception benchmark result (`cell.bench.perception`)."""
 
 from __future__ import annotations
 

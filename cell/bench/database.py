@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from cell.bench.perception import single_threaded, summary
 from cell.config import CellConfig
-from cell.vision.bench import single_threaded, summary
 from cell.vision.camera import CameraModel
 from cell.vision.database import ViewDatabase, build_database, database_pose
 from cell.vision.evaluate import match
@@ -148,7 +148,7 @@ def run_database_bench(
     standing: bool = True,
 ) -> dict[str, Any]:
     """Axis and position error, CPU time and memory of database, SVD and PCA+SVR; plain data."""
-    from cell.perception import PACKAGED_MODEL, load_model
+    from cell.workers.perception import PACKAGED_MODEL, load_model
     from sim.render import capture_pose
     from sim.world import World
 

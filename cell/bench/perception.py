@@ -10,7 +10,7 @@ the cluster method. SVD and PCA+SVR pose isolated regions only; clustered region
 single regions one pellet does not explain) go to the cluster method, so figures are
 split by true pellet (isolated / touching another) and by the `Detection.method` that
 produced them. The result is plain data (JSON-able); see
-`cell.vision.bench_report.format_report` for the tables.
+`cell.bench.perception_report.format_report` for the tables.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cell.bench.perception_report import format_report
 from cell.config import CellConfig
-from cell.vision.bench_report import format_report
 from cell.vision.camera import CameraModel
 from cell.vision.evaluate import Match, match
 from cell.vision.holes import detect_holes
@@ -347,7 +347,7 @@ def run_perception_bench(cfg: CellConfig, scenes: int = 50, seed: int = 0, pelle
                          dense_pellets: int = 40, dense_scenes: int = 10,
                          holes: bool = True) -> dict[str, Any]:
     """Measure segmentation, pose, latency and holes on seeded scenes; returns plain data."""
-    from cell.perception import load_model
+    from cell.workers.perception import load_model
     from sim.render import capture_pose
     from sim.world import World
 

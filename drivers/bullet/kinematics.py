@@ -11,8 +11,8 @@ import numpy as np
 import pybullet as p
 
 from cell.config import CellConfig
+from drivers.bullet.kuka_model import ARM_JOINTS, load_robot_body, mount_transform, robot_links
 from drivers.errors import MotionError
-from drivers.kuka_model import ARM_JOINTS, load_robot_body, mount_transform, robot_links
 from drivers.transforms import matrix_to_quat, pose_error, rotation_log
 
 logger = logging.getLogger(__name__)

@@ -12,9 +12,10 @@ import pybullet as p
 
 from cell.config import CellConfig
 from drivers.base import Mode, Robot
+from drivers.bullet.kinematics import Kinematics
+from drivers.bullet.kuka_model import load_kuka, robot_links
+from drivers.bullet.sim_gripper import SimGripper
 from drivers.errors import MotionError
-from drivers.kinematics import Kinematics
-from drivers.kuka_model import load_kuka, robot_links
 from drivers.motion import (
     JointLimits,
     LinearLimits,
@@ -27,7 +28,6 @@ from drivers.motion import (
     plan_joint_move,
     plan_linear_move,
 )
-from drivers.sim_gripper import SimGripper
 from drivers.transforms import matrix_to_pose, pose_to_matrix
 from sim.world import World
 

@@ -16,12 +16,12 @@ import zenoh
 
 from cell.bus import keys
 from cell.bus.codec import JSON, BusError, encode, error_reply
+from cell.bus.messages import EstopMessage, GripperRequest, MoveRequest, ResetRequest, parse
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.messages import EstopMessage, GripperRequest, MoveRequest, ResetRequest, parse
-from drivers.kinematics import mount_transform
+from drivers.bullet.kinematics import mount_transform
+from drivers.bullet.sim_kuka import SimKuka, load_kuka
 from drivers.motion import MotionError
-from drivers.sim_kuka import SimKuka, load_kuka
 from sim.render import intrinsics
 from sim.world import World
 

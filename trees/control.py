@@ -17,9 +17,9 @@ from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.report import Tracker
 from trees.bus_action import Context
 from trees.factory import create_root
+from trees.tracker import Tracker
 
 logger = logging.getLogger(__name__)
 
