@@ -44,7 +44,7 @@ def _stop_on_signals() -> threading.Event:
 
 def cmd_run(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Start the whole cell and clear the scene into the configured placement."""
-    from cell.launcher import main as run_main
+    from cell.cli.launcher import main as run_main
 
     return run_main(cfg, _stop_on_signals(), args.config, _sets_from_flags(args), args.report,
                     args.logs, args.truth)
@@ -145,7 +145,7 @@ def cmd_train(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Print every message on the cell's bus (read-only)."""
-    from cell.monitor import main as monitor_main
+    from cell.cli.monitor import main as monitor_main
 
     return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
 
@@ -273,6 +273,3 @@ def _setup_logging(level: str) -> None:
         handlers=[RichHandler(show_path=False, console=Console(stderr=True))],
     )
 
-
-if __name__ == "__main__":
-    sys.exit(main())
