@@ -12,6 +12,8 @@ import pybullet as p
 
 logger = logging.getLogger(__name__)
 
+SIM_TRUTH = "sim/truth"  # the key (under cell/<id>/) the sim driver peer serves this on
+
 STANDING_MIN_DEG = 70.0  # axis at least this far above the table: standing
 SLEEPING_MAX_DEG = 10.0  # axis at most this far above the table: sleeping
 TOUCH_DIST = 0.0008  # m: closer than this counts as touching

@@ -28,8 +28,9 @@ from typing import Any
 
 import zenoh
 
+from cell.bench.truth import query_truth
 from cell.bus import keys
-from cell.bus.client import request_json, wait_alive
+from cell.bus.client import wait_alive
 from cell.bus.codec import BusError
 from cell.bus.session import open_session
 from cell.config import BusSection
@@ -77,8 +78,7 @@ class Probe:
     def truth(self) -> dict[str, Any] | None:
         """The simulator's truth now, or None if it does not answer."""
         try:
-            return request_json(self.session, keys.key(self.cell_id, keys.SIM_TRUTH), {},
-                                timeout=10.0)
+            return query_truth(self.session, self.cell_id)
         except BusError as exc:
             logger.warning("sim/truth: %s", exc)
             return None

@@ -19,7 +19,6 @@ PERCEPTION_OVERLAY = "perception/overlay"
 TREE_SNAPSHOT = "tree/snapshot"
 EVENTS = "events"
 METRICS = "metrics"
-SIM_TRUTH = "sim/truth"
 SIM_RESET = "sim/reset"
 
 

@@ -125,7 +125,9 @@ def main(
         code = _supervise(children, stop, metrics, lock, console, cfg)
         sub.undeclare()
         if truth:
-            _save_truth(session, cfg, Path(truth))
+            from cell.bench.truth import save_truth  # ground truth is the bench's to read
+
+            save_truth(session, cfg.cell.id, Path(truth))
         for name in ("control", "perception", "sim"):
             children[name].stop()
     console.print(f"logs: {logs}")
@@ -184,19 +186,6 @@ def _supervise(
                 progress.update(task, total=present, completed=placed, info=info)
             time.sleep(0.2)
     return code
-
-
-def _save_truth(session: Any, cfg: CellConfig, path: Path) -> None:
-    """Ground truth at the end of the run (sim only; for tests and benchmarks)."""
-    from cell.bus.client import request_json
-    from cell.bus.codec import BusError
-
-    try:
-        truth = request_json(session, keys.key(cfg.cell.id, keys.SIM_TRUTH), {}, timeout=10.0)
-    except BusError as exc:
-        logger.error("no sim/truth at the end of the run: %s", exc)
-        return
-    path.write_text(json.dumps(truth, indent=1))
 
 
 def _summary(console: Console, report: dict[str, Any], path: Path) -> None:

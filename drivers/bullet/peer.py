@@ -23,6 +23,7 @@ from drivers.bullet.kinematics import mount_transform
 from drivers.bullet.sim_kuka import SimKuka, load_kuka
 from drivers.motion import MotionError
 from sim.render import intrinsics
+from sim.truth import SIM_TRUTH
 from sim.world import World
 
 logger = logging.getLogger(__name__)
@@ -66,7 +67,7 @@ class SimPeer:
                 keys.ROBOT_MOVE,
                 keys.ROBOT_GRIPPER,
                 keys.CAMERA_CAPTURE,
-                keys.SIM_TRUTH,
+                SIM_TRUTH,
                 keys.SIM_RESET,
             )
         }
@@ -78,7 +79,7 @@ class SimPeer:
             keys.ROBOT_MOVE: self._on_move,
             keys.ROBOT_GRIPPER: self._on_gripper,
             keys.CAMERA_CAPTURE: self._on_capture,
-            keys.SIM_TRUTH: self._on_truth,
+            SIM_TRUTH: self._on_truth,
             keys.SIM_RESET: self._on_reset,
         }
         logger.info("sim driver ready: cell %s, %d pellets", cfg.cell.id, len(self.world.pellets))
@@ -114,7 +115,7 @@ class SimPeer:
             while (query := queryable.try_recv()) is not None:
                 if self._action is None:
                     self._pending.append((name, query))
-                elif name in (keys.CAMERA_CAPTURE, keys.SIM_TRUTH):
+                elif name in (keys.CAMERA_CAPTURE, SIM_TRUTH):
                     self._dispatch(name, query)  # answered between physics steps
                 else:
                     busy = f"a {self._action.kind} action is in progress; retry when it ends"
