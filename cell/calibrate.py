@@ -45,7 +45,7 @@ class Target:
 
 def target_from_config(cfg: CellConfig) -> Target:
     """Where the board lies and what it looks like, from the cell layout."""
-    x, y = cfg.sim.layout.checkerboard
+    x, y = cfg.layout.checkerboard
     b = cfg.perception.board
     yaw = math.radians(b.yaw_deg)
     ex = np.array([math.cos(yaw), math.sin(yaw), 0.0])

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
+XY = Annotated[list[float], Field(min_length=2, max_length=2)]
 PosFloat = Annotated[float, Field(gt=0)]
 
 
@@ -90,17 +91,37 @@ class Lighting(_Model):
     noise_std: Annotated[float, Field(ge=0)] = 2.0
 
 
-class StationLayout(_Model):
-    """Station centres (x, y) on the table, in the world frame."""
+class LayoutSection(_Model):
+    """The cell's stations on the table: centres (x, y) in the world frame and their sizes.
 
-    robot_base: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.55, 0.0]
-    pick_area_size: PosFloat = 0.26
-    changeover: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.20, 0.30]
-    bin: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.05, 0.33]
-    grid: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.16, -0.31]
-    holes: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.08, -0.31]
+    A real cell has the same stations as the simulated one; the sim builds them from here
+    and the controller acts on them (`cell/stations.py` derives the full geometry).
+    """
+
+    robot_base: XY = [-0.55, 0.0]
+    pick_area_size: PosFloat = 0.26  # side of the square pick-area tray, centred on the origin
+    changeover: XY = [-0.20, 0.30]  # centre of the change-over pedestal
+    bin: XY = [0.05, 0.33]  # centre of the bin
+    grid: XY = [-0.16, -0.31]  # centre of the grid tray (rows x cols: placement.grid)
+    holes: XY = [0.08, -0.31]  # centre of the hole plate (its pipe count: hole_count)
     # between the robot base and the tray: a camera above it stays within reach
-    checkerboard: Annotated[list[float], Field(min_length=2, max_length=2)] = [-0.31, 0.0]
+    checkerboard: XY = [-0.31, 0.0]
+    grid_pitch: PosFloat = 0.045  # m between neighbouring grid pockets
+    hole_count: Annotated[int, Field(ge=1, le=24)] = 4  # pipes on the hole plate
+    hole_cols: Annotated[int, Field(ge=1, le=12)] = 4  # pipes per row; more holes, more rows
+    hole_pitch: PosFloat = 0.06  # m between neighbouring pipes
+    hole_clearance: PosFloat = 0.002  # pipe inner diameter = pellet diameter + this
+    pipe_height: PosFloat = 0.03  # pipes stand this high on the plate
+    changeover_height: PosFloat = 0.06  # a pedestal: the tool turns horizontal above the table
+
+    @field_validator("holes", mode="before")
+    @classmethod
+    def _centre_not_count(cls, value: Any) -> Any:
+        """A count given for the plate centre (as `sim.holes` was) says where the count lives."""
+        if isinstance(value, int):
+            raise ValueError("is the hole plate's centre [x, y]; the pipe count is "
+                             "layout.hole_count")
+        return value
 
 
 class SimSection(_Model):
@@ -110,17 +131,9 @@ class SimSection(_Model):
     cluster_fraction: Annotated[float, Field(ge=0, le=1)] = 0.4
     size_spread: Annotated[float, Field(ge=0, le=0.2)] = 0.02
     lighting: Lighting = Lighting()
-    layout: StationLayout = StationLayout()
     real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
-    grid_pitch: PosFloat = 0.045
-    holes: Annotated[int, Field(ge=1, le=24)] = 4
-    hole_cols: Annotated[int, Field(ge=1, le=12)] = 4  # pipes per row; more holes, more rows
-    hole_pitch: PosFloat = 0.06
-    hole_clearance: PosFloat = 0.002
-    pipe_height: PosFloat = 0.03
-    changeover_height: PosFloat = 0.06  # a pedestal: the tool turns horizontal above the table
 
 
 class WorkspaceBox(_Model):
@@ -200,7 +213,7 @@ class CameraSection(_Model):
 
 
 class BoardSection(_Model):
-    """The calibration checkerboard (inner corners), lying flat at `sim.layout.checkerboard`."""
+    """The calibration checkerboard (inner corners), lying flat at `layout.checkerboard`."""
 
     cols: Annotated[int, Field(ge=3)] = 8
     rows: Annotated[int, Field(ge=3)] = 6
@@ -277,6 +290,7 @@ class CellConfig(_Model):
     pellet: PelletSection = PelletSection()
     bus: BusSection = BusSection()
     sim: SimSection = SimSection()
+    layout: LayoutSection = LayoutSection()
     robot: RobotSection = RobotSection()
     camera: CameraSection = CameraSection()
     perception: PerceptionSection = PerceptionSection()
@@ -330,8 +344,34 @@ def load_config(path: str | Path | None = None, sets: Iterable[str] = ()) -> Cel
     return validate_config(data)
 
 
+# keys that left their section: old dotted path -> new one (an old key is an error naming both)
+MOVED: dict[str, str] = {
+    **{f"sim.layout.{k}": f"layout.{k}" for k in (
+        "robot_base", "pick_area_size", "changeover", "bin", "grid", "holes", "checkerboard")},
+    "sim.layout": "layout",  # after its keys: an old key inside it is named exactly
+    "sim.grid_pitch": "layout.grid_pitch",
+    "sim.holes": "layout.hole_count",
+    "sim.hole_cols": "layout.hole_cols",
+    "sim.hole_pitch": "layout.hole_pitch",
+    "sim.hole_clearance": "layout.hole_clearance",
+    "sim.pipe_height": "layout.pipe_height",
+    "sim.changeover_height": "layout.changeover_height",
+}
+
+
+def _check_moved(data: dict[str, Any]) -> None:
+    """Refuse a key that moved, naming where it lives now."""
+    for old, new in MOVED.items():
+        node: Any = data
+        for part in old.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            raise ConfigError(old, f"moved to {new}")
+
+
 def validate_config(data: dict[str, Any]) -> CellConfig:
     """Validate a nested dict; raise ConfigError naming the first bad field."""
+    _check_moved(data)
     try:
         return CellConfig.model_validate(data)
     except ValidationError as exc:

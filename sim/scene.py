@@ -97,7 +97,7 @@ class SceneBuilder:
         self.client = client
         self.rng = rng
         self.create = create
-        self.half = cfg.sim.layout.pick_area_size / 2
+        self.half = cfg.layout.pick_area_size / 2
         self.obstacles = list(obstacles)
         self.bodies: list[int] = []
 

@@ -122,7 +122,7 @@ def _pipe(inner_radius: float, height: float, z0: float) -> list[Box]:
 
 def build_stations(client: int, cfg: CellConfig) -> Stations:
     """Create every static body of the cell and return their ids and geometry."""
-    sim, lay, pel = cfg.sim, cfg.sim.layout, cfg.pellet
+    lay, pel = cfg.layout, cfg.pellet
     st = Stations()
     half = [TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, TABLE_THICKNESS / 2]
     st.table = _compound(client, [(half, (0, 0, 0), _Q0)], TABLE_RGBA, (0, 0, -half[2]))
@@ -145,7 +145,7 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
 
     cx, cy = lay.changeover
     hc = CHANGEOVER_SIZE / 2
-    top = cfg.sim.changeover_height
+    top = cfg.layout.changeover_height
     b["changeover"] = _compound(client, [((hc, hc, top / 2), (0, 0, top / 2), _Q0)],
                                 CHANGEOVER_RGBA, (cx, cy, 0))
     L["changeover"] = {"center": [cx, cy, top], "quat": list(_Q0),
@@ -164,15 +164,14 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
     b["checkerboard"], L["checkerboard"] = _checkerboard(client, lay.checkerboard)
     st.layout = L
     logger.debug("built %d station bodies (pellet d=%.3f, %d holes)", len(b), pel.diameter,
-                 sim.holes)
+                 lay.hole_count)
     return st
 
 
 def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
     """A dark base plate (first id) with light ribs (second) forming rows x cols pockets."""
-    sim = cfg.sim
-    gx, gy = sim.layout.grid
-    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, sim.grid_pitch
+    gx, gy = cfg.layout.grid
+    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, cfg.layout.grid_pitch
     slot = min(cfg.pellet.diameter + GRID_SLOT_CLEARANCE, pitch - 0.004)
     rib = pitch - slot
     ex, ey = cols * pitch + rib, rows * pitch + rib
@@ -195,22 +194,22 @@ def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
 
 
 def _hole_plate(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any], list[int]]:
-    """A dark plate with rows (along x) of light upright pipes, `sim.hole_cols` per row."""
-    sim = cfg.sim
-    hx, hy = sim.layout.holes
-    n, pitch, cols = sim.holes, sim.hole_pitch, min(sim.hole_cols, sim.holes)
+    """A dark plate with rows (along x) of light upright pipes, `layout.hole_cols` per row."""
+    lay = cfg.layout
+    hx, hy = lay.holes
+    n, pitch, cols = lay.hole_count, lay.hole_pitch, min(lay.hole_cols, lay.hole_count)
     rows = math.ceil(n / cols)
-    inner_d = cfg.pellet.diameter + sim.hole_clearance
+    inner_d = cfg.pellet.diameter + lay.hole_clearance
     ex, ey = cols * pitch, max(HOLE_PLATE_DEPTH, rows * pitch + 0.03)
     t = HOLE_PLATE_THICKNESS
     plate = _compound(client, [((ex / 2, ey / 2, t / 2), (0, 0, t / 2), _Q0)],
                       HOLE_PLATE_RGBA, (hx, hy, 0))
     centres = [[hx + (k % cols - (cols - 1) / 2) * pitch, hy + (k // cols - (rows - 1) / 2) * pitch,
-                t + sim.pipe_height] for k in range(n)]
-    pipes = [_compound(client, _pipe(inner_d / 2, sim.pipe_height, t), PIPE_RGBA,
+                t + lay.pipe_height] for k in range(n)]
+    pipes = [_compound(client, _pipe(inner_d / 2, lay.pipe_height, t), PIPE_RGBA,
                        (c[0], c[1], 0)) for c in centres]
     return plate, {"center": [hx, hy, t], "count": n, "pitch": pitch, "inner_diameter": inner_d,
-                   "pipe_height": sim.pipe_height, "bottom_z": t,
+                   "pipe_height": lay.pipe_height, "bottom_z": t,
                    "outer_diameter": inner_d + 2 * PIPE_WALL, "rows": rows, "cols": cols,
                    "size": [ex, ey], "holes": centres}, pipes
 

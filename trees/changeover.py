@@ -63,8 +63,8 @@ def place_orientation(held: dict[str, Any], transport_yaw: float) -> np.ndarray:
 
 def place_point(cfg: CellConfig, held: dict[str, Any]) -> np.ndarray:
     """Where the TCP lets go: the pellet's lower end (or side) just above the pedestal."""
-    cx, cy = cfg.sim.layout.changeover
-    top = cfg.sim.changeover_height
+    cx, cy = cfg.layout.changeover
+    top = cfg.layout.changeover_height
     L, d = cfg.pellet.length, cfg.pellet.diameter
     if lays_down(held):
         incl = float(held["incl"])
@@ -88,8 +88,8 @@ def _pose(p: np.ndarray, R: np.ndarray, linear: bool = False, speed: float = 1.0
 
 def make_targets(cfg: CellConfig) -> dict[str, Any]:
     """The target functions of the change-over moves, closed over the config."""
-    cx, cy = cfg.sim.layout.changeover
-    top = cfg.sim.changeover_height
+    cx, cy = cfg.layout.changeover
+    top = cfg.layout.changeover_height
 
     def to_pedestal(bb: Any) -> list[dict[str, Any]]:
         held = bb.get("/plan/held")
@@ -187,8 +187,8 @@ def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
 
 def decide_regrasp(cfg: CellConfig) -> Any:
     """From the pedestal detections: grip upright (standing) or as it lies (lying)."""
-    cx, cy = cfg.sim.layout.changeover
-    top = cfg.sim.changeover_height
+    cx, cy = cfg.layout.changeover
+    top = cfg.layout.changeover_height
     L, d = cfg.pellet.length, cfg.pellet.diameter
 
     def fn(bb: Any) -> str | None:
@@ -241,8 +241,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Moves("Retreat", t["retreat"], reads=("/plan/held",)),
             Moves("LookAtPedestal", t["look"]),
             Capture("CapturePedestal", view="changeover"),
-            Segment("SegmentPedestal", plane_z=cfg.sim.changeover_height),
-            Pose("PosePedestal", plane_z=cfg.sim.changeover_height),
+            Segment("SegmentPedestal", plane_z=cfg.layout.changeover_height),
+            Pose("PosePedestal", plane_z=cfg.layout.changeover_height),
             Compute(
                 "DecideRegrasp",
                 decide_regrasp(cfg),

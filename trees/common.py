@@ -33,7 +33,7 @@ def grasp_width(cfg: CellConfig) -> float:
 
 def base_yaw(cfg: CellConfig, x: float, y: float) -> float:
     """Direction from the robot base to a point on the table."""
-    bx, by = cfg.sim.layout.robot_base
+    bx, by = cfg.layout.robot_base
     return math.atan2(y - by, x - bx)
 
 

@@ -24,7 +24,7 @@ NUDGE_Z = 0.012  # m: TCP height of a nudge (fingertips 4 mm above the table)
 
 def in_pick_area(cfg: CellConfig, det: dict[str, Any]) -> bool:
     """A detection inside the tray (others are stations or the table)."""
-    half = cfg.sim.layout.pick_area_size / 2
+    half = cfg.layout.pick_area_size / 2
     x, y = det["position"][:2]
     return abs(x) < half and abs(y) < half
 
@@ -170,7 +170,7 @@ def nudge_plan(cfg: CellConfig, dets: list[dict[str, Any]], attempt: int) -> dic
     target = xy[(attempt - 1) % len(xy)]
     r = float(np.linalg.norm(target))
     u = -target / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
-    half = cfg.sim.layout.pick_area_size / 2 - 0.015
+    half = cfg.layout.pick_area_size / 2 - 0.015
     start = np.clip(target - u * 0.04, -half, half)
     end = np.clip(target + u * 0.03, -half, half)
     yaw = math.atan2(u[1], u[0])  # the fingers side by side across the sweep

@@ -25,7 +25,7 @@ from cell.config import CellConfig
 logger = logging.getLogger(__name__)
 
 # the hole plate of the bench: 8 pipes in two rows (the default plate has 4)
-HOLE_PLATE = ("sim.holes=8", "sim.hole_pitch=0.05")
+HOLE_PLATE = ("layout.hole_count=8", "layout.hole_pitch=0.05")
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,7 @@ def run_database_bench(
     if model is None:
         logger.warning("no orientation model: pca_svr is not measured")
     T = capture_pose(cfg)
-    area = cfg.sim.layout.pick_area_size
+    area = cfg.layout.pick_area_size
     tallies = {m: _Tally() for m in METHODS}
     db: ViewDatabase | None = None
     builds: list[dict[str, float]] = []

@@ -57,7 +57,7 @@ def make_dataset(cfg: CellConfig, crops: int, seed: int) -> tuple[np.ndarray, np
         while len(feats) < crops:
             world.reset(seed=seed * 100_000 + frame, pellets=0)
             bodies = []
-            half = cfg.sim.layout.pick_area_size / 2 - 0.03
+            half = cfg.layout.pick_area_size / 2 - 0.03
             for xy in _grid_positions(rng, half, PER_FRAME):
                 s = 1 + rng.uniform(-cfg.sim.size_spread, cfg.sim.size_spread)
                 yaw = rng.uniform(0, math.pi)

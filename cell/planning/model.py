@@ -95,7 +95,7 @@ class PlanParams:
             grasp_clearance=pl.grasp_clearance, max_open=cfg.robot.gripper_max_width,
             end_gap=pl.end_gap, safety_margin=pl.safety_margin, push_height=pl.push_height,
             min_grasp_z=pl.min_grasp_z, standing_yaw_step=math.radians(pl.standing_yaw_step_deg),
-            score_step=pl.score_step, tray_size=cfg.sim.layout.pick_area_size,
+            score_step=pl.score_step, tray_size=cfg.layout.pick_area_size,
         )
 
     @property

@@ -284,7 +284,7 @@ class PerceptionWorker:
         """Pipe openings of the hole plate in the frame."""
         t0 = time.perf_counter()
         top_z = float(frame.extra.get("top_z", self.cfg.perception.hole_top_z))
-        inner = self.cfg.pellet.diameter + self.cfg.sim.hole_clearance
+        inner = self.cfg.pellet.diameter + self.cfg.layout.hole_clearance
         holes = detect_holes(frame.rgb, frame.cam, top_z, inner)
         ms = (time.perf_counter() - t0) * 1000
         circles = [(h.pixel[0], h.pixel[1], h.radius_px) for h in holes]

@@ -29,7 +29,7 @@ class Kinematics:
     def __init__(self, cfg: CellConfig) -> None:
         self.cfg = cfg
         self.client = p.connect(p.DIRECT)
-        bx, by = cfg.sim.layout.robot_base
+        bx, by = cfg.layout.robot_base
         self.body = load_robot_body(self.client, cfg, (bx, by))
         self.links = robot_links(self.client, self.body)
         self.lower = np.asarray(cfg.robot.min_position, dtype=float)

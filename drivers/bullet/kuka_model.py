@@ -186,8 +186,8 @@ def load_robot_body(client: int, cfg: CellConfig, base_xy: tuple[float, float]) 
 
 
 def load_kuka(client: int, cfg: CellConfig) -> RobotHandle:
-    """Load the robot into a world at `sim.layout.robot_base`, at home, gripper open, held."""
-    bx, by = cfg.sim.layout.robot_base
+    """Load the robot into a world at `layout.robot_base`, at home, gripper open, held."""
+    bx, by = cfg.layout.robot_base
     body = load_robot_body(client, cfg, (bx, by))
     links = robot_links(client, body)
     half = cfg.robot.gripper_max_width / 2

@@ -47,6 +47,31 @@ def test_bad_values_name_the_field(assignment: str, field: str) -> None:
     assert info.value.field == field
 
 
+@pytest.mark.parametrize(
+    ("assignment", "old", "new"),
+    [
+        ("sim.holes=8", "sim.holes", "layout.hole_count"),
+        ("sim.hole_pitch=0.05", "sim.hole_pitch", "layout.hole_pitch"),
+        ("sim.changeover_height=0.05", "sim.changeover_height", "layout.changeover_height"),
+        ("sim.layout.bin=[0.1,0.3]", "sim.layout.bin", "layout.bin"),
+        ("sim.layout.bogus=1", "sim.layout", "layout"),
+    ],
+)
+def test_moved_keys_name_old_and_new(assignment: str, old: str, new: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(sets=[assignment])
+    assert info.value.field == old
+    assert str(info.value) == f"{old}: moved to {new}"
+
+
+def test_layout_section() -> None:
+    cfg = load_config(sets=["layout.hole_count=8", "layout.bin=[0.1,0.3]"])
+    assert (cfg.layout.hole_count, cfg.layout.bin) == (8, [0.1, 0.3])
+    with pytest.raises(ConfigError, match="layout.hole_count") as info:
+        load_config(sets=["layout.holes=8"])  # the centre, not the count
+    assert info.value.field == "layout.holes"
+
+
 def test_bad_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such file"):
         load_config(tmp_path / "missing.toml")

@@ -75,7 +75,8 @@ def test_grid(tmp_path: Path, calibration: Path) -> None:
 
 def test_hole(tmp_path: Path, calibration: Path) -> None:
     # a plate of 8 pipes (two rows) for the 8 pellets
-    report, truth = run_cell(tmp_path, calibration, "hole", "sim.holes=8", "sim.hole_pitch=0.05")
+    report, truth = run_cell(tmp_path, calibration, "hole", "layout.hole_count=8",
+                             "layout.hole_pitch=0.05")
     pellets = truth["pellets"]
     assert [p["location"] for p in pellets] == ["hole"] * PELLETS, pellets
     slots = [p["slot"] for p in pellets]

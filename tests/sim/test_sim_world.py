@@ -96,8 +96,8 @@ def test_layout_stations_reachable_and_apart(cfg: CellConfig, empty_world: World
     assert len(lay["grid"]["slots"]) == cfg.placement.grid.rows * cfg.placement.grid.cols
     assert lay["grid"]["slot_size"] > cfg.pellet.diameter * (1 + cfg.sim.size_spread)
     holes = lay["holes"]
-    assert len(holes["holes"]) == cfg.sim.holes
-    assert math.isclose(holes["inner_diameter"], cfg.pellet.diameter + cfg.sim.hole_clearance)
+    assert len(holes["holes"]) == cfg.layout.hole_count
+    assert math.isclose(holes["inner_diameter"], cfg.pellet.diameter + cfg.layout.hole_clearance)
     board = lay["checkerboard"]
     T = np.array(board["T_world_board"])
     corners = np.array(board["corners"])

@@ -15,7 +15,7 @@ BIN_FLOOR_Z = 0.004  # m: top of the bin's floor (sim/stations.py)
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Starts holding the pellet upright at transit height; ends with the gripper open."""
-    x, y = cfg.sim.layout.bin
+    x, y = cfg.layout.bin
     z = BIN_FLOOR_Z + cfg.pellet.length - STANDING_GRIP_DOWN + 0.005  # foot 5 mm above the floor
 
     def lower(bb: Any) -> list[dict[str, Any]]:

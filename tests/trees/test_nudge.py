@@ -30,7 +30,7 @@ def test_each_nudge_pushes_one_pellet_towards_the_centre() -> None:
         off_line = abs(float(u[0] * d[1] - u[1] * d[0]))
         assert off_line < 0.006
         assert float(u @ target) / float(np.linalg.norm(target)) < -0.95
-        half = cfg.sim.layout.pick_area_size / 2
+        half = cfg.layout.pick_area_size / 2
         assert np.all(np.abs(start) < half) and np.all(np.abs(end) < half)
         assert plan["push_only"] and plan["case"] == "nudge"
 

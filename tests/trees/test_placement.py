@@ -78,7 +78,7 @@ def test_a_malformed_custom_spec_is_refused_by_the_config(cfg: CellConfig, spec:
 @pytest.fixture()
 def holes_worker(bus: Bus, cfg: CellConfig) -> Iterator[list[list[float]]]:
     """A perception/holes queryable answering two pipe openings of the hole plate."""
-    hx, hy = cfg.sim.layout.holes
+    hx, hy = cfg.layout.holes
     top = cfg.perception.hole_top_z
     found = [[hx + 0.03, hy, top], [hx - 0.03, hy, top]]
 
@@ -152,7 +152,7 @@ def test_hole_placement_uses_each_hole_once(
 def test_openings_off_the_plate_are_ignored(cfg: CellConfig) -> None:
     from trees.placement.hole import on_plate
 
-    hx, hy = cfg.sim.layout.holes
+    hx, hy = cfg.layout.holes
     assert on_plate(cfg, [hx + 0.09, hy + 0.01, 0.04])
     assert not on_plate(cfg, [hx + 0.13, hy, 0.04])  # beyond the last pipe's half pitch
     assert not on_plate(cfg, [hx, hy - 0.07, 0.04])  # a row that is not there

@@ -21,7 +21,7 @@ PATTERN = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1), (1, 0), (-1, 0), (0, 1), 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Move over the bin and let go."""
-    x, y = cfg.sim.layout.bin
+    x, y = cfg.layout.bin
     z = BIN_WALL_TOP + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:

@@ -27,8 +27,8 @@ POCKET_DEPTH = 0.008
 
 def slot_xy(cfg: CellConfig, index: int) -> tuple[float, float]:
     """Centre of slot `index` (row-major) of the grid tray."""
-    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, cfg.sim.grid_pitch
-    cx, cy = cfg.sim.layout.grid
+    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, cfg.layout.grid_pitch
+    cx, cy = cfg.layout.grid
     r, c = divmod(index, cols)
     return cx + (c - (cols - 1) / 2) * pitch, cy + (r - (rows - 1) / 2) * pitch
 

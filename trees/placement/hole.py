@@ -40,13 +40,13 @@ REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen 
 
 def _pipe_grid(cfg: CellConfig) -> tuple[int, int, float]:
     """Columns, rows and pitch of the plate's pipes in the layout."""
-    cols = min(cfg.sim.holes, cfg.sim.hole_cols)
-    return cols, math.ceil(cfg.sim.holes / cfg.sim.hole_cols), cfg.sim.hole_pitch
+    cols = min(cfg.layout.hole_count, cfg.layout.hole_cols)
+    return cols, math.ceil(cfg.layout.hole_count / cfg.layout.hole_cols), cfg.layout.hole_pitch
 
 
 def on_plate(cfg: CellConfig, position: list[float]) -> bool:
     """A detected opening within the hole plate's pipe grid (plus half a pitch around it)."""
-    hx, hy = cfg.sim.layout.holes
+    hx, hy = cfg.layout.holes
     cols, rows, pitch = _pipe_grid(cfg)
     return (abs(position[0] - hx) <= cols * pitch / 2
             and abs(position[1] - hy) <= rows * pitch / 2)
@@ -54,16 +54,16 @@ def on_plate(cfg: CellConfig, position: list[float]) -> bool:
 
 def plate_pipes(cfg: CellConfig) -> list[list[float]]:
     """Where the layout puts the pipe openings (row by row, as the station is built)."""
-    hx, hy = cfg.sim.layout.holes
+    hx, hy = cfg.layout.holes
     cols, rows, pitch = _pipe_grid(cfg)
     top = cfg.perception.hole_top_z
     return [[hx + (c - (cols - 1) / 2) * pitch, hy + (r - (rows - 1) / 2) * pitch, top]
-            for r in range(rows) for c in range(cols)][: cfg.sim.holes]
+            for r in range(rows) for c in range(cols)][: cfg.layout.hole_count]
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Capture the plate, choose a free hole, lower the pellet into it and let go."""
-    hx, hy = cfg.sim.layout.holes
+    hx, hy = cfg.layout.holes
     L = cfg.pellet.length
 
     def look(bb: Any) -> list[dict[str, Any]]:
@@ -155,7 +155,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                     ],
                 ),
                 code="no_holes",
-                attempts=cfg.sim.holes + 1,
+                attempts=cfg.layout.hole_count + 1,
             ),
             Moves("Insert", insert, reads=("/place/hole",)),
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
