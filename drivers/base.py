@@ -1,4 +1,4 @@
-"""Small device interfaces that a simulated or a real robot and camera both implement."""
+"""The device interface that a simulated or a real robot arm with its gripper implements."""
 
 from __future__ import annotations
 
@@ -89,11 +89,3 @@ class Robot(Device):
     @abstractmethod
     def release_estop(self) -> None:
         """Accept motions again."""
-
-
-class Camera(Device):
-    """A wrist camera: an image and the flange pose (from forward kinematics) it was taken at."""
-
-    @abstractmethod
-    def capture(self) -> tuple[np.ndarray, np.ndarray]:
-        """(rgb HxWx3 uint8, T_world_flange 4x4) of one frame."""

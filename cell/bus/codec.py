@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
 
 import numpy as np
@@ -62,12 +61,3 @@ def decode_object(data: bytes | bytearray | None) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise BusError("malformed", f"expected a JSON object, got {type(obj).__name__}")
     return obj
-
-
-def finite(values: Any) -> bool:
-    """True if every number in a (nested) list is finite."""
-    if isinstance(values, int | float):
-        return math.isfinite(values)
-    if isinstance(values, list | tuple):
-        return all(finite(v) for v in values)
-    return True

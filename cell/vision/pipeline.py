@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -99,9 +98,3 @@ def detect_frame(
     result = segment_frame(rgb, cam, spec, segmentation)
     result.pellets = pose_regions(rgb, result, cam, spec, isolated, model, cluster)
     return result
-
-
-def yaw_error_deg(a: float, b: float) -> float:
-    """Axis-angle difference modulo π, in degrees."""
-    d = abs(a - b) % math.pi
-    return math.degrees(min(d, math.pi - d))

@@ -419,8 +419,3 @@ def _parse_pose(pose: Sequence[float] | np.ndarray) -> np.ndarray:
     if np.linalg.norm(a[3:]) < 1e-6:
         raise MotionError("invalid", "pose quaternion has zero norm")
     return pose_to_matrix(a)
-
-
-def _wrap(a: float) -> float:
-    """An angle wrapped into (-π, π]."""
-    return (a + math.pi) % (2 * math.pi) - math.pi
