@@ -150,6 +150,17 @@ def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
 
 
+Command = Callable[[argparse.Namespace, CellConfig], int]
+
+
+def _command(sub: Any, name: str, func: Command, help: str) -> argparse.ArgumentParser:
+    """One subcommand: its parser with the common flags, run by `func`."""
+    p: argparse.ArgumentParser = sub.add_parser(name, help=help)
+    _common(p)
+    p.set_defaults(func=func)
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command."""
     parser = argparse.ArgumentParser(
@@ -158,50 +169,47 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run the whole cell: sim, perception, controller (the main job)")
-    _common(p)
+    p = _command(sub, "run", cmd_run,
+                 "run the whole cell: sim, perception, controller (the main job)")
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
     p.add_argument("--logs", metavar="DIR", help="children's logs (default: a temp dir)")
     p.add_argument("--truth", metavar="FILE", help="sim only: save sim/truth at the end")
-    p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("control", help="run the cell controller (behaviour tree) on the bus")
-    _common(p)
+    p = _command(sub, "control", cmd_control, "run the cell controller (behaviour tree) on the bus")
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
-    p.set_defaults(func=cmd_control)
 
-    p = sub.add_parser("tree", help="print the configured behaviour tree")
-    _common(p)
+    p = _command(sub, "tree", cmd_tree, "print the configured behaviour tree")
     p.add_argument("--render", action="store_true", help="also print it as graphviz dot")
-    p.set_defaults(func=cmd_tree)
 
-    p = sub.add_parser("sim", help="start the simulated cell and its KUKA driver peer")
-    _common(p)
+    p = _command(sub, "sim", cmd_sim, "start the simulated cell and its KUKA driver peer")
     p.add_argument("--seed", type=int, help="scene seed (sim.seed)")
     p.add_argument("--pellets", type=int, help="number of pellets (sim.pellets)")
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
-    p.set_defaults(func=cmd_sim)
 
-    p = sub.add_parser("perception", help="run a perception worker (segment, pose, holes)")
-    _common(p)
+    p = _command(sub, "perception", cmd_perception,
+                 "run a perception worker (segment, pose, holes)")
     p.add_argument("--name", default="0", help="worker name (liveliness: perception/NAME)")
-    p.set_defaults(func=cmd_perception)
 
-    p = sub.add_parser("calibrate", help="calibrate the wrist camera (Zhang + hand-eye)")
-    _common(p)
+    p = _command(sub, "calibrate", cmd_calibrate, "calibrate the wrist camera (Zhang + hand-eye)")
     p.add_argument("--out", help="where to write the calibration JSON")
     p.add_argument("--views", type=int, default=30, help="checkerboard views to use")
-    p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("train", help="train the PCA+SVR orientation model from sim crops")
-    _common(p)
+    p = _command(sub, "train", cmd_train, "train the PCA+SVR orientation model from sim crops")
     p.add_argument("--out", help="model file (.npz); default: the packaged model")
     p.add_argument("--crops", type=int, default=1500, help="training crops")
     p.add_argument("--seed", type=int, default=0, help="data set seed")
-    p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("bench", help="run a benchmark and print its figures")
-    _common(p)
+    _bench_flags(_command(sub, "bench", cmd_bench, "run a benchmark and print its figures"))
+
+    p = _command(sub, "monitor", cmd_monitor, "live view of the cell from its bus (read-only)")
+    p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
+    p.add_argument("--raw", action="store_true", help="one line per sample, no live view")
+    return parser
+
+
+def _bench_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of `cell bench`."""
     p.add_argument("suite", nargs="?", default="cell", choices=["cell", "sim", "perception"],
                    help="what to measure: cell (the whole cell end to end, the default), "
                         "sim (physics, render) or perception (static frames)")
@@ -220,15 +228,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baselines", action="store_true",
                    help="cell: skip the perception baselines")
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
-    p.set_defaults(func=cmd_bench)
-
-    p = sub.add_parser("monitor", help="live view of the cell from its bus (read-only)")
-    _common(p)
-    p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
-    p.add_argument("--raw", action="store_true", help="one line per sample, no live view")
-    p.set_defaults(func=cmd_monitor)
-    return parser
 
 
 def _sets_from_flags(args: argparse.Namespace) -> list[str]:
@@ -259,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as exc:
             print(f"cell: invalid configuration: {exc}", file=sys.stderr)
             return EXIT_CONFIG
-    func: Callable[[argparse.Namespace, CellConfig], int] = args.func
+    func: Command = args.func
     return func(args, cfg)
 
 
