@@ -1,4 +1,4 @@
-"""Open Zenoh sessions from the `bus` config section."""
+"""Open Zenoh sessions from the `bus` config section, and follow who is alive on them."""
 
 from __future__ import annotations
 
@@ -38,3 +38,14 @@ def open_session(bus: BusSection, *, listen: bool = False) -> zenoh.Session:
     conf = zenoh_config(bus, listen=listen)
     logger.debug("opening zenoh session (listen=%s)", listen)
     return zenoh.open(conf)
+
+
+def track_alive(alive: set[str], sample: zenoh.Sample, prefix: str) -> tuple[str, bool]:
+    """Add or drop the component a liveliness sample under `prefix` names: (name, present)."""
+    name = str(sample.key_expr)[len(prefix) :]
+    present = sample.kind == zenoh.SampleKind.PUT
+    if present:
+        alive.add(name)
+    else:
+        alive.discard(name)
+    return name, present

@@ -16,7 +16,7 @@ from rich.table import Table
 from rich.text import Text
 
 from cell.bus import keys
-from cell.bus.session import open_session
+from cell.bus.session import open_session, track_alive
 from cell.config import CellConfig
 
 MAX_TEXT = 300
@@ -72,12 +72,8 @@ class View:
 
     def on_alive(self, sample: zenoh.Sample, prefix: str) -> None:
         """Track liveliness tokens."""
-        name = str(sample.key_expr)[len(prefix) :]
         with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
+            track_alive(self.alive, sample, prefix)
 
     def render(self) -> Group:
         """The screen."""
