@@ -45,20 +45,10 @@ class CameraModel:
         return self.T_world_camera[:3, :3].T
 
     @cached_property
-    def _R_cw_T(self) -> np.ndarray:
-        return self.T_camera_world[:3, :3].T
-
-    @cached_property
-    def _t_cw(self) -> np.ndarray:
-        return self.T_camera_world[:3, 3]
-
-    @cached_property
-    def _f_T(self) -> np.ndarray:
-        return self.K[:2, :2].T
-
-    @cached_property
-    def _c(self) -> np.ndarray:
-        return self.K[:2, 2]
+    def _projection(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """R_cw^T, t_cw, f^T and c: an undistorted projection is two matrix products."""
+        T_cw = self.T_camera_world
+        return T_cw[:3, :3].T, T_cw[:3, 3], self.K[:2, :2].T, self.K[:2, 2]
 
     def _normalised(self, pixels: np.ndarray) -> np.ndarray:
         """Undistorted homogeneous image coordinates (N, 3), last column 1, of pixels (N, 2)."""
@@ -96,9 +86,10 @@ class CameraModel:
         """Pixels (N, 2) of world points (N, 3)."""
         pts = np.atleast_2d(np.asarray(points, np.float64))
         if not self._distorted:
-            pc = pts @ self._R_cw_T + self._t_cw
+            R_cw_T, t_cw, f_T, c = self._projection
+            pc = pts @ R_cw_T + t_cw
             uv = pc[:, :2] / pc[:, 2:3]
-            return uv @ self._f_T + self._c
+            return uv @ f_T + c
         T_cw = self.T_camera_world
         rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
         px, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T_cw[:3, 3], self.K, self.dist)
