@@ -1,1 +1,8 @@
-"""Robot and camera interfaces, the PyBullet KUKA driver and Ruckig motion."""
+"""Robot drivers: the core (`base`, `errors`, `motion`, `transforms`) and `drivers.bullet`.
+
+The core is what any robot implements and uses: the `Robot` device interface, motion
+errors, Ruckig trajectories, pose math. It knows no simulator: it may import
+`cell.geometry`, `cell.bus`, `cell.stations`, `cell.config`, Ruckig, SciPy; never `sim`,
+PyBullet, `drivers.bullet`, the algorithms or anything above them. A new core module is
+added to the `driver-core` and `layers` contracts in pyproject.toml (a test checks).
+"""

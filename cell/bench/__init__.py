@@ -6,6 +6,12 @@ listens on the run's bus (`cell.bench.runner`) and scores it against `sim/truth`
 (`cell.bench.metrics`). The perception baselines (Otsu against reflectance ratios; SVD,
 PCA+SVR and the occlusion heuristic; the database approach of the paper's reference [10])
 are measured in the same invocation on seeded static frames of the same sim.
+
+Also here: the perception, sim and training benchmarks, the overlay demo, and
+`cell.bench.truth`, the one place a process reads `sim/truth` (`cell run --truth` too).
+May import every layer below the command line: the sim and `sim.truth`, the processes
+(`trees`, `cell.workers`, `drivers.bullet`), the algorithms, the bus and the config.
+Nothing below imports the bench; only `cell.cli` does.
 """
 
 from __future__ import annotations

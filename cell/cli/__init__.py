@@ -1,4 +1,10 @@
-"""`cell`: the one console script of monopick (sim, bench, monitor, ...)."""
+"""`cell`: the one console script of monopick (sim, bench, monitor, ...).
+
+The top of the stack: the commands, the launcher (`cell run`), the monitor and the camera
+calibration command live here, and may import every other layer, each command lazily
+(inside its function, so `cell monitor` loads no simulator). Nothing imports `cell.cli`;
+other processes start it as `python -m cell.cli`.
+"""
 
 from __future__ import annotations
 

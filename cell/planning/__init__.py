@@ -1,6 +1,9 @@
 """Pick planning: Algorithm 3's sections, cases and paths, and the next-pick policy.
 
 Pure functions: detections in (bus JSON or `Obs`), plans out; no I/O, no processes.
+May import `cell.geometry`, `cell.bus` (the messages a plan is), `cell.stations`,
+`cell.config`. Never the sim or PyBullet, `cell.vision`, the drivers, the controller, the
+workers or the benchmarks.
 """
 
 from cell.planning.algorithm3 import PUSHING_CASES, Case, Path, classify, plan_path

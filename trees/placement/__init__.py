@@ -3,6 +3,9 @@
 A placement factory is `create(cfg: CellConfig) -> py_trees.behaviour.Behaviour`. It starts
 with the pellet held upright at transit height and must end with the gripper open and
 empty. Name your own with `placement.custom = "package.module:create"`.
+
+Part of the controller (`trees`), under the same rules: the station layout comes from
+`cell.stations`, never from the sim.
 """
 
 from __future__ import annotations
