@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
+from cell.bus.messages import Grasp
 from cell.config import CellConfig
 
 
@@ -37,8 +40,7 @@ def tool_down(x: float, y: float, z: float, yaw: float) -> list[float]:
     The fingers close along the TCP's y axis, so a lying pellet whose axis has this yaw
     is grasped across its diameter.
     """
-    half = yaw / 2
-    return [x, y, z, math.cos(half), math.sin(half), 0.0, 0.0]
+    return Grasp.down(x, y, z, yaw).pose()
 
 
 def fold_yaw(yaw: float, reference: float = 0.0) -> float:
@@ -89,3 +91,24 @@ def view_tcp(cfg: CellConfig, x: float, y: float, height: float | None = None) -
     """TCP pose [7] of a straight-down view centred on (x, y)."""
     h = cfg.camera.capture_height if height is None else height
     return pose7(tcp_for_camera(cfg, camera_down(cfg, x, y, h)))
+
+
+def match_gated(
+    a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], gate: float
+) -> list[tuple[int, int]]:
+    """Pairs (i, j) of points of `a` and `b` (xy, metres) that are one and the same.
+
+    The most pairs closer than `gate`, and of those the assignment with the least
+    summed distance (Hungarian); each point is in at most one pair. The gate is the caller's fact
+    (how far the same thing may move between two looks, or a detection may lie from the
+    truth).
+    """
+    if not len(a) or not len(b):
+        return []
+    A = np.asarray(a, dtype=float)[:, :2]
+    B = np.asarray(b, dtype=float)[:, :2]
+    D = np.linalg.norm(A[:, None, :] - B[None, :, :], axis=2)
+    # pairs beyond the gate cost more than any set of pairs within it: a far pair never
+    # takes a point from a near one
+    rows, cols = linear_sum_assignment(np.where(gate >= D, D, gate * (len(a) + len(b) + 1)))
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if D[i, j] <= gate]

@@ -5,15 +5,17 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import py_trees
 import zenoh
-from py_trees.common import Access, Status
+from py_trees.common import Status
 
 from cell.bus import keys
-from cell.bus.codec import decode, encode
+from cell.bus.client import unpack
+from cell.bus.codec import BusError, decode, encode
 from cell.config import CellConfig
+from trees import board
 
 logger = logging.getLogger(__name__)
 
@@ -42,14 +44,28 @@ class Reply:
     body: dict[str, Any] | None = field(default=None)
 
 
+class Events(Protocol):
+    """Publishes one event on `events` (the controller's `emit`)."""
+
+    def __call__(self, kind: str, **fields: Any) -> None: ...
+
+
+class Timing(Protocol):
+    """Takes the timings of the run's metrics (the controller's run report)."""
+
+    def on_motion(self, duration: float, min_duration: float) -> None: ...
+
+    def on_perception(self, ms: float) -> None: ...
+
+
 @dataclass
 class Context:
-    """What every behaviour's setup() receives: the session and the config."""
+    """What every behaviour's setup() receives: the session, the config, the event sink."""
 
     session: zenoh.Session
     cfg: CellConfig
-    events: Any = None  # callable(kind, **fields) publishing on `events`
-    tracker: Any = None  # trees.tracker.Tracker: pellet tracks across captures
+    events: Events | None = None
+    timing: Timing | None = None
 
     def key(self, suffix: str) -> str:
         """Full key of a suffix."""
@@ -59,6 +75,19 @@ class Context:
         """Publish an event (no-op without a publisher)."""
         if self.events is not None:
             self.events(kind, **fields)
+
+
+def record_failure(
+    bb: py_trees.blackboard.Client, ctx: Context | None, stage: str, code: str, message: str
+) -> None:
+    """The one way a stage fails: the error on the blackboard, an `error` event, a log line.
+
+    `bb` must have write access to `board.ERROR`.
+    """
+    board.ERROR.write(bb, board.StageError(stage, code, message))
+    logger.warning("%s failed: %s: %s", stage, code, message)
+    if ctx is not None:
+        ctx.emit("error", stage=stage, code=code, message=message)
 
 
 class Failure(Exception):  # noqa: N818 (a stage failure, not a programming error)
@@ -81,10 +110,8 @@ class BusAction(py_trees.behaviour.Behaviour):
     def __init__(self, name: str) -> None:
         super().__init__(name)
         self.ctx: Context | None = None
-        self.errors = self.attach_blackboard_client(name=f"{name}/errors", namespace="errors")
-        self.errors.register_key("code", access=Access.WRITE)
-        self.errors.register_key("message", access=Access.WRITE)
-        self.errors.register_key("stage", access=Access.WRITE)
+        self.errors = self.attach_blackboard_client(name=f"{name}/errors")
+        board.register(self.errors, writes=(board.ERROR,))
         self._pending: Any = None
         self._deadline = 0.0
         self._request: Request | None = None
@@ -125,12 +152,11 @@ class BusAction(py_trees.behaviour.Behaviour):
             if time.monotonic() > self._deadline:
                 return self._fail(Failure("timeout", f"{self._request_key()} timed out"))
             return Status.RUNNING
-        if reply.ok is None:
-            err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
-            code = "timeout" if "Timeout" in err else "reply_error"
-            return self._fail(Failure(code, f"{self._request_key()}: {err}"))
-        att = reply.ok.attachment
-        rep = Reply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
+        try:
+            raw = unpack(reply, self._request_key())
+        except BusError as exc:
+            return self._fail(Failure(exc.code, exc.message))
+        rep = Reply(raw.payload, raw.attachment)
         rep.body = _json_object(rep.payload)
         if rep.body is not None and rep.body.get("ok") is False:
             err = rep.body.get("error") or {}
@@ -180,13 +206,8 @@ class BusAction(py_trees.behaviour.Behaviour):
     def _fail(self, exc: Failure) -> Status:
         self._pending = None
         self._outcome = Status.FAILURE
-        self.errors.code = exc.code
-        self.errors.message = exc.message
-        self.errors.stage = self.name
         self.feedback_message = f"failed: {exc.code}: {exc.message}"
-        logger.warning("%s failed: %s: %s", self.name, exc.code, exc.message)
-        if self.ctx is not None:
-            self.ctx.emit("error", stage=self.name, code=exc.code, message=exc.message)
+        record_failure(self.errors, self.ctx, self.name, exc.code, exc.message)
         return Status.FAILURE
 
 

@@ -22,8 +22,11 @@ import numpy as np
 import py_trees
 from scipy.spatial.transform import Rotation
 
+from cell.bus.messages import Grasp, HeldPellet
 from cell.config import CellConfig
 from cell.geometry import view_tcp
+from cell.stations import Stations
+from trees import board
 from trees.common import (
     APPROACH_DZ,
     DESCENT_SPEED,
@@ -34,65 +37,66 @@ from trees.common import (
     Emit,
     base_yaw,
     down,
-    get,
+    move,
     release_width,
     view,
 )
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Pose, Segment
+from trees.perceive import Capture, Detect
 
 RETREAT = 0.075  # m back along the tool axis after release
 PLACE_GAP = 0.002  # m above the pedestal when the pellet is let go
 ATTEMPTS = 3
+PEDESTAL_GATE = 0.07  # m: a pellet seen this near the pedestal centre is the one set down
 
 
 LAY_DOWN_ABOVE = math.radians(10.0)  # held inclinations above this are laid flat first
 
 
-def lays_down(held: dict[str, Any]) -> bool:
+def lays_down(held: HeldPellet) -> bool:
     """A slant pellet is laid flat on the pedestal before it is stood up."""
-    return float(held.get("incl", 0.0)) > LAY_DOWN_ABOVE
+    return held.inclination > LAY_DOWN_ABOVE
 
 
-def place_orientation(held: dict[str, Any], transport_yaw: float) -> np.ndarray:
+def place_orientation(held: HeldPellet, transport_yaw: float) -> np.ndarray:
     """TCP rotation at the pedestal: a quarter turn stands a lying pellet up; none lays one."""
-    phi = 0.0 if lays_down(held) else float(held.get("sign", 1.0)) * math.pi / 2
+    phi = 0.0 if lays_down(held) else held.sign * math.pi / 2
     R_down = Rotation.from_euler("z", transport_yaw) * Rotation.from_euler("x", math.pi)
     return (R_down * Rotation.from_euler("y", phi)).as_matrix()
 
 
-def place_point(cfg: CellConfig, held: dict[str, Any]) -> np.ndarray:
+def _pedestal(cfg: CellConfig) -> tuple[tuple[float, float], float]:
+    """Centre and top z of the change-over pedestal."""
+    ped = Stations.from_config(cfg).pedestal
+    return ped.centre, ped.top_z
+
+
+def place_point(cfg: CellConfig, held: HeldPellet) -> np.ndarray:
     """Where the TCP lets go: the pellet's lower end (or side) just above the pedestal."""
-    cx, cy = cfg.layout.changeover
-    top = cfg.layout.changeover_height
+    (cx, cy), top = _pedestal(cfg)
     L, d = cfg.pellet.length, cfg.pellet.diameter
     if lays_down(held):
-        incl = float(held["incl"])
+        incl = held.inclination
         return np.array([cx, cy, top + L / 2 * math.sin(incl) + d / 2 * math.cos(incl) + PLACE_GAP])
     return np.array([cx, cy, top + L / 2 + PLACE_GAP])
 
 
-def _transport_yaw(cfg: CellConfig, held: dict[str, Any]) -> float:
+def _transport_yaw(cfg: CellConfig, held: HeldPellet) -> float:
     """TCP yaw while carrying, so the tool ends up pointing along `changeover_tool_yaw_deg`."""
     return math.radians(cfg.tree.changeover_tool_yaw_deg)
 
 
-def _pose(p: np.ndarray, R: np.ndarray, linear: bool = False, speed: float = 1.0) -> dict[str, Any]:
-    body: dict[str, Any] = {"pose": [*p.tolist(), *Rotation.from_matrix(R).as_quat().tolist()]}
-    if linear:
-        body["linear"] = True
-    if speed < 1.0:
-        body["speed"] = speed
-    return body
+def _pose(p: np.ndarray, R: np.ndarray, speed: float = 1.0) -> dict[str, Any]:
+    """A robot/move body to a TCP at `p` turned `R`."""
+    return move([*p.tolist(), *Rotation.from_matrix(R).as_quat().tolist()], speed=speed)
 
 
 def make_targets(cfg: CellConfig) -> dict[str, Any]:
     """The target functions of the change-over moves, closed over the config."""
-    cx, cy = cfg.layout.changeover
-    top = cfg.layout.changeover_height
+    (cx, cy), top = _pedestal(cfg)
 
     def to_pedestal(bb: Any) -> list[dict[str, Any]]:
-        held = bb.get("/plan/held")
+        held = board.HELD.read(bb)
         yaw = _transport_yaw(cfg, held)
         R = place_orientation(held, yaw)
         tool = R[:, 2]
@@ -105,7 +109,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         ]
 
     def retreat(bb: Any) -> list[dict[str, Any]]:
-        held = bb.get("/plan/held")
+        held = board.HELD.read(bb)
         yaw = _transport_yaw(cfg, held)
         R = place_orientation(held, yaw)
         place = place_point(cfg, held)
@@ -118,25 +122,15 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
 
     def regrasp(bb: Any) -> list[dict[str, Any]]:
-        g = bb.get("/plan/regrasp")
-        free = bool(g.get("upright"))
+        g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
         return [
-            down(g["x"], g["y"], g["z"] + APPROACH_DZ, g["yaw"], free_yaw=free),
-            down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED, free_yaw=free),
+            move(g.pose(z=g.z + APPROACH_DZ), free_yaw=free),
+            move(g.pose(), linear=True, speed=DESCENT_SPEED, free_yaw=free),
         ]
 
     def lift(bb: Any) -> list[dict[str, Any]]:
-        g = bb.get("/plan/regrasp")
-        return [
-            down(
-                g["x"],
-                g["y"],
-                max(SAFE_Z, top + 0.12),
-                g["yaw"],
-                linear=True,
-                free_yaw=bool(g.get("upright")),
-            )
-        ]
+        g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
+        return [move(g.pose(z=max(SAFE_Z, top + 0.12)), linear=True, free_yaw=free)]
 
     return {
         "to_pedestal": to_pedestal,
@@ -150,7 +144,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
 
 def quarter_turn(bb: Any) -> list[dict[str, Any]]:
     """The TCP where it is, turned 90° about the tool axis (to centre an upright pellet)."""
-    tcp = bb.get("/robot/state")["tcp"]
+    tcp = board.ROBOT_STATE.read(bb)["tcp"]
     R = Rotation.from_quat(tcp[3:7]) * Rotation.from_euler("z", math.pi / 2)
     # a straight-line move: the TCP stays put (a joint move may dip it on the way)
     return [{"pose": [*tcp[:3], *R.as_quat().tolist()], "linear": True, "speed": DESCENT_SPEED}]
@@ -169,8 +163,8 @@ def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             Condition(
                 "Lying",
-                lambda bb: not get(bb, "/plan/regrasp", {}).get("upright"),
-                reads=("/plan/regrasp",),
+                lambda bb: not board.HELD.read(bb).upright,
+                reads=(board.HELD,),
             ),
             py_trees.composites.Sequence(
                 "Centre",
@@ -187,43 +181,37 @@ def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
 
 def decide_regrasp(cfg: CellConfig) -> Any:
     """From the pedestal detections: grip upright (standing) or as it lies (lying)."""
-    cx, cy = cfg.layout.changeover
-    top = cfg.layout.changeover_height
+    (cx, cy), top = _pedestal(cfg)
     L, d = cfg.pellet.length, cfg.pellet.diameter
 
     def fn(bb: Any) -> str | None:
         dets = [
             p
-            for p in get(bb, "/perception/detections", [])
-            if np.hypot(p["position"][0] - cx, p["position"][1] - cy) < 0.07
+            for p in board.DETECTIONS.get(bb, [])
+            if np.hypot(p.position[0] - cx, p.position[1] - cy) < PEDESTAL_GATE
         ]
         if not dets:
             return "changeover_lost: no pellet seen on the change-over pedestal"
-        p = min(dets, key=lambda q: np.hypot(q["position"][0] - cx, q["position"][1] - cy))
-        x, y = p["position"][:2]
-        if p["state"] == "standing":
-            yaw = base_yaw(cfg, cx, cy)
-            bb.set(
-                "/plan/regrasp",
-                {"x": x, "y": y, "z": top + L - STANDING_GRIP_DOWN, "yaw": yaw, "upright": True},
-            )
-            bb.set("/plan/held", {"upright": True, "incl": math.pi / 2, "sign": 1.0})
+        p = min(dets, key=lambda q: np.hypot(q.position[0] - cx, q.position[1] - cy))
+        x, y = p.position[:2]
+        if p.state == "standing":
+            grasp = Grasp.down(x, y, top + L - STANDING_GRIP_DOWN, base_yaw(cfg, cx, cy))
+            held = HeldPellet(upright=True, inclination=math.pi / 2)
         else:
-            yaw = float(p["yaw"] or 0.0)
-            bb.set(
-                "/plan/regrasp", {"x": x, "y": y, "z": top + d / 2, "yaw": yaw, "upright": False}
-            )
-            bb.set("/plan/held", {"upright": False, "incl": 0.0, "sign": 1.0})
+            grasp = Grasp.down(x, y, top + d / 2, p.yaw or 0.0)
+            held = HeldPellet(upright=False)
+        board.REGRASP.write(bb, grasp)
+        board.HELD.write(bb, held)
         return None
 
     return fn
 
 
 def _upright(bb: Any) -> str | None:
-    held = get(bb, "/plan/held", {})
+    held = board.HELD.read(bb)
     return (
         None
-        if held.get("upright")
+        if held.upright
         else "changeover_lying: the pellet lay down on the pedestal; trying again"
     )
 
@@ -232,28 +220,28 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """ChangeOver: skipped for pellets already held upright."""
     t = make_targets(cfg)
     force = cfg.robot.gripper_default_force
+    top = Stations.from_config(cfg).pedestal.top_z
     attempt = py_trees.composites.Sequence(
         "ChangeOverAttempt",
         memory=True,
         children=[
-            Moves("ToPedestal", t["to_pedestal"], reads=("/plan/held",)),
+            Moves("ToPedestal", t["to_pedestal"], reads=(board.HELD,)),
             Gripper("Release", "open", width=release_width(cfg)),
-            Moves("Retreat", t["retreat"], reads=("/plan/held",)),
+            Moves("Retreat", t["retreat"], reads=(board.HELD,)),
             Moves("LookAtPedestal", t["look"]),
             Capture("CapturePedestal", view="changeover"),
-            Segment("SegmentPedestal", plane_z=cfg.layout.changeover_height),
-            Pose("PosePedestal", plane_z=cfg.layout.changeover_height),
+            Detect("DetectPedestal", plane_z=top),
             Compute(
                 "DecideRegrasp",
                 decide_regrasp(cfg),
-                reads=("/perception/detections",),
-                writes=("/plan/regrasp", "/plan/held"),
+                reads=(board.DETECTIONS,),
+                writes=(board.REGRASP, board.HELD),
             ),
-            Moves("Regrasp", t["regrasp"], reads=("/plan/regrasp",)),
+            Moves("Regrasp", t["regrasp"], reads=(board.REGRASP, board.HELD)),
             Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
             centre_upright(cfg),
-            Moves("LiftFromPedestal", t["lift"], reads=("/plan/regrasp",)),
-            Compute("HeldUpright", _upright, reads=("/plan/held",)),
+            Moves("LiftFromPedestal", t["lift"], reads=(board.REGRASP, board.HELD)),
+            Compute("HeldUpright", _upright, reads=(board.HELD,)),
             Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),
         ],
     )
@@ -263,8 +251,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             Condition(
                 "AlreadyUpright",
-                lambda bb: bool(get(bb, "/plan/held", {}).get("upright")),
-                reads=("/plan/held",),
+                lambda bb: board.HELD.read(bb).upright,
+                reads=(board.HELD,),
             ),
             py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
         ],

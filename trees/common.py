@@ -7,10 +7,14 @@ from collections.abc import Callable
 from typing import Any
 
 import py_trees
-from py_trees.common import Access, Status
+from py_trees.blackboard import Client
+from py_trees.common import Status
 
 from cell.config import CellConfig
 from cell.geometry import tool_down
+from trees import board
+from trees.board import KeyLike
+from trees.bus_action import Context, record_failure
 
 SAFE_Z = 0.16  # m: TCP height for transit over the cell
 APPROACH_DZ = 0.06  # m: above a grasp or place pose before the straight-line descent
@@ -37,6 +41,24 @@ def base_yaw(cfg: CellConfig, x: float, y: float) -> float:
     return math.atan2(y - by, x - bx)
 
 
+def move(
+    pose: list[float], linear: bool = False, speed: float = 1.0, free_yaw: bool = False
+) -> dict[str, Any]:
+    """A robot/move body to a TCP pose [x, y, z, qx, qy, qz, qw].
+
+    `free_yaw` lets the driver turn the tool about its axis to reach (an upright pellet
+    does not care; a camera view does).
+    """
+    body: dict[str, Any] = {"pose": list(pose)}
+    if linear:
+        body["linear"] = True
+    if speed < 1.0:
+        body["speed"] = speed
+    if free_yaw:
+        body["free_yaw"] = True
+    return body
+
+
 def down(
     x: float,
     y: float,
@@ -46,19 +68,8 @@ def down(
     speed: float = 1.0,
     free_yaw: bool = False,
 ) -> dict[str, Any]:
-    """A robot/move body: the TCP straight down at (x, y, z) with a yaw.
-
-    `free_yaw` lets the driver turn the tool about its axis to reach (an upright pellet,
-    or a camera view, does not care).
-    """
-    body: dict[str, Any] = {"pose": tool_down(x, y, z, yaw)}
-    if linear:
-        body["linear"] = True
-    if speed < 1.0:
-        body["speed"] = speed
-    if free_yaw:
-        body["free_yaw"] = True
-    return body
+    """A robot/move body: the TCP straight down at (x, y, z) with a yaw."""
+    return move(tool_down(x, y, z, yaw), linear, speed, free_yaw)
 
 
 def view(pose: list[float]) -> dict[str, Any]:
@@ -70,25 +81,31 @@ def view(pose: list[float]) -> dict[str, Any]:
     return {"pose": pose}
 
 
+def _client(
+    node: py_trees.behaviour.Behaviour, reads: tuple[KeyLike, ...], writes: tuple[KeyLike, ...]
+) -> Client:
+    bb = node.attach_blackboard_client(name=node.name)
+    board.register(bb, reads, writes)
+    return bb
+
+
 class Compute(py_trees.behaviour.Behaviour):
-    """A pure step on the blackboard (no bus): `fn(bb)` returns None, or an error message."""
+    """A pure step on the blackboard (no bus): `fn(bb)` returns None, or "code: message".
+
+    A returned error fails the stage through `record_failure` (blackboard and event).
+    """
 
     def __init__(
         self,
         name: str,
-        fn: Callable[[Any], str | None],
-        reads: tuple[str, ...] = (),
-        writes: tuple[str, ...] = (),
+        fn: Callable[[Client], str | None],
+        reads: tuple[KeyLike, ...] = (),
+        writes: tuple[KeyLike, ...] = (),
     ) -> None:
         super().__init__(name)
         self.fn = fn
-        self.bb = self.attach_blackboard_client(name=name)
-        for key in reads:
-            if key not in writes:
-                self.bb.register_key(key, access=Access.READ)
-        for key in (*writes, "/errors/code", "/errors/message", "/errors/stage"):
-            self.bb.register_key(key, access=Access.WRITE)
-        self.ctx: Any = None
+        self.bb = _client(self, reads, (*writes, board.ERROR))
+        self.ctx: Context | None = None
 
     def setup(self, **kwargs: Any) -> None:
         """Keep the context for events."""
@@ -101,24 +118,20 @@ class Compute(py_trees.behaviour.Behaviour):
             self.feedback_message = "done"
             return Status.SUCCESS
         code, _, message = error.partition(": ")
-        self.bb.set("/errors/code", code)
-        self.bb.set("/errors/message", message)
-        self.bb.set("/errors/stage", self.name)
         self.feedback_message = error
-        if self.ctx is not None:
-            self.ctx.emit("error", stage=self.name, code=code, message=message)
+        record_failure(self.bb, self.ctx, self.name, code, message)
         return Status.FAILURE
 
 
 class Condition(py_trees.behaviour.Behaviour):
     """SUCCESS if `test(bb)` holds, else FAILURE (a branch choice, not an error)."""
 
-    def __init__(self, name: str, test: Callable[[Any], bool], reads: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, name: str, test: Callable[[Client], bool], reads: tuple[KeyLike, ...] = ()
+    ) -> None:
         super().__init__(name)
         self.test = test
-        self.bb = self.attach_blackboard_client(name=name)
-        for key in reads:
-            self.bb.register_key(key, access=Access.READ)
+        self.bb = _client(self, reads, ())
 
     def update(self) -> Status:
         """Evaluate the test."""
@@ -132,16 +145,14 @@ class Emit(py_trees.behaviour.Behaviour):
         self,
         name: str,
         kind: str,
-        fields: Callable[[Any], dict[str, Any]],
-        reads: tuple[str, ...] = (),
+        fields: Callable[[Client], dict[str, Any]],
+        reads: tuple[KeyLike, ...] = (),
     ) -> None:
         super().__init__(name)
         self.kind = kind
         self.fields = fields
-        self.bb = self.attach_blackboard_client(name=name)
-        for key in reads:
-            self.bb.register_key(key, access=Access.READ)
-        self.ctx: Any = None
+        self.bb = _client(self, reads, ())
+        self.ctx: Context | None = None
 
     def setup(self, **kwargs: Any) -> None:
         """Keep the context for events."""
@@ -160,3 +171,43 @@ def get(bb: Any, key: str, default: Any = None) -> Any:
         return bb.get(key)
     except KeyError:
         return default
+
+
+class Stage(py_trees.behaviour.Behaviour):
+    """A blackboard step that knows the config and emits events; `run()` decides.
+
+    Subclasses name their keys in `reads` and `writes` and return SUCCESS, FAILURE (a
+    branch not taken) or `self.fail(code, message)` (an error the cycle recovers from).
+    """
+
+    reads: tuple[KeyLike, ...] = ()
+    writes: tuple[KeyLike, ...] = ()
+
+    def __init__(self, name: str, cfg: CellConfig) -> None:
+        super().__init__(name)
+        self.cfg = cfg
+        self.bb = _client(self, self.reads, (*self.writes, board.ERROR))
+        self.ctx: Context | None = None
+
+    def setup(self, **kwargs: Any) -> None:
+        """Keep the context for events."""
+        self.ctx = kwargs.get("context")
+
+    def emit(self, kind: str, **fields: Any) -> None:
+        """Publish an event (none without a context)."""
+        if self.ctx is not None:
+            self.ctx.emit(kind, **fields)
+
+    def fail(self, code: str, message: str) -> Status:
+        """Fail the stage with an error (`record_failure`)."""
+        self.feedback_message = f"{code}: {message}"
+        record_failure(self.bb, self.ctx, self.name, code, message)
+        return Status.FAILURE
+
+    def run(self) -> Status:
+        """The step; SUCCESS by default."""
+        return Status.SUCCESS
+
+    def update(self) -> Status:
+        """Run the step once."""
+        return self.run()

@@ -17,9 +17,10 @@ from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.bus.session import open_session
 from cell.config import CellConfig
+from trees import board
 from trees.bus_action import Context
 from trees.factory import create_root
-from trees.tracker import Tracker
+from trees.report import RunReport
 
 logger = logging.getLogger(__name__)
 
@@ -50,15 +51,14 @@ class Controller:
         self._events = session.declare_publisher(k(keys.EVENTS), encoding=JSON)
         self._snapshots = session.declare_publisher(k(keys.TREE_SNAPSHOT), encoding=JSON)
         self._metrics = session.declare_publisher(k(keys.METRICS), encoding=JSON)
-        self.tracker = Tracker(cfg)
-        self.ctx = Context(session, cfg, events=self.emit, tracker=self.tracker)
+        self.report = RunReport(cfg)
+        self.ctx = Context(session, cfg, events=self.emit, timing=self.report)
         self.root = create_root(cfg)
         self.tree = py_trees.trees.BehaviourTree(self.root)
         self.bb = py_trees.blackboard.Client(name="controller")
-        for key in ("/cell/alive", "/robot/state", "/robot/mode", "/cell/halted"):
-            self.bb.register_key(key, access=py_trees.common.Access.WRITE)
-        self.bb.set("/cell/alive", set())
-        self.bb.set("/cell/halted", False)
+        board.register(self.bb, writes=(board.ALIVE, board.ROBOT_STATE, board.HALTED))
+        board.ALIVE.write(self.bb, set())
+        board.HALTED.write(self.bb, False)
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._state: dict[str, Any] | None = None
@@ -94,10 +94,10 @@ class Controller:
 
     # -- publishing --------------------------------------------------------------------------
     def emit(self, kind: str, **fields: Any) -> None:
-        """Publish one event and let the tracker see it."""
-        event = {"stamp": time.time(), "sim_time": round(self.tracker.sim_time, 4), "kind": kind,
+        """Publish one event and let the run report see it."""
+        event = {"stamp": time.time(), "sim_time": round(self.report.sim_time, 4), "kind": kind,
                  **fields}
-        self.tracker.on_event(event)
+        self.report.on_event(event)
         self._events.put(encode(event))
         logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})
 
@@ -119,7 +119,7 @@ class Controller:
         )
 
     def _publish_metrics(self) -> None:
-        self._metrics.put(encode(self.tracker.metrics(time.monotonic() - self._started)))
+        self._metrics.put(encode(self.report.metrics(time.monotonic() - self._started)))
 
     # -- the scheduler -----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> Status:
@@ -130,14 +130,14 @@ class Controller:
         halted = False
         while not stop.is_set():
             with self._lock:
-                self.bb.set("/cell/alive", set(self._alive))
+                board.ALIVE.write(self.bb, set(self._alive))
                 estop = self._estop
                 if self._state is not None:
-                    self.bb.set("/robot/state", self._state)
-                    self.tracker.on_state(float(self._state.get("stamp", 0.0)))
+                    board.ROBOT_STATE.write(self.bb, self._state)
+                    self.report.on_state(float(self._state.get("stamp", 0.0)))
             if estop != halted:
                 halted = estop
-                self.bb.set("/cell/halted", halted)
+                board.HALTED.write(self.bb, halted)
                 self.emit("estop" if halted else "resume")
             if not halted:
                 self.tree.tick()
@@ -171,6 +171,6 @@ def main(cfg: CellConfig, stop: threading.Event, report: str | None = None) -> i
         finally:
             controller.close()
         if report:
-            Path(report).write_text(json.dumps(controller.tracker.report(), indent=2))
+            Path(report).write_text(json.dumps(controller.report.report(), indent=2))
         time.sleep(0.2)  # let the last events leave
     return 0 if status == Status.SUCCESS else 1

@@ -5,16 +5,16 @@ from __future__ import annotations
 from typing import Any
 
 import py_trees
+from py_trees.blackboard import Client
 
 from cell.config import CellConfig
 from cell.geometry import view_tcp
-from trees import changeover, pick, placement
+from trees import board, changeover, pick, placement, plan
 from trees.calibrate import Calibrate
-from trees.common import Compute, Condition, get, view
+from trees.common import Condition, view
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Pose, Segment
-from trees.plan import PlanPick, finish_cycle
+from trees.perceive import Capture, Detect
 
 
 def _home(cfg: CellConfig) -> Any:
@@ -25,8 +25,13 @@ def _view(cfg: CellConfig) -> Any:
     return lambda bb: [view(view_tcp(cfg, 0.0, 0.0))]
 
 
-def _clear_or_stuck(bb: Any) -> bool:
-    return bool(get(bb, "/cell/clear") or get(bb, "/cell/stuck"))
+def _clear_or_stuck(bb: Client) -> bool:
+    return board.CLEAR.get(bb, False) or board.STUCK.get(bb, False)
+
+
+def _pick_planned(bb: Client) -> bool:
+    """A push-only plan whose push failed must fail the cycle, not fall through to a pick."""
+    return not board.PICK.read(bb).push_only
 
 
 def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -35,25 +40,18 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         "PickAndPlace",
         memory=True,
         children=[
-            # a push-only plan whose push failed must fail the cycle, not fall through to a pick
-            Condition("PickPlanned", lambda bb: not get(bb, "/plan/pick", {}).get("push_only"),
-                      reads=("/plan/pick",)),
+            Condition("PickPlanned", _pick_planned, reads=(board.PICK,)),
             pick.create(cfg),
             changeover.create(cfg),
             placement.create(cfg),
-            Compute(
-                "Verify",
-                finish_cycle,
-                reads=("/plan/pick", "/robot/holding"),
-                writes=("/cell/placed",),
-            ),
+            plan.Verify("Verify", cfg),
         ],
     )
     act = py_trees.composites.Selector(
         "PickOrDone",
         memory=True,
         children=[
-            Condition("ClearOrStuck", _clear_or_stuck, reads=("/cell/clear", "/cell/stuck")),
+            Condition("ClearOrStuck", _clear_or_stuck, reads=(board.CLEAR, board.STUCK)),
             pick.create_push_only(cfg),
             work,
         ],
@@ -65,9 +63,8 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
             Moves("ToPickView", _view(cfg)),
             Capture("Capture", view="pick_area"),
-            Segment("Segment"),
-            Pose("Pose"),
-            PlanPick("Plan", cfg),
+            Detect("Detect"),
+            plan.create(cfg),
             act,
         ],
     )

@@ -8,14 +8,20 @@ from collections.abc import Sequence
 from typing import Any
 
 import py_trees
-from py_trees.common import Access, Status
+from py_trees.common import Status
 
-from trees.bus_action import Context
-from trees.common import get
+from trees import board
+from trees.bus_action import Context, record_failure
 
 logger = logging.getLogger(__name__)
 
 NOT_COUNTED = {"estop"}  # failures that are not the cycle's fault
+
+
+def failed_with(bb: py_trees.blackboard.Client, code: str) -> bool:
+    """The last failure on the blackboard has this code."""
+    error = board.ERROR.get(bb, None)
+    return error is not None and error.code == code
 
 
 class UntilClear(py_trees.decorators.Decorator):
@@ -32,40 +38,37 @@ class UntilClear(py_trees.decorators.Decorator):
         self.failures = 0
         self.ctx: Context | None = None
         self.bb = self.attach_blackboard_client(name=name)
-        for key in ("/cell/clear", "/cell/stuck"):
-            self.bb.register_key(key, access=Access.READ)
-        for key in ("/errors/code", "/errors/message", "/errors/stage"):
-            self.bb.register_key(key, access=Access.WRITE)
-        self.bb.register_key("/cell/cycles", access=Access.WRITE)
-        self.bb.register_key("/cell/retries", access=Access.WRITE)
+        board.register(self.bb, reads=(board.CLEAR, board.STUCK),
+                       writes=(board.ERROR, board.CYCLES, board.RETRIES, board.TRACKS))
 
     def setup(self, **kwargs: Any) -> None:
         """Keep the context for events."""
         self.ctx = kwargs.get("context")
-        self.bb.set("/cell/cycles", 0)
-        self.bb.set("/cell/retries", 0)
+        board.CYCLES.write(self.bb, 0)
+        board.RETRIES.write(self.bb, 0)
 
     def update(self) -> Status:
         """Decide after each cycle: again, done, or give up."""
         status = self.decorated.status
         if status == Status.RUNNING:
-            self.feedback_message = f"cycle {self.bb.get('/cell/cycles') + 1}"
+            self.feedback_message = f"cycle {board.CYCLES.read(self.bb) + 1}"
             return Status.RUNNING
         if status == Status.SUCCESS:
             self.failures = 0
-            self.bb.set("/cell/cycles", self.bb.get("/cell/cycles") + 1)
-            if get(self.bb, "/cell/clear") or get(self.bb, "/cell/stuck"):
+            board.CYCLES.write(self.bb, board.CYCLES.read(self.bb) + 1)
+            if board.CLEAR.get(self.bb, False) or board.STUCK.get(self.bb, False):
                 return Status.SUCCESS
             return Status.RUNNING  # next tick re-initialises the cycle: a fresh capture
-        code = get(self.bb, "/errors/code") or "unknown"
-        message = get(self.bb, "/errors/message") or ""
-        stage = get(self.bb, "/errors/stage") or "?"
-        for key in ("/errors/code", "/errors/message", "/errors/stage"):
-            self.bb.set(key, None)  # read once: a later failure must write its own
+        error = board.ERROR.get(self.bb, None) or board.StageError("?", "unknown", "")
+        board.ERROR.write(self.bb, None)  # read once: a later failure must write its own
+        stage, code, message = error.stage, error.code, error.message
         if code in NOT_COUNTED:
             return Status.RUNNING
+        tracks = board.TRACKS.get(self.bb, None)
+        if tracks is not None:
+            tracks.pick_failed()
         self.failures += 1
-        self.bb.set("/cell/retries", self.bb.get("/cell/retries") + 1)
+        board.RETRIES.write(self.bb, board.RETRIES.read(self.bb) + 1)
         if self.failures > self.retries:
             self.feedback_message = f"gave up after {self.failures} failed cycles: {stage}: {code}"
             if self.ctx is not None:
@@ -99,13 +102,13 @@ class EstopTolerant(py_trees.decorators.Decorator):
     def __init__(self, child: py_trees.behaviour.Behaviour) -> None:
         super().__init__(name=f"{child.name}~", child=child)
         self.bb = self.attach_blackboard_client(name=self.name)
-        self.bb.register_key("/errors/code", access=Access.WRITE)
+        board.register(self.bb, writes=(board.ERROR,))
 
     def update(self) -> Status:
         """RUNNING again after an e-stop failure, else the child's status."""
         status = self.decorated.status
-        if status == Status.FAILURE and get(self.bb, "/errors/code") == "estop":
-            self.bb.set("/errors/code", None)
+        if status == Status.FAILURE and failed_with(self.bb, "estop"):
+            board.ERROR.write(self.bb, None)
             self.feedback_message = "cut short by the e-stop: again after release"
             return Status.RUNNING
         return status
@@ -119,7 +122,7 @@ class RetryOnCode(py_trees.decorators.Decorator):
         super().__init__(name=name, child=child)
         self.code, self.attempts, self.tries = code, attempts, 0
         self.bb = self.attach_blackboard_client(name=name)
-        self.bb.register_key("/errors/code", access=Access.READ)
+        board.register(self.bb, reads=(board.ERROR,))
 
     def initialise(self) -> None:
         """A fresh count."""
@@ -128,7 +131,7 @@ class RetryOnCode(py_trees.decorators.Decorator):
     def update(self) -> Status:
         """RUNNING again after a failure with the code, while attempts remain."""
         status = self.decorated.status
-        if status == Status.FAILURE and get(self.bb, "/errors/code") == self.code:
+        if status == Status.FAILURE and failed_with(self.bb, self.code):
             self.tries += 1
             if self.tries < self.attempts:
                 self.feedback_message = f"{self.code}: try {self.tries + 1}/{self.attempts}"
@@ -144,10 +147,13 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
         self.peers = list(peers)
         self.timeout = timeout
         self.bb = self.attach_blackboard_client(name=name)
-        self.bb.register_key("/cell/alive", access=Access.READ)
-        for key in ("/errors/code", "/errors/message", "/errors/stage"):
-            self.bb.register_key(key, access=Access.WRITE)
+        board.register(self.bb, reads=(board.ALIVE,), writes=(board.ERROR,))
+        self.ctx: Context | None = None
         self._deadline = 0.0
+
+    def setup(self, **kwargs: Any) -> None:
+        """Keep the context for events."""
+        self.ctx = kwargs.get("context")
 
     def initialise(self) -> None:
         """Start the clock."""
@@ -155,15 +161,14 @@ class WaitForPeers(py_trees.behaviour.Behaviour):
 
     def update(self) -> Status:
         """SUCCESS when all are alive, FAILURE past the timeout."""
-        alive = get(self.bb, "/cell/alive") or set()
+        alive = board.ALIVE.get(self.bb, set())
         missing = [p for p in self.peers if not any(a == p or a.startswith(p + "/") for a in alive)]
         if not missing:
             self.feedback_message = "all peers alive"
             return Status.SUCCESS
         self.feedback_message = f"waiting for {', '.join(missing)}"
         if time.monotonic() > self._deadline:
-            self.bb.set("/errors/code", "peers_missing")
-            self.bb.set("/errors/message", f"no liveliness token from {', '.join(missing)}")
-            self.bb.set("/errors/stage", self.name)
+            record_failure(self.bb, self.ctx, self.name, "peers_missing",
+                           f"no liveliness token from {', '.join(missing)}")
             return Status.FAILURE
         return Status.RUNNING

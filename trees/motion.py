@@ -5,13 +5,15 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from py_trees.common import Access
+from py_trees.blackboard import Client
 
 from cell.bus import keys
+from trees import board
+from trees.board import KeyLike
 from trees.bus_action import BusAction, Failure, Reply, Request
 
 Target = dict[str, Any]  # a robot/move request body
-TargetsFn = Callable[[Any], Sequence[Target]]  # blackboard client -> move bodies
+TargetsFn = Callable[[Client], Sequence[Target]]  # blackboard client -> move bodies
 
 MOVE_TIMEOUT_S = 60.0
 
@@ -21,33 +23,33 @@ class Moves(BusAction):
 
     `targets(bb)` reads the blackboard (keys named in `reads`) and returns the move bodies
     ({"pose": [7], "linear": bool, "speed": s} or {"joints": [7]}). An empty list succeeds.
+    A target function that raises ValueError (no target for this data) fails the stage
+    as `no_target`; any other exception is a bug and propagates.
     """
 
-    def __init__(self, name: str, targets: TargetsFn, reads: Sequence[str] = ()) -> None:
+    def __init__(self, name: str, targets: TargetsFn, reads: Sequence[KeyLike] = ()) -> None:
         super().__init__(name)
         self.targets_fn = targets
         self.bb = self.attach_blackboard_client(name=name)
-        for key in reads:
-            self.bb.register_key(key, access=Access.READ)
-        self.bb.register_key("/robot/last_move_s", access=Access.WRITE)
+        board.register(self.bb, reads, (board.LAST_MOVE_S,))
         self._queue: list[Target] = []
         self._total = 0
 
     def first_request(self) -> Request | None:
         try:
             self._queue = list(self.targets_fn(self.bb))
-        except (KeyError, ValueError, TypeError) as exc:
+        except ValueError as exc:
             raise Failure("no_target", f"{self.name}: {exc}") from exc
         self._total = len(self._queue)
-        self.bb.set("/robot/last_move_s", 0.0)
+        board.LAST_MOVE_S.write(self.bb, 0.0)
         return self._next() if self._queue else None
 
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
         duration = float(body.get("duration", 0.0))
-        self.bb.set("/robot/last_move_s", float(self.bb.get("/robot/last_move_s")) + duration)
-        if self.ctx is not None and self.ctx.tracker is not None:
-            self.ctx.tracker.on_motion(duration, float(body.get("min_duration") or 0.0))
+        board.LAST_MOVE_S.write(self.bb, board.LAST_MOVE_S.read(self.bb) + duration)
+        if self.ctx is not None and self.ctx.timing is not None:
+            self.ctx.timing.on_motion(duration, float(body.get("min_duration") or 0.0))
         return self._next() if self._queue else None
 
     def _next(self) -> Request:
@@ -75,7 +77,7 @@ class Gripper(BusAction):
         self.width = width
         self.expect_holding = expect_holding
         self.bb = self.attach_blackboard_client(name=name)
-        self.bb.register_key("/robot/holding", access=Access.WRITE)
+        board.register(self.bb, writes=(board.HOLDING,))
 
     def first_request(self) -> Request:
         body: dict[str, Any] = {"command": self.command}
@@ -88,7 +90,7 @@ class Gripper(BusAction):
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
         holding = bool(body.get("holding"))
-        self.bb.set("/robot/holding", holding)
+        board.HOLDING.write(self.bb, holding)
         if self.expect_holding is True and not holding:
             raise Failure(
                 "grasp_failed", f"the gripper closed on nothing (width {body.get('width')})"

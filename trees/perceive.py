@@ -1,17 +1,19 @@
-"""Capture, segment and pose stages: frames and detections onto the blackboard (/perception)."""
+"""Capture and perception stages: a frame, then one request for what it shows (/perception)."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from py_trees.common import Access
+from pydantic import ValidationError
 
 from cell.bus import keys
 from cell.bus.codec import decode_object, encode
+from cell.bus.messages import Detections, HolesReply
+from trees import board
 from trees.bus_action import BusAction, Failure, Reply, Request
-from trees.common import get
 
 PERCEPTION_TIMEOUT_S = 10.0
+CAPTURE_TIMEOUT_S = 10.0
 
 
 class Capture(BusAction):
@@ -20,80 +22,64 @@ class Capture(BusAction):
     def __init__(self, name: str = "Capture", view: str = "pick_area") -> None:
         super().__init__(name)
         self.view = view
-        self.bb = self.attach_blackboard_client(name=name, namespace="perception")
-        for key in ("frame", "header", "view"):
-            self.bb.register_key(key, access=Access.WRITE)
+        self.bb = self.attach_blackboard_client(name=name)
+        board.register(self.bb, writes=(board.FRAME, board.HEADER, board.VIEW))
 
     def first_request(self) -> Request:
-        return Request(keys.CAMERA_CAPTURE, timeout=10.0)
+        return Request(keys.CAMERA_CAPTURE, timeout=CAPTURE_TIMEOUT_S)
 
     def on_reply(self, reply: Reply) -> Request | None:
         if reply.attachment is None:
             raise Failure("bad_frame", "camera/capture reply has no FrameHeader")
         header = decode_object(reply.attachment)
-        self.bb.frame = reply.payload
-        self.bb.header = header
-        self.bb.view = self.view
+        board.FRAME.write(self.bb, reply.payload)
+        board.HEADER.write(self.bb, header)
+        board.VIEW.write(self.bb, self.view)
         self.feedback_message = f"frame {header.get('frame_id')} of {self.view}"
         return None
 
 
-class Segment(BusAction):
-    """perception/segment of the last frame: /perception/regions."""
-
-    def __init__(self, name: str = "Segment", plane_z: float = 0.0) -> None:
-        super().__init__(name)
-        self.plane_z = plane_z
-        self.bb = self.attach_blackboard_client(name=name, namespace="perception")
-        self.bb.register_key("frame", access=Access.READ)
-        self.bb.register_key("header", access=Access.READ)
-        self.bb.register_key("regions", access=Access.WRITE)
-        self.bb.register_key("segment_ms", access=Access.WRITE)
-
-    def first_request(self) -> Request:
-        header: dict[str, Any] = dict(self.bb.header)
-        if self.plane_z:
-            header["plane_z"] = self.plane_z
-        return Request(keys.PERCEPTION_SEGMENT, self.bb.frame, encode(header), PERCEPTION_TIMEOUT_S)
-
-    def on_reply(self, reply: Reply) -> Request | None:
-        body = reply.body or {}
-        self.bb.regions = body.get("regions", [])
-        self.bb.segment_ms = float(body.get("timing_ms", 0.0))
-        self.feedback_message = f"{len(self.bb.regions)} regions"
-        return None
+def _frame_request(bb: Any, suffix: str, plane_z: float = 0.0) -> Request:
+    """The last frame to a perception service (pixels + FrameHeader attachment)."""
+    header = dict(board.HEADER.read(bb))
+    if plane_z:
+        header["plane_z"] = plane_z
+    return Request(suffix, board.FRAME.read(bb), encode(header), PERCEPTION_TIMEOUT_S)
 
 
-class Pose(BusAction):
-    """perception/pose reusing the regions: /perception/detections (world frame).
+def _parse(model: type[Any], reply: Reply, suffix: str) -> Any:
+    """A perception reply validated against its bus model, or a `bad_reply` failure."""
+    try:
+        return model.model_validate(reply.body)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "payload"
+        raise Failure("bad_reply", f"{suffix}: {field}: {err['msg']}") from exc
+
+
+class Detect(BusAction):
+    """perception/detect of the last frame, segment and pose in one request: the detections.
 
     `plane_z` is the height of the surface the pellets lie on (0: the table).
     """
 
-    def __init__(self, name: str = "Pose", plane_z: float = 0.0) -> None:
+    def __init__(self, name: str = "Detect", plane_z: float = 0.0) -> None:
         super().__init__(name)
         self.plane_z = plane_z
-        self.bb = self.attach_blackboard_client(name=name, namespace="perception")
-        for key in ("frame", "header", "regions", "segment_ms"):
-            self.bb.register_key(key, access=Access.READ)
-        self.bb.register_key("detections", access=Access.WRITE)
-        self.bb.register_key("pose_ms", access=Access.WRITE)
+        self.bb = self.attach_blackboard_client(name=name)
+        board.register(self.bb, reads=(board.FRAME, board.HEADER),
+                       writes=(board.DETECTIONS, board.PERCEPTION_MS))
 
     def first_request(self) -> Request:
-        header: dict[str, Any] = dict(self.bb.header)
-        header["regions"] = self.bb.regions
-        if self.plane_z:
-            header["plane_z"] = self.plane_z
-        return Request(keys.PERCEPTION_POSE, self.bb.frame, encode(header), PERCEPTION_TIMEOUT_S)
+        return _frame_request(self.bb, keys.PERCEPTION_DETECT, self.plane_z)
 
     def on_reply(self, reply: Reply) -> Request | None:
-        body = reply.body or {}
-        self.bb.detections = body.get("pellets", [])
-        self.bb.pose_ms = float(body.get("timing_ms", 0.0))
-        if self.ctx is not None and self.ctx.tracker is not None:
-            frame_ms = float(get(self.bb, "segment_ms", 0.0)) + self.bb.pose_ms
-            self.ctx.tracker.perception_ms.append(frame_ms)
-        self.feedback_message = f"{len(self.bb.detections)} pellets"
+        found: Detections = _parse(Detections, reply, keys.PERCEPTION_DETECT)
+        board.DETECTIONS.write(self.bb, found.pellets)
+        board.PERCEPTION_MS.write(self.bb, found.timing_ms)
+        if self.ctx is not None and self.ctx.timing is not None:
+            self.ctx.timing.on_perception(found.timing_ms)
+        self.feedback_message = f"{len(found.pellets)} pellets"
         return None
 
 
@@ -102,20 +88,16 @@ class Holes(BusAction):
 
     def __init__(self, name: str = "FindHoles") -> None:
         super().__init__(name)
-        self.bb = self.attach_blackboard_client(name=name, namespace="perception")
-        self.bb.register_key("frame", access=Access.READ)
-        self.bb.register_key("header", access=Access.READ)
-        self.bb.register_key("holes", access=Access.WRITE)
+        self.bb = self.attach_blackboard_client(name=name)
+        board.register(self.bb, reads=(board.FRAME, board.HEADER), writes=(board.HOLES,))
 
     def first_request(self) -> Request:
-        return Request(
-            keys.PERCEPTION_HOLES, self.bb.frame, encode(self.bb.header), PERCEPTION_TIMEOUT_S
-        )
+        return _frame_request(self.bb, keys.PERCEPTION_HOLES)
 
     def on_reply(self, reply: Reply) -> Request | None:
-        holes = (reply.body or {}).get("holes", [])
-        if not holes:
+        found: HolesReply = _parse(HolesReply, reply, keys.PERCEPTION_HOLES)
+        if not found.holes:
             raise Failure("no_holes", "no pipe openings found on the hole plate")
-        self.bb.holes = holes
-        self.feedback_message = f"{len(holes)} holes"
+        board.HOLES.write(self.bb, found.holes)
+        self.feedback_message = f"{len(found.holes)} holes"
         return None

@@ -2,67 +2,80 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import py_trees
+from py_trees.blackboard import Client
+from py_trees.common import Status
 
+from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
-from trees.common import (
-    APPROACH_DZ,
-    DESCENT_SPEED,
-    SAFE_Z,
-    Condition,
-    Emit,
-    down,
-    get,
-    grasp_width,
-)
+from trees import board
+from trees.common import APPROACH_DZ, DESCENT_SPEED, SAFE_Z, Condition, Stage, grasp_width, move
 from trees.motion import Gripper, Moves
+from trees.plan import tracks_of
 
-PUSH_Z = 0.012  # m: TCP height while sweeping hurdles (fingertips 4 mm above the table)
 NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can wedge into
+MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the straight descent
 
 
-def _grasp(bb: Any) -> dict[str, float]:
-    plan = bb.get("/plan/pick")
-    return dict(plan["grasp"])
-
-
-def approach_targets(bb: Any) -> list[dict[str, Any]]:
+def approach_targets(plan: PickPlan) -> list[dict[str, Any]]:
     """Above the first point of the path (or the grasp) at transit height, then lower."""
-    plan = bb.get("/plan/pick")
-    g = _grasp(bb)
-    first = plan["path"][0] if plan["path"] else [g["x"], g["y"]]
-    z_first = PUSH_Z if plan["path"] else g["z"]
-    return [down(first[0], first[1], max(z_first + APPROACH_DZ, 0.08), g["yaw"])]
+    g = plan.grasp
+    first = plan.path[0] if plan.path else Waypoint(section=0, x=g.x, y=g.y)
+    z_first = plan.push_z if plan.path else g.z
+    return [move(g.pose(first.x, first.y, max(z_first + APPROACH_DZ, MIN_APPROACH_Z)))]
 
 
-def push_targets(bb: Any) -> list[dict[str, Any]]:
-    """Descend at the first point, sweep through the path, end at the grasp pose."""
-    plan = bb.get("/plan/pick")
-    g = _grasp(bb)
-    moves: list[dict[str, Any]] = []
-    for x, y in plan["path"]:
-        moves.append(down(x, y, PUSH_Z, g["yaw"], linear=True, speed=DESCENT_SPEED))
-    if plan["path"]:
-        moves.append(down(g["x"], g["y"], PUSH_Z, g["yaw"], linear=True, speed=DESCENT_SPEED))
-    moves.append(down(g["x"], g["y"], g["z"], g["yaw"], linear=True, speed=DESCENT_SPEED))
+def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
+    """Descend at the first point, sweep the path at the plan's push height, end at the grasp."""
+    g = plan.grasp
+    sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
+    moves = [move(g.pose(w.x, w.y, plan.push_z), linear=True, speed=DESCENT_SPEED) for w in sweep]
+    moves.append(move(g.pose(), linear=True, speed=DESCENT_SPEED))
     return moves
 
 
-def lift_targets(bb: Any) -> list[dict[str, Any]]:
+def lift_targets(plan: PickPlan) -> list[dict[str, Any]]:
     """Straight up to transit height."""
-    g = _grasp(bb)
-    return [down(g["x"], g["y"], SAFE_Z, g["yaw"], linear=True)]
+    return [move(plan.grasp.pose(z=SAFE_Z), linear=True)]
 
 
-def _push_event(bb: Any) -> dict[str, Any]:
-    plan = get(bb, "/plan/pick", {})
-    return {"case": plan.get("case"), "path": plan.get("path"), "track": plan.get("track")}
+def _planned(fn: Callable[[PickPlan], list[dict[str, Any]]]) -> Callable[[Client], Any]:
+    """A target function of the plan on the blackboard."""
+    return lambda bb: fn(board.PICK.read(bb))
 
 
-def _nudging(bb: Any) -> bool:
-    return get(bb, "/plan/pick", {}).get("case") == "nudge"
+class PushEvent(Stage):
+    """The sweep starts: a `push` event, and the target's track counts the push."""
+
+    reads = (board.PICK,)
+    writes = (board.TRACKS,)
+
+    def run(self) -> Status:
+        plan = board.PICK.read(self.bb)
+        if plan.path and not plan.is_nudge:
+            tracks_of(self.bb).pushed(plan.track)
+        self.emit("push", case=plan.case, path=[[w.x, w.y] for w in plan.path],
+                  track=plan.track, hurdles=plan.hurdles)
+        return Status.SUCCESS
+
+
+class Lifted(Stage):
+    """The pellet is in the gripper: the track knows, and `pick.done` says so."""
+
+    reads = (board.PICK,)
+    writes = (board.TRACKS,)
+
+    def run(self) -> Status:
+        tracks_of(self.bb).lifted()
+        self.emit("pick.done", track=board.PICK.read(self.bb).track)
+        return Status.SUCCESS
+
+
+def _nudging(bb: Client) -> bool:
+    return board.PICK.read(bb).is_nudge
 
 
 def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
@@ -75,7 +88,7 @@ def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
                 f"{name}Nudge",
                 memory=True,
                 children=[
-                    Condition(f"{name}IsNudge", _nudging, reads=("/plan/pick",)),
+                    Condition(f"{name}IsNudge", _nudging, reads=(board.PICK,)),
                     Gripper(f"{name}Narrow", "open", width=NUDGE_GAP),
                 ],
             ),
@@ -90,9 +103,9 @@ def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             _tool_for_sweep(cfg, name),
-            Moves(f"{name}Approach", approach_targets, reads=("/plan/pick",)),
-            Emit(f"{name}Event", "push", _push_event, reads=("/plan/pick",)),
-            Moves(f"{name}Path", push_targets, reads=("/plan/pick",)),
+            Moves(f"{name}Approach", _planned(approach_targets), reads=(board.PICK,)),
+            PushEvent(f"{name}Event", cfg),
+            Moves(f"{name}Path", _planned(push_targets), reads=(board.PICK,)),
         ],
     )
 
@@ -103,13 +116,9 @@ def create_push_only(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         "PushThenLook",
         memory=True,
         children=[
-            Condition(
-                "PushFirst",
-                lambda bb: bool(get(bb, "/plan/pick", {}).get("push_only")),
-                reads=("/plan/pick",),
-            ),
+            Condition("PushFirst", lambda bb: board.PICK.read(bb).push_only, reads=(board.PICK,)),
             _sweep(cfg, "PushHurdles"),
-            Moves("BackUp", lift_targets, reads=("/plan/pick",)),
+            Moves("BackUp", _planned(lift_targets), reads=(board.PICK,)),
         ],
     )
 
@@ -123,13 +132,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             _sweep(cfg, "Descend"),
             Gripper("Close", "close", force=force, expect_holding=True),
-            Moves("Lift", lift_targets, reads=("/plan/pick",)),
+            Moves("Lift", _planned(lift_targets), reads=(board.PICK,)),
             Gripper("StillHolding", "close", force=force, expect_holding=True),
-            Emit(
-                "PickedEvent",
-                "pick.done",
-                lambda bb: {"track": get(bb, "/plan/pick", {}).get("track")},
-                reads=("/plan/pick",),
-            ),
+            Lifted("PickedEvent", cfg),
         ],
     )

@@ -1,218 +1,266 @@
-"""Plan: choose the next pellet and its path (Algorithm 3) from the detections; end a cycle."""
+"""Plan: which pellet next and how (Algorithm 3), from one look at the pick area.
+
+The planner (`cell.planning.policy`) is a pure function of the detections; what it needs
+to remember between looks (which pellet is which, failed picks, pushes) is the
+controller's `Tracks`. The stage is a sequence of small steps:
+
+    TrackPellets → RunPlanner → one of: MarkClear | TakePick | Nudge | MarkStuck
+
+A nudge stirs a clutter in which every pellet is blocked (the paper's case 5) before
+the cell gives up on it: one blocked pellet is pushed towards the tray centre, then the
+cell looks again, at most `MAX_NUDGES` times in a row.
+"""
 
 from __future__ import annotations
 
 import logging
 import math
-from typing import Any
 
 import numpy as np
 import py_trees
-from py_trees.common import Access, Status
+from py_trees.common import Status
 
+from cell.bus.messages import Grasp, HeldPellet, Pellet, PickPlan, Waypoint
 from cell.config import CellConfig
 from cell.geometry import fold_yaw
 from cell.planning import policy
 from cell.planning.model import PlanParams
-from trees.common import get
+from trees import board
+from trees.common import Stage
+from trees.tracks import Tracks
 
 logger = logging.getLogger(__name__)
 
 MAX_NUDGES = 4
-NUDGE_Z = 0.012  # m: TCP height of a nudge (fingertips 4 mm above the table)
+NUDGE_BEHIND = 0.04  # m: a nudge comes down this far behind the pellet (rim side)
+NUDGE_PAST = 0.03  # m: and sweeps this far past it towards the centre
+RIM_KEEP = 0.015  # m: nudge points stay this far inside the tray's rim
+
+LOOK: board.Key[list[Pellet]] = board.Key("/plan/look")  # the pick-area pellets of the look
+LOOK_IDS: board.Key[list[int]] = board.Key("/plan/look_ids")  # their track ids
+CANDIDATE: board.Key[PickPlan | None] = board.Key("/plan/candidate")  # the planner's choice
+REASONS: board.Key[list[str]] = board.Key("/plan/reasons")  # why the others are not picked
 
 
-def in_pick_area(cfg: CellConfig, det: dict[str, Any]) -> bool:
+def in_pick_area(cfg: CellConfig, pellet: Pellet) -> bool:
     """A detection inside the tray (others are stations or the table)."""
     half = cfg.layout.pick_area_size / 2
-    x, y = det["position"][:2]
+    x, y = pellet.position[:2]
     return abs(x) < half and abs(y) < half
 
 
-def held_from(det: dict[str, Any], grasp_yaw: float) -> dict[str, Any]:
+def held_from(pellet: Pellet, grasp_yaw: float) -> HeldPellet:
     """How the pellet sits in the gripper once closed: upright, or lying with a tilt."""
-    if det["state"] == "standing":
-        return {"upright": True, "incl": math.pi / 2, "sign": 1.0}
-    incl = float(det.get("inclination", 0.0)) if det["state"] == "slant" else 0.0
-    rise = det.get("rise_yaw")
-    sign = 1.0 if rise is None or math.cos(float(rise) - grasp_yaw) >= 0 else -1.0
-    return {"upright": False, "incl": incl, "sign": sign}
+    if pellet.state == "standing":
+        return HeldPellet(upright=True, inclination=math.pi / 2)
+    incl = pellet.inclination if pellet.state == "slant" else 0.0
+    rise = pellet.rise_yaw
+    sign = 1.0 if rise is None or math.cos(rise - grasp_yaw) >= 0 else -1.0
+    return HeldPellet(upright=False, inclination=incl, sign=sign)
 
 
-class PlanPick(py_trees.behaviour.Behaviour):
-    """Writes /plan/pick (target, case, grasp, path) or sets /cell/clear or /cell/stuck."""
+def tracks_of(bb: py_trees.blackboard.Client) -> Tracks:
+    """The run's tracks (made on first use)."""
+    tracks = board.TRACKS.get(bb, None)
+    if tracks is None:
+        tracks = Tracks()
+        board.TRACKS.write(bb, tracks)
+    return tracks
 
-    def __init__(self, name: str, cfg: CellConfig) -> None:
-        super().__init__(name)
-        self.cfg = cfg
-        self.params = PlanParams.from_config(cfg)
-        self.ctx: Any = None
-        self.bb = self.attach_blackboard_client(name=name)
-        self.bb.register_key("/perception/detections", access=Access.READ)
-        for key in (
-            "/plan/pick",
-            "/plan/held",
-            "/cell/clear",
-            "/cell/stuck",
-            "/cell/stuck_reasons",
-            "/errors/code",
-            "/errors/message",
-            "/errors/stage",
-        ):
-            self.bb.register_key(key, access=Access.WRITE)
-        self.bb.set("/cell/clear", False)
-        self.bb.set("/cell/stuck", False)
-        self.nudges = 0
 
-    def setup(self, **kwargs: Any) -> None:
-        """Keep the context (events, tracker)."""
-        self.ctx = kwargs.get("context")
+class TrackPellets(Stage):
+    """The look's pick-area pellets, matched to the tracks; emits `perceived` and `lost`."""
 
-    def update(self) -> Status:
-        """Plan once per cycle."""
-        seen = get(self.bb, "/perception/detections", [])
-        dets = [d for d in seen if in_pick_area(self.cfg, d)]
-        logger.info("plan: %d detections, %d in the pick area", len(seen), len(dets))
-        ids = (
-            self.ctx.tracker.observe(dets)
-            if self.ctx and self.ctx.tracker
-            else list(range(len(dets)))
-        )
-        if self.ctx:
-            self.ctx.emit("perceived", pellets=dets, tracks=ids)
-        if not dets:
-            self.bb.set("/cell/clear", True)
-            self.feedback_message = "pick area clear"
-            if self.ctx:
-                self.ctx.emit("clear")
-            return Status.SUCCESS
-        tracks = self.ctx.tracker.tracks if self.ctx and self.ctx.tracker else []
-        failed = {i: tracks[t].failed_picks for i, t in enumerate(ids) if 0 <= t < len(tracks)}
-        # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
-        exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
-        try:
-            plan, reasons = policy.plan_next_pick(dets, self.params, failed=failed,
-                                                  exclude=exclude)
-        except ValueError as exc:
-            self.bb.set("/errors/code", "bad_detections")
-            self.bb.set("/errors/message", str(exc))
-            self.bb.set("/errors/stage", self.name)
-            return Status.FAILURE
-        if plan is None and self.nudges < MAX_NUDGES:
-            # every pellet left is blocked (case 5) or waits for one that is: stir the
-            # clutter once towards the tray centre and look again before giving up
-            self.nudges += 1
-            nudge = nudge_plan(self.cfg, dets, self.nudges)
-            self.bb.set("/plan/pick", nudge)
-            self.feedback_message = (
-                f"all blocked: nudge {self.nudges}/{MAX_NUDGES}, then look again"
-            )
-            if self.ctx:
-                self.ctx.emit("nudge", attempt=self.nudges, path=nudge["path"], reasons=reasons)
-            return Status.SUCCESS
-        if plan is None:
-            self.bb.set("/cell/stuck", True)
-            self.bb.set("/cell/stuck_reasons", reasons)
-            self.feedback_message = f"{len(dets)} pellets left, none can be picked (case 5)"
-            if self.ctx:
-                self.ctx.emit("stuck", left=len(dets), reasons=reasons)
-            return Status.SUCCESS
-        self.nudges = 0
-        pick = plan_dict(plan, dets)
-        pick["track"] = ids[pick["index"]]
-        if failed.get(pick["index"], 0) % 2:
-            # the last pick of this pellet failed: come in with the wrist turned half a turn
-            # (the same grasp for a symmetric gripper, another arm configuration)
-            g = pick["grasp"]
-            g["yaw"] = g["yaw"] + math.pi if g["yaw"] <= 0 else g["yaw"] - math.pi
-        # push hurdles aside and look again before picking (`tree.looks_after_push` times),
-        # then push and pick in one go (the paper's way)
-        pushed = self.ctx.tracker.pushes_of(pick["track"]) if self.ctx and self.ctx.tracker else 0
-        # a slant pellet leans on others: pushing them moves it, so look again first
-        looks = self.cfg.tree.looks_after_push
-        if pick["target"]["state"] == "slant":
-            looks = max(looks, 1)
-        pick["push_only"] = bool(pick["path"]) and pushed < looks
-        target = pick["target"]
-        yaw = pick["grasp"]["yaw"]
-        self.bb.set("/plan/pick", pick)
-        self.bb.set("/plan/held", held_from(target, yaw))
-        self.feedback_message = f"{target['state']} pellet, case {pick['case']}"
-        if pick["push_only"]:
-            self.feedback_message += ": push first, then look again"
-            return Status.SUCCESS
-        if self.ctx:
-            self.ctx.emit(
-                "pick.started",
-                track=ids[pick["index"]],
-                state=target["state"],
-                case=pick["case"],
-                position=target["position"],
-                yaw=target.get("yaw"),
-                inclination=target.get("inclination"),
-                pushes=len(pick["pushes"]),
-                reason=pick.get("reason", ""),
-            )
+    reads = (board.DETECTIONS,)
+    writes = (LOOK, LOOK_IDS, board.TRACKS, board.CLEAR, board.STUCK)
+
+    def run(self) -> Status:
+        seen = board.DETECTIONS.get(self.bb, [])
+        look = [p for p in seen if in_pick_area(self.cfg, p)]
+        logger.info("plan: %d detections, %d in the pick area", len(seen), len(look))
+        ids, lost = tracks_of(self.bb).observe(look)
+        LOOK.write(self.bb, look)
+        LOOK_IDS.write(self.bb, ids)
+        board.CLEAR.write(self.bb, False)
+        board.STUCK.write(self.bb, False)
+        self.emit("perceived", pellets=[p.model_dump(mode="json") for p in look], tracks=ids)
+        for track in lost:
+            self.emit("lost", track=track, detail="no longer seen in the pick area")
         return Status.SUCCESS
 
 
-def nudge_plan(cfg: CellConfig, dets: list[dict[str, Any]], attempt: int) -> dict[str, Any]:
+class RunPlanner(Stage):
+    """Algorithm 3 and the pick policy over the look: the candidate pick and the reasons."""
+
+    reads = (LOOK, LOOK_IDS)
+    writes = (board.TRACKS, CANDIDATE, REASONS)
+
+    def __init__(self, name: str, cfg: CellConfig) -> None:
+        super().__init__(name, cfg)
+        self.params = PlanParams.from_config(cfg)
+
+    def run(self) -> Status:
+        look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
+        failed = tracks_of(self.bb).failed_picks(ids)
+        # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
+        exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
+        try:
+            plan, reasons = policy.plan_next_pick(look, self.params, failed=failed,
+                                                  exclude=exclude)
+        except ValueError as exc:
+            return self.fail("bad_detections", str(exc))
+        if plan is not None:
+            plan = plan.model_copy(update={"target": look[plan.index], "track": ids[plan.index]})
+            if failed.get(plan.index, 0) % 2:
+                # the last pick of this pellet failed: come in with the wrist turned half a
+                # turn (the same grasp for a symmetric gripper, another arm configuration)
+                plan = plan.model_copy(update={"grasp": plan.grasp.turned_half()})
+        CANDIDATE.write(self.bb, plan)
+        REASONS.write(self.bb, reasons)
+        return Status.SUCCESS
+
+
+def look_target(bb: py_trees.blackboard.Client, plan: PickPlan) -> Pellet:
+    """The pellet a plan picks, as the look saw it."""
+    return plan.target if plan.target is not None else LOOK.read(bb)[plan.index]
+
+
+class MarkClear(Stage):
+    """Nothing in the pick area: the job is done."""
+
+    reads = (LOOK,)
+    writes = (board.CLEAR,)
+
+    def run(self) -> Status:
+        if LOOK.read(self.bb):
+            return Status.FAILURE
+        board.CLEAR.write(self.bb, True)
+        self.feedback_message = "pick area clear"
+        self.emit("clear")
+        return Status.SUCCESS
+
+
+class TakePick(Stage):
+    """The candidate becomes the plan; a pellet with pushed hurdles may look again first."""
+
+    reads = (CANDIDATE, LOOK)
+    writes = (board.TRACKS, board.PICK, board.HELD, board.NUDGES)
+
+    def run(self) -> Status:
+        plan = CANDIDATE.read(self.bb)
+        if plan is None:
+            return Status.FAILURE
+        target = look_target(self.bb, plan)
+        tracks = tracks_of(self.bb)
+        track = tracks.get(plan.track)
+        # push hurdles aside and look again before picking (`tree.looks_after_push` times),
+        # then push and pick in one go (the paper's way); a slant pellet leans on others:
+        # pushing them moves it, so it always gets one look
+        looks = self.cfg.tree.looks_after_push
+        if plan.state == "slant":
+            looks = max(looks, 1)
+        pushed = track.pushes if track else 0
+        plan = plan.model_copy(update={"push_only": bool(plan.path) and pushed < looks})
+        board.PICK.write(self.bb, plan)
+        board.HELD.write(self.bb, held_from(target, plan.grasp.yaw))
+        board.NUDGES.write(self.bb, 0)
+        self.feedback_message = f"{plan.state} pellet, case {plan.case}"
+        if plan.push_only:
+            self.feedback_message += ": push first, then look again"
+            return Status.SUCCESS
+        tracks.start(plan.track)
+        t = target
+        self.emit("pick.started", track=plan.track, state=t.state, case=plan.case,
+                  position=t.position, yaw=t.yaw, inclination=t.inclination,
+                  pushes=len(plan.hurdles), hurdles=plan.hurdles, reason=plan.reason,
+                  plan=plan.model_dump(mode="json", exclude={"target"}))
+        return Status.SUCCESS
+
+
+class Nudge(Stage):
+    """Every pellet left is blocked: plan a push-only sweep of one of them (bounded)."""
+
+    reads = (LOOK, REASONS, board.NUDGES)
+    writes = (board.PICK, board.NUDGES)
+
+    def run(self) -> Status:
+        attempt = board.NUDGES.get(self.bb, 0) + 1
+        if attempt > MAX_NUDGES:
+            return Status.FAILURE
+        board.NUDGES.write(self.bb, attempt)
+        plan = nudge_plan(self.cfg, LOOK.read(self.bb), attempt)
+        board.PICK.write(self.bb, plan)
+        self.feedback_message = f"all blocked: nudge {attempt}/{MAX_NUDGES}, then look again"
+        self.emit("nudge", attempt=attempt, path=[[w.x, w.y] for w in plan.path],
+                  reasons=REASONS.read(self.bb))
+        return Status.SUCCESS
+
+
+class MarkStuck(Stage):
+    """Only pellets that cannot be picked are left (case 5): report them and stop."""
+
+    reads = (LOOK, LOOK_IDS, REASONS)
+    writes = (board.TRACKS, board.STUCK, board.STUCK_REASONS)
+
+    def run(self) -> Status:
+        look, reasons = LOOK.read(self.bb), REASONS.read(self.bb)
+        failed = tracks_of(self.bb).failed_picks(LOOK_IDS.read(self.bb))
+        given_up = [LOOK_IDS.read(self.bb)[i] for i, n in failed.items()
+                    if n >= self.cfg.tree.retries]
+        board.STUCK.write(self.bb, True)
+        board.STUCK_REASONS.write(self.bb, reasons)
+        self.feedback_message = f"{len(look)} pellets left, none can be picked (case 5)"
+        self.emit("stuck", left=len(look), reasons=reasons, given_up=given_up)
+        return Status.SUCCESS
+
+
+def nudge_plan(cfg: CellConfig, pellets: list[Pellet], attempt: int) -> PickPlan:
     """A sweep that pushes one blocked pellet towards the tray centre (push only, no pick).
 
     Attempt k takes the k-th pellet counted from the one farthest from the centre (the
-    rim is what boxes pellets in), comes down 40 mm behind it on its outer side (kept
-    inside the tray) and sweeps 30 mm past it towards the centre, pushing it and what
-    lies before it away from the rim. A pellet at the centre is swept in a direction
-    that turns with each attempt.
+    rim is what boxes pellets in), comes down `NUDGE_BEHIND` behind it on its outer side
+    (kept inside the tray) and sweeps `NUDGE_PAST` past it towards the centre, pushing it
+    and what lies before it away from the rim. A pellet at the centre is swept in a
+    direction that turns with each attempt.
     """
-    xy = sorted((np.array(d["position"][:2], dtype=float) for d in dets),
+    xy = sorted((np.array(p.position[:2], dtype=float) for p in pellets),
                 key=lambda q: -float(np.linalg.norm(q)))
     target = xy[(attempt - 1) % len(xy)]
     r = float(np.linalg.norm(target))
     u = -target / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
-    half = cfg.layout.pick_area_size / 2 - 0.015
-    start = np.clip(target - u * 0.04, -half, half)
-    end = np.clip(target + u * 0.03, -half, half)
+    half = cfg.layout.pick_area_size / 2 - RIM_KEEP
+    start = np.clip(target - u * NUDGE_BEHIND, -half, half)
+    end = np.clip(target + u * NUDGE_PAST, -half, half)
     yaw = math.atan2(u[1], u[0])  # the fingers side by side across the sweep
-    return {
-        "index": -1,
-        "target": None,
-        "case": "nudge",
-        "track": None,
-        "push_only": True,
-        "grasp": {"x": float(end[0]), "y": float(end[1]), "z": NUDGE_Z, "yaw": fold_yaw(yaw)},
-        "path": [[float(start[0]), float(start[1])]],
-        "pushes": [],
-        "reason": "nudge",
-    }
+    z = cfg.planning.push_height
+    return PickPlan(index=-1, case="nudge", push_only=True, push_z=z, reason="nudge",
+                    grasp=Grasp.down(float(end[0]), float(end[1]), z, fold_yaw(yaw)),
+                    path=[Waypoint(section=-1, x=float(start[0]), y=float(start[1]))])
 
 
-def plan_dict(plan: Any, dets: list[dict[str, Any]]) -> dict[str, Any]:
-    """The planner's PickPlan as the blackboard dict the stages read.
+class Verify(Stage):
+    """The gripper let go of the pellet: count it placed (its track leaves play)."""
 
-    The planner gives the fingers' closing direction; the TCP's x axis (the yaw of
-    `cell.geometry.tool_down`) is a quarter turn from it, folded to keep the wrist near 0.
-    """
-    d = plan.to_json()
-    index = int(d["index"])
-    g = d["grasp"]
-    yaw = fold_yaw(float(g["closing_yaw"]) - math.pi / 2)
-    grasp = {"x": float(g["x"]), "y": float(g["y"]), "z": float(g["z"]), "yaw": yaw}
-    path = [[float(w["xy"][0]), float(w["xy"][1])] for w in d.get("path", [])]
-    return {
-        "index": index,
-        "target": dets[index],
-        "case": d["case"],
-        "grasp": grasp,
-        "path": path,
-        "pushes": list(d.get("hurdles", [])),
-        "reason": d.get("reason", ""),
-    }
+    reads = (board.HOLDING,)
+    writes = (board.TRACKS, board.PLACED,)
+
+    def run(self) -> Status:
+        if board.HOLDING.get(self.bb, False):
+            return self.fail("still_holding", "the gripper did not let go")
+        board.PLACED.write(self.bb, board.PLACED.get(self.bb, 0) + 1)
+        tracks_of(self.bb).placed()
+        return Status.SUCCESS
 
 
-def finish_cycle(bb: Any) -> str | None:
-    """Verify: the gripper let go of the pellet; count it placed."""
-    if get(bb, "/robot/holding"):
-        return "still_holding: the gripper did not let go"
-    bb.set("/cell/placed", int(get(bb, "/cell/placed", 0)) + 1)
-    return None
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Plan: track, plan, then clear, a pick, a nudge, or stuck."""
+    return py_trees.composites.Sequence("Plan", memory=True, children=[
+        TrackPellets("TrackPellets", cfg),
+        RunPlanner("RunPlanner", cfg),
+        py_trees.composites.Selector("Decide", memory=True, children=[
+            MarkClear("MarkClear", cfg),
+            TakePick("TakePick", cfg),
+            Nudge("Nudge", cfg),
+            MarkStuck("MarkStuck", cfg),
+        ]),
+    ])

@@ -33,14 +33,21 @@ def request(
     if attachment is not None:
         kwargs["attachment"] = attachment
     for reply in session.get(key, **kwargs):
-        if reply.ok is not None:
-            att = reply.ok.attachment
-            return RawReply(
-                reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None
-            )
-        err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
-        raise BusError("timeout" if "Timeout" in err else "reply_error", f"{key}: {err}")
+        return unpack(reply, key)
     raise BusError("no_reply", f"{key}: nobody answered (is the peer up?)")
+
+
+def unpack(reply: zenoh.Reply, key: str) -> RawReply:
+    """A reply's payload and attachment; BusError('timeout'|'reply_error') for an error reply.
+
+    Zenoh answers a query that timed out with an error reply whose payload says
+    "Timeout" (not an exception): that is the only way to tell it from a peer's error.
+    """
+    if reply.ok is not None:
+        att = reply.ok.attachment
+        return RawReply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
+    err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
+    raise BusError("timeout" if "Timeout" in err else "reply_error", f"{key}: {err}")
 
 
 def request_json(

@@ -142,6 +142,149 @@ class FrameHeader(Message):
     T_world_flange: Mat16
 
 
+Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+PelletState = Literal["standing", "sleeping", "slant"]
+
+
+class Pellet(Message):
+    """One pellet of a Detections message, in the world frame."""
+
+    model_config = ConfigDict(extra="allow")
+    state: PelletState
+    pixel: Vec2
+    position: Vec3
+    yaw: float | None = Field(None, description="axis about +z, [0, pi); null: standing")
+    inclination: float = Field(0.0, description="axis above the table: 0 sleeping, pi/2 standing")
+    in_cluster: bool = False
+    method: str = ""
+    score: float = 1.0
+    rise_yaw: float | None = Field(None, description="slant only: direction the axis rises")
+
+
+class Detections(Message):
+    """`perception/detect` and `perception/pose` reply: the pellets one frame shows."""
+
+    model_config = ConfigDict(extra="allow")
+    frame_id: int
+    pellets: list[Pellet]
+    timing_ms: float = 0.0
+
+
+class Hole(Message):
+    """One pipe opening: its image circle and the world centre of its top."""
+
+    model_config = ConfigDict(extra="allow")
+    pixel: Vec2
+    radius_px: float
+    position: Vec3
+
+
+class HolesReply(Message):
+    """`perception/holes` reply."""
+
+    model_config = ConfigDict(extra="allow")
+    holes: list[Hole]
+    timing_ms: float = 0.0
+
+
+def _tool_down_quat(yaw: float) -> list[float]:
+    """[qx, qy, qz, qw] of the tool pointing down, its x axis at `yaw` about +z."""
+    return [math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0]
+
+
+class Grasp(Message):
+    """The TCP at a grasp, tool straight down: the pose the arm is sent, as decided once.
+
+    `yaw` is the TCP's x axis about +z (a lying pellet's axis); the fingers close along
+    the TCP's y axis, `closing_yaw` = yaw + pi/2. `quat` is the orientation of that yaw.
+    """
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    quat: Vec4
+
+    @classmethod
+    def down(cls, x: float, y: float, z: float, yaw: float) -> Grasp:
+        """The tool straight down at (x, y, z), its x axis at `yaw`."""
+        return cls(x=x, y=y, z=z, yaw=yaw, quat=_tool_down_quat(yaw))
+
+    @property
+    def closing_yaw(self) -> float:
+        """Direction the fingers close along, in [0, pi)."""
+        return (self.yaw + math.pi / 2) % math.pi
+
+    def pose(self, x: float | None = None, y: float | None = None,
+             z: float | None = None) -> list[float]:
+        """[x, y, z, qx, qy, qz, qw] of this grasp, or of its orientation at another point."""
+        return [self.x if x is None else x, self.y if y is None else y,
+                self.z if z is None else z, *self.quat]
+
+    def turned_half(self) -> Grasp:
+        """The same grasp with the wrist turned half a turn (another arm configuration)."""
+        yaw = self.yaw + math.pi if self.yaw <= 0 else self.yaw - math.pi
+        return Grasp.down(self.x, self.y, self.z, yaw)
+
+
+class Waypoint(Message):
+    """A point of a pick path at push height: its section (0 = the centre) and world xy."""
+
+    section: int
+    x: float
+    y: float
+
+
+class PickPlan(Message):
+    """The next pick, as the planner decided it: which pellet, its case, path and grasp.
+
+    The gripper comes down at `path[0]` to `push_z` (at the grasp xy when `path` is empty),
+    sweeps the path at `push_z` (pushing `hurdles` aside), moves to the grasp xy and
+    descends to the grasp. A nudge (`case` "nudge") is a push-only sweep with no target.
+    """
+
+    index: int = Field(description="the target's index in the detections (-1: a nudge)")
+    state: PelletState | None = None
+    case: str
+    target: Pellet | None = None
+    grasp: Grasp
+    push_z: float = Field(description="TCP z along the path")
+    path: list[Waypoint] = Field(default_factory=list)
+    hurdles: list[int] = Field(default_factory=list, description="detection indices pushed")
+    pushed_sections: list[int] = Field(default_factory=list)
+    reason: str = ""
+    track: int | None = Field(None, description="the controller's track id of the target")
+    push_only: bool = Field(False, description="sweep, back up and look again before picking")
+
+    @property
+    def waypoints(self) -> list[Waypoint]:
+        """The path with the centre (section 0) at its end."""
+        return [*self.path, Waypoint(section=0, x=self.grasp.x, y=self.grasp.y)]
+
+    @property
+    def is_nudge(self) -> bool:
+        """A sweep that stirs a blocked clutter (no pick)."""
+        return self.case == "nudge"
+
+
+class HeldPellet(Message):
+    """How the pellet sits in the closed gripper: upright, or lying at an inclination."""
+
+    upright: bool
+    inclination: float = 0.0
+    sign: float = Field(1.0, description="+1/-1: which way the quarter turn stands it up")
+
+
+class PlaceTarget(Message):
+    """Where a placement puts the held pellet: a pocket, a pipe, a drop point."""
+
+    mode: str
+    position: Vec3
+    slot: int | None = None
+
+
 class TruthPellet(Message):
     model_config = ConfigDict(extra="allow")
     id: int
@@ -199,6 +342,11 @@ SCHEMAS: dict[str, type[Message]] = {
     "sim/truth (reply)": TruthReply,
     "sim/reset (request)": ResetRequest,
     "error reply": ErrorReply,
+    "perception/detect, perception/pose (reply)": Detections,
+    "perception/holes (reply)": HolesReply,
+    "events: pick.started.plan": PickPlan,
+    "events: changeover.held": HeldPellet,
+    "events: place.done.target": PlaceTarget,
 }
 
 

@@ -200,12 +200,3 @@ def evaluate_all(observations: Sequence[Obs], params: PlanParams,
 def grasp_z(obs: Obs, params: PlanParams) -> float:
     """TCP height of the grasp: the pellet's centre, never below `min_grasp_z`."""
     return max(obs.position[2], params.min_grasp_z)
-
-
-def tool_down_quat(tool_yaw: float) -> tuple[float, float, float, float]:
-    """[qx, qy, qz, qw] of the tool pointing down, its x axis at tool_yaw (its y closes).
-
-    The same convention as `cell.geometry.tool_down`: a half turn about the horizontal
-    axis at tool_yaw / 2, so tool x = (cos, sin, 0) of tool_yaw and tool z = -z world.
-    """
-    return (math.cos(tool_yaw / 2), math.sin(tool_yaw / 2), 0.0, 0.0)

@@ -7,6 +7,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
+from cell.bus.messages import Pellet
+
 if TYPE_CHECKING:
     from cell.config import CellConfig
 
@@ -62,9 +64,11 @@ class Obs:
                    rise)
 
 
-def as_obs(item: Obs | Mapping[str, Any]) -> Obs:
-    """An `Obs` as is, or one read from a Detections pellet entry."""
-    return item if isinstance(item, Obs) else Obs.from_json(item)
+def as_obs(item: Obs | Pellet | Mapping[str, Any]) -> Obs:
+    """An `Obs` as is, or one read from a Detections pellet (model or JSON entry)."""
+    if isinstance(item, Obs):
+        return item
+    return Obs.from_json(item.model_dump() if isinstance(item, Pellet) else item)
 
 
 @dataclass(frozen=True)

@@ -23,87 +23,14 @@ from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from cell.planning.algorithm3 import PUSHING_CASES
-from cell.planning.evaluate import Evaluation, evaluate_all, grasp_z, tool_down_quat
+from cell.bus.messages import Grasp, Pellet, PickPlan, Waypoint
+from cell.geometry import fold_yaw
+from cell.planning.evaluate import Evaluation, evaluate_all, grasp_z
 from cell.planning.model import Obs, PlanParams, as_obs
 from cell.planning.occupancy import leaned_on_by
 from cell.planning.shapes import Point
 
-Detection = Obs | Mapping[str, Any]
-
-
-@dataclass(frozen=True)
-class GraspPose:
-    """The TCP at the grasp, tool straight down.
-
-    `yaw` is the direction of the tool's x axis (the non-closing one) about +z, the
-    convention of `cell.geometry.tool_down`: for a lying pellet it is the pellet's axis.
-    `closing_yaw` = yaw + pi/2 (mod pi) is the direction the fingers close along. The
-    gripper is symmetric, so yaw + pi is the same grasp (fold it for the wrist's range).
-    """
-
-    x: float
-    y: float
-    z: float
-    yaw: float
-    closing_yaw: float
-    quat: tuple[float, float, float, float]  # [qx, qy, qz, qw] of yaw
-
-    def pose(self) -> list[float]:
-        """[x, y, z, qx, qy, qz, qw] as `robot/move` takes it."""
-        return [self.x, self.y, self.z, *self.quat]
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    """A point of the path at push height: its section (0 = the centre) and world xy."""
-
-    section: int
-    x: float
-    y: float
-
-    def to_json(self) -> dict[str, Any]:
-        """`{"section", "xy"}`."""
-        return {"section": self.section, "xy": [round(self.x, 6), round(self.y, 6)]}
-
-
-@dataclass(frozen=True)
-class PickPlan:
-    """The next pick: which pellet, its case, the path at push height, the grasp.
-
-    The gripper comes down at `path[0]` to `push_z` (at the grasp xy when `path` is
-    empty), travels the path at `push_z`, moves to the grasp xy (section 0) and descends to
-    the grasp z; `waypoints` is that path with the centre appended.
-    """
-
-    index: int
-    state: str
-    case: str
-    grasp: GraspPose
-    push_z: float  # TCP z along the path
-    path: tuple[Waypoint, ...]  # the sections before the centre; empty = straight down
-    hurdles: tuple[int, ...]  # detection indices expected to be pushed
-    pushed_sections: tuple[int, ...]
-    reason: str
-
-    @property
-    def waypoints(self) -> tuple[Waypoint, ...]:
-        """The path with the centre (section 0) at its end."""
-        return (*self.path, Waypoint(0, self.grasp.x, self.grasp.y))
-
-    def to_json(self) -> dict[str, Any]:
-        """The plan as plain JSON values ("pushes" = the hurdle indices)."""
-        g = self.grasp
-        return {
-            "index": self.index, "state": self.state, "case": self.case,
-            "grasp": {"x": round(g.x, 6), "y": round(g.y, 6), "z": round(g.z, 6),
-                      "yaw": round(g.yaw, 6), "closing_yaw": round(g.closing_yaw, 6),
-                      "quat": [round(q, 9) for q in g.quat]},
-            "push_z": round(self.push_z, 6),
-            "path": [w.to_json() for w in self.path],
-            "pushes": list(self.hurdles), "pushed_sections": list(self.pushed_sections),
-            "pushing_case": self.case in PUSHING_CASES, "reason": self.reason,
-        }
+Detection = Obs | Pellet | Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -174,13 +101,16 @@ def _why_not(ev: Evaluation, waiting: Mapping[int, tuple[int, ...]]) -> str:
 def _plan(ev: Evaluation, params: PlanParams) -> PickPlan:
     """The pick plan of one evaluated pellet."""
     o, frame = ev.obs, ev.frame
-    grasp = GraspPose(o.position[0], o.position[1], grasp_z(o, params), frame.axis_yaw,
-                      frame.closing_yaw, tool_down_quat(frame.axis_yaw))
-    path = tuple(Waypoint(s, x, y) for s, (x, y) in ev.waypoints()[:-1])
+    # the gripper is symmetric: of the axis yaw and its half turn, the one nearer the
+    # wrist's zero
+    grasp = Grasp.down(o.position[0], o.position[1], grasp_z(o, params),
+                       fold_yaw(frame.axis_yaw))
+    path = [Waypoint(section=s, x=x, y=y) for s, (x, y) in ev.waypoints()[:-1]]
     reason = (f"pellet {ev.index} ({o.state}, score {o.score:.2f}): {ev.summary()}; "
               f"fingers close at {math.degrees(frame.closing_yaw):.0f} deg")
-    return PickPlan(ev.index, o.state, str(ev.case), grasp, params.push_height, path,
-                    ev.hurdles, ev.path.pushed_sections, reason)
+    return PickPlan(index=ev.index, state=o.state, case=str(ev.case), grasp=grasp,
+                    push_z=params.push_height, path=path, hurdles=list(ev.hurdles),
+                    pushed_sections=list(ev.path.pushed_sections), reason=reason)
 
 
 def plan_next_pick(detections: Sequence[Detection] | Mapping[str, Any],
@@ -226,5 +156,3 @@ def pick_order_report(detections: Sequence[Detection] | Mapping[str, Any],
                                   ev.frame.closing_yaw, text))
     return lines
 
-
-choose = plan_next_pick  # the name the controller calls

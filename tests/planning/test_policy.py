@@ -9,6 +9,8 @@ from typing import Any
 
 import pytest
 
+from cell.bus.messages import PickPlan
+from cell.geometry import fold_yaw, tool_down
 from cell.planning import (
     Case,
     Obs,
@@ -17,7 +19,6 @@ from cell.planning import (
     pick_order_report,
     plan_next_pick,
 )
-from cell.planning.policy import choose
 from tests.planning.scene import CU, PARAMS, at, slant, sleeping, standing
 
 
@@ -47,7 +48,8 @@ def test_lying_grasp_closes_across_the_axis_and_path_rotates(yaw: float) -> None
     scene = [sleeping(*p, yaw), standing(*at(p, yaw, CU, 0.0), score=0.5)]  # blocks end 1
     plan, reasons = plan_next_pick(scene, PARAMS)
     assert plan is not None and plan.index == 0 and plan.case == "2a"
-    assert plan.grasp.yaw == pytest.approx(yaw)
+    assert plan.grasp.yaw == pytest.approx(fold_yaw(yaw))  # of yaw and yaw + pi, nearer 0
+    assert plan.grasp.quat == pytest.approx(tool_down(0, 0, 0, fold_yaw(yaw))[3:])
     assert plan.grasp.closing_yaw == pytest.approx((yaw + math.pi / 2) % math.pi)
     assert plan.grasp.z == pytest.approx(PARAMS.min_grasp_z)
     assert [w.section for w in plan.path] == [3]
@@ -82,7 +84,7 @@ def test_pick_order_on_a_small_scene() -> None:
     assert by_index[0].case == "1" and by_index[1].case == "1"
     json.dumps([r.to_json() for r in report])
     plan, reasons = plan_next_pick(_scene(), PARAMS)
-    assert plan is not None and plan.index == 1 and plan.path == ()
+    assert plan is not None and plan.index == 1 and plan.path == []
     assert plan.grasp.z == pytest.approx(PARAMS.length / 2)
     assert len(reasons) == 1 and "pellet 4" in reasons[0]
 
@@ -98,7 +100,7 @@ def test_a_pellet_whose_pick_failed_goes_after_the_others_and_can_be_given_up() 
     assert sum("given up after failed picks" in r for r in reasons) == 5
     # an excluded pellet still occupies its place: pellet 3 stays the hurdle of pellet 2
     plan, _ = plan_next_pick(_scene(), PARAMS, exclude={1, 0, 5, 3})
-    assert plan is not None and plan.index == 2 and plan.case == "2b" and plan.hurdles == (3,)
+    assert plan is not None and plan.index == 2 and plan.case == "2b" and plan.hurdles == [3]
 
 
 def test_pellet_is_picked_once_the_slant_one_is_gone() -> None:
@@ -131,13 +133,14 @@ def test_bus_json_goes_straight_in_and_the_plan_goes_straight_out() -> None:
          "inclination": 1.5708, "in_cluster": False, "method": "hough", "score": 0.97},
     ]
     msg = {"frame_id": 3, "pellets": pellets}
-    plan, reasons = choose(pellets, PARAMS)
+    plan, reasons = plan_next_pick(pellets, PARAMS)
     assert plan is not None and reasons == []
     assert plan_next_pick(msg, PARAMS)[0] == plan
-    out = json.loads(json.dumps(plan.to_json()))
+    out = json.loads(json.dumps(plan.model_dump(mode="json")))
     assert out["index"] == 1 and out["case"] == "1" and out["path"] == []
-    assert set(out["grasp"]) == {"x", "y", "z", "yaw", "closing_yaw", "quat"}
-    assert out["pushes"] == [] and out["pushing_case"] is False
+    assert set(out["grasp"]) == {"x", "y", "z", "yaw", "quat"}
+    assert out["hurdles"] == [] and out["push_z"] == PARAMS.push_height
+    assert PickPlan.model_validate(out) == plan  # what goes on the bus comes back the same
 
 
 def test_bad_detection_names_the_field() -> None:

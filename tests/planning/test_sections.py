@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from cell.bus.messages import Grasp
 from cell.config import CellConfig
 from cell.geometry import tool_down
-from cell.planning import PlanParams, gripper_footprint, section_frame, tool_down_quat
+from cell.planning import PlanParams, gripper_footprint, section_frame
 from cell.planning.sections import ALL_SECTIONS, candidate_axis_yaws
 from cell.planning.shapes import Rect
 from drivers.transforms import quat_to_matrix
@@ -72,7 +73,7 @@ def test_standing_needs_a_candidate_axis() -> None:
 
 @pytest.mark.parametrize("yaw", YAWS)
 def test_tool_quat_points_down_and_closes_across_the_axis(yaw: float) -> None:
-    q = tool_down_quat(yaw)
+    q = Grasp.down(0, 0, 0, yaw).quat
     assert list(q) == pytest.approx(tool_down(0, 0, 0, yaw)[3:])
     R = quat_to_matrix(np.array(q))
     assert R[:, 2] == pytest.approx([0, 0, -1], abs=1e-12)

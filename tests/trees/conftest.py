@@ -23,14 +23,17 @@ import zenoh
 from py_trees.common import Status
 
 from cell.bus import keys
-from cell.bus.client import wait_alive
+from cell.bus.client import request, wait_alive
 from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
 from cell.bus.messages import GripperRequest, MoveRequest, parse
 from cell.bus.session import open_session
 from cell.config import BusSection, CellConfig
+from trees import board
 from trees.bus_action import Context
 
 HOME = [0.0, 0.35, 0.0, -1.6, 0.0, 1.2, 0.0]
+PING = "test/ping"  # a key the fake driver answers at once (see `flush`)
+Reply = tuple[bytes, bytes | None]  # payload and attachment of one reply
 FRAME_W, FRAME_H = 8, 6  # a tiny frame: the fake camera's pixels are never looked at
 
 
@@ -50,7 +53,7 @@ class Answer:
     error: str | None = None  # answer {"ok": false, "error": {"code": error, ...}}
     message: str = "scripted failure"
     duration: float | None = None  # robot/move: the reply's duration (default move_s)
-    silent: bool = False  # never answer (the query is held until the driver closes)
+    silent: bool = False  # hold the query: answered (as scripted) by `release()`, else dropped
 
 
 @dataclass
@@ -66,7 +69,7 @@ class FakeDriver:
     captures: int = 0
     holding: bool = False
     _script: dict[str, deque[Answer]] = field(default_factory=dict)
-    _held: list[zenoh.Query] = field(default_factory=list)
+    _held: list[tuple[zenoh.Query, Callable[[], Reply]]] = field(default_factory=list)
     _timers: list[threading.Timer] = field(default_factory=list)
     _decls: list[Any] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -78,6 +81,7 @@ class FakeDriver:
             (keys.ROBOT_MOVE, self._on_move),
             (keys.ROBOT_GRIPPER, self._on_gripper),
             (keys.CAMERA_CAPTURE, self._on_capture),
+            (PING, lambda payload, answer: {"ok": True}),
         ):
             self._decls.append(self.session.declare_queryable(k(suffix), self._serving(handler)))
         self._decls.append(
@@ -90,11 +94,23 @@ class FakeDriver:
         with self._lock:
             self._script.setdefault(suffix, deque()).extend(answers)
 
+    def release(self) -> int:
+        """Answer the held (silent) queries now, as scripted; how many there were."""
+        with self._lock:
+            held, self._held = self._held, []
+        for query, reply in held:
+            self._reply(query, reply())
+        return len(held)
+
+    def sent(self) -> None:
+        """Wait until every delayed reply has been sent."""
+        for t in self._timers:
+            t.join(timeout=5.0)
+
     def close(self) -> None:
         """Let pending replies go, drop held queries, undeclare."""
-        for t in self._timers:
-            t.join(timeout=2.0)
-        for q in self._held:
+        self.sent()
+        for q, _ in self._held:
             q.drop()
         self._held.clear()
         for d in reversed(self._decls):
@@ -114,17 +130,10 @@ class FakeDriver:
         if received is not None and payload:
             received.append(decode_object(payload))
         if answer.silent:
-            self._held.append(query)
+            with self._lock:
+                self._held.append((query, lambda: self._answer(payload, answer, handler)))
             return
-        try:
-            body = (
-                error_reply(answer.error, answer.message)
-                if answer.error
-                else handler(payload, answer)
-            )
-        except BusError as exc:
-            body = exc.reply()
-        reply = (encode(body), None) if isinstance(body, dict) else body
+        reply = self._answer(payload, answer, handler)
         if answer.delay <= 0:
             self._reply(query, reply)
             return
@@ -133,7 +142,19 @@ class FakeDriver:
         timer.start()
 
     @staticmethod
-    def _reply(query: zenoh.Query, reply: tuple[bytes, bytes | None]) -> None:
+    def _answer(payload: bytes | None, answer: Answer, handler: Any) -> Reply:
+        try:
+            body = (
+                error_reply(answer.error, answer.message)
+                if answer.error
+                else handler(payload, answer)
+            )
+        except BusError as exc:
+            body = exc.reply()
+        return (encode(body), None) if isinstance(body, dict) else body
+
+    @staticmethod
+    def _reply(query: zenoh.Query, reply: Reply) -> None:
         payload, attachment = reply
         if attachment is None:
             query.reply(query.key_expr, payload, encoding=JSON)
@@ -258,9 +279,46 @@ def tick_until_done(
         time.sleep(period)
 
 
+def tick_until(
+    tree: py_trees.trees.BehaviourTree, done: Callable[[], bool], timeout: float = 5.0,
+    period: float = 0.005,
+) -> None:
+    """Tick until `done()` holds (e.g. a request reached the driver); fail past `timeout`."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{tree.root.name}: condition not met after {timeout} s")
+        tree.tick()
+        time.sleep(period)
+
+
+def wait_for(done: Callable[[], bool], timeout: float = 5.0, period: float = 0.005) -> None:
+    """Wait until `done()` holds (a sample or a token arrived); fail past `timeout`."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not met after {timeout} s")
+        time.sleep(period)
+
+
+def flush(session: zenoh.Session, cfg: CellConfig) -> None:
+    """Return once every reply the fake driver sent before now has reached `session`.
+
+    The driver's replies travel in order over the one link between the two peers, so
+    the reply to this ping comes after all of them.
+    """
+    request(session, keys.key(cfg.cell.id, PING), timeout=5.0)
+
+
 def bb_get(key: str) -> Any:
     """A blackboard value by absolute key (None when unset)."""
     try:
         return py_trees.blackboard.Blackboard.get(key)
     except KeyError:
         return None
+
+
+def last_error(field: str) -> Any:
+    """A field (stage, code, message) of the last failure on the blackboard, or None."""
+    error = bb_get(board.ERROR.path)
+    return getattr(error, field) if error is not None else None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import py_trees
@@ -10,8 +9,18 @@ import pytest
 from py_trees.common import Status
 
 from cell.bus import keys
-from tests.trees.conftest import Answer, FakeDriver, bb_get, make_tree, tick_until_done
-from trees import motion
+from tests.trees.conftest import (
+    Answer,
+    Bus,
+    FakeDriver,
+    bb_get,
+    flush,
+    last_error,
+    make_tree,
+    tick_until,
+    tick_until_done,
+)
+from trees import board, motion
 from trees.bus_action import Context
 from trees.common import down
 from trees.motion import Gripper, Moves
@@ -48,9 +57,9 @@ def test_an_error_reply_fails_the_stage_and_records_it(
     tree = make_tree(three_moves("Reach"), ctx)
     assert tick_until_done(tree) == Status.FAILURE
     assert driver.moves == TARGETS[:2]  # the second was refused, the third never sent
-    assert bb_get("/errors/code") == "unreachable"
-    assert bb_get("/errors/message") == "no IK solution here"
-    assert bb_get("/errors/stage") == "Reach"
+    assert last_error("code") == "unreachable"
+    assert last_error("message") == "no IK solution here"
+    assert last_error("stage") == "Reach"
     assert events == [
         {"kind": "error", "stage": "Reach", "code": "unreachable", "message": "no IK solution here"}
     ]
@@ -61,66 +70,59 @@ def test_a_request_the_driver_refuses_is_a_failure_with_its_code(
 ) -> None:
     bad = Moves("Bad", lambda bb: [{"joints": [0.0] * 7, "linear": True}])
     assert tick_until_done(make_tree(bad, ctx)) == Status.FAILURE
-    assert bb_get("/errors/code") == "invalid"
-    assert "linear" in bb_get("/errors/message")
+    assert last_error("code") == "invalid"
+    assert "linear" in last_error("message")
 
 
-def test_nobody_serving_fails_no_reply_at_once(ctx: Context) -> None:
-    started = time.monotonic()
-    assert tick_until_done(make_tree(three_moves(), ctx), timeout=2.0) == Status.FAILURE
-    assert time.monotonic() - started < 1.0
-    assert bb_get("/errors/code") == "no_reply"
-    assert keys.ROBOT_MOVE in bb_get("/errors/message")
+def test_nobody_serving_fails_no_reply_not_timeout(ctx: Context) -> None:
+    # no queryable: the query ends without a reply at once, long before its 60 s timeout
+    assert tick_until_done(make_tree(three_moves(), ctx)) == Status.FAILURE
+    assert last_error("code") == "no_reply"
+    assert keys.ROBOT_MOVE in last_error("message")
 
 
-def test_a_silent_peer_fails_timeout_after_the_request_timeout(
+def test_a_silent_peer_fails_timeout(
     driver: FakeDriver, ctx: Context, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(motion, "MOVE_TIMEOUT_S", 0.3)
     driver.script(keys.ROBOT_MOVE, Answer(silent=True))
     tree = make_tree(three_moves(), ctx)
-    started = time.monotonic()
-    assert tick_until_done(tree, timeout=3.0) == Status.FAILURE
-    elapsed = time.monotonic() - started
-    assert 0.3 <= elapsed < 1.5
-    assert bb_get("/errors/code") == "timeout"
+    tree.tick()
+    assert tree.root.status == Status.RUNNING  # sent; silence is not a failure yet
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "timeout"
+    assert keys.ROBOT_MOVE in last_error("message")
     assert driver.moves == TARGETS[:1]
 
 
 def test_update_never_blocks_while_a_reply_is_pending(driver: FakeDriver, ctx: Context) -> None:
-    driver.script(keys.ROBOT_MOVE, Answer(delay=0.3))
+    driver.script(keys.ROBOT_MOVE, Answer(silent=True))  # held until released
     tree = make_tree(Moves("Slow", lambda bb: TARGETS[:1]), ctx)
-    durations: list[float] = []
-    running = 0
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        t0 = time.perf_counter()
+    tick_until(tree, lambda: len(driver.moves) == 1)
+    for _ in range(20):  # a blocking update would not return RUNNING with the reply held
         tree.tick()
-        durations.append(time.perf_counter() - t0)
-        if tree.root.status != Status.RUNNING:
-            break
-        running += 1
-        time.sleep(0.005)
-    assert tree.root.status == Status.SUCCESS
-    assert running >= 10
-    assert max(durations) < 0.020
+        assert tree.root.status == Status.RUNNING
+    assert keys.ROBOT_MOVE in tree.root.feedback_message
+    assert driver.release() == 1
+    assert tick_until_done(tree) == Status.SUCCESS
     assert tree.root.feedback_message == "done"
 
 
 def test_terminate_invalid_drops_the_request_in_flight(
-    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
+    bus: Bus, driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
 ) -> None:
-    # the first reply comes late and would fail the stage if it were read
-    driver.script(keys.ROBOT_MOVE, Answer(delay=0.2, error="late_reply"), Answer(duration=0.5))
+    # the first reply comes after the stop and would fail the stage if it were read
+    driver.script(keys.ROBOT_MOVE, Answer(silent=True, error="late_reply"), Answer(duration=0.5))
     tree = make_tree(Moves("Interrupted", lambda bb: TARGETS[:1]), ctx)
-    tree.tick()
+    tick_until(tree, lambda: len(driver.moves) == 1)
     assert tree.root.status == Status.RUNNING
-    tree.root.stop(Status.INVALID)  # what a higher-priority branch or interrupt() does
-    time.sleep(0.4)  # the late reply has arrived by now
+    tree.root.stop(Status.INVALID)  # what a higher-priority branch or a halt does
+    assert driver.release() == 1
+    flush(bus.control, ctx.cfg)  # the late reply has reached the controller's session
     assert tick_until_done(tree) == Status.SUCCESS
     assert len(driver.moves) == 2
     assert bb_get("/robot/last_move_s") == pytest.approx(0.5)
-    assert bb_get("/errors/code") is None
+    assert last_error("code") is None
     assert events == []
 
 
@@ -134,9 +136,20 @@ def test_an_empty_target_list_succeeds_without_a_request(driver: FakeDriver, ctx
 def test_a_target_function_that_cannot_compute_fails_no_target(
     driver: FakeDriver, ctx: Context
 ) -> None:
-    stage = Moves("NeedsPlan", lambda bb: [bb.get("/plan/pick")], reads=("/plan/pick",))
+    def unreachable(bb: Any) -> list[dict[str, Any]]:
+        raise ValueError("no pose reaches that pellet")
+
+    stage = Moves("NeedsPlan", unreachable)
     assert tick_until_done(make_tree(stage, ctx)) == Status.FAILURE
-    assert bb_get("/errors/code") == "no_target"
+    assert last_error("code") == "no_target"
+    assert driver.moves == []
+
+
+def test_a_bug_in_a_target_function_is_not_hidden(driver: FakeDriver, ctx: Context) -> None:
+    # a plan that was never written is a bug in the tree, not a retryable failure
+    stage = Moves("NeedsPlan", lambda bb: [board.PICK.read(bb)], reads=(board.PICK,))
+    with pytest.raises(KeyError):
+        tick_until_done(make_tree(stage, ctx))
     assert driver.moves == []
 
 
@@ -154,7 +167,7 @@ def test_gripper_close_on_nothing_is_grasp_failed(
     assert tick_until_done(tree) == Status.FAILURE
     assert driver.grips == [{"command": "close", "force": 30.0}]
     assert bb_get("/robot/holding") is False
-    assert bb_get("/errors/code") == "grasp_failed"
+    assert last_error("code") == "grasp_failed"
     assert events[-1]["kind"] == "error" and events[-1]["code"] == "grasp_failed"
 
 
@@ -171,4 +184,4 @@ def test_a_release_that_still_holds_is_still_holding(driver: FakeDriver, ctx: Co
     # expect_holding=False on a command that leaves the pellet in the fingers
     tree = make_tree(Gripper("Release", "close", expect_holding=False), ctx)
     assert tick_until_done(tree) == Status.FAILURE
-    assert bb_get("/errors/code") == "still_holding"
+    assert last_error("code") == "still_holding"

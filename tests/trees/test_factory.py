@@ -53,7 +53,7 @@ def test_the_snapshot_tree_is_plain_data() -> None:
         return [x for c in n.get("children", []) for x in leaves(c)] if "children" in n else [n]
 
     assert all("children" not in leaf for leaf in leaves(node))
-    assert {"Moves", "Gripper", "Capture", "Pose", "UntilClear"} <= {
+    assert {"Moves", "Gripper", "Capture", "Detect", "TakePick", "UntilClear"} <= {
         n["type"] for n in _walk(node)
     }
 

@@ -14,7 +14,15 @@ from pydantic import ValidationError
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.config import CellConfig
-from tests.trees.conftest import Bus, FakeDriver, bb_get, make_tree, tick_until_done
+from cell.stations import hole_plate
+from tests.trees.conftest import (
+    Bus,
+    FakeDriver,
+    bb_get,
+    last_error,
+    make_tree,
+    tick_until_done,
+)
 from trees import placement
 from trees.bus_action import Context
 from trees.motion import Gripper
@@ -78,8 +86,8 @@ def test_a_malformed_custom_spec_is_refused_by_the_config(cfg: CellConfig, spec:
 @pytest.fixture()
 def holes_worker(bus: Bus, cfg: CellConfig) -> Iterator[list[list[float]]]:
     """A perception/holes queryable answering two pipe openings of the hole plate."""
-    hx, hy = cfg.layout.holes
-    top = cfg.perception.hole_top_z
+    plate = hole_plate(cfg)
+    (hx, hy), top = plate.centre, plate.top_z
     found = [[hx + 0.03, hy, top], [hx - 0.03, hy, top]]
 
     def on_holes(query: zenoh.Query) -> None:
@@ -123,7 +131,7 @@ def test_grid_placement_fails_grid_full(driver: FakeDriver, ctx: Context) -> Non
     py_trees.blackboard.Blackboard.set("/place/filled", list(range(12)))
     tree = make_tree(placement.create(cfg), ctx)
     assert tick_until_done(tree) == Status.FAILURE
-    assert bb_get("/errors/code") == "grid_full"
+    assert last_error("code") == "grid_full"
     assert driver.moves == []
 
 
@@ -143,7 +151,7 @@ def test_hole_placement_uses_each_hole_once(
     # the worker sees no third opening: the close look checks the layout's other pipes
     # (4 on the default plate), each once, before the plate counts as full
     assert tick_until_done(tree) == Status.FAILURE
-    assert bb_get("/errors/code") == "holes_full"
+    assert last_error("code") == "holes_full"
     assert [e["code"] for e in events if e["kind"] == "error"] == ["no_holes", "no_holes",
                                                                   "holes_full"]
     assert driver.captures == 4 + 1 + 2  # one wide view, two close looks

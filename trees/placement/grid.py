@@ -5,9 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 import py_trees
-from py_trees.common import Access, Status
+from py_trees.common import Status
 
 from cell.config import CellConfig
+from cell.stations import Stations
+from trees import board
 from trees.common import (
     APPROACH_DZ,
     DESCENT_SPEED,
@@ -15,47 +17,31 @@ from trees.common import (
     STANDING_GRIP_DOWN,
     Compute,
     Emit,
+    Stage,
     down,
     get,
     release_width,
 )
 from trees.motion import Gripper, Moves
 
-GRID_BASE = 0.004  # m: the tray's base under the pockets
-POCKET_DEPTH = 0.008
+SLOT: board.Key[int] = board.Key("/place/slot")  # the pocket being filled
+FILLED: board.Key[list[int]] = board.Key("/place/filled")  # pockets filled so far
 
 
-def slot_xy(cfg: CellConfig, index: int) -> tuple[float, float]:
-    """Centre of slot `index` (row-major) of the grid tray."""
-    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, cfg.layout.grid_pitch
-    cx, cy = cfg.layout.grid
-    r, c = divmod(index, cols)
-    return cx + (c - (cols - 1) / 2) * pitch, cy + (r - (rows - 1) / 2) * pitch
+class NextSlot(Stage):
+    """Chooses the next free slot (/place/slot); fails with `grid_full` when the tray is."""
 
+    reads = (FILLED,)
+    writes = (SLOT,)
 
-class NextSlot(py_trees.behaviour.Behaviour):
-    """Chooses the next free slot (/place/slot); FAILURE when the tray is full."""
-
-    def __init__(self, name: str, cfg: CellConfig) -> None:
-        super().__init__(name)
-        self.cfg = cfg
-        self.bb = self.attach_blackboard_client(name=name)
-        self.bb.register_key("/place/filled", access=Access.WRITE)
-        self.bb.register_key("/place/slot", access=Access.WRITE)
-        for key in ("/errors/code", "/errors/message", "/errors/stage"):
-            self.bb.register_key(key, access=Access.WRITE)
-
-    def update(self) -> Status:
+    def run(self) -> Status:
         """Pick the lowest free index."""
-        filled = set(get(self.bb, "/place/filled", []))
+        filled = set(FILLED.get(self.bb, []))
         total = self.cfg.placement.grid.rows * self.cfg.placement.grid.cols
         free = [i for i in range(total) if i not in filled]
         if not free:
-            self.bb.set("/errors/code", "grid_full")
-            self.bb.set("/errors/message", f"all {total} grid slots are filled")
-            self.bb.set("/errors/stage", self.name)
-            return Status.FAILURE
-        self.bb.set("/place/slot", free[0])
+            return self.fail("grid_full", f"all {total} grid slots are filled")
+        SLOT.write(self.bb, free[0])
         self.feedback_message = f"slot {free[0]}"
         return Status.SUCCESS
 
@@ -63,10 +49,11 @@ class NextSlot(py_trees.behaviour.Behaviour):
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Lower the upright pellet into the next pocket and let go."""
     L = cfg.pellet.length
-    z_floor = GRID_BASE + 0.0005
+    tray = Stations.from_config(cfg).grid
+    z_floor = tray.base + 0.0005
 
     def targets(bb: Any) -> list[dict[str, Any]]:
-        x, y = slot_xy(cfg, bb.get("/place/slot"))
+        x, y = tray.slot_xy(bb.get("/place/slot"))
         z = z_floor + L - STANDING_GRIP_DOWN + 0.002
         return [
             down(x, y, z + APPROACH_DZ, 0.0, free_yaw=True),
@@ -74,7 +61,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         ]
 
     def up(bb: Any) -> list[dict[str, Any]]:
-        x, y = slot_xy(cfg, bb.get("/place/slot"))
+        x, y = tray.slot_xy(bb.get("/place/slot"))
         return [down(x, y, SAFE_Z, 0.0, linear=True, free_yaw=True)]
 
     def mark(bb: Any) -> str | None:

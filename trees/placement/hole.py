@@ -15,6 +15,8 @@ import py_trees
 
 from cell.config import CellConfig
 from cell.geometry import view_tcp
+from cell.stations import hole_plate
+from trees import board
 from trees.common import (
     APPROACH_DZ,
     SAFE_Z,
@@ -38,32 +40,22 @@ REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
 REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen one
 
 
-def _pipe_grid(cfg: CellConfig) -> tuple[int, int, float]:
-    """Columns, rows and pitch of the plate's pipes in the layout."""
-    cols = min(cfg.layout.hole_count, cfg.layout.hole_cols)
-    return cols, math.ceil(cfg.layout.hole_count / cfg.layout.hole_cols), cfg.layout.hole_pitch
-
-
 def on_plate(cfg: CellConfig, position: list[float]) -> bool:
     """A detected opening within the hole plate's pipe grid (plus half a pitch around it)."""
-    hx, hy = cfg.layout.holes
-    cols, rows, pitch = _pipe_grid(cfg)
-    return (abs(position[0] - hx) <= cols * pitch / 2
-            and abs(position[1] - hy) <= rows * pitch / 2)
+    plate = hole_plate(cfg)
+    hx, hy = plate.centre
+    return (abs(position[0] - hx) <= plate.cols * plate.pitch / 2
+            and abs(position[1] - hy) <= plate.rows * plate.pitch / 2)
 
 
 def plate_pipes(cfg: CellConfig) -> list[list[float]]:
     """Where the layout puts the pipe openings (row by row, as the station is built)."""
-    hx, hy = cfg.layout.holes
-    cols, rows, pitch = _pipe_grid(cfg)
-    top = cfg.perception.hole_top_z
-    return [[hx + (c - (cols - 1) / 2) * pitch, hy + (r - (rows - 1) / 2) * pitch, top]
-            for r in range(rows) for c in range(cols)][: cfg.layout.hole_count]
+    return [list(o) for o in hole_plate(cfg).openings]
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Capture the plate, choose a free hole, lower the pellet into it and let go."""
-    hx, hy = cfg.layout.holes
+    hx, hy = hole_plate(cfg).centre
     L = cfg.pellet.length
 
     def look(bb: Any) -> list[dict[str, Any]]:
@@ -75,8 +67,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
 
     def choose(bb: Any) -> str | None:
         used = get(bb, "/place/holes_used", [])
-        seen = [h["position"] for h in get(bb, "/perception/holes", [])
-                if on_plate(cfg, h["position"])]
+        seen = [h.position for h in board.HOLES.get(bb, []) if on_plate(cfg, h.position)]
         free = unused(seen, used)
         # the wide view can miss an opening at the plate's far edge: then look closely
         # where the layout has a pipe not filled yet (the close look must confirm it)
@@ -95,8 +86,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
 
     def refine(bb: Any) -> str | None:
         chosen = bb.get("/place/hole")
-        near = [h["position"] for h in get(bb, "/perception/holes", [])
-                if math.hypot(h["position"][0] - chosen[0], h["position"][1] - chosen[1])
+        near = [h.position for h in board.HOLES.get(bb, [])
+                if math.hypot(h.position[0] - chosen[0], h.position[1] - chosen[1])
                 <= REFINE_GATE]
         if near:  # else the wide view's opening stands
             bb.set("/place/hole", min(near, key=lambda p: math.hypot(p[0] - chosen[0],
@@ -140,7 +131,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                         Compute(
                             "ChooseHole",
                             choose,
-                            reads=("/perception/holes", "/place/holes_used"),
+                            reads=(board.HOLES, "/place/holes_used"),
                             writes=("/place/hole", "/place/hole_guessed"),
                         ),
                         Moves("LookAtHole", close_look, reads=("/place/hole",)),
@@ -149,13 +140,13 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                         Compute(
                             "RefineHole",
                             refine,
-                            reads=("/perception/holes", "/place/hole", "/place/hole_guessed"),
+                            reads=(board.HOLES, "/place/hole", "/place/hole_guessed"),
                             writes=("/place/hole", "/place/holes_used"),
                         ),
                     ],
                 ),
                 code="no_holes",
-                attempts=cfg.layout.hole_count + 1,
+                attempts=hole_plate(cfg).count + 1,
             ),
             Moves("Insert", insert, reads=("/place/hole",)),
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),

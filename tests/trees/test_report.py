@@ -1,4 +1,4 @@
-"""The Tracker: pellet tracks across captures, events into results, the report and metrics."""
+"""The run report from events, and the controller's tracks it never reads."""
 
 from __future__ import annotations
 
@@ -7,61 +7,106 @@ from typing import Any
 
 import pytest
 
+from cell.bus.messages import Pellet
 from cell.config import CellConfig
-from trees.tracker import Tracker
+from trees.report import PelletRecord, RunReport
+from trees.tracks import Tracks
 
 
-def det(x: float, y: float, state: str = "sleeping") -> dict[str, Any]:
-    """A detection as perception/pose gives it (only what the tracker reads)."""
-    return {"state": state, "position": [x, y, 0.01], "yaw": 0.0, "inclination": 0.0}
+def det(x: float, y: float, state: str = "sleeping") -> Pellet:
+    """A detection as perception/detect gives it."""
+    return Pellet(state=state, pixel=[0, 0], position=[x, y, 0.01],  # type: ignore[arg-type]
+                  yaw=None if state == "standing" else 0.0)
 
 
 def event(kind: str, **fields: Any) -> dict[str, Any]:
-    """An event as cell/control.py publishes it."""
+    """An event as trees/control.py publishes it."""
     return {"stamp": 0.0, "kind": kind, **fields}
 
 
+class Cell:
+    """The controller's side of a run without a tree: its tracks and the events it emits.
+
+    `observe` is what TrackPellets does; `on_event` also updates the tracks the way the
+    stages that emit those events do (a failed cycle counts a failed pick, as UntilClear).
+    Everything else is the run report's.
+    """
+
+    def __init__(self, cfg: CellConfig) -> None:
+        self.tracks = Tracks()
+        self.run = RunReport(cfg)
+
+    def observe(self, dets: list[Pellet]) -> list[int]:
+        ids, lost = self.tracks.observe(dets)
+        self.run.on_event(event("perceived", pellets=[d.model_dump(mode="json") for d in dets],
+                                tracks=ids))
+        for track in lost:
+            self.run.on_event(event("lost", track=track, detail="no longer seen in the pick area"))
+        return ids
+
+    def on_event(self, e: dict[str, Any]) -> None:
+        kind = e["kind"]
+        if kind == "pick.started":
+            self.tracks.start(e["track"])
+        elif kind == "pick.done":
+            self.tracks.lifted()
+        elif kind == "place.done":
+            self.tracks.placed()
+        elif kind == "push" and e.get("path"):
+            self.tracks.pushed(e.get("track"))
+        elif kind == "error" and e.get("code") != "estop":
+            self.tracks.pick_failed()
+        self.run.on_event(e)
+
+    @property
+    def records(self) -> list[PelletRecord]:
+        return self.run.tracks
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.run, name)
+
+
 @pytest.fixture()
-def tracker() -> Tracker:
-    """A tracker of the default config."""
-    return Tracker(CellConfig())
+def tracker() -> Cell:
+    """A cell of the default config."""
+    return Cell(CellConfig())
 
 
-def test_a_pellet_moved_a_centimetre_keeps_its_id(tracker: Tracker) -> None:
+def test_a_pellet_moved_a_centimetre_keeps_its_id(tracker: Cell) -> None:
     assert tracker.observe([det(0.0, 0.0), det(0.05, 0.0, "standing")]) == [0, 1]
     # order of detections does not matter; a 1 cm push is the same pellet
     assert tracker.observe([det(0.05, 0.0, "standing"), det(0.01, 0.0)]) == [1, 0]
-    assert tracker.tracks[0].position[:2] == [0.01, 0.0]
-    assert [t.initial_state for t in tracker.tracks] == ["sleeping", "standing"]
+    assert tracker.tracks.tracks[0].position == (0.01, 0.0)
+    assert [t.initial_state for t in tracker.records] == ["sleeping", "standing"]
 
 
-def test_a_new_pellet_gets_a_new_id(tracker: Tracker) -> None:
+def test_a_new_pellet_gets_a_new_id(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0)])
     assert tracker.observe([det(0.0, 0.0), det(0.08, 0.08)]) == [0, 1]
     assert tracker.observe([det(0.1, -0.1)]) == [2]  # beyond the match gate of every track
 
 
-def test_a_pellet_unseen_twice_is_failed(tracker: Tracker) -> None:
+def test_a_pellet_unseen_twice_is_failed(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.observe([det(0.0, 0.0)])
-    assert tracker.tracks[1].result == "pending"  # unseen once: maybe hidden
+    assert tracker.records[1].result == "pending"  # unseen once: maybe hidden
     tracker.observe([det(0.0, 0.0)])
-    assert tracker.tracks[1].result == "failed"
-    assert tracker.tracks[1].detail == "no longer seen in the pick area"
-    assert tracker.tracks[0].result == "pending"
+    assert tracker.records[1].result == "failed"
+    assert tracker.records[1].detail == "no longer seen in the pick area"
+    assert tracker.records[0].result == "pending"
 
 
-def test_the_pellet_in_the_gripper_is_not_failed_for_being_unseen(tracker: Tracker) -> None:
+def test_the_pellet_in_the_gripper_is_not_failed_for_being_unseen(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("pick.started", track=1, state="sleeping", case=1, pushes=0))
     tracker.observe([det(0.0, 0.0)])
     tracker.observe([det(0.0, 0.0)])
-    assert tracker.tracks[1].result == "pending"
+    assert tracker.records[1].result == "pending"
     tracker.on_event(event("place.done", mode="bin"))
-    assert tracker.tracks[1].result == "placed"
+    assert tracker.records[1].result == "placed"
 
 
-def test_events_drive_the_results_and_cycle_times(tracker: Tracker) -> None:
+def test_events_drive_the_results_and_cycle_times(tracker: Cell) -> None:
     tracker.on_state(100.0)
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05, "slant"), det(-0.05, 0.05)])
     tracker.on_state(102.0)
@@ -82,7 +127,7 @@ def test_events_drive_the_results_and_cycle_times(tracker: Tracker) -> None:
     tracker.on_event(event("stuck", left=2, reasons=["surrounded"]))
     tracker.on_event(event("done", status="SUCCESS"))
 
-    placed, retried, left = tracker.tracks[1], tracker.tracks[0], tracker.tracks[2]
+    placed, retried, left = tracker.records[1], tracker.records[0], tracker.records[2]
     assert (placed.result, placed.attempts, placed.pushes, placed.changeover) == (
         "placed",
         1,
@@ -90,20 +135,20 @@ def test_events_drive_the_results_and_cycle_times(tracker: Tracker) -> None:
         True,
     )
     assert placed.cycle_time_s == pytest.approx(7.5)  # from its first push
-    assert tracker.pushes_of(1) == 2 and tracker.pushes_of(99) == 0
+    assert tracker.tracks.tracks[1].pushes == 2 and tracker.tracks.get(99) is None
     assert (retried.attempts, retried.pushes, retried.result) == (2, 1, "skipped")
     assert left.result == "skipped" and "case 5" in left.detail
     assert tracker.retries == 1 and tracker.errors == {"grasp_failed": 1}
 
 
-def test_done_fails_what_is_still_pending(tracker: Tracker) -> None:
+def test_done_fails_what_is_still_pending(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0)])
     tracker.on_event(event("done", status="FAILURE"))
-    assert tracker.tracks[0].result == "failed"
-    assert tracker.tracks[0].detail == "not placed when the run ended"
+    assert tracker.records[0].result == "failed"
+    assert tracker.records[0].detail == "not placed when the run ended"
 
 
-def test_failed_picks_count_until_the_pellet_is_held(tracker: Tracker) -> None:
+def test_failed_picks_count_until_the_pellet_is_held(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
     tracker.on_event(event("error", stage="DescendPath", code="unreachable", message="no IK"))
@@ -111,27 +156,29 @@ def test_failed_picks_count_until_the_pellet_is_held(tracker: Tracker) -> None:
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
     tracker.on_event(event("pick.done", track=0))
     tracker.on_event(event("error", stage="Insert", code="holes_full", message=""))
-    assert tracker.tracks[0].failed_picks == 1  # an error once held is not a failed pick
-    assert "unreachable" in tracker.tracks[0].detail
+    assert tracker.tracks.tracks[0].failed_picks == 1  # an error once held is not a failed pick
+    assert "unreachable" in tracker.records[0].detail
     tracker.on_event(event("pick.started", track=1, state="sleeping", case=1, pushes=0))
     for _ in range(3):
         tracker.on_event(event("error", stage="Close", code="grasp_failed", message="empty"))
-    tracker.on_event(event("stuck", left=2, reasons=[]))
-    assert tracker.tracks[1].result == "failed" and "3 failed picks" in tracker.tracks[1].detail
-    assert tracker.tracks[0].result == "skipped"
+    assert tracker.tracks.tracks[1].failed_picks == 3
+    tracker.on_event(event("stuck", left=2, reasons=[], given_up=[1]))
+    assert tracker.records[1].result == "failed" and "given up" in tracker.records[1].detail
+    assert tracker.records[0].result == "skipped"
 
 
-def test_motion_and_perception_timing(tracker: Tracker) -> None:
+def test_motion_and_perception_timing(tracker: Cell) -> None:
     tracker.on_motion(2.0, 1.5)
     tracker.on_motion(1.0, 0.5)
-    tracker.perception_ms += [30.0, 10.0, 20.0]
+    for ms in (30.0, 10.0, 20.0):
+        tracker.on_perception(ms)
     t = tracker.timing()
     assert t == {"moves": 2, "motion_s": 3.0, "min_motion_s": 2.0, "perception_ms": 20.0,
                  "frames": 3}
     assert tracker.report()["totals"]["min_motion_s"] == 2.0
 
 
-def test_the_report(tracker: Tracker) -> None:
+def test_the_report(tracker: Cell) -> None:
     tracker.on_state(10.0)
     tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
     tracker.observe([det(0.0, 0.0, "standing"), det(0.05, 0.05)])
@@ -169,10 +216,10 @@ def test_the_report(tracker: Tracker) -> None:
 
 def test_the_report_names_a_custom_placement() -> None:
     cfg = CellConfig.model_validate({"placement": {"custom": "mypkg.mymodule:create"}})
-    assert Tracker(cfg).report()["placement"] == "mypkg.mymodule:create"
+    assert RunReport(cfg).report()["placement"] == "mypkg.mymodule:create"
 
 
-def test_the_metrics(tracker: Tracker) -> None:
+def test_the_metrics(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("push", case=1, path=[[0.0, 0.02]], track=0))
@@ -202,7 +249,7 @@ def test_the_metrics(tracker: Tracker) -> None:
     assert m["wall_time_s"] == 3.21
 
 
-def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Tracker) -> None:
+def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.observe([det(0.0, 0.0)])
     tracker.observe([det(0.0, 0.0)])
@@ -211,7 +258,7 @@ def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Tracker) -> No
     assert report["totals"]["present"] == 1 and report["totals"]["unconfirmed"] == 1
 
 
-def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: Tracker) -> None:
+def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))

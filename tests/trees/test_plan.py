@@ -1,0 +1,224 @@
+"""Plan → motion: the planner's decision reaches the moves unchanged; tracks, retries, nudges."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import py_trees
+import pytest
+from py_trees.common import Status
+
+from cell.bus.messages import HeldPellet, Pellet, PickPlan
+from cell.config import CellConfig
+from cell.planning import PlanParams, plan_next_pick
+from cell.stations import Stations
+from tests.trees.conftest import FakeDriver, make_tree, tick_until_done
+from trees import board, plan
+from trees.bus_action import Context
+from trees.changeover import LAY_DOWN_ABOVE, place_orientation, place_point
+from trees.common import APPROACH_DZ, SAFE_Z
+from trees.pick import MIN_APPROACH_Z, approach_targets, lift_targets, push_targets
+from trees.plan import MAX_NUDGES, nudge_plan
+
+DIAM = 0.020
+
+
+def pellet(x: float, y: float, state: str = "sleeping", yaw: float | None = 0.0,
+           inclination: float = 0.0) -> Pellet:
+    """A detection as perception/detect gives it (world frame)."""
+    z = DIAM / 2 if state != "standing" else 0.02
+    return Pellet(state=state, pixel=[0.0, 0.0], position=[x, y, z],  # type: ignore[arg-type]
+                  yaw=None if state == "standing" else yaw, inclination=inclination,
+                  score=0.9)
+
+
+def hurdle_scene() -> list[Pellet]:
+    """Two sleeping pellets side by side: whichever goes first pushes the other (case 2b)."""
+    return [pellet(0.04, -0.055), pellet(0.04, -0.035)]
+
+
+def run_plan(cfg: CellConfig, ctx: Context, look: list[Pellet]) -> PickPlan | None:
+    """The Plan subtree over one look, as the cycle runs it; the plan it wrote, if any."""
+    writer = py_trees.blackboard.Client(name="test-look")
+    board.register(writer, writes=(board.DETECTIONS, board.PICK))
+    board.DETECTIONS.write(writer, look)
+    tree = make_tree(plan.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    return board.PICK.get(writer, None)
+
+
+@pytest.mark.parametrize("push_height", [0.012, 0.02])
+def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
+    push_height: float
+) -> None:
+    cfg = CellConfig.model_validate({"planning": {"push_height": push_height}})
+    pick, _ = plan_next_pick(hurdle_scene(), PlanParams.from_config(cfg))
+    assert pick is not None and pick.path and pick.push_z == push_height
+    moves = push_targets(pick)
+    # every sweep move at push height, then the grasp itself; one orientation throughout
+    assert [m["pose"][2] for m in moves[:-1]] == [push_height] * (len(moves) - 1)
+    assert [m["pose"][:2] for m in moves[:-1]] == [[w.x, w.y] for w in pick.waypoints]
+    assert moves[-1]["pose"] == pick.grasp.pose()
+    assert all(m["pose"][3:] == pick.grasp.quat for m in moves)
+    assert all(m["linear"] for m in moves)
+    (approach,) = approach_targets(pick)
+    assert approach["pose"][:3] == [pick.path[0].x, pick.path[0].y,
+                                    max(push_height + APPROACH_DZ, MIN_APPROACH_Z)]
+    (lift,) = lift_targets(pick)
+    assert lift["pose"] == pick.grasp.pose(z=SAFE_Z)
+
+
+def test_a_straight_pick_descends_at_the_grasp() -> None:
+    pick, _ = plan_next_pick([pellet(0.05, 0.05, "standing")])
+    assert pick is not None and not pick.path
+    assert push_targets(pick) == [{"pose": pick.grasp.pose(), "linear": True, "speed": 0.5}]
+    assert approach_targets(pick)[0]["pose"][:2] == [pick.grasp.x, pick.grasp.y]
+
+
+def test_plan_takes_a_pick_and_its_event_counts_the_hurdles(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    pick = run_plan(cfg, ctx, hurdle_scene())
+    assert pick is not None and pick.target is not None and pick.hurdles
+    assert pick.track == pick.index and pick.target == hurdle_scene()[pick.index]
+    started = [e for e in events if e["kind"] == "pick.started"]
+    assert len(started) == 1 and started[0]["pushes"] == len(pick.hurdles) > 0
+    assert started[0]["hurdles"] == pick.hurdles
+    assert PickPlan.model_validate(started[0]["plan"]).grasp == pick.grasp
+    perceived = [e for e in events if e["kind"] == "perceived"]
+    assert perceived[0]["tracks"] == [0, 1]
+
+
+def test_tracks_follow_pellets_and_a_failed_pick_turns_the_wrist(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    first = run_plan(cfg, ctx, [pellet(0.05, 0.0, "standing"), pellet(-0.05, 0.04)])
+    assert first is not None
+    reader = py_trees.blackboard.Client(name="test-tracks")
+    board.register(reader, reads=(board.TRACKS,))
+    tracks = board.TRACKS.read(reader)
+    tracks.pick_failed()  # what UntilClear does when the cycle fails before the lift
+    # the same two pellets, moved a few mm and seen in the other order
+    again = run_plan(cfg, ctx, [pellet(-0.048, 0.041), pellet(0.052, 0.0, "standing")])
+    assert again is not None
+    # the failed pellet goes after the other; picked again later, its wrist turns half a turn
+    assert again.track != first.track
+    assert [e["tracks"] for e in events if e["kind"] == "perceived"][-1] == [1, 0]
+    assert tracks.get(first.track).failed_picks == 1  # type: ignore[union-attr]
+
+
+def test_the_wrist_turns_half_a_turn_after_one_failed_pick(
+    cfg: CellConfig, ctx: Context
+) -> None:
+    only = [pellet(0.02, 0.01, yaw=0.3)]
+    first = run_plan(cfg, ctx, only)
+    reader = py_trees.blackboard.Client(name="test-tracks")
+    board.register(reader, reads=(board.TRACKS,))
+    board.TRACKS.read(reader).pick_failed()
+    second = run_plan(cfg, ctx, only)
+    assert first is not None and second is not None
+    assert abs(abs(second.grasp.yaw - first.grasp.yaw) - math.pi) < 1e-9
+    assert second.grasp == first.grasp.turned_half()
+
+
+def test_given_up_pellets_are_nudged_then_reported_stuck(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    only = [pellet(0.06, 0.03, yaw=0.3)]
+    run_plan(cfg, ctx, only)
+    reader = py_trees.blackboard.Client(name="test-tracks")
+    board.register(reader, reads=(board.TRACKS, board.STUCK))
+    tracks = board.TRACKS.read(reader)
+    for _ in range(cfg.tree.retries):
+        tracks.pick_failed()
+    for attempt in range(1, MAX_NUDGES + 1):
+        nudge = run_plan(cfg, ctx, only)
+        assert nudge is not None and nudge.is_nudge and nudge.push_only
+        assert events[-1]["kind"] == "nudge" and events[-1]["attempt"] == attempt
+    run_plan(cfg, ctx, only)
+    assert board.STUCK.read(reader)
+    assert events[-1]["kind"] == "stuck" and events[-1]["given_up"] == [0]
+
+
+def test_an_empty_pick_area_is_clear(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    run_plan(cfg, ctx, [pellet(0.5, 0.5)])  # outside the tray: a station, not the pick area
+    assert [e["kind"] for e in events] == ["perceived", "clear"]
+
+
+def test_each_nudge_pushes_one_pellet_towards_the_centre() -> None:
+    cfg = CellConfig()
+    dets = [pellet(0.08, 0.05), pellet(-0.10, 0.06), pellet(0.0, -0.11)]
+    by_distance = sorted((np.array(d.position[:2]) for d in dets),
+                         key=lambda q: -float(np.linalg.norm(q)))
+    for attempt in range(1, MAX_NUDGES + 1):
+        nudge = nudge_plan(cfg, dets, attempt)
+        target = by_distance[(attempt - 1) % len(dets)]
+        start = np.array([nudge.path[0].x, nudge.path[0].y])
+        end = np.array([nudge.grasp.x, nudge.grasp.y])
+        u = (end - start) / np.linalg.norm(end - start)
+        # the sweep runs through its pellet, and (clipped to the tray at most a little
+        # askew) towards the centre
+        d = target - start
+        off_line = abs(float(u[0] * d[1] - u[1] * d[0]))
+        assert off_line < 0.006
+        assert float(u @ target) / float(np.linalg.norm(target)) < -0.95
+        half = cfg.layout.pick_area_size / 2
+        assert np.all(np.abs(start) < half) and np.all(np.abs(end) < half)
+        assert nudge.push_only and nudge.is_nudge and nudge.push_z == cfg.planning.push_height
+
+
+def _push_only_plan(case: str) -> PickPlan:
+    pick, _ = plan_next_pick(hurdle_scene())
+    assert pick is not None
+    return pick.model_copy(update={"case": case, "push_only": True})
+
+
+def test_a_nudge_sweeps_with_nearly_closed_fingers_a_push_with_open_ones(
+    driver: FakeDriver, ctx: Context
+) -> None:
+    from trees.common import grasp_width
+    from trees.pick import NUDGE_GAP, create_push_only
+
+    writer = py_trees.blackboard.Client(name="test-plan")
+    board.register(writer, writes=(board.PICK,))
+    for case, width in (("nudge", NUDGE_GAP), ("2b", grasp_width(ctx.cfg))):
+        board.PICK.write(writer, _push_only_plan(case))
+        driver.grips.clear()
+        driver.moves.clear()
+        tree = make_tree(create_push_only(ctx.cfg), ctx)
+        assert tick_until_done(tree) == Status.SUCCESS
+        assert driver.grips == [{"command": "open", "width": width}]
+        assert len(driver.moves) >= 3  # approach, the sweep, back up
+        assert {m["pose"][2] for m in driver.moves[1:-1]} <= {board.PICK.read(writer).push_z,
+                                                             board.PICK.read(writer).grasp.z}
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_sleeping_pellet_is_stood_up_on_the_pedestal(sign: float) -> None:
+    cfg = CellConfig()
+    held = HeldPellet(upright=False, inclination=0.0, sign=sign)
+    R = place_orientation(held, math.radians(cfg.tree.changeover_tool_yaw_deg))
+    # the pellet's axis lies along the TCP's x axis: the quarter turn stands it up
+    assert abs(abs(float(R[:, 0] @ [0, 0, 1])) - 1) < 1e-9
+    assert abs(float(R[:, 2] @ [0, 0, 1])) < 1e-9  # the tool points sideways
+    top = Stations.from_config(cfg).pedestal.top_z
+    p = place_point(cfg, held)
+    assert p[2] == pytest.approx(top + cfg.pellet.length / 2 + 0.002)
+    assert p[:2] == pytest.approx(cfg.layout.changeover)
+
+
+def test_a_slant_pellet_is_laid_flat_first() -> None:
+    cfg = CellConfig()
+    incl = LAY_DOWN_ABOVE + math.radians(20)
+    held = HeldPellet(upright=False, inclination=incl)
+    R = place_orientation(held, 0.0)
+    assert R[:, 2] == pytest.approx([0, 0, -1])  # the tool straight down: no quarter turn
+    top = Stations.from_config(cfg).pedestal.top_z
+    L, d = cfg.pellet.length, cfg.pellet.diameter
+    # its lower end just above the pedestal
+    expected = top + L / 2 * math.sin(incl) + d / 2 * math.cos(incl) + 0.002
+    assert place_point(cfg, held)[2] == pytest.approx(expected)

@@ -1,0 +1,228 @@
+"""The run report: what happened to every pellet, counts and timings, from the events."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cell.config import CellConfig
+
+
+@dataclass
+class PelletRecord:
+    """One pellet's line in the report, as the events tell it."""
+
+    id: int
+    initial_state: str
+    position: list[float]
+    attempts: int = 0
+    pushes: int = 0
+    changeover: bool = False
+    # placed | failed | skipped; pending while the run goes on; unconfirmed = a false detection
+    result: str = "pending"
+    cycle_time_s: float | None = None
+    started_sim: float | None = None
+    seen: int = 0
+    detail: str = ""
+
+
+@dataclass
+class RunReport:
+    """The run as its events tell it: per-pellet results, counts, timings, the JSON report.
+
+    It listens to `events` (the controller feeds it every event it publishes, and anyone
+    could rebuild it from the bus) and to the timings of `trees.bus_action.Timing`; it
+    never reads the controller's state.
+    """
+
+    cfg: CellConfig
+    pellets: dict[int, PelletRecord] = field(default_factory=dict)
+    current: int | None = None
+    sim_time: float = 0.0
+    sim_start: float | None = None
+    wall_start: float = field(default_factory=time.monotonic)
+    perception_ms: list[float] = field(default_factory=list)
+    motion_s: float = 0.0
+    min_motion_s: float = 0.0
+    moves: int = 0
+    retries: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    held: bool = False  # the current pellet is in the gripper (pick.done seen)
+
+    @property
+    def tracks(self) -> list[PelletRecord]:
+        """The pellet records by track id."""
+        return [self.pellets[k] for k in sorted(self.pellets)]
+
+    def _get(self, track: Any) -> PelletRecord | None:
+        return self.pellets.get(int(track)) if track is not None else None
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        """Update the records from one event."""
+        handler = getattr(self, "_on_" + str(event["kind"]).replace(".", "_"), None)
+        if handler is not None:
+            handler(event)
+
+    def _on_perceived(self, event: dict[str, Any]) -> None:
+        for pellet, track in zip(event.get("pellets", []), event.get("tracks", []), strict=False):
+            rec = self.pellets.setdefault(
+                int(track), PelletRecord(int(track), str(pellet["state"]), list(pellet["position"]))
+            )
+            rec.seen += 1
+            rec.position = list(pellet["position"])
+
+    def _on_lost(self, event: dict[str, Any]) -> None:
+        rec = self._get(event.get("track"))
+        if rec is not None and rec.result == "pending" and rec.id != self.current:
+            rec.result, rec.detail = "failed", str(event.get("detail", "lost"))
+
+    def _on_pick_started(self, event: dict[str, Any]) -> None:
+        self.current, self.held = int(event["track"]), False
+        rec = self._get(self.current)
+        if rec is not None:
+            rec.attempts += 1
+            rec.started_sim = self.sim_time if rec.started_sim is None else rec.started_sim
+
+    def _on_push(self, event: dict[str, Any]) -> None:
+        rec = self._get(event.get("track"))
+        if rec is not None and event.get("path"):
+            rec.pushes += 1
+            rec.started_sim = self.sim_time if rec.started_sim is None else rec.started_sim
+
+    def _on_pick_done(self, event: dict[str, Any]) -> None:
+        self.held = True
+
+    def _on_changeover(self, event: dict[str, Any]) -> None:
+        if (rec := self._get(self.current)) is not None:
+            rec.changeover = True
+
+    def _on_place_done(self, event: dict[str, Any]) -> None:
+        if (rec := self._get(self.current)) is not None:
+            rec.result = "placed"
+            if rec.started_sim is not None:
+                rec.cycle_time_s = round(self.sim_time - rec.started_sim, 3)
+        self.current = None
+
+    def _on_retry(self, event: dict[str, Any]) -> None:
+        self.retries += 1
+
+    def _on_error(self, event: dict[str, Any]) -> None:
+        code = str(event.get("code", "error"))
+        self.errors[code] = self.errors.get(code, 0) + 1
+        rec = self._get(self.current)
+        if rec is not None and not self.held and code != "estop":
+            rec.detail = f"last failed pick: {code}: {event.get('message', '')}"
+
+    def _on_clear(self, event: dict[str, Any]) -> None:
+        # the pick area was seen empty: a pellet never acted on and no longer seen was a
+        # false detection (a pellet knocked out of the tray is the bench's to find)
+        for rec in self.pellets.values():
+            if rec.result in ("pending", "failed") and not rec.attempts and not rec.pushes:
+                rec.result = "unconfirmed"
+
+    def _on_stuck(self, event: dict[str, Any]) -> None:
+        given_up = {int(t) for t in event.get("given_up", [])}
+        for rec in self.pellets.values():
+            if rec.result == "pending" and rec.id in given_up:
+                rec.result, rec.detail = "failed", f"given up after failed picks; {rec.detail}"
+            elif rec.result == "pending":
+                rec.result = "skipped"
+                rec.detail = "surrounded on all sides (Algorithm 3, case 5)"
+
+    def _on_done(self, event: dict[str, Any]) -> None:
+        for rec in self.pellets.values():
+            if rec.result == "pending":
+                rec.result = "failed"
+                rec.detail = rec.detail or "not placed when the run ended"
+
+    def on_perception(self, ms: float) -> None:
+        """Count one frame's perception time."""
+        self.perception_ms.append(ms)
+
+    def on_motion(self, duration: float, min_duration: float) -> None:
+        """Count one finished arm motion: its time and Ruckig's minimum time for it."""
+        self.moves += 1
+        self.motion_s += duration
+        self.min_motion_s += min_duration
+
+    def timing(self) -> dict[str, Any]:
+        """Arm motion and perception figures of the run so far."""
+        return {
+            "moves": self.moves,
+            "motion_s": round(self.motion_s, 3),
+            "min_motion_s": round(self.min_motion_s, 3),
+            "perception_ms": round(float(np.median(self.perception_ms)), 2)
+            if self.perception_ms
+            else None,
+            "frames": len(self.perception_ms),
+        }
+
+    def on_state(self, stamp: float) -> None:
+        """Follow simulation (robot) time from robot/state."""
+        if self.sim_start is None:
+            self.sim_start = stamp
+        self.sim_time = stamp
+
+    def counts(self) -> dict[str, int]:
+        """Pellets by result."""
+        tracks = self.confirmed()
+        out = {"present": len(tracks), "placed": 0, "failed": 0, "skipped": 0, "pending": 0}
+        for t in tracks:
+            out[t.result] = out.get(t.result, 0) + 1
+        return out
+
+    def metrics(self, wall_s: float) -> dict[str, Any]:
+        """The 1 Hz `metrics` payload."""
+        c = self.counts()
+        placed_times = [t.cycle_time_s for t in self.tracks if t.cycle_time_s is not None]
+        return {
+            "stamp": time.time(),
+            **c,
+            "attempts": sum(t.attempts for t in self.tracks),
+            "pushes": sum(t.pushes for t in self.tracks),
+            "changeovers": sum(t.changeover for t in self.tracks),
+            "retries": self.retries,
+            "errors": dict(self.errors),
+            "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
+            "wall_time_s": round(wall_s, 3),
+            "cycle_time_s": round(float(np.mean(placed_times)), 3) if placed_times else None,
+            **self.timing(),
+        }
+
+    def confirmed(self) -> list[PelletRecord]:
+        """Tracks that were real pellets: seen in two captures, or acted on."""
+        return [
+            t for t in self.tracks
+            if t.result != "unconfirmed"
+            and (t.seen >= 2 or t.attempts or t.pushes or t.result == "placed")
+        ]
+
+    def report(self) -> dict[str, Any]:
+        """The run report (`--report FILE`); a detection seen once and never again is left out."""
+        tracks = self.confirmed()
+        c = {"placed": 0, "failed": 0, "skipped": 0, "pending": 0}
+        pellets = []
+        for t in tracks:
+            c[t.result] = c.get(t.result, 0) + 1
+            d = asdict(t)
+            for key in ("started_sim", "seen"):
+                d.pop(key)
+            pellets.append(d)
+        return {
+            "placement": self.cfg.placement.custom or self.cfg.placement.mode,
+            "pellets": pellets,
+            "totals": {
+                "present": len(tracks),
+                "placed": c["placed"],
+                "failed": c["failed"] + c["pending"],
+                "skipped": c["skipped"],
+                "unconfirmed": len(self.tracks) - len(tracks),
+                "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
+                "wall_time_s": round(time.monotonic() - self.wall_start, 3),
+                "retries": self.retries,
+                **self.timing(),
+            },
+        }

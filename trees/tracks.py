@@ -1,0 +1,100 @@
+"""The controller's memory of the pellets: which detection is which pellet, across looks.
+
+The planner needs it: a pellet whose pick failed goes after the others and is given up
+after `tree.retries` failed picks, and a pellet whose hurdles were pushed gets its
+fresh look only so many times. Each look's detections are matched to the tracks that
+are still in play (Hungarian assignment on the table-plane distance, gated at
+`TRACK_GATE_M`: a pellet seen again within that of where it was is the same pellet; a
+larger gate would swap neighbours that touch). A track missed by two looks in a row,
+and not the one in the gripper, has left the pick area (knocked out or lost).
+
+This is controller state (it lives on the blackboard); the run report does not read it,
+it follows the events the stages emit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from cell.bus.messages import Pellet
+from cell.geometry import match_gated
+
+TRACK_GATE_M = 0.03
+MISSES_TO_LOSE = 2
+
+
+@dataclass
+class Track:
+    """One pellet as the controller follows it from look to look."""
+
+    id: int
+    position: tuple[float, float]
+    failed_picks: int = 0
+    pushes: int = 0  # sweeps that pushed its hurdles aside
+    missing: int = 0  # looks in a row that did not see it
+    in_play: bool = True  # False once placed or lost
+
+
+@dataclass
+class Tracks:
+    """Every track of the run; `current` is the one being picked."""
+
+    tracks: list[Track] = field(default_factory=list)
+    current: int | None = None
+    held: bool = False  # the current pellet was lifted (a later failure is no failed pick)
+
+    def observe(self, pellets: Sequence[Pellet]) -> tuple[list[int], list[int]]:
+        """Track ids of a look's pellets (new pellets get new tracks), and the tracks lost."""
+        live = [t for t in self.tracks if t.in_play]
+        xy = [(p.position[0], p.position[1]) for p in pellets]
+        ids = [-1] * len(pellets)
+        for i, j in match_gated(xy, [t.position for t in live], TRACK_GATE_M):
+            ids[i] = live[j].id
+            live[j].position, live[j].missing = xy[i], 0
+        seen = set(ids)
+        lost = []
+        for t in live:
+            if t.id in seen:
+                continue
+            t.missing += 1
+            if t.missing >= MISSES_TO_LOSE and t.id != self.current:
+                t.in_play = False
+                lost.append(t.id)
+        for i, p in enumerate(xy):
+            if ids[i] < 0:
+                self.tracks.append(Track(len(self.tracks), p))
+                ids[i] = len(self.tracks) - 1
+        return ids, lost
+
+    def get(self, track: int | None) -> Track | None:
+        """A track by id (None for a nudge or an unknown id)."""
+        return self.tracks[track] if track is not None and 0 <= track < len(self.tracks) else None
+
+    def failed_picks(self, ids: Sequence[int]) -> dict[int, int]:
+        """Failed picks per detection index of a look."""
+        return {i: t.failed_picks for i, tid in enumerate(ids) if (t := self.get(tid))}
+
+    def start(self, track: int | None) -> None:
+        """A pick of this track begins."""
+        self.current, self.held = track, False
+
+    def lifted(self) -> None:
+        """The current pellet is in the gripper."""
+        self.held = True
+
+    def pushed(self, track: int | None) -> None:
+        """Hurdles of this track were pushed aside."""
+        if t := self.get(track):
+            t.pushes += 1
+
+    def pick_failed(self) -> None:
+        """A cycle failed: a failed pick of the current pellet unless it was lifted."""
+        if not self.held and (t := self.get(self.current)):
+            t.failed_picks += 1
+
+    def placed(self) -> None:
+        """The current pellet was placed: it leaves play."""
+        if t := self.get(self.current):
+            t.in_play = False
+        self.current = None
