@@ -231,7 +231,6 @@ class PerceptionSection(_Model):
     calibration_path: str | None = None
     workers: Annotated[int, Field(ge=1, le=8)] = 1
     board: BoardSection = BoardSection()
-    hole_top_z: float = 0.04  # z of the pipe openings on the hole plate (station geometry)
     overlay_dir: str | None = None  # where overlays asked for with "save_overlay" are written
 
 
@@ -357,16 +356,28 @@ MOVED: dict[str, str] = {
     "sim.pipe_height": "layout.pipe_height",
     "sim.changeover_height": "layout.changeover_height",
 }
+# keys that are derived now: old dotted path -> what it is derived from
+DERIVED: dict[str, str] = {
+    "perception.hole_top_z": "the hole plate's thickness + layout.pipe_height (cell/stations.py)",
+}
+
+
+def _lookup(data: dict[str, Any], dotted: str) -> Any:
+    """The value at a dotted path of a nested dict, or None."""
+    node: Any = data
+    for part in dotted.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
 
 
 def _check_moved(data: dict[str, Any]) -> None:
-    """Refuse a key that moved, naming where it lives now."""
+    """Refuse a key that moved (naming where it lives now) or that is derived now."""
     for old, new in MOVED.items():
-        node: Any = data
-        for part in old.split("."):
-            node = node.get(part) if isinstance(node, dict) else None
-        if node is not None:
+        if _lookup(data, old) is not None:
             raise ConfigError(old, f"moved to {new}")
+    for old, source in DERIVED.items():
+        if _lookup(data, old) is not None:
+            raise ConfigError(old, f"is no longer set: it is derived from {source}")
 
 
 def validate_config(data: dict[str, Any]) -> CellConfig:

@@ -1,4 +1,8 @@
-"""Static bodies of the cell (table, tray, stations, calibration board) and their geometry."""
+"""Static bodies of the cell (table, tray, stations, calibration board) and their geometry.
+
+The stations' dimensions come from `cell/stations.py`, the one home the controller reads
+too; what stays here is what only the simulation needs: the table, colours, mesh detail.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +16,8 @@ import numpy as np
 import pybullet as p
 
 from cell.config import CellConfig
+from cell.stations import GridTray, HolePlate
+from cell.stations import Stations as Geometry
 
 logger = logging.getLogger(__name__)
 
@@ -28,19 +34,6 @@ GRID_FLOOR_RGBA = (0.42, 0.33, 0.20, 1.0)
 HOLE_PLATE_RGBA = (0.16, 0.18, 0.22, 1.0)
 PIPE_RGBA = (0.95, 0.93, 0.86, 1.0)
 
-TRAY_RIM_HEIGHT = 0.012
-TRAY_RIM_THICKNESS = 0.008
-CHANGEOVER_SIZE = 0.12
-BIN_INNER = 0.14
-BIN_WALL_HEIGHT = 0.08
-BIN_WALL = 0.006
-BIN_FLOOR = 0.004
-GRID_BASE = 0.004
-GRID_POCKET_DEPTH = 0.008
-GRID_SLOT_CLEARANCE = 0.006
-HOLE_PLATE_THICKNESS = 0.01
-HOLE_PLATE_DEPTH = 0.08
-PIPE_WALL = 0.003
 PIPE_SEGMENTS = 20
 BOARD_SQUARES = (9, 7)  # along the board's x (world +y) and y (world -x)
 BOARD_SQUARE = 0.015
@@ -106,23 +99,23 @@ def _open_box(inner: float, height: float, wall: float, floor: float) -> list[Bo
     return boxes
 
 
-def _pipe(inner_radius: float, height: float, z0: float) -> list[Box]:
+def _pipe(inner_radius: float, wall: float, height: float, z0: float) -> list[Box]:
     """A ring of box segments whose inner faces touch a circle of inner_radius."""
     n = PIPE_SEGMENTS
-    rc = inner_radius + PIPE_WALL / 2
-    half_w = (inner_radius + PIPE_WALL) * math.tan(math.pi / n) * 1.02
+    rc = inner_radius + wall / 2
+    half_w = (inner_radius + wall) * math.tan(math.pi / n) * 1.02
     boxes: list[Box] = []
     for k in range(n):
         a = 2 * math.pi * k / n
         quat = p.getQuaternionFromEuler([0, 0, a])
-        boxes.append(((PIPE_WALL / 2, half_w, height / 2),
+        boxes.append(((wall / 2, half_w, height / 2),
                       (rc * math.cos(a), rc * math.sin(a), z0 + height / 2), quat))
     return boxes
 
 
 def build_stations(client: int, cfg: CellConfig) -> Stations:
     """Create every static body of the cell and return their ids and geometry."""
-    lay, pel = cfg.layout, cfg.pellet
+    lay, geo = cfg.layout, Geometry.from_config(cfg)
     st = Stations()
     half = [TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, TABLE_THICKNESS / 2]
     st.table = _compound(client, [(half, (0, 0, 0), _Q0)], TABLE_RGBA, (0, 0, -half[2]))
@@ -137,81 +130,70 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
     }
     b = st.bodies
 
-    s = lay.pick_area_size
-    b["tray"] = _compound(client, _open_box(s, TRAY_RIM_HEIGHT, TRAY_RIM_THICKNESS, 0.0),
+    tray = geo.tray
+    s = tray.size
+    b["tray"] = _compound(client, _open_box(s, tray.rim_height, tray.rim_thickness, 0.0),
                           TRAY_RGBA, (0, 0, 0))
-    L["pick_area"] = {"center": [0.0, 0.0, 0.0], "size": [s, s], "rim_height": TRAY_RIM_HEIGHT,
-                      "rim_thickness": TRAY_RIM_THICKNESS}
+    L["pick_area"] = {"center": [0.0, 0.0, 0.0], "size": [s, s], "rim_height": tray.rim_height,
+                      "rim_thickness": tray.rim_thickness}
 
-    cx, cy = lay.changeover
-    hc = CHANGEOVER_SIZE / 2
-    top = cfg.layout.changeover_height
+    ped = geo.pedestal
+    (cx, cy), hc, top = ped.centre, ped.size / 2, ped.top_z
     b["changeover"] = _compound(client, [((hc, hc, top / 2), (0, 0, top / 2), _Q0)],
                                 CHANGEOVER_RGBA, (cx, cy, 0))
     L["changeover"] = {"center": [cx, cy, top], "quat": list(_Q0),
-                       "size": [CHANGEOVER_SIZE, CHANGEOVER_SIZE], "top_z": top}
+                       "size": [ped.size, ped.size], "top_z": top}
 
-    bx, by = lay.bin
-    b["bin"] = _compound(client, _open_box(BIN_INNER, BIN_WALL_HEIGHT, BIN_WALL, BIN_FLOOR),
-                         BIN_RGBA, (bx, by, 0))
-    L["bin"] = {"center": [bx, by, BIN_FLOOR], "inner_size": [BIN_INNER, BIN_INNER],
-                "wall_height": BIN_WALL_HEIGHT, "floor_z": BIN_FLOOR, "wall": BIN_WALL}
+    bn = geo.bin
+    bx, by = bn.centre
+    b["bin"] = _compound(client, _open_box(bn.inner_size, bn.wall_height, bn.wall_thickness,
+                                           bn.floor_z), BIN_RGBA, (bx, by, 0))
+    L["bin"] = {"center": [bx, by, bn.floor_z], "inner_size": [bn.inner_size, bn.inner_size],
+                "wall_height": bn.wall_height, "floor_z": bn.floor_z, "wall": bn.wall_thickness}
 
-    b["grid_base"], b["grid"], L["grid"] = _grid_tray(client, cfg)
-    b["hole_plate"], L["holes"], pipes = _hole_plate(client, cfg)
+    b["grid_base"], b["grid"], L["grid"] = _grid_tray(client, geo.grid)
+    b["hole_plate"], L["holes"], pipes = _hole_plate(client, geo.holes)
     for i, body in enumerate(pipes):
         b[f"pipe_{i}"] = body
     b["checkerboard"], L["checkerboard"] = _checkerboard(client, lay.checkerboard)
     st.layout = L
-    logger.debug("built %d station bodies (pellet d=%.3f, %d holes)", len(b), pel.diameter,
-                 lay.hole_count)
+    logger.debug("built %d station bodies (pellet d=%.3f, %d holes)", len(b), cfg.pellet.diameter,
+                 geo.holes.count)
     return st
 
 
-def _grid_tray(client: int, cfg: CellConfig) -> tuple[int, int, dict[str, Any]]:
+def _grid_tray(client: int, g: GridTray) -> tuple[int, int, dict[str, Any]]:
     """A dark base plate (first id) with light ribs (second) forming rows x cols pockets."""
-    gx, gy = cfg.layout.grid
-    rows, cols, pitch = cfg.placement.grid.rows, cfg.placement.grid.cols, cfg.layout.grid_pitch
-    slot = min(cfg.pellet.diameter + GRID_SLOT_CLEARANCE, pitch - 0.004)
-    rib = pitch - slot
-    ex, ey = cols * pitch + rib, rows * pitch + rib
-    zr = GRID_BASE + GRID_POCKET_DEPTH / 2
-    base = _compound(client, [((ex / 2, ey / 2, GRID_BASE / 2), (0, 0, GRID_BASE / 2), _Q0)],
+    (gx, gy), (ex, ey), rib = g.centre, g.size, g.rib
+    zr = g.base + g.pocket_depth / 2
+    base = _compound(client, [((ex / 2, ey / 2, g.base / 2), (0, 0, g.base / 2), _Q0)],
                      GRID_FLOOR_RGBA, (gx, gy, 0))
     boxes: list[Box] = []
-    for i in range(rows + 1):
-        y = (i - rows / 2) * pitch
-        boxes.append(((ex / 2, rib / 2, GRID_POCKET_DEPTH / 2), (0, y, zr), _Q0))
-    for j in range(cols + 1):
-        x = (j - cols / 2) * pitch
-        boxes.append(((rib / 2, ey / 2, GRID_POCKET_DEPTH / 2), (x, 0, zr), _Q0))
+    for i in range(g.rows + 1):
+        y = (i - g.rows / 2) * g.pitch
+        boxes.append(((ex / 2, rib / 2, g.pocket_depth / 2), (0, y, zr), _Q0))
+    for j in range(g.cols + 1):
+        x = (j - g.cols / 2) * g.pitch
+        boxes.append(((rib / 2, ey / 2, g.pocket_depth / 2), (x, 0, zr), _Q0))
     ribs = _compound(client, boxes, GRID_RGBA, (gx, gy, 0))
-    slots = [[gx + (j - (cols - 1) / 2) * pitch, gy + (i - (rows - 1) / 2) * pitch, GRID_BASE]
-             for i in range(rows) for j in range(cols)]
-    return base, ribs, {"center": [gx, gy, GRID_BASE], "rows": rows, "cols": cols, "pitch": pitch,
-                  "slot_size": slot, "pocket_depth": GRID_POCKET_DEPTH, "size": [ex, ey],
-                  "slots": slots}
+    slots = [[x, y, g.base] for x, y in g.slots]
+    return base, ribs, {"center": [gx, gy, g.base], "rows": g.rows, "cols": g.cols,
+                        "pitch": g.pitch, "slot_size": g.slot_size,
+                        "pocket_depth": g.pocket_depth, "size": [ex, ey], "slots": slots}
 
 
-def _hole_plate(client: int, cfg: CellConfig) -> tuple[int, dict[str, Any], list[int]]:
+def _hole_plate(client: int, h: HolePlate) -> tuple[int, dict[str, Any], list[int]]:
     """A dark plate with rows (along x) of light upright pipes, `layout.hole_cols` per row."""
-    lay = cfg.layout
-    hx, hy = lay.holes
-    n, pitch, cols = lay.hole_count, lay.hole_pitch, min(lay.hole_cols, lay.hole_count)
-    rows = math.ceil(n / cols)
-    inner_d = cfg.pellet.diameter + lay.hole_clearance
-    ex, ey = cols * pitch, max(HOLE_PLATE_DEPTH, rows * pitch + 0.03)
-    t = HOLE_PLATE_THICKNESS
+    (hx, hy), (ex, ey), t = h.centre, h.size, h.thickness
     plate = _compound(client, [((ex / 2, ey / 2, t / 2), (0, 0, t / 2), _Q0)],
                       HOLE_PLATE_RGBA, (hx, hy, 0))
-    centres = [[hx + (k % cols - (cols - 1) / 2) * pitch, hy + (k // cols - (rows - 1) / 2) * pitch,
-                t + lay.pipe_height] for k in range(n)]
-    pipes = [_compound(client, _pipe(inner_d / 2, lay.pipe_height, t), PIPE_RGBA,
-                       (c[0], c[1], 0)) for c in centres]
-    return plate, {"center": [hx, hy, t], "count": n, "pitch": pitch, "inner_diameter": inner_d,
-                   "pipe_height": lay.pipe_height, "bottom_z": t,
-                   "outer_diameter": inner_d + 2 * PIPE_WALL, "rows": rows, "cols": cols,
-                   "size": [ex, ey], "holes": centres}, pipes
+    centres = [list(c) for c in h.openings]
+    ring = _pipe(h.inner_diameter / 2, h.pipe_wall, h.pipe_height, t)
+    pipes = [_compound(client, ring, PIPE_RGBA, (c[0], c[1], 0)) for c in centres]
+    return plate, {"center": [hx, hy, t], "count": h.count, "pitch": h.pitch,
+                   "inner_diameter": h.inner_diameter, "pipe_height": h.pipe_height,
+                   "bottom_z": t, "outer_diameter": h.outer_diameter, "rows": h.rows,
+                   "cols": h.cols, "size": [ex, ey], "holes": centres}, pipes
 
 
 def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]]:

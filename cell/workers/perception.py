@@ -19,6 +19,7 @@ from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
 from cell.bus.messages import FrameHeader
 from cell.bus.session import open_session
 from cell.config import CellConfig
+from cell.stations import hole_plate
 from cell.vision.calibration import Calibration, CalibrationError
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes
@@ -283,9 +284,9 @@ class PerceptionWorker:
     def on_holes(self, frame: Frame) -> dict[str, Any]:
         """Pipe openings of the hole plate in the frame."""
         t0 = time.perf_counter()
-        top_z = float(frame.extra.get("top_z", self.cfg.perception.hole_top_z))
-        inner = self.cfg.pellet.diameter + self.cfg.layout.hole_clearance
-        holes = detect_holes(frame.rgb, frame.cam, top_z, inner)
+        plate = hole_plate(self.cfg)
+        top_z = float(frame.extra.get("top_z", plate.top_z))
+        holes = detect_holes(frame.rgb, frame.cam, top_z, plate.inner_diameter)
         ms = (time.perf_counter() - t0) * 1000
         circles = [(h.pixel[0], h.pixel[1], h.radius_px) for h in holes]
         self._publish_overlay(frame, draw(frame.rgb, [], [], holes=circles))

@@ -7,16 +7,16 @@ from typing import Any
 import py_trees
 
 from cell.config import CellConfig
+from cell.stations import Stations
 from trees.common import SAFE_Z, STANDING_GRIP_DOWN, Emit, down
 from trees.motion import Gripper, Moves
-
-BIN_FLOOR_Z = 0.004  # m: top of the bin's floor (sim/stations.py)
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Starts holding the pellet upright at transit height; ends with the gripper open."""
-    x, y = cfg.layout.bin
-    z = BIN_FLOOR_Z + cfg.pellet.length - STANDING_GRIP_DOWN + 0.005  # foot 5 mm above the floor
+    bin_ = Stations.from_config(cfg).bin  # the stations' geometry, as the sim builds it
+    x, y = bin_.centre
+    z = bin_.floor_z + cfg.pellet.length - STANDING_GRIP_DOWN + 0.005  # foot 5 mm above the floor
 
     def lower(bb: Any) -> list[dict[str, Any]]:
         return [down(x, y, z, 0.0, linear=True, speed=0.5, free_yaw=True)]

@@ -11,18 +11,19 @@ from typing import Any
 import py_trees
 
 from cell.config import CellConfig
+from cell.stations import Stations
 from trees.common import Emit, base_yaw, down, get
 from trees.motion import Gripper, Moves
 
-BIN_WALL_TOP = 0.08
 SPREAD = 0.035  # m from the bin centre: 9 drop points, a pellet length inside the walls
 PATTERN = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1), (1, 0), (-1, 0), (0, 1), (0, -1))
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Move over the bin and let go."""
-    x, y = cfg.layout.bin
-    z = BIN_WALL_TOP + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
+    bin_ = Stations.from_config(cfg).bin
+    x, y = bin_.centre
+    z = bin_.wall_height + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:
         i, j = PATTERN[int(get(bb, "/cell/placed", 0)) % len(PATTERN)]
