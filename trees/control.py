@@ -44,9 +44,13 @@ def tree_dict(node: py_trees.behaviour.Behaviour) -> dict[str, Any]:
 class Controller:
     """Owns the tree and its bus side; the scheduler ticks at `tree.tick_hz`."""
 
-    def __init__(self, cfg: CellConfig, session: zenoh.Session) -> None:
+    def __init__(
+        self, cfg: CellConfig, session: zenoh.Session, events_file: Path | None = None
+    ) -> None:
         self.cfg = cfg
         self.session = session
+        # every event also as a JSON line: a record of the run nobody had to subscribe to
+        self._events_file = events_file.open("a", buffering=1) if events_file else None
         k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
         self._events = session.declare_publisher(k(keys.EVENTS), encoding=JSON)
         self._snapshots = session.declare_publisher(k(keys.TREE_SNAPSHOT), encoding=JSON)
@@ -98,7 +102,10 @@ class Controller:
         event = {"stamp": time.time(), "sim_time": round(self.report.sim_time, 4), "kind": kind,
                  **fields}
         self.report.on_event(event)
-        self._events.put(encode(event))
+        payload = encode(event)
+        self._events.put(payload)
+        if self._events_file is not None:
+            self._events_file.write(payload.decode() + "\n")
         logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})
 
     def _snapshot(self, halted: bool) -> None:
@@ -160,12 +167,16 @@ class Controller:
         """Stop the tree and undeclare."""
         self.tree.interrupt()
         self._token.undeclare()
+        if self._events_file is not None:
+            self._events_file.close()
 
 
-def main(cfg: CellConfig, stop: threading.Event, report: str | None = None) -> int:
+def main(
+    cfg: CellConfig, stop: threading.Event, report: str | None = None, events: str | None = None
+) -> int:
     """Run the controller until the job is done; exit 0 on success."""
     with open_session(cfg.bus, listen=False) as session:
-        controller = Controller(cfg, session)
+        controller = Controller(cfg, session, Path(events) if events else None)
         try:
             status = controller.run(stop)
         finally:

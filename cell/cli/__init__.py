@@ -60,7 +60,7 @@ def cmd_control(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Run the cell controller (the behaviour tree) against peers on the bus."""
     from trees.control import main as control_main
 
-    return control_main(cfg, _stop_on_signals(), args.report)
+    return control_main(cfg, _stop_on_signals(), args.report, args.events)
 
 
 def cmd_tree(args: argparse.Namespace, cfg: CellConfig) -> int:
@@ -137,7 +137,7 @@ def cmd_perception(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 def cmd_calibrate(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Calibrate the wrist camera with the robot and the checkerboard."""
-    from cell.calibrate import main as calibrate_main
+    from cell.cli.calibrate import main as calibrate_main
 
     return calibrate_main(cfg, args.out, args.views)
 
@@ -183,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "control", cmd_control, "run the cell controller (behaviour tree) on the bus")
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
+    p.add_argument("--events", metavar="FILE", help="also write every event here (JSON lines)")
 
     p = _command(sub, "tree", cmd_tree, "print the configured behaviour tree")
     p.add_argument("--render", action="store_true", help="also print it as graphviz dot")

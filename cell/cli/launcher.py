@@ -104,7 +104,7 @@ def main(
             "control": Child(
                 "control",
                 child_args("control", config, sets, endpoint, cfg.bus.peer_listen)
-                + ["--report", str(report_path)],
+                + ["--report", str(report_path), "--events", str(logs / "events.jsonl")],
                 logs / "control.log",
             ),
         }

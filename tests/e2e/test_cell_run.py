@@ -55,12 +55,32 @@ def check_report(report: dict[str, Any], mode: str, placed: int) -> None:
     assert sum(p["result"] == "placed" for p in report["pellets"]) == placed
 
 
+def check_events(tmp: Path, report: dict[str, Any]) -> list[dict[str, Any]]:
+    """The run's events (logs/events.jsonl): every pick's pushes are the hurdles it pushed."""
+    events = [json.loads(line) for line in (tmp / "logs" / "events.jsonl").read_text().split()]
+    assert events[-1]["kind"] == "done"
+    starts = [i for i, e in enumerate(events) if e["kind"] == "pick.started"]
+    assert len(starts) == sum(p["attempts"] for p in report["pellets"])
+    for i in starts:
+        started = events[i]
+        # the pick's own sweep follows: it pushes what the plan said it would
+        push = next(e for e in events[i + 1:] if e["kind"] == "push")
+        assert push["track"] == started["track"]
+        assert started["pushes"] == len(started["hurdles"]) == len(push["hurdles"])
+        assert push["hurdles"] == started["hurdles"] == started["plan"]["hurdles"]
+        assert bool(push["path"]) == bool(started["plan"]["path"])
+    return [events[i] for i in starts]
+
+
 def test_bin(tmp_path: Path, calibration: Path) -> None:
     report, truth = run_cell(tmp_path, calibration, "bin")
     locations = [p["location"] for p in truth["pellets"]]
     assert len(locations) == PELLETS
     assert locations == ["bin"] * PELLETS, locations
     check_report(report, "bin", PELLETS)
+    picks = check_events(tmp_path, report)
+    # the seeded scene has touching pellets: some pick pushes a hurdle aside on its way
+    assert sum(e["pushes"] for e in picks) > 0
 
 
 def test_grid(tmp_path: Path, calibration: Path) -> None:
