@@ -15,7 +15,7 @@ from py_trees.common import Status
 
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
-from cell.bus.session import open_session
+from cell.bus.session import open_session, track_alive
 from cell.config import CellConfig
 from trees import board
 from trees.bus_action import Context
@@ -87,14 +87,12 @@ class Controller:
             self._estop = state.get("mode") == "estop"
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        prefix = keys.key(self.cfg.cell.id, f"{keys.ALIVE}/")
-        name = str(sample.key_expr)[len(prefix) :]
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(name)
-            else:
-                self._alive.discard(name)
-                logger.warning("peer gone: %s", name)
+            name, present = track_alive(
+                self._alive, sample, keys.key(self.cfg.cell.id, f"{keys.ALIVE}/")
+            )
+        if not present:
+            logger.warning("peer gone: %s", name)
 
     # -- publishing --------------------------------------------------------------------------
     def emit(self, kind: str, **fields: Any) -> None:

@@ -9,9 +9,12 @@ perspective of the first, wide view does not bias the insertion.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import py_trees
+from py_trees.blackboard import Client
+from py_trees.common import Status
 
 from cell.config import CellConfig
 from cell.geometry import view_tcp
@@ -23,9 +26,9 @@ from trees.common import (
     STANDING_GRIP_DOWN,
     Compute,
     Emit,
+    Stage,
     base_yaw,
     down,
-    get,
     release_width,
     view,
 )
@@ -53,115 +56,118 @@ def plate_pipes(cfg: CellConfig) -> list[list[float]]:
     return [list(o) for o in hole_plate(cfg).openings]
 
 
-def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """Capture the plate, choose a free hole, lower the pellet into it and let go."""
-    hx, hy = hole_plate(cfg).centre
-    L = cfg.pellet.length
+HOLE: board.Key[list[float]] = board.Key("/place/hole")  # the opening [x, y, z] aimed at
+HOLE_GUESSED: board.Key[bool] = board.Key("/place/hole_guessed")  # from the layout, not seen
+HOLES_USED: board.Key[list[list[float]]] = board.Key("/place/holes_used")  # filled openings
 
-    def look(bb: Any) -> list[dict[str, Any]]:
-        return [view(view_tcp(cfg, hx, hy))]
 
-    def unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
-        return [p for p in points
-                if all(math.hypot(p[0] - u[0], p[1] - u[1]) > USED_GAP for u in used)]
+def _unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
+    return [p for p in points
+            if all(math.hypot(p[0] - u[0], p[1] - u[1]) > USED_GAP for u in used)]
 
-    def choose(bb: Any) -> str | None:
-        used = get(bb, "/place/holes_used", [])
-        seen = [h.position for h in board.HOLES.get(bb, []) if on_plate(cfg, h.position)]
-        free = unused(seen, used)
-        # the wide view can miss an opening at the plate's far edge: then look closely
-        # where the layout has a pipe not filled yet (the close look must confirm it)
+
+class ChooseHole(Stage):
+    """The free opening to fill next (lowest x, then y); `holes_full` when none is left.
+
+    The wide view can miss an opening at the plate's far edge: then the layout's next
+    unfilled pipe is chosen, and the close look must confirm it.
+    """
+
+    reads = (board.HOLES, HOLES_USED)
+    writes = (HOLE, HOLE_GUESSED)
+
+    def run(self) -> Status:
+        used = HOLES_USED.get(self.bb, [])
+        seen = [h.position for h in board.HOLES.get(self.bb, [])
+                if on_plate(self.cfg, h.position)]
+        free = _unused(seen, used)
         guess = not free
         if guess:
-            free = unused(plate_pipes(cfg), used)
+            free = _unused(plate_pipes(self.cfg), used)
         if not free:
-            return "holes_full: no free hole left on the plate"
-        bb.set("/place/hole", min(free, key=lambda p: (p[0], p[1])))
-        bb.set("/place/hole_guessed", guess)
-        return None
+            return self.fail("holes_full", "no free hole left on the plate")
+        HOLE.write(self.bb, min(free, key=lambda p: (p[0], p[1])))
+        HOLE_GUESSED.write(self.bb, guess)
+        return Status.SUCCESS
 
-    def close_look(bb: Any) -> list[dict[str, Any]]:
-        x, y, _ = bb.get("/place/hole")
-        return [view(view_tcp(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))]
 
-    def refine(bb: Any) -> str | None:
-        chosen = bb.get("/place/hole")
-        near = [h.position for h in board.HOLES.get(bb, [])
-                if math.hypot(h.position[0] - chosen[0], h.position[1] - chosen[1])
-                <= REFINE_GATE]
+class RefineHole(Stage):
+    """The close look's opening nearest the chosen one (within REFINE_GATE) is the target.
+
+    A guessed pipe that the close look does not confirm is marked used and fails with
+    `no_holes`, so that the next one is tried.
+    """
+
+    reads = (board.HOLES, HOLE_GUESSED)
+    writes = (HOLE, HOLES_USED)
+
+    def run(self) -> Status:
+        chosen = HOLE.read(self.bb)
+
+        def off(p: list[float]) -> float:
+            return math.hypot(p[0] - chosen[0], p[1] - chosen[1])
+
+        near = [h.position for h in board.HOLES.get(self.bb, []) if off(h.position) <= REFINE_GATE]
         if near:  # else the wide view's opening stands
-            bb.set("/place/hole", min(near, key=lambda p: math.hypot(p[0] - chosen[0],
-                                                                      p[1] - chosen[1])))
-        elif get(bb, "/place/hole_guessed"):
-            bb.set("/place/holes_used", [*get(bb, "/place/holes_used", []), chosen])
-            return f"no_holes: no opening seen at the layout's pipe {chosen[:2]}"
-        return None
+            HOLE.write(self.bb, min(near, key=off))
+        elif HOLE_GUESSED.get(self.bb, False):
+            HOLES_USED.write(self.bb, [*HOLES_USED.get(self.bb, []), chosen])
+            return self.fail("no_holes", f"no opening seen at the layout's pipe {chosen[:2]}")
+        return Status.SUCCESS
 
-    def insert(bb: Any) -> list[dict[str, Any]]:
-        x, y, top = bb.get("/place/hole")
+
+def _mark_used(bb: Client) -> str | None:
+    HOLES_USED.write(bb, [*HOLES_USED.get(bb, []), HOLE.read(bb)])
+    return None
+
+
+def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any]]]]:
+    """The move targets of the insertion: views of the plate and the pipe, in, and up."""
+    hx, hy = hole_plate(cfg).centre
+    grip_to_foot = cfg.pellet.length - STANDING_GRIP_DOWN
+
+    def insert(bb: Client) -> list[dict[str, Any]]:
+        x, y, top = HOLE.read(bb)
         yaw = base_yaw(cfg, x, y)
-        z = top - INSERT_DEPTH + (L - STANDING_GRIP_DOWN)
+        z = top - INSERT_DEPTH + grip_to_foot
         return [
             down(x, y, z + APPROACH_DZ, yaw, free_yaw=True),
             down(x, y, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
         ]
 
-    def up(bb: Any) -> list[dict[str, Any]]:
-        x, y, _ = bb.get("/place/hole")
+    def up(bb: Client) -> list[dict[str, Any]]:
+        x, y, _ = HOLE.read(bb)
         return [down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True)]
 
-    def mark(bb: Any) -> str | None:
-        bb.set("/place/holes_used", [*get(bb, "/place/holes_used", []), bb.get("/place/hole")])
-        return None
+    def close_look(bb: Client) -> list[dict[str, Any]]:
+        x, y, _ = HOLE.read(bb)
+        return [view(view_tcp(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))]
 
-    return py_trees.composites.Sequence(
-        "InsertInHole",
-        memory=True,
-        children=[
-            Moves("LookAtHoles", look),
-            Capture("CaptureHoles", view="holes"),
-            Holes("FindHoles"),
-            # a layout pipe the close look does not confirm is marked and the next tried
-            RetryOnCode(
-                "UntilAHoleIsSeen",
-                py_trees.composites.Sequence(
-                    "LocateHole",
-                    memory=True,
-                    children=[
-                        Compute(
-                            "ChooseHole",
-                            choose,
-                            reads=(board.HOLES, "/place/holes_used"),
-                            writes=("/place/hole", "/place/hole_guessed"),
-                        ),
-                        Moves("LookAtHole", close_look, reads=("/place/hole",)),
-                        Capture("CaptureHole", view="hole"),
-                        Holes("FindHole"),
-                        Compute(
-                            "RefineHole",
-                            refine,
-                            reads=(board.HOLES, "/place/hole", "/place/hole_guessed"),
-                            writes=("/place/hole", "/place/holes_used"),
-                        ),
-                    ],
-                ),
-                code="no_holes",
-                attempts=hole_plate(cfg).count + 1,
-            ),
-            Moves("Insert", insert, reads=("/place/hole",)),
-            Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
-            Moves("Up", up, reads=("/place/hole",)),
-            Compute(
-                "MarkUsed",
-                mark,
-                reads=("/place/hole", "/place/holes_used"),
-                writes=("/place/holes_used",),
-            ),
-            Emit(
-                "PlacedEvent",
-                "place.done",
-                lambda bb: {"mode": "hole", "hole": bb.get("/place/hole")},
-                reads=("/place/hole",),
-            ),
-        ],
-    )
+    return {"look": lambda bb: [view(view_tcp(cfg, hx, hy))], "close_look": close_look,
+            "insert": insert, "up": up}
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Capture the plate, choose a free hole, look closer, lower the pellet into it, let go."""
+    t = _targets(cfg)
+    locate = py_trees.composites.Sequence("LocateHole", memory=True, children=[
+        ChooseHole("ChooseHole", cfg),
+        Moves("LookAtHole", t["close_look"], reads=(HOLE,)),
+        Capture("CaptureHole", view="hole"),
+        Holes("FindHole"),
+        RefineHole("RefineHole", cfg),
+    ])
+    return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
+        Moves("LookAtHoles", t["look"]),
+        Capture("CaptureHoles", view="holes"),
+        Holes("FindHoles"),
+        # a layout pipe the close look does not confirm is marked and the next tried
+        RetryOnCode("UntilAHoleIsSeen", locate, code="no_holes",
+                    attempts=hole_plate(cfg).count + 1),
+        Moves("Insert", t["insert"], reads=(HOLE,)),
+        Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
+        Moves("Up", t["up"], reads=(HOLE,)),
+        Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED,)),
+        Emit("PlacedEvent", "place.done", lambda bb: {"mode": "hole", "hole": HOLE.read(bb)},
+             reads=(HOLE,)),
+    ])
