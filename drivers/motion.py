@@ -269,22 +269,53 @@ def _profile_1d(limits: tuple[float, float, float]) -> RuckigTrajectory:
     return _calculate(inp, 1)
 
 
+def _line_profile(length: float, angle: float, linear: LinearLimits,
+                  speed: float = 1.0) -> RuckigTrajectory:
+    """Ruckig profile of the path parameter s of a line: the TCP limits over its length and turn.
+
+    Velocity limits scale with `speed`, accelerations with speed², jerks with speed³ (the
+    same motion, slower).
+    """
+    s_lim = []
+    for lin, ang, power in (
+        (linear.velocity, linear.angular_velocity, 1),
+        (linear.acceleration, linear.angular_acceleration, 2),
+        (linear.jerk, linear.angular_jerk, 3),
+    ):
+        cands = [lin * speed**power / length] if length > 1e-9 else []
+        cands += [ang * speed**power / angle] if angle > 1e-9 else []
+        s_lim.append(min(cands))
+    return _profile_1d((s_lim[0], s_lim[1], s_lim[2]))
+
+
 def linear_min_duration(T0: np.ndarray, T1: np.ndarray, linear: LinearLimits) -> float:
     """Ruckig's minimum time of a straight TCP move T0 -> T1 at full speed (the TCP limits)."""
     length = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
     angle = rotation_angle(T0[:3, :3].T @ T1[:3, :3])
     if length < 1e-6 and angle < 1e-6:
         return 0.0
-    s_lim = []
-    for lin, ang in (
-        (linear.velocity, linear.angular_velocity),
-        (linear.acceleration, linear.angular_acceleration),
-        (linear.jerk, linear.angular_jerk),
-    ):
-        cands = [lin / length] if length > 1e-9 else []
-        cands += [ang / angle] if angle > 1e-9 else []
-        s_lim.append(min(cands))
-    return float(_profile_1d((s_lim[0], s_lim[1], s_lim[2])).duration)
+    return float(_line_profile(length, angle, linear).duration)
+
+
+def _line_knots(T0: np.ndarray, T1: np.ndarray, q_start: np.ndarray, ik: IkStep,
+                length: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Joints along the line by IK at knots every KNOT_M (and KNOT_RAD): (s, q) of the knots.
+
+    IK runs once per knot; the samples of every time scaling are interpolated between knots
+    (deviation from the line ~µm).
+    """
+    m = max(2, math.ceil(length / KNOT_M), math.ceil(angle / KNOT_RAD))
+    s_knots = np.linspace(0.0, 1.0, m + 1)
+    q_knots = [q_start]
+    for s_k in s_knots[1:]:
+        q = ik(interpolate_pose(T0, T1, float(s_k)), q_knots[-1])
+        if q is None:
+            at = interpolate_pose(T0, T1, float(s_k))[:3, 3]
+            raise MotionError(
+                "unreachable", f"the line leaves the reachable space at {np.round(at, 3).tolist()}"
+            )
+        q_knots.append(np.asarray(q, dtype=float))
+    return s_knots, np.array(q_knots)
 
 
 def plan_linear_move(
@@ -310,30 +341,8 @@ def plan_linear_move(
     if length < 1e-6 and angle < 1e-6:
         z = np.zeros((1, len(q_start)))
         return SampledTrajectory(dt, q_start[None, :], z, z), [T0]
-    s_lim = []
-    for lin, ang, power in (
-        (linear.velocity, linear.angular_velocity, 1),
-        (linear.acceleration, linear.angular_acceleration, 2),
-        (linear.jerk, linear.angular_jerk, 3),
-    ):
-        cands = [lin * speed**power / length] if length > 1e-9 else []
-        cands += [ang * speed**power / angle] if angle > 1e-9 else []
-        s_lim.append(min(cands))
-    profile = _profile_1d((s_lim[0], s_lim[1], s_lim[2]))
-    # Joints along the line by IK at knots every KNOT_M (and KNOT_RAD), once; the samples of
-    # every time scaling are interpolated between knots (deviation from the line ~µm).
-    m = max(2, math.ceil(length / KNOT_M), math.ceil(angle / KNOT_RAD))
-    s_knots = np.linspace(0.0, 1.0, m + 1)
-    q_knots = [q_start]
-    for s_k in s_knots[1:]:
-        q = ik(interpolate_pose(T0, T1, float(s_k)), q_knots[-1])
-        if q is None:
-            at = interpolate_pose(T0, T1, float(s_k))[:3, 3]
-            raise MotionError(
-                "unreachable", f"the line leaves the reachable space at {np.round(at, 3).tolist()}"
-            )
-        q_knots.append(np.asarray(q, dtype=float))
-    Q = np.array(q_knots)
+    profile = _line_profile(length, angle, linear, speed)
+    s_knots, Q = _line_knots(T0, T1, q_start, ik, length, angle)
     check_positions(Q, limits, "linear path")
     spline = CubicSpline(s_knots, Q, axis=0)  # C2 in s, so sampled jerk stays finite
     k = 1.0
