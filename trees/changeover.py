@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from cell.bus.messages import Grasp, HeldPellet
 from cell.config import CellConfig
 from cell.geometry import view_tcp
+from cell.pellet import SLANT_MIN
 from cell.stations import Stations
 from trees import board
 from trees.common import (
@@ -50,7 +51,7 @@ ATTEMPTS = 3
 PEDESTAL_GATE = 0.07  # m: a pellet seen this near the pedestal centre is the one set down
 
 
-LAY_DOWN_ABOVE = math.radians(10.0)  # held inclinations above this are laid flat first
+LAY_DOWN_ABOVE = SLANT_MIN  # held inclinations above this (slant pellets) are laid flat first
 
 
 def lays_down(held: HeldPellet) -> bool:
@@ -171,7 +172,7 @@ def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                 memory=True,
                 children=[
                     Gripper("OpenToTurn", "open", width=release_width(cfg)),
-                    Moves("QuarterTurn", quarter_turn, reads=("/robot/state",)),
+                    Moves("QuarterTurn", quarter_turn, reads=(board.ROBOT_STATE,)),
                     Gripper("CloseCentred", "close", force=force, expect_holding=True),
                 ],
             ),

@@ -12,7 +12,8 @@ import py_trees
 
 from cell.config import CellConfig
 from cell.stations import Stations
-from trees.common import Emit, base_yaw, down, get
+from trees import board
+from trees.common import Emit, base_yaw, down
 from trees.motion import Gripper, Moves
 
 SPREAD = 0.035  # m from the bin centre: 9 drop points, a pellet length inside the walls
@@ -26,7 +27,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     z = bin_.wall_height + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:
-        i, j = PATTERN[int(get(bb, "/cell/placed", 0)) % len(PATTERN)]
+        i, j = PATTERN[board.PLACED.get(bb, 0) % len(PATTERN)]
         px, py = x + i * SPREAD, y + j * SPREAD
         return [down(px, py, z, base_yaw(cfg, px, py), free_yaw=True)]
 
@@ -34,7 +35,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         "PlaceInBin",
         memory=True,
         children=[
-            Moves("OverBin", over_bin, reads=("/cell/placed",)),
+            Moves("OverBin", over_bin, reads=(board.PLACED,)),
             Gripper("Drop", "open", expect_holding=False),
             Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
         ],

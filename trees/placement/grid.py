@@ -19,7 +19,6 @@ from trees.common import (
     Emit,
     Stage,
     down,
-    get,
     release_width,
 )
 from trees.motion import Gripper, Moves
@@ -53,7 +52,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     z_floor = tray.base + 0.0005
 
     def targets(bb: Any) -> list[dict[str, Any]]:
-        x, y = tray.slot_xy(bb.get("/place/slot"))
+        x, y = tray.slot_xy(SLOT.read(bb))
         z = z_floor + L - STANDING_GRIP_DOWN + 0.002
         return [
             down(x, y, z + APPROACH_DZ, 0.0, free_yaw=True),
@@ -61,11 +60,11 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         ]
 
     def up(bb: Any) -> list[dict[str, Any]]:
-        x, y = tray.slot_xy(bb.get("/place/slot"))
+        x, y = tray.slot_xy(SLOT.read(bb))
         return [down(x, y, SAFE_Z, 0.0, linear=True, free_yaw=True)]
 
     def mark(bb: Any) -> str | None:
-        bb.set("/place/filled", [*get(bb, "/place/filled", []), bb.get("/place/slot")])
+        FILLED.write(bb, [*FILLED.get(bb, []), SLOT.read(bb)])
         return None
 
     return py_trees.composites.Sequence(
@@ -73,15 +72,15 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             NextSlot("NextSlot", cfg),
-            Moves("IntoPocket", targets, reads=("/place/slot",)),
+            Moves("IntoPocket", targets, reads=(SLOT,)),
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
-            Moves("Up", up, reads=("/place/slot",)),
-            Compute("MarkFilled", mark, reads=("/place/slot",), writes=("/place/filled",)),
+            Moves("Up", up, reads=(SLOT,)),
+            Compute("MarkFilled", mark, reads=(SLOT,), writes=(FILLED,)),
             Emit(
                 "PlacedEvent",
                 "place.done",
-                lambda bb: {"mode": "grid", "slot": bb.get("/place/slot")},
-                reads=("/place/slot",),
+                lambda bb: {"mode": "grid", "slot": SLOT.read(bb)},
+                reads=(SLOT,),
             ),
         ],
     )
