@@ -34,6 +34,7 @@ HOLE_PLATE_THICKNESS = 0.01
 HOLE_PLATE_DEPTH = 0.08  # least plate side across the rows
 HOLE_PLATE_MARGIN = 0.03  # plate beyond the outer rows' pitch, across the rows
 PIPE_WALL = 0.003
+BOARD_BORDER = 0.01  # white beyond the outer squares: the corner finder needs a quiet zone
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,51 @@ class HolePlate:
 
 
 @dataclass(frozen=True)
+class Board:
+    """The calibration checkerboard lying flat on the table: the sim builds it, the cell aims at it.
+
+    Its frame: origin at the centre of the top face, x along the columns of inner corners,
+    z up, y completing a right-handed frame.
+    """
+
+    centre: XYZ  # centre of the top face
+    x_axis: XYZ
+    y_axis: XYZ
+    pattern: tuple[int, int]  # inner corners (cols, rows)
+    square: float  # side of a square
+    thickness: float  # the top face's z
+    border: float  # white beyond the outer squares
+
+    @property
+    def squares(self) -> tuple[int, int]:
+        """Squares along x and y: one more than the inner corners."""
+        return self.pattern[0] + 1, self.pattern[1] + 1
+
+    @property
+    def outer(self) -> XY:
+        """Size of the board along its x and y, border included."""
+        nx, ny = self.squares
+        return nx * self.square + 2 * self.border, ny * self.square + 2 * self.border
+
+    @property
+    def corners(self) -> tuple[XYZ, ...]:
+        """The inner corners in the world, row by row along x, the rows stepping along -y.
+
+        That is the order OpenCV reports them in for one of the board's two symmetric
+        readings; calibration resolves which one a view shows.
+        """
+        cols, rows = self.pattern
+        ex, ey = self.x_axis, tuple(-v for v in self.y_axis)
+        o = [c - ((cols - 1) / 2 * x + (rows - 1) / 2 * y) * self.square
+             for c, x, y in zip(self.centre, ex, ey, strict=True)]
+        return tuple(
+            (o[0] + (i * ex[0] + j * ey[0]) * self.square,
+             o[1] + (i * ex[1] + j * ey[1]) * self.square,
+             o[2] + (i * ex[2] + j * ey[2]) * self.square)
+            for j in range(rows) for i in range(cols))
+
+
+@dataclass(frozen=True)
 class Stations:
     """Every station of the cell."""
 
@@ -145,9 +191,7 @@ class Stations:
     bin: Bin
     grid: GridTray
     holes: HolePlate
-    # The calibration checkerboard joins here as `board` (a frozen `Board` built from
-    # `layout.checkerboard` and `perception.board`); today it is sim/stations.py BOARD_*
-    # and cell/calibrate.py `target_from_config`.
+    board: Board
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> Stations:
@@ -159,6 +203,7 @@ class Stations:
             bin=Bin(_xy(lay.bin), BIN_INNER, BIN_WALL_HEIGHT, BIN_WALL, BIN_FLOOR),
             grid=grid_tray(cfg),
             holes=hole_plate(cfg),
+            board=board(cfg),
         )
 
 
@@ -192,3 +237,15 @@ def hole_plate(cfg: CellConfig) -> HolePlate:
         size=(cols * pitch, max(HOLE_PLATE_DEPTH, rows * pitch + HOLE_PLATE_MARGIN)),
     )
 
+
+def board(cfg: CellConfig) -> Board:
+    """The calibration board of the configured cell: `perception.board` at `layout.checkerboard`."""
+    b = cfg.perception.board
+    yaw = math.radians(b.yaw_deg)
+    x, y = cfg.layout.checkerboard
+    return Board(
+        centre=(float(x), float(y), b.thickness),
+        x_axis=(math.cos(yaw), math.sin(yaw), 0.0),
+        y_axis=(-math.sin(yaw), math.cos(yaw), 0.0),
+        pattern=(b.cols, b.rows), square=b.square, thickness=b.thickness, border=BOARD_BORDER,
+    )

@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 
 from cell.config import CellConfig
-from cell.stations import GridTray, HolePlate
+from cell.stations import Board, GridTray, HolePlate
 from cell.stations import Stations as Geometry
 
 logger = logging.getLogger(__name__)
@@ -35,10 +35,6 @@ HOLE_PLATE_RGBA = (0.16, 0.18, 0.22, 1.0)
 PIPE_RGBA = (0.95, 0.93, 0.86, 1.0)
 
 PIPE_SEGMENTS = 20
-BOARD_SQUARES = (9, 7)  # along the board's x (world +y) and y (world -x)
-BOARD_SQUARE = 0.015
-BOARD_BORDER = 0.01
-BOARD_THICKNESS = 0.002
 
 Box = tuple[Sequence[float], Sequence[float], Sequence[float]]  # half extents, position, quat
 
@@ -155,7 +151,7 @@ def build_stations(client: int, cfg: CellConfig) -> Stations:
     b["hole_plate"], L["holes"], pipes = _hole_plate(client, geo.holes)
     for i, body in enumerate(pipes):
         b[f"pipe_{i}"] = body
-    b["checkerboard"], L["checkerboard"] = _checkerboard(client, lay.checkerboard)
+    b["checkerboard"], L["checkerboard"] = _checkerboard(client, geo.board)
     st.layout = L
     logger.debug("built %d station bodies (pellet d=%.3f, %d holes)", len(b), cfg.pellet.diameter,
                  geo.holes.count)
@@ -196,18 +192,19 @@ def _hole_plate(client: int, h: HolePlate) -> tuple[int, dict[str, Any], list[in
                    "cols": h.cols, "size": [ex, ey], "holes": centres}, pipes
 
 
-def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]]:
-    """A flat black/white checkerboard; board x = world +y, y = world -x, z up."""
-    nx, ny = BOARD_SQUARES
-    sq = BOARD_SQUARE
-    wx, wy = nx * sq + 2 * BOARD_BORDER, ny * sq + 2 * BOARD_BORDER  # along board x, y
-    top = BOARD_THICKNESS
-    x_b, y_b, z_b = np.array([0.0, 1.0, 0.0]), np.array([-1.0, 0.0, 0.0]), np.array([0, 0, 1.0])
-    centre = np.array([xy[0], xy[1], 0.0])
-    white = p.createVisualShape(p.GEOM_BOX, halfExtents=[wy / 2, wx / 2, top / 2],
+def _checkerboard(client: int, board: Board) -> tuple[int, dict[str, Any]]:
+    """A flat black/white checkerboard: a white slab in the board's frame, black squares on it."""
+    nx, ny = board.squares
+    sq = board.square
+    wx, wy = board.outer  # along board x, y
+    top = board.thickness
+    x_b, y_b, z_b = np.array(board.x_axis), np.array(board.y_axis), np.array([0, 0, 1.0])
+    centre = np.array([board.centre[0], board.centre[1], 0.0])
+    yaw = math.atan2(x_b[1], x_b[0])
+    white = p.createVisualShape(p.GEOM_BOX, halfExtents=[wx / 2, wy / 2, top / 2],
                                 rgbaColor=[0.93, 0.93, 0.93, 1], specularColor=[0, 0, 0],
                                 physicsClientId=client)
-    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[wy / 2, wx / 2, top / 2],
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[wx / 2, wy / 2, top / 2],
                                  physicsClientId=client)
     black = p.createVisualShape(p.GEOM_BOX, halfExtents=[sq / 2, sq / 2, 0.0003],
                                 rgbaColor=[0.03, 0.03, 0.03, 1], specularColor=[0, 0, 0],
@@ -215,12 +212,12 @@ def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]
     links: list[list[float]] = []
     for i in range(nx):
         for j in range(ny):
-            if (i + j) % 2 == 0:
-                off = ((i - (nx - 1) / 2) * x_b + (j - (ny - 1) / 2) * y_b) * sq
-                links.append([off[0], off[1], top / 2 - 0.0002])  # 0.1 mm proud of the white
+            if (i + j) % 2 == 0:  # in the board's frame; 0.1 mm proud of the white
+                links.append([(i - (nx - 1) / 2) * sq, (j - (ny - 1) / 2) * sq, top / 2 - 0.0002])
     n = len(links)
     body = p.createMultiBody(
-        0, col, white, basePosition=[xy[0], xy[1], top / 2], physicsClientId=client,
+        0, col, white, basePosition=[centre[0], centre[1], top / 2],
+        baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=client,
         linkMasses=[0.0] * n, linkCollisionShapeIndices=[-1] * n,
         linkVisualShapeIndices=[black] * n, linkPositions=links,
         linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
@@ -232,6 +229,7 @@ def _checkerboard(client: int, xy: Sequence[float]) -> tuple[int, dict[str, Any]
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x_b, y_b, z_b, origin
     corners = [(origin + i * sq * x_b + j * sq * y_b).tolist()
                for j in range(ny - 1) for i in range(nx - 1)]
+    footprint = [abs(x_b[k]) * wx + abs(y_b[k]) * wy for k in (0, 1)]  # along world x, y
     return body, {"center": centre.tolist(), "T_world_board": T.tolist(), "square_size": sq,
-                  "pattern_size": [nx - 1, ny - 1], "squares": [nx, ny], "size": [wy, wx],
+                  "pattern_size": [nx - 1, ny - 1], "squares": [nx, ny], "size": footprint,
                   "corners": corners}

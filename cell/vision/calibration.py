@@ -1,19 +1,35 @@
-"""Camera calibration: Zhang intrinsics, eye-in-hand mount, table plane; saved as JSON."""
+"""Camera calibration: Zhang intrinsics, eye-in-hand mount, table plane; saved as JSON.
+
+The camera gives the flange pose of each frame and nothing else (DESIGN: intrinsics and
+the mount come from calibration), so the cell calibrates with the robot: it looks at the
+board from tilted views, keeps the views whose corners all lie on one flat board, and
+solves Zhang's method and the hand-eye problem over them. Everything here is pure; the
+moves and captures are the controller's (trees/calibrate.py), so the same rules serve
+the cell and the `cell calibrate` command.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
 
+from cell.config import CellConfig
+from cell.geometry import nominal_mount, pose7, tcp_for_camera
+from cell.stations import Board, board
 from cell.vision.camera import CameraModel, camera_from_flange
 
 CALIBRATION_VERSION = 1
+MIN_VIEWS = 15  # fewer good views leave the distortion and the hand-eye rotation loose
+MAX_PLANAR_RESIDUAL_PX = 1.0  # a corner farther off the board's homography spoils a view
+VIEW_DISTANCE = 0.30  # m from the camera to the board centre in every candidate view
+MIN_IMAGE_PX = 15  # a smaller image shows no board (and breaks OpenCV's adaptive threshold)
 
 
 class CalibrationError(ValueError):
@@ -87,6 +103,8 @@ def board_points(pattern: tuple[int, int], square: float) -> np.ndarray:
 def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | None:
     """Sub-pixel inner corners (N, 2) of a checkerboard, or None if not all are seen."""
     img = gray.astype(np.uint8)
+    if min(img.shape[:2]) < MIN_IMAGE_PX:
+        return None
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, corners = cv2.findChessboardCorners(img, pattern, flags=flags)
     if not ok:
@@ -205,3 +223,150 @@ def view_poses(
         T[:3, 3] = eye
         out.append(T)
     return out
+
+
+def default_state_dir() -> Path:
+    """Where calibration and trained models live unless config says otherwise."""
+    return Path.cwd() / ".monopick"
+
+
+def calibration_path(cfg: CellConfig) -> Path:
+    """The calibration file of this cell."""
+    return Path(cfg.perception.calibration_path or default_state_dir() / "calibration.json")
+
+
+def nominal_intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
+    """The data-sheet K: square pixels, the principal point at the centre, the vertical FOV."""
+    f = height / 2 / math.tan(math.radians(fov_deg) / 2)
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+
+
+def _handedness(grid: np.ndarray) -> float:
+    """Sign of the image-plane turn from a corner grid's row direction to its column direction."""
+    row = grid[0, -1] - grid[0, 0]
+    col = grid[-1, 0] - grid[0, 0]
+    return float(np.sign(row[0] * col[1] - row[1] * col[0]))
+
+
+def orient_corners(
+    found: np.ndarray, target: Board, T_world_camera: np.ndarray, K: np.ndarray
+) -> np.ndarray:
+    """Resolve the 180° ambiguity of a symmetric board: the same corner first in every view.
+
+    OpenCV orders corners with one handedness in the image; the nominal corners seen from
+    above may have the other, so they are mirrored row-wise first. Of `found` and its
+    reversal the one nearest the nominal pixels (over all corners) is returned.
+    """
+    cols, rows = target.pattern
+    T_cw = np.linalg.inv(T_world_camera)
+    pts = np.asarray(target.corners) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    px = ((pts[:, :2] / pts[:, 2:3]) @ K[:2, :2].T + K[:2, 2]).reshape(rows, cols, 2)
+    if _handedness(px) != _handedness(np.asarray(found).reshape(rows, cols, 2)):
+        px = px[::-1]
+    nominal = px.reshape(-1, 2)
+    reverse = found[::-1]
+    if np.linalg.norm(found - nominal, axis=1).sum() > np.linalg.norm(
+        reverse - nominal, axis=1
+    ).sum():
+        return reverse.copy()
+    return found
+
+
+# -- the view loop: which views a calibration uses ---------------------------------------------
+Verdict = Literal["used", "unseen", "rejected"]
+
+
+def judge_view(found: np.ndarray | None, pattern: tuple[int, int]) -> Verdict:
+    """Whether a view's corners may go into the calibration.
+
+    `unseen`: the whole board is not in the image; `rejected`: a corner lies off the flat
+    board's homography (a shadow edge or an occluder dragged it).
+    """
+    if found is None:
+        return "unseen"
+    if planar_residual_px(found, pattern) > MAX_PLANAR_RESIDUAL_PX:
+        return "rejected"
+    return "used"
+
+
+@dataclass
+class ViewCollection:
+    """One calibration run's views: candidates tried in order until `views` of them are good."""
+
+    target: Board  # the board the views look at
+    candidates: list[list[float]]  # TCP poses [7] that put the camera at each candidate view
+    views: int  # good views wanted
+    mount: np.ndarray  # nominal T_flange_camera (only to order the corners)
+    K: np.ndarray  # nominal intrinsics (only to order the corners)
+    image_size: tuple[int, int]
+    corners: list[np.ndarray] = field(default_factory=list)
+    flanges: list[np.ndarray] = field(default_factory=list)
+    tally: dict[str, int] = field(
+        default_factory=lambda: {"unreachable": 0, "unseen": 0, "rejected": 0}
+    )
+    tried: int = 0
+
+    @property
+    def done(self) -> bool:
+        """Enough good views, or no candidate left."""
+        return len(self.corners) >= self.views or self.tried >= len(self.candidates)
+
+    def current(self) -> list[float]:
+        """The TCP pose of the candidate to try now."""
+        return self.candidates[self.tried]
+
+    def skip(self) -> None:
+        """The arm cannot reach the current candidate: on to the next."""
+        self.tally["unreachable"] += 1
+        self.tried += 1
+
+    def add(self, gray: np.ndarray, T_world_flange: np.ndarray) -> Verdict:
+        """Judge the current candidate's frame; keep its corners if they are good."""
+        found = find_corners(gray, self.target.pattern)
+        verdict = judge_view(found, self.target.pattern)
+        self.tried += 1
+        if found is None or verdict != "used":
+            self.tally[verdict] += 1
+            return verdict
+        T_world_camera = T_world_flange @ self.mount
+        self.corners.append(orient_corners(found, self.target, T_world_camera, self.K))
+        self.flanges.append(T_world_flange)
+        return verdict
+
+    def summary(self) -> str:
+        """What became of the candidates, in words."""
+        t = self.tally
+        return (
+            f"{len(self.corners)} used, {t['unreachable']} unreachable, {t['unseen']} without "
+            f"the whole board, {t['rejected']} with corners off the board plane "
+            "(shadow or occlusion)"
+        )
+
+    def solve(self) -> Calibration:
+        """Zhang + hand-eye over the good views; CalibrationError with too few of them."""
+        if len(self.corners) < MIN_VIEWS:
+            raise CalibrationError(
+                f"only {len(self.corners)} views saw the whole board (need {MIN_VIEWS})"
+            )
+        t = self.target
+        try:
+            return calibrate(
+                self.corners, self.flanges, t.pattern, t.square, self.image_size, t.thickness
+            )
+        except cv2.error as exc:
+            raise CalibrationError(f"the views do not determine a calibration: {exc}") from exc
+
+
+def plan_views(cfg: CellConfig, views: int, seed: int = 0) -> ViewCollection:
+    """The candidate views of a calibration run: `views * 4` tilted looks at the board."""
+    target = board(cfg)
+    cam = cfg.camera
+    poses = view_poses(np.asarray(target.centre), views * 4, distance=VIEW_DISTANCE, seed=seed)
+    return ViewCollection(
+        target=target,
+        candidates=[pose7(tcp_for_camera(cfg, T)) for T in poses],
+        views=views,
+        mount=nominal_mount(cfg),
+        K=nominal_intrinsics(cam.width, cam.height, cam.fov_deg),
+        image_size=(cam.width, cam.height),
+    )

@@ -20,7 +20,12 @@ from cell.bus.messages import FrameHeader
 from cell.bus.session import open_session
 from cell.config import CellConfig
 from cell.stations import hole_plate
-from cell.vision.calibration import Calibration, CalibrationError
+from cell.vision.calibration import (
+    Calibration,
+    CalibrationError,
+    calibration_path,
+    default_state_dir,
+)
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes
 from cell.vision.learned import OrientationModel
@@ -38,16 +43,6 @@ SERVICES = (
     keys.PERCEPTION_HOLES,
 )
 PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "data" / "orientation.npz"
-
-
-def default_state_dir() -> Path:
-    """Where calibration and trained models live unless config says otherwise."""
-    return Path.cwd() / ".monopick"
-
-
-def calibration_path(cfg: CellConfig) -> Path:
-    """The calibration file of this cell."""
-    return Path(cfg.perception.calibration_path or default_state_dir() / "calibration.json")
 
 
 def load_model(cfg: CellConfig) -> OrientationModel | None:

@@ -1,4 +1,4 @@
-"""Calibration acceptance: `cell calibrate` over the bus against `cell sim`, checked by truth."""
+"""Calibration acceptance: the Calibrate subtree and `cell calibrate` on `cell sim`, by truth."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cell.bus.client import request_json
-from cell.calibrate import run_calibration
+from cell.cli.calibrate import run_calibration
 from cell.config import load_config
 from cell.vision.calibration import Calibration
 from tests.e2e.conftest import ROOT, Cell, start_cell, stop_cell
@@ -39,10 +39,13 @@ def truth(board_cell: Cell) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def calibration(board_cell: Cell) -> Calibration:
+def calibration(board_cell: Cell, tmp_path_factory: pytest.TempPathFactory) -> Calibration:
     """One calibration run over the bus (30 views), shared by the checks below."""
     cfg = load_config(sets=[f"cell.id={json.dumps(board_cell.cell_id)}"])
-    return run_calibration(board_cell.session, cfg, views=30)
+    out = tmp_path_factory.mktemp("calibration") / "calibration.json"
+    cal = run_calibration(board_cell.session, cfg, views=30, path=out)
+    assert Calibration.load(out) == cal  # the subtree saved what it solved
+    return cal
 
 
 def _figures(cal: Calibration, truth: dict[str, Any]) -> dict[str, float]:

@@ -8,9 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.calibrate import orient_corners, target_from_config
 from cell.config import CellConfig
-from cell.vision.calibration import Calibration, CalibrationError, planar_residual_px
+from cell.stations import board
+from cell.vision.calibration import (
+    MIN_VIEWS,
+    Calibration,
+    CalibrationError,
+    calibration_path,
+    judge_view,
+    orient_corners,
+    plan_views,
+    planar_residual_px,
+)
 from sim.render import intrinsics, look_at
 
 
@@ -71,10 +80,11 @@ def test_bad_numbers_and_missing_file_raise(tmp_path: Path) -> None:
 
 def test_orient_corners_flips_a_reversed_list() -> None:
     cfg = CellConfig()
-    target = target_from_config(cfg)
+    target = board(cfg)
     K = intrinsics(640, 480, 50.0, 2)
-    T = look_at(target.center + np.array([0.12, 0.05, 0.25]), target.center)
-    nominal = _projected(T, K, target.corners)
+    centre = np.asarray(target.centre)
+    T = look_at(centre + np.array([0.12, 0.05, 0.25]), centre)
+    nominal = _projected(T, K, np.asarray(target.corners))
     cols, rows = target.pattern
     # OpenCV hands the corners over in the other handedness (board seen from its front)
     found = nominal.reshape(rows, cols, 2)[::-1].reshape(-1, 2)
@@ -85,3 +95,38 @@ def test_orient_corners_flips_a_reversed_list() -> None:
     dragged = found.copy()
     dragged[5] += 3.0
     assert planar_residual_px(dragged, target.pattern) > 1.0
+
+
+def test_view_rules_use_only_whole_flat_boards() -> None:
+    target = board(CellConfig())
+    K = intrinsics(640, 480, 50.0, 2)
+    centre = np.asarray(target.centre)
+    T = look_at(centre + np.array([0.10, -0.08, 0.25]), centre)
+    found = _projected(T, K, np.asarray(target.corners))
+    assert judge_view(found, target.pattern) == "used"
+    assert judge_view(None, target.pattern) == "unseen"
+    dragged = found.copy()
+    dragged[7] += 2.5  # a shadow edge pulled one corner off the flat board
+    assert judge_view(dragged, target.pattern) == "rejected"
+
+
+def test_view_collection_tries_four_candidates_per_view_and_needs_min_views() -> None:
+    views = plan_views(CellConfig(), 3)
+    assert len(views.candidates) == 12 and len(views.candidates[0]) == 7
+    blank = np.zeros((48, 64), np.float32)
+    while not views.done:
+        if views.tried % 2:
+            views.skip()
+        else:
+            assert views.add(blank, np.eye(4)) == "unseen"
+    assert views.tried == 12  # no good view: every candidate was tried
+    assert views.tally == {"unreachable": 6, "unseen": 6, "rejected": 0}
+    with pytest.raises(CalibrationError, match=f"only 0 views.*need {MIN_VIEWS}"):
+        views.solve()
+
+
+def test_calibration_path_is_config_or_state_dir(tmp_path: Path) -> None:
+    cfg = CellConfig()
+    assert calibration_path(cfg).name == "calibration.json"
+    cfg.perception.calibration_path = str(tmp_path / "cal.json")
+    assert calibration_path(cfg) == tmp_path / "cal.json"
