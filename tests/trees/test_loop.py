@@ -2,15 +2,27 @@
 
 from __future__ import annotations
 
-import time
+import threading
+from types import SimpleNamespace
 from typing import Any
 
 import py_trees
+import pytest
 import zenoh
 from py_trees.common import Access, Status
 
 from cell.bus import keys
-from tests.trees.conftest import Answer, Bus, FakeDriver, bb_get, make_tree, tick_until_done
+from tests.trees.conftest import (
+    Answer,
+    Bus,
+    FakeDriver,
+    bb_get,
+    last_error,
+    make_tree,
+    tick_until_done,
+    wait_for,
+)
+from trees import loop
 from trees.bus_action import Context
 from trees.common import Compute, get
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
@@ -123,38 +135,54 @@ def test_wait_for_peers_succeeds_when_their_tokens_are_seen(
     # fill /cell/alive from a liveliness subscriber, the way the controller does
     prefix = keys.key(ctx.cfg.cell.id, f"{keys.ALIVE}/")
     alive: set[str] = set()
+    lock = threading.Lock()
 
     def on_alive(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
-            alive.add(str(sample.key_expr)[len(prefix) :])
+            with lock:
+                alive.add(str(sample.key_expr)[len(prefix) :])
 
+    def seen() -> set[str]:
+        with lock:
+            return set(alive)
+
+    bb = alive_writer()
+    bb.set("/cell/alive", set())
+    tree = make_tree(WaitForPeers("Peers", ["driver", "perception"], timeout=30.0), ctx)
+    tree.tick()
+    assert tree.root.status == Status.RUNNING
+    assert tree.root.feedback_message == "waiting for driver, perception"
     sub = bus.control.liveliness().declare_subscriber(prefix + "**", on_alive, history=True)
     worker = bus.driver.liveliness().declare_token(keys.alive(ctx.cfg.cell.id, "perception/0"))
-    bb = alive_writer()
-    tree = make_tree(WaitForPeers("Peers", ["driver", "perception"], timeout=3.0), ctx)
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        bb.set("/cell/alive", set(alive))
-        tree.tick()
-        if tree.root.status != Status.RUNNING:
-            break
-        time.sleep(0.005)
-    worker.undeclare()
-    sub.undeclare()
+    try:
+        wait_for(lambda: seen() == {"driver", "perception/0"})
+    finally:
+        worker.undeclare()
+        sub.undeclare()
+    bb.set("/cell/alive", seen())
+    tree.tick()
     assert tree.root.status == Status.SUCCESS
-    assert alive == {"driver", "perception/0"}
     assert tree.root.feedback_message == "all peers alive"
 
 
-def test_wait_for_peers_fails_after_its_timeout(ctx: Context) -> None:
+def test_wait_for_peers_fails_after_its_timeout(
+    ctx: Context, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    now = [100.0]  # the stage's clock, moved by hand
+    monkeypatch.setattr(loop, "time", SimpleNamespace(monotonic=lambda: now[0]))
     alive_writer().set("/cell/alive", {"driver"})
     tree = make_tree(WaitForPeers("Peers", ["driver", "perception"], timeout=0.2), ctx)
-    started = time.monotonic()
     tree.tick()
     assert tree.root.status == Status.RUNNING
     assert tree.root.feedback_message == "waiting for perception"
-    assert tick_until_done(tree, timeout=2.0) == Status.FAILURE
-    assert 0.2 <= time.monotonic() - started < 1.0
+    now[0] += 0.2
+    tree.tick()
+    assert tree.root.status == Status.RUNNING  # not past the timeout yet
+    now[0] += 0.001
+    tree.tick()
+    assert tree.root.status == Status.FAILURE
+    assert last_error("code") == "peers_missing"
+    assert "perception" in last_error("message")
 
 
 def test_wait_for_peers_without_alive_set_waits(ctx: Context) -> None:
