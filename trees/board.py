@@ -100,7 +100,6 @@ PLACED: Key[int] = Key("/cell/placed")
 CYCLES: Key[int] = Key("/cell/cycles")
 RETRIES: Key[int] = Key("/cell/retries")
 TRACKS: Key[Tracks] = Key("/cell/tracks")
-CALIBRATION: Key[dict[str, Any]] = Key("/cell/calibration")
 
 # -- /errors -------------------------------------------------------------------------------
 ERROR: Key[StageError | None] = Key("/errors/last")  # the last failure, until read
