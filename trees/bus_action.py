@@ -78,13 +78,23 @@ class Context:
 
 
 def record_failure(
-    bb: py_trees.blackboard.Client, ctx: Context | None, stage: str, code: str, message: str
+    bb: py_trees.blackboard.Client,
+    ctx: Context | None,
+    stage: str,
+    code: str,
+    message: str,
+    report: bool = True,
 ) -> None:
     """The one way a stage fails: the error on the blackboard, an `error` event, a log line.
 
-    `bb` must have write access to `board.ERROR`.
+    `bb` must have write access to `board.ERROR`. `report=False` is for a failure the tree
+    expects and handles itself (a calibration view out of reach): it is only written and
+    logged at debug level.
     """
     board.ERROR.write(bb, board.StageError(stage, code, message))
+    if not report:
+        logger.debug("%s: %s: %s", stage, code, message)
+        return
     logger.warning("%s failed: %s: %s", stage, code, message)
     if ctx is not None:
         ctx.emit("error", stage=stage, code=code, message=message)
@@ -187,6 +197,10 @@ class BusAction(py_trees.behaviour.Behaviour):
         """Handle a good reply; return the next request or None when done."""
         return None
 
+    def reports(self, failure: Failure) -> bool:
+        """Whether a failure is an error to report (event, warning), or one the tree expects."""
+        return True
+
     # -- helpers ---------------------------------------------------------------------------
     def _send(self, req: Request) -> None:
         assert self.ctx is not None, f"{self.name}: setup() was not called"
@@ -207,7 +221,7 @@ class BusAction(py_trees.behaviour.Behaviour):
         self._pending = None
         self._outcome = Status.FAILURE
         self.feedback_message = f"failed: {exc.code}: {exc.message}"
-        record_failure(self.errors, self.ctx, self.name, exc.code, exc.message)
+        record_failure(self.errors, self.ctx, self.name, exc.code, exc.message, self.reports(exc))
         return Status.FAILURE
 
 

@@ -11,7 +11,6 @@ must show and how the views become a calibration are pure (`cell.vision.calibrat
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -31,7 +30,7 @@ from cell.vision.calibration import (
 from cell.vision.segmentation import to_gray
 from trees import board
 from trees.board import Key
-from trees.bus_action import Context, Events
+from trees.bus_action import Context, Failure
 from trees.common import Compute, view
 from trees.motion import Moves, Target
 from trees.perceive import Capture
@@ -88,26 +87,9 @@ class ViewMove(Moves):
     def __init__(self, name: str) -> None:
         super().__init__(name, _view_target, reads=(VIEWS,))
 
-    def setup(self, **kwargs: Any) -> None:
-        """As Moves, with the refusals kept out of the `error` events (the loop counts them)."""
-        super().setup(**kwargs)
-        assert self.ctx is not None
-        self.ctx = dataclasses.replace(self.ctx, events=_without_refusals(self.ctx.events))
-
-
-def _without_refusals(events: Events | None) -> Events | None:
-    """An event sink that drops the `error` events of refused moves."""
-    if events is None:
-        return None
-    sink = events
-
-    def emit(kind: str, **fields: Any) -> None:
-        if kind == "error" and _refused(str(fields.get("code"))):
-            logger.debug("view skipped: %s", fields.get("message"))
-            return
-        sink(kind, **fields)
-
-    return emit
+    def reports(self, failure: Failure) -> bool:
+        """A refusal is no error to report: the loop counts it and takes the next view."""
+        return not _refused(failure.code)
 
 
 def _view_target(bb: Client) -> list[Target]:
