@@ -10,7 +10,8 @@ layer imports only the layers below it, and `|` siblings not each other):
 - `cell.vision` | `cell.planning`: pure algorithms (beside `sim`); no simulator, no I/O.
   Below them the driver core (`drivers`, without `drivers.bullet`).
 - `cell.geometry`: pose math; `cell.bus`: the bus contract (keys, codecs, sessions,
-  messages); `cell.stations`: the station layout; `cell.config`: the config, at the bottom.
+  messages); `cell.stations`: the station layout; at the bottom `cell.config`, the config,
+  and `cell.pellet`, the pellet facts perception, controller and ground truth share.
 """
 
 __version__ = "0.1.0"

@@ -10,12 +10,14 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
+from cell.pellet import SLANT_MIN_DEG
+
 logger = logging.getLogger(__name__)
 
 SIM_TRUTH = "sim/truth"  # the key (under cell/<id>/) the sim driver peer serves this on
 
 STANDING_MIN_DEG = 70.0  # axis at least this far above the table: standing
-SLEEPING_MAX_DEG = 10.0  # axis at most this far above the table: sleeping
+SLEEPING_MAX_DEG = SLANT_MIN_DEG  # axis at most this far above the table: sleeping
 TOUCH_DIST = 0.0008  # m: closer than this counts as touching
 GRIP_DIST = 0.001  # m to a finger link counts as contact
 LIFT_MIN = 0.005  # m above the table for a one-finger grasp

@@ -28,11 +28,10 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-from cell.vision.evaluate import axis_diff_deg, true_yaw
+from cell.geometry import match_gated
+from cell.vision.evaluate import MATCH_GATE_M, axis_diff_deg, true_yaw
 
-MATCH_GATE_M = 0.015
 UPRIGHT_MIN_DEG = 70.0
 SEATED_TOL_M = 0.004  # a pellet resting on the pipe bottom: centre within this of bottom + L/2
 # a detection this far off the truth misjudged the pellet (a grasp on it is perception's fault)
@@ -61,13 +60,9 @@ def score_detections(dets: Sequence[dict[str, Any]], truth: Sequence[dict[str, A
     area = [t for t in truth if t["location"] == "pick_area"]
     if not dets or not area:
         return [], len(area), len(dets)
-    D = np.array([[math.hypot(d["position"][0] - t["position"][0],
-                              d["position"][1] - t["position"][1]) for t in area] for d in dets])
-    rows, cols = linear_sum_assignment(D)
     pairs = []
-    for r, c in zip(rows, cols, strict=True):
-        if D[r, c] > MATCH_GATE_M:
-            continue
+    for r, c in match_gated([d["position"] for d in dets], [t["position"] for t in area],
+                            MATCH_GATE_M):
         d, t = dets[r], area[c]
         pos = float(np.linalg.norm(np.subtract(d["position"], t["position"])) * 1000)
         yaw = None

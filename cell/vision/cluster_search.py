@@ -43,6 +43,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
+from cell.pellet import SLANT_MIN  # below this inclination a lying pellet is sleeping
 from cell.vision.camera import CameraModel
 from cell.vision.cluster import (
     EdgeEnd,
@@ -54,14 +55,20 @@ from cell.vision.cluster import (
     strip_extreme,
 )
 from cell.vision.geometry import silhouette, silhouettes, wrap_pi
-from cell.vision.pose import Detection, PelletSpec, blob_axis, hough_circles, top_radius_px
+from cell.vision.pose import (
+    Detection,
+    PelletSpec,
+    blob_axis,
+    hough_circles,
+    single_area_px,
+    top_radius_px,
+)
 from cell.vision.segmentation import Region
 
 _UP = np.array([0.0, 0.0, 1.0])
 EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step
 PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried
 SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
-SLANT_MIN = math.radians(10.0)  # below this inclination a lying pellet is sleeping
 OUTSIDE_WEIGHT = 2.0  # a predicted pixel outside the blob costs two explained ones
 OVERLAP_WEIGHT = 0.1  # re-covering a pixel an earlier pellet explained costs a little
 END_WEIGHT = 1.0  # a blob pixel left uncovered at the registered end costs one explained
@@ -87,7 +94,7 @@ class _ClusterView:
         self.explained = np.zeros_like(self.mask)
         f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
         self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
-        self.single = spec.diameter * spec.length * f_px**2
+        self.single = single_area_px(cam, spec)
         full = np.zeros(gray.shape, np.uint8)
         full[y : y + h, x : x + w] = region.mask
         centroid = blob_axis(region.mask)[0] + [x, y]

@@ -8,10 +8,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from cell.geometry import match_gated
 from cell.vision.pose import Detection
 
+# How far (xy) a detection may lie from a true pellet and still be that pellet: the
+# evaluation gate of every perception score. Not the controller's tracking gate
+# (trees/tracks.py), which is how far a pellet may move between two looks.
 MATCH_GATE_M = 0.015
 
 
@@ -46,28 +49,17 @@ def axis_diff_deg(a: float, b: float) -> float:
 def match(
     detections: Sequence[Detection], truth: Sequence[dict[str, Any]], gate: float = MATCH_GATE_M
 ) -> tuple[list[Match], list[int], int]:
-    """Pair detections with true pellets (Hungarian on xy distance, gated).
+    """Pair detections with true pellets (gated Hungarian on xy distance, `match_gated`).
 
     Returns the matches, the ids of true pellets nobody found, and the number of
     detections that match no pellet.
     """
     if not detections or not truth:
         return [], [int(t["id"]) for t in truth], len(detections)
-    D = np.array(
-        [
-            [
-                np.hypot(d.position[0] - t["position"][0], d.position[1] - t["position"][1])
-                for t in truth
-            ]
-            for d in detections
-        ]
-    )
-    rows, cols = linear_sum_assignment(D)
+    pairs = match_gated([d.position for d in detections], [t["position"] for t in truth], gate)
     out: list[Match] = []
     used_t, used_d = set(), set()
-    for r, c in zip(rows, cols, strict=True):
-        if D[r, c] > gate:
-            continue
+    for r, c in pairs:
         d, t = detections[r], truth[c]
         used_t.add(c)
         used_d.add(r)

@@ -17,12 +17,12 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from cell.pellet import SLANT_MIN
 from cell.vision.camera import CameraModel
 from cell.vision.geometry import axis_vector, silhouette, silhouettes, wrap_pi
-from cell.vision.pose import Detection, PelletSpec, hough_circles, top_radius_px
+from cell.vision.pose import Detection, PelletSpec, hough_circles, single_area_px, top_radius_px
 
 OUTSIDE_PENALTY = 2.0
-SLANT_MIN = math.radians(8.0)
 
 
 @dataclass(frozen=True)
@@ -255,7 +255,7 @@ class ClusterFitter:
 
     @property
     def _single(self) -> float:
-        return self.spec.diameter * self.spec.length * (self.cam.focal() / self.cam.center[2]) ** 2
+        return single_area_px(self.cam, self.spec)
 
     def _union(self, hyps: list[Hyp], skip: int = -1) -> np.ndarray:
         union = np.zeros(self.blob.shape, np.uint8)
@@ -426,5 +426,5 @@ def fit_cluster(
         x0 - (x - pad) : x0 - (x - pad) + part.shape[1],
     ] = part
     fitter = ClusterFitter(blob, off, cam, spec)
-    single = spec.diameter * spec.length * (cam.focal() / cam.center[2]) ** 2
+    single = single_area_px(cam, spec)
     return [to_detection(hh, cam, spec, g, single) for hh, g in fitter.fit(gcrop)]

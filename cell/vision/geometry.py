@@ -99,9 +99,3 @@ def axis_error(a: float, b: float) -> float:
     d = abs(wrap_pi(a) - wrap_pi(b))
     return min(d, math.pi - d)
 
-
-def pixel_area_of_pellet(cam: CameraModel, diameter: float, length: float, z: float) -> float:
-    """Approximate image area (px²) of a sleeping pellet under the camera's centre."""
-    depth = cam.center[2] - z
-    f = cam.focal()
-    return float(diameter * length * (f / depth) ** 2)

@@ -9,9 +9,9 @@ import numpy as np
 from cell.vision.camera import CameraModel
 from cell.vision.cluster_search import cluster_poses
 from cell.vision.fit import fit_cluster
-from cell.vision.geometry import image_angle_to_yaw, pixel_area_of_pellet
+from cell.vision.geometry import image_angle_to_yaw
 from cell.vision.learned import OrientationModel, crop_features
-from cell.vision.pose import Detection, PelletSpec, blob_axis, isolated_pose
+from cell.vision.pose import Detection, PelletSpec, blob_axis, isolated_pose, single_area_px
 from cell.vision.segmentation import RatioParams, Region, segment, to_gray
 
 ISOLATED_MIN_IOU = 0.85
@@ -24,11 +24,6 @@ class FrameResult:
     mask: np.ndarray
     regions: list[Region]
     pellets: list[Detection] = field(default_factory=list)
-
-
-def single_area_px(cam: CameraModel, spec: PelletSpec) -> float:
-    """Image area of one sleeping pellet seen from this camera's height."""
-    return pixel_area_of_pellet(cam, spec.diameter, spec.length, spec.diameter / 2)
 
 
 def segment_frame(

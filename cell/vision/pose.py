@@ -38,6 +38,16 @@ class PelletSpec:
     length: float
 
 
+def single_area_px(cam: CameraModel, spec: PelletSpec) -> float:
+    """Image area (px²) of one sleeping pellet under the camera: d × L at its axis's depth.
+
+    The unit every region and cluster size is measured in (segmentation's cluster flag,
+    the cluster searches' gains and margins).
+    """
+    f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
+    return float(spec.diameter * spec.length * f_px**2)
+
+
 @dataclass
 class Detection:
     """One pellet found in a frame (world frame, SI units)."""
