@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint schemas bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,16 +15,18 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/cell run $(ARGS)
 
-test: $(STAMP)
-	$(BIN)/python -m ruff check cell trees drivers sim tests
-	$(BIN)/python -m mypy
-	$(BIN)/lint-imports
+test: lint
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
+# ruff, mypy and the import contract of pyproject.toml ([tool.importlinter])
 lint: $(STAMP)
 	$(BIN)/python -m ruff check cell trees drivers sim tests
 	$(BIN)/python -m mypy
 	$(BIN)/lint-imports
+
+# the JSON Schemas of the bus messages (tests/cell/test_messages.py checks they are current)
+schemas: $(STAMP)
+	$(BIN)/python -m cell.bus.messages > docs/bus-schemas.json
 
 bench: $(STAMP)
 	$(BIN)/cell bench --quick $(ARGS)
