@@ -57,7 +57,7 @@ def check_report(report: dict[str, Any], mode: str, placed: int) -> None:
 
 def check_events(tmp: Path, report: dict[str, Any]) -> list[dict[str, Any]]:
     """The run's events (logs/events.jsonl): every pick's pushes are the hurdles it pushed."""
-    events = [json.loads(line) for line in (tmp / "logs" / "events.jsonl").read_text().split()]
+    events = [json.loads(line) for line in (tmp / "logs" / "events.jsonl").read_text().splitlines()]
     assert events[-1]["kind"] == "done"
     starts = [i for i, e in enumerate(events) if e["kind"] == "pick.started"]
     assert len(starts) == sum(p["attempts"] for p in report["pellets"])
