@@ -132,6 +132,11 @@ class SimSection(_Model):
     size_spread: Annotated[float, Field(ge=0, le=0.2)] = 0.02
     lighting: Lighting = Lighting()
     real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
+    # between actions: "wall" keeps physics stepping in step with the wall clock (the arm
+    # holding), so that perception, planning and the bus count in every cycle as on a real
+    # cell; "frozen" stops the clock until the next action (the default until the cell's
+    # figures on the wall clock are measured: see BENCHMARKS.md)
+    idle_clock: Literal["wall", "frozen"] = "frozen"
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
 

@@ -20,11 +20,12 @@ from cell.config import CellConfig
 from trees import board
 from trees.bus_action import Context
 from trees.factory import create_root
-from trees.report import RunReport
+from trees.report import RunReport, stage_of
 
 logger = logging.getLogger(__name__)
 
 METRICS_PERIOD_S = 1.0
+BULKY = {"path", "pellets", "plan", "reasons"}  # event fields too long for the log line
 
 
 def tree_dict(node: py_trees.behaviour.Behaviour) -> dict[str, Any]:
@@ -104,7 +105,7 @@ class Controller:
         self._events.put(payload)
         if self._events_file is not None:
             self._events_file.write(payload.decode() + "\n")
-        logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k != "path"})
+        logger.info("event %s %s", kind, {k: v for k, v in fields.items() if k not in BULKY})
 
     def _snapshot(self, halted: bool) -> None:
         text = py_trees.display.unicode_tree(self.root, show_status=True)
@@ -144,6 +145,7 @@ class Controller:
                 halted = estop
                 board.HALTED.write(self.bb, halted)
                 self.emit("estop" if halted else "resume")
+            self.report.on_tick("waiting" if halted else stage_of(self.root.tip()))
             if not halted:
                 self.tree.tick()
             self._snapshot(halted)

@@ -43,7 +43,8 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Condition("PickPlanned", _pick_planned, reads=(board.PICK,)),
             pick.create(cfg),
             changeover.create(cfg),
-            placement.create(cfg),
+            # named "Place" whatever the placement: the run report's stage of its time
+            py_trees.composites.Sequence("Place", memory=True, children=[placement.create(cfg)]),
             plan.Verify("Verify", cfg),
         ],
     )

@@ -7,8 +7,35 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+import py_trees
 
 from cell.config import CellConfig
+from trees.motion import Gripper
+
+# where a placed pellet's cycle went: sim time from the previous placement (or the first
+# look) to this one, by what the tree was doing (`stage_of` the running behaviour)
+STAGES = ("view_move", "capture", "perception", "planning", "push", "pick", "changeover",
+          "place", "gripper", "waiting")
+STAGE_OF = {  # a behaviour (or its first ancestor named here) -> its stage
+    "ToPickView": "view_move", "Capture": "capture", "Detect": "perception",
+    "Plan": "planning", "PushThenLook": "push", "Pick": "pick", "ChangeOver": "changeover",
+    "Place": "place", "Verify": "place", "UntilClear": "waiting",
+}
+
+
+def stage_of(node: py_trees.behaviour.Behaviour | None) -> str | None:
+    """The cycle stage a running behaviour belongs to; None before the cycles (start-up).
+
+    A gripper command is `gripper` wherever it is; anything else in the loop that none of
+    the stages above holds (a condition between them) is `waiting`.
+    """
+    if isinstance(node, Gripper):
+        return "gripper"
+    while node is not None:
+        if node.name in STAGE_OF:
+            return STAGE_OF[node.name]
+        node = node.parent
+    return None
 
 
 @dataclass
@@ -27,6 +54,7 @@ class PelletRecord:
     started_sim: float | None = None
     seen: int = 0
     detail: str = ""
+    breakdown_s: dict[str, float] | None = None  # its cycle by stage (placed pellets)
 
 
 @dataclass
@@ -51,6 +79,16 @@ class RunReport:
     retries: int = 0
     errors: dict[str, int] = field(default_factory=dict)
     held: bool = False  # the current pellet is in the gripper (pick.done seen)
+    stage_s: dict[str, float] = field(default_factory=dict)  # since the last placement
+    _stage: str | None = None  # what ran since `_stage_since` (sim time)
+    _stage_since: float = 0.0
+
+    def on_tick(self, stage: str | None) -> None:
+        """The sim time since the last tick went to what ran then; `stage` runs from now."""
+        if self._stage is not None:
+            spent = self.sim_time - self._stage_since
+            self.stage_s[self._stage] = self.stage_s.get(self._stage, 0.0) + spent
+        self._stage, self._stage_since = stage, self.sim_time
 
     @property
     def tracks(self) -> list[PelletRecord]:
@@ -100,10 +138,13 @@ class RunReport:
             rec.changeover = True
 
     def _on_place_done(self, event: dict[str, Any]) -> None:
+        self.on_tick(self._stage)  # up to this moment
         if (rec := self._get(self.current)) is not None:
             rec.result = "placed"
             if rec.started_sim is not None:
                 rec.cycle_time_s = round(self.sim_time - rec.started_sim, 3)
+            rec.breakdown_s = {k: round(self.stage_s.get(k, 0.0), 3) for k in STAGES}
+        self.stage_s = {}
         self.current = None
 
     def _on_retry(self, event: dict[str, Any]) -> None:
@@ -223,6 +264,14 @@ class RunReport:
                 "sim_time_s": round(self.sim_time - (self.sim_start or self.sim_time), 3),
                 "wall_time_s": round(time.monotonic() - self.wall_start, 3),
                 "retries": self.retries,
+                "cycle_breakdown_s": self.mean_breakdown(),
                 **self.timing(),
             },
         }
+
+    def mean_breakdown(self) -> dict[str, float] | None:
+        """The mean cycle of a placed pellet by stage (the parts add up to the mean cycle)."""
+        parts = [t.breakdown_s for t in self.tracks if t.breakdown_s is not None]
+        if not parts:
+            return None
+        return {k: round(sum(b[k] for b in parts) / len(parts), 3) for k in STAGES}

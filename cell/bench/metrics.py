@@ -251,7 +251,18 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
         "wall_s": float(run.get("wall_s") or 0.0),
         "report_placed": int(totals.get("placed") or 0),
         "failures": dict(failures),
+        # every placed pellet's cycle by stage, in placing order (the report's view)
+        "breakdowns": [pel["breakdown_s"] for pel in report.get("pellets", [])
+                       if pel.get("breakdown_s")],
     }
+
+
+def mean_breakdown(parts: list[dict[str, float]]) -> dict[str, float] | None:
+    """The mean placed pellet's cycle by stage (the report's stages; they add up to it)."""
+    if not parts:
+        return None
+    stages = list(dict.fromkeys(k for b in parts for k in b))
+    return {k: sum(b.get(k, 0.0) for b in parts) / len(parts) for k in stages}
 
 
 # -- the whole bench --------------------------------------------------------------------
@@ -274,6 +285,8 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         sim = sum(r["sim_time_s"] for r in rs)
         cycle[m] = sim / placed if placed else None
         pph[m] = 3600.0 * placed / sim if sim else None
+    breakdown = {m: mean_breakdown([b for r in runs if r["mode"] == m
+                                    for b in r.get("breakdowns", [])]) for m in modes}
     sim_all = sum(r["sim_time_s"] for r in runs)
     placed_all = sum(r["placed"] for r in runs)
     motion = sum(r["motion_s"] for r in runs)
@@ -300,6 +313,7 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "detections": {"matched": len(pairs), "missed": sum(r["missed"] for r in runs),
                        "false": sum(r["false"] for r in runs)},
         "cycle_time_s": cycle,
+        "cycle_breakdown_s": breakdown,
         "picks_per_hour": {"all": 3600.0 * placed_all / sim_all if sim_all else None, **pph},
         "motion_share": motion / sim_all if sim_all else None,
         "limit_ratio": sim_all / min_motion if min_motion else None,
@@ -313,5 +327,7 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
             "yaw_true_vs_pred_deg": [[p["true_yaw_deg"], p["yaw_deg"]] for p in pairs
                                      if p["yaw_err_deg"] is not None],
             "insertions": [i for r in hole_runs for i in r["insertions"]],
+            "timeline": {f"{r['mode']} seed {r['seed']}": r.get("breakdowns", [])
+                         for r in runs},
         },
     }

@@ -55,6 +55,7 @@ def format_markdown(result: dict[str, Any]) -> str:
         f"| all | {_num(r['sim_time_s'] / r['placed'] if r['placed'] else None, '.1f')} | "
         f"{_num(r['picks_per_hour']['all'], '.0f')} |",
         "",
+        *_breakdown_table(r.get("cycle_breakdown_s") or {}),
         f"Arm moving: {_pct(r['motion_share'])} of the cycle; cycle / Ruckig minimum-time "
         f"motion: {_num(r['limit_ratio'])}×; perception {_num(r['perception_ms']['median'], '.1f')}"
         f" ms per frame (median of the runs' medians); detections matched "
@@ -99,6 +100,45 @@ def format_markdown(result: dict[str, Any]) -> str:
         if base.get("database_table"):
             lines += ["", str(base["database_table"])]
     return "\n".join(lines) + "\n"
+
+
+def _breakdown_table(by_mode: dict[str, dict[str, float] | None]) -> list[str]:
+    """Mean cycle per placed pellet by stage (sim s), one row per mode."""
+    rows = {m: b for m, b in by_mode.items() if b}
+    if not rows:
+        return []
+    stages = list(dict.fromkeys(k for b in rows.values() for k in b))
+    lines = ["| cycle by stage (sim s per placed pellet) | " + " | ".join(stages) + " | sum |",
+             "|---|" + "---|" * (len(stages) + 1)]
+    for m, b in rows.items():
+        lines.append(f"| {m} | " + " | ".join(_num(b.get(k, 0.0), '.2f') for k in stages)
+                     + f" | {_num(sum(b.values()), '.2f')} |")
+    return [*lines, ""]
+
+
+STAGE_COLOURS = {"view_move": "tab:blue", "capture": "tab:cyan", "perception": "tab:purple",
+                 "planning": "tab:pink", "push": "tab:orange", "pick": "tab:red",
+                 "changeover": "tab:olive", "place": "tab:green", "gripper": "tab:brown",
+                 "waiting": "tab:gray"}
+
+
+def timeline_plot(name: str, breakdowns: list[dict[str, float]], path: Path) -> Path:
+    """One bar per placed pellet, its cycle split by stage (sim s)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    left = [0.0] * len(breakdowns)
+    stages = list(dict.fromkeys(k for b in breakdowns for k in b))
+    for stage in stages:
+        widths = [b.get(stage, 0.0) for b in breakdowns]
+        ax.barh(range(1, len(breakdowns) + 1), widths, left=left, label=stage,
+                color=STAGE_COLOURS.get(stage))
+        left = [x + w for x, w in zip(left, widths, strict=True)]
+    ax.invert_yaxis()
+    ax.set(xlabel="sim s", ylabel="placed pellet", title=f"Cycle by stage: {name}")
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    _save(fig, path)
+    return path
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -156,5 +196,9 @@ def write_plots(result: dict[str, Any], folder: Path) -> list[Path]:
     ax.legend(loc="lower right")
     out.append(folder / "hole_insertion.png")
     _save(fig, out[-1])
+    for name, breakdowns in (trials.get("timeline") or {}).items():
+        if breakdowns:
+            slug = name.replace(" ", "_")
+            out.append(timeline_plot(name, breakdowns, folder / f"timeline_{slug}.png"))
     logger.info("plots: %s", ", ".join(str(p) for p in out))
     return out

@@ -29,6 +29,7 @@ from sim.world import World
 logger = logging.getLogger(__name__)
 
 IDLE_STATE_PERIOD_S = 1.0
+MAX_CATCH_UP_S = 1.0  # idle: at most this much sim time is stepped at once to catch up
 POLL_EVERY_STEPS = 2
 
 
@@ -43,7 +44,13 @@ class _Action:
 
 
 class SimPeer:
-    """Serves robot/*, camera/*, sim/* of one cell from a PyBullet world, in lockstep."""
+    """Serves robot/*, camera/*, sim/* of one cell from a PyBullet world.
+
+    An action (a move, a gripper command) steps physics as fast as `sim.real_time_factor`
+    lets it. Between actions the clock keeps time with the wall clock (`sim.idle_clock =
+    "wall"`): the arm holds its pose while the controller perceives and plans, and that time
+    is in the robot's stamps and every cycle time, as on a real cell.
+    """
 
     def __init__(self, cfg: CellConfig, session: zenoh.Session) -> None:
         self.cfg = cfg
@@ -59,8 +66,14 @@ class SimPeer:
         self._pending: deque[tuple[str, zenoh.Query]] = deque()
         self._action: _Action | None = None
         self._last_state_wall = 0.0
+        self._idle_since: float | None = None  # wall time the idle clock has stepped up to
         self._steps_since_state = 0
         self._state_every = max(1, int(round(cfg.sim.physics_hz / cfg.robot.state_rate_hz)))
+        # with the clock running while idle, its stamps are worth the full rate (the
+        # controller times its stages by them); a frozen clock has news only at 1 Hz
+        self._idle_state_period = (
+            1.0 / cfg.robot.state_rate_hz if cfg.sim.idle_clock == "wall" else IDLE_STATE_PERIOD_S
+        )
         self._queryables = {
             name: session.declare_queryable(self._k(name))
             for name in (
@@ -86,20 +99,40 @@ class SimPeer:
 
     # -- main loop -------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
-        """Serve until `stop` is set; physics advances only while an action runs."""
+        """Serve until `stop` is set."""
         while not stop.is_set():
             self._poll()
             if self._action is not None:
                 self._advance()
                 continue
+            self._keep_time()
             if self._pending:
                 name, query = self._pending.popleft()
                 self._dispatch(name, query)
+                if self._action is not None:
+                    self._idle_since = None  # the action's own steps take over the clock
                 continue
             now = time.monotonic()
-            if now - self._last_state_wall >= IDLE_STATE_PERIOD_S:
+            if now - self._last_state_wall >= self._idle_state_period:
                 self._publish_state()
             time.sleep(0.001)
+
+    def _keep_time(self) -> None:
+        """Idle: step physics (the arm holding, the gripper gripping) up to the wall clock."""
+        now = time.monotonic()
+        if self.cfg.sim.idle_clock == "frozen" or self._idle_since is None:
+            self._idle_since = now
+            return
+        due = int((now - self._idle_since) / self.world.dt)
+        cap = int(MAX_CATCH_UP_S / self.world.dt)
+        if due > cap:  # the process stalled (a debugger, a swapped-out machine): drop the debt
+            logger.debug("idle clock %.2f s behind: stepping %.2f s", due * self.world.dt,
+                         MAX_CATCH_UP_S)
+            self._idle_since = now - cap * self.world.dt
+            due = cap
+        for _ in range(due):
+            self.robot.step()
+        self._idle_since += due * self.world.dt
 
     def close(self) -> None:
         """Undeclare everything and close the world."""
@@ -153,6 +186,7 @@ class SimPeer:
 
     def _finish(self, action: _Action) -> None:
         self._action = None
+        self._idle_since = time.monotonic()
         self._publish_state()
         state = self.robot.state()
         if action.kind == "move":
@@ -218,6 +252,11 @@ class SimPeer:
         }
         self.frame_id += 1
         data, attachment = np.ascontiguousarray(rgb, dtype=np.uint8).tobytes(), encode(header)
+        if self._action is None and self.cfg.sim.idle_clock == "wall":
+            # the exposure took this long: the clock catches up before the frame is delivered,
+            # so the capture's time is the capture's (not the next stage's)
+            self._keep_time()
+            self._publish_state()
         query.reply(query.key_expr, data, attachment=attachment)
         query.drop()
         self._image_pub.put(data, attachment=attachment)

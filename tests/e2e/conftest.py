@@ -82,8 +82,9 @@ def stop_cell(cell: Cell) -> None:
 
 @pytest.fixture(scope="module")
 def sim_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
-    """`cell sim` as a separate process with a small seeded scene."""
-    cell = start_cell(tmp_path_factory.mktemp("sim"), "sim", "sim.pellets=4", "sim.seed=1")
+    """`cell sim` as a separate process with a small seeded scene, its clock keeping wall time."""
+    cell = start_cell(tmp_path_factory.mktemp("sim"), "sim", "sim.pellets=4", "sim.seed=1",
+                      'sim.idle_clock="wall"')
     yield cell
     stop_cell(cell)
 

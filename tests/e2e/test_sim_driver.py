@@ -52,8 +52,21 @@ class StateLog:
     def _on(self, sample: zenoh.Sample) -> None:
         import json
 
+        state = json.loads(sample.payload.to_bytes())
+        state["_arrived"] = time.monotonic()  # this process's wall clock at arrival
         with self._lock:
-            self.samples.append(json.loads(sample.payload.to_bytes()))
+            self.samples.append(state)
+
+    def wait_for(self, test: Any, timeout: float) -> list[dict[str, Any]]:
+        """The samples so far, once `test(samples)` holds (fails the test past `timeout`)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                samples = list(self.samples)
+            if test(samples):
+                return samples
+            assert time.monotonic() < deadline, f"condition not met in {timeout} s"
+            time.sleep(0.01)
 
     def take(self) -> list[dict[str, Any]]:
         with self._lock:
@@ -209,14 +222,21 @@ def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
 
     body = json.loads(reply.ok.payload.to_bytes())
     assert body["ok"] is False and body["error"]["code"] == "estop"
-    time.sleep(0.3)
-    states = log.take()
+    def first_estop(states: list[dict[str, Any]]) -> dict[str, Any] | None:
+        return next((s for s in states if s["mode"] == "estop"), None)
+
+    # the clock runs on while the arm is held: wait for a sample 0.5 s of sim time later
+    states = log.wait_for(lambda ss: (e := first_estop(ss)) is not None
+                          and ss[-1]["stamp"] >= e["stamp"] + 0.5, timeout=20.0)
     log.close()
-    engaged = next(s for s in states if s["mode"] == "estop")
+    engaged = first_estop(states)
+    assert engaged is not None
     stopped = next(
         s for s in states if s["stamp"] >= engaged["stamp"] and np.max(np.abs(s["qd"])) < 1e-2
     )
     assert stopped["stamp"] - engaged["stamp"] <= 0.5
+    held = [s for s in states if s["stamp"] >= engaged["stamp"] + 0.5]
+    assert held and all(np.max(np.abs(s["qd"])) < 1e-3 for s in held)  # a standstill
     refused = move(sim_cell, joints=HOME)
     assert refused["ok"] is False and refused["error"]["code"] == "estop"
     refused = grip(sim_cell, "open")
@@ -224,6 +244,20 @@ def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
     sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": False}))
     time.sleep(0.2)
     assert move(sim_cell, joints=HOME)["ok"]
+
+
+def test_the_idle_clock_keeps_wall_time(sim_cell: Cell) -> None:
+    # between actions the sim steps in step with the wall clock, the arm at rest: what the
+    # controller spends perceiving and planning is in the robot's time too
+    assert move(sim_cell, joints=HOME)["ok"]
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    states = log.wait_for(lambda ss: len(ss) >= 2 and ss[-1]["_arrived"] - ss[0]["_arrived"] >= 2.5,
+                          timeout=20.0)
+    log.close()
+    first, last = states[0], states[-1]
+    ratio = (last["stamp"] - first["stamp"]) / (last["_arrived"] - first["_arrived"])
+    assert 0.7 < ratio < 1.3, ratio
+    assert all(s["mode"] == "idle" and np.max(np.abs(s["qd"])) < 1e-3 for s in states)
 
 
 BAD_MOVES: list[tuple[bytes, str]] = [

@@ -268,3 +268,42 @@ def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: 
     report = tracker.report()
     assert [(p["id"], p["result"]) for p in report["pellets"]] == [(0, "placed")]
     assert report["totals"]["failed"] == 0 and report["totals"]["unconfirmed"] == 1
+
+
+def test_a_placed_pellets_cycle_is_split_by_stage(tracker: Cell) -> None:
+    run = tracker.run
+    tracker.on_state(10.0)
+    run.on_tick("view_move")
+    tracker.on_state(12.0)
+    run.on_tick("perception")
+    tracker.observe([det(0.0, 0.0)])
+    tracker.on_state(12.5)
+    run.on_tick("pick")
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case="1", pushes=0))
+    tracker.on_state(15.0)
+    run.on_tick("place")
+    tracker.on_state(16.0)
+    tracker.on_event(event("place.done", mode="bin"))
+    (placed,) = run.report()["pellets"]
+    assert placed["breakdown_s"]["view_move"] == pytest.approx(2.0)
+    assert placed["breakdown_s"]["perception"] == pytest.approx(0.5)
+    assert placed["breakdown_s"]["pick"] == pytest.approx(2.5)
+    assert placed["breakdown_s"]["place"] == pytest.approx(1.0)
+    assert sum(placed["breakdown_s"].values()) == pytest.approx(16.0 - 10.0)  # adds up
+    assert run.report()["totals"]["cycle_breakdown_s"] == placed["breakdown_s"]
+
+
+def test_every_behaviour_of_the_cycle_has_its_stage() -> None:
+    from trees.factory import create_root
+    from trees.report import STAGES, stage_of
+
+    root = create_root(CellConfig.model_validate({"placement": {"mode": "hole"}}))
+    nodes = {n.name: n for n in root.iterate()}
+    expected = {"ToPickView": "view_move", "Capture": "capture", "Detect": "perception",
+                "TrackPellets": "planning", "PushHurdlesPath": "push", "DescendPath": "pick",
+                "Close": "gripper", "DetectPedestal": "changeover", "CaptureHoles": "place",
+                "Insert": "place", "Release": "gripper", "Verify": "place",
+                "ClearOrStuck": "waiting", "Calibrate": None, "Home": None}
+    assert {name: stage_of(nodes[name]) for name in expected} == expected
+    in_loop = [n for n in root.iterate() if stage_of(n) is not None]
+    assert {stage_of(n) for n in in_loop} <= set(STAGES)
