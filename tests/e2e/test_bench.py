@@ -65,7 +65,12 @@ def test_every_metric_is_there_and_computed_from_the_run(benches: list[dict[str,
         assert {"nayar", "otsu"} <= set(base["segmentation"])
         assert {"svd+fit", "pca_svr+fit", "svd+heuristic"} <= set(base["orientation"])
         assert base["database"]  # the database approach [10]
-        assert all(Path(p).stat().st_size > 1000 for p in r["plots"]) and len(r["plots"]) == 3
+        # the paper's three figures, and a timeline of every scene
+    assert all(Path(p).stat().st_size > 1000 for p in r["plots"])
+    assert len(r["plots"]) == 3 + len(r["runs"])
+    for mode, parts in r["cycle_breakdown_s"].items():
+        # each placed pellet's time since the one before, by stage: at most the cycle
+        assert parts is not None and 0 < sum(parts.values()) <= r["cycle_time_s"][mode] + 1e-6
 
 
 def test_another_seed_gives_other_numbers(benches: list[dict[str, Any]]) -> None:
