@@ -15,14 +15,7 @@ from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.config import CellConfig
 from cell.stations import hole_plate
-from tests.trees.conftest import (
-    Bus,
-    FakeDriver,
-    bb_get,
-    last_error,
-    make_tree,
-    tick_until_done,
-)
+from tests.trees.conftest import Bus, FakeDriver, bb_get, last_error, make_tree, tick_until_done
 from trees import placement
 from trees.bus_action import Context
 from trees.motion import Gripper
