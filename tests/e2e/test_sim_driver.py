@@ -309,7 +309,9 @@ def test_bad_requests_get_structured_errors(sim_cell: Cell) -> None:
         assert body["error"]["code"] == code, (suffix, payload, body)
         assert body["error"]["message"]
     after = truth(sim_cell)
-    assert np.allclose(before["robot"]["q"], after["robot"]["q"], atol=1e-9)
+    # the clock runs on while idle: the held joints move by servo noise (~1e-8 rad), far
+    # below anything a request could have moved (the settle tolerance is 2e-4 rad)
+    assert np.allclose(before["robot"]["q"], after["robot"]["q"], atol=1e-6)
     for p0, p1 in zip(before["pellets"], after["pellets"], strict=True):
         assert np.allclose(p0["position"], p1["position"], atol=1e-9)
     # a good request is still served
