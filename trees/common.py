@@ -89,7 +89,36 @@ def _client(
     return bb
 
 
-class Compute(py_trees.behaviour.Behaviour):
+class Step(py_trees.behaviour.Behaviour):
+    """A blackboard step with the bus context: declared keys, events, and `fail`.
+
+    The base of the stages that need no peer: Compute, Emit and Stage.
+    """
+
+    def __init__(
+        self, name: str, reads: tuple[KeyLike, ...] = (), writes: tuple[KeyLike, ...] = ()
+    ) -> None:
+        super().__init__(name)
+        self.bb = _client(self, reads, (*writes, board.ERROR))
+        self.ctx: Context | None = None
+
+    def setup(self, **kwargs: Any) -> None:
+        """Keep the context for events."""
+        self.ctx = kwargs.get("context")
+
+    def emit(self, kind: str, **fields: Any) -> None:
+        """Publish an event (none without a context)."""
+        if self.ctx is not None:
+            self.ctx.emit(kind, **fields)
+
+    def fail(self, code: str, message: str) -> Status:
+        """Fail the step with an error (`record_failure`)."""
+        self.feedback_message = f"{code}: {message}"
+        record_failure(self.bb, self.ctx, self.name, code, message)
+        return Status.FAILURE
+
+
+class Compute(Step):
     """A pure step on the blackboard (no bus): `fn(bb)` returns None, or "code: message".
 
     A returned error fails the stage through `record_failure` (blackboard and event).
@@ -102,14 +131,8 @@ class Compute(py_trees.behaviour.Behaviour):
         reads: tuple[KeyLike, ...] = (),
         writes: tuple[KeyLike, ...] = (),
     ) -> None:
-        super().__init__(name)
+        super().__init__(name, reads, writes)
         self.fn = fn
-        self.bb = _client(self, reads, (*writes, board.ERROR))
-        self.ctx: Context | None = None
-
-    def setup(self, **kwargs: Any) -> None:
-        """Keep the context for events."""
-        self.ctx = kwargs.get("context")
 
     def update(self) -> Status:
         """Run the function once."""
@@ -118,9 +141,9 @@ class Compute(py_trees.behaviour.Behaviour):
             self.feedback_message = "done"
             return Status.SUCCESS
         code, _, message = error.partition(": ")
+        status = self.fail(code, message)
         self.feedback_message = error
-        record_failure(self.bb, self.ctx, self.name, code, message)
-        return Status.FAILURE
+        return status
 
 
 class Condition(py_trees.behaviour.Behaviour):
@@ -138,7 +161,7 @@ class Condition(py_trees.behaviour.Behaviour):
         return Status.SUCCESS if self.test(self.bb) else Status.FAILURE
 
 
-class Emit(py_trees.behaviour.Behaviour):
+class Emit(Step):
     """Publishes an event built from the blackboard, then succeeds."""
 
     def __init__(
@@ -148,20 +171,13 @@ class Emit(py_trees.behaviour.Behaviour):
         fields: Callable[[Client], dict[str, Any]],
         reads: tuple[KeyLike, ...] = (),
     ) -> None:
-        super().__init__(name)
+        super().__init__(name, reads)
         self.kind = kind
         self.fields = fields
-        self.bb = _client(self, reads, ())
-        self.ctx: Context | None = None
-
-    def setup(self, **kwargs: Any) -> None:
-        """Keep the context for events."""
-        self.ctx = kwargs.get("context")
 
     def update(self) -> Status:
         """Publish and succeed."""
-        if self.ctx is not None:
-            self.ctx.emit(self.kind, **self.fields(self.bb))
+        self.emit(self.kind, **self.fields(self.bb))
         return Status.SUCCESS
 
 
@@ -173,8 +189,8 @@ def get(bb: Any, key: str, default: Any = None) -> Any:
         return default
 
 
-class Stage(py_trees.behaviour.Behaviour):
-    """A blackboard step that knows the config and emits events; `run()` decides.
+class Stage(Step):
+    """A blackboard step that knows the config; `run()` decides.
 
     Subclasses name their keys in `reads` and `writes` and return SUCCESS, FAILURE (a
     branch not taken) or `self.fail(code, message)` (an error the cycle recovers from).
@@ -184,25 +200,8 @@ class Stage(py_trees.behaviour.Behaviour):
     writes: tuple[KeyLike, ...] = ()
 
     def __init__(self, name: str, cfg: CellConfig) -> None:
-        super().__init__(name)
+        super().__init__(name, self.reads, self.writes)
         self.cfg = cfg
-        self.bb = _client(self, self.reads, (*self.writes, board.ERROR))
-        self.ctx: Context | None = None
-
-    def setup(self, **kwargs: Any) -> None:
-        """Keep the context for events."""
-        self.ctx = kwargs.get("context")
-
-    def emit(self, kind: str, **fields: Any) -> None:
-        """Publish an event (none without a context)."""
-        if self.ctx is not None:
-            self.ctx.emit(kind, **fields)
-
-    def fail(self, code: str, message: str) -> Status:
-        """Fail the stage with an error (`record_failure`)."""
-        self.feedback_message = f"{code}: {message}"
-        record_failure(self.bb, self.ctx, self.name, code, message)
-        return Status.FAILURE
 
     def run(self) -> Status:
         """The step; SUCCESS by default."""
