@@ -241,6 +241,9 @@ class PerceptionSection(_Model):
 
 class BinPlacement(_Model):
     drop_height: PosFloat = 0.15
+    # a dropped pellet lands as it falls: by default it is dropped as it was picked; true
+    # stands lying pellets up at the change-over first (the paper's way)
+    upright: bool = False
 
 
 class GridPlacement(_Model):

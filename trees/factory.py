@@ -42,7 +42,8 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             Condition("PickPlanned", _pick_planned, reads=(board.PICK,)),
             pick.create(cfg),
-            changeover.create(cfg),
+            # only where the placement needs it upright (grid, hole; the bin takes any grasp)
+            *([changeover.create(cfg)] if placement.needs_upright(cfg) else []),
             # named "Place" whatever the placement: the run report's stage of its time
             py_trees.composites.Sequence("Place", memory=True, children=[placement.create(cfg)]),
             plan.Verify("Verify", cfg),

@@ -81,6 +81,9 @@ def test_bin(tmp_path: Path, calibration: Path) -> None:
     picks = check_events(tmp_path, report)
     # the seeded scene has touching pellets: some pick pushes a hurdle aside on its way
     assert sum(e["pushes"] for e in picks) > 0
+    # the bin takes any grasp: lying pellets are dropped as picked, no change-over
+    assert any(p["initial_state"] != "standing" for p in report["pellets"])
+    assert not any(p["changeover"] for p in report["pellets"])
 
 
 def test_grid(tmp_path: Path, calibration: Path) -> None:

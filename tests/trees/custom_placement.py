@@ -37,6 +37,18 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     )
 
 
+def drop_as_held(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Over the bin and open, whatever the grasp: no change-over before it."""
+    x, y = Stations.from_config(cfg).bin.centre
+    return py_trees.composites.Sequence("DropAsHeld", memory=True, children=[
+        Moves("OverBin", lambda bb: [down(x, y, SAFE_Z, 0.0, free_yaw=True)]),
+        Gripper("Drop", "open", expect_holding=False),
+    ])
+
+
+drop_as_held.needs_upright = False  # type: ignore[attr-defined]
+
+
 def not_a_factory() -> None:
     """Present but not returning a tree (the loader only checks it is callable)."""
 

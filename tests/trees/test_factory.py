@@ -43,6 +43,24 @@ def test_create_root_builds_the_cell_tree_for_every_mode(mode: str) -> None:
     assert isinstance(root, py_trees.composites.Sequence)
 
 
+@pytest.mark.parametrize(
+    ("sets", "changeover"),
+    [({"placement": {"mode": "bin"}}, False),
+     ({"placement": {"mode": "bin", "bin": {"upright": True}}}, True),
+     ({"placement": {"mode": "grid"}}, True),
+     ({"placement": {"mode": "hole"}}, True),
+     ({"placement": {"custom": CUSTOM}}, True),
+     ({"placement": {"custom": "tests.trees.custom_placement:drop_as_held"}}, False)],
+)
+def test_the_change_over_is_in_the_tree_only_where_the_placement_needs_upright(
+    sets: dict[str, Any], changeover: bool
+) -> None:
+    cfg = CellConfig.model_validate(sets)
+    names = {b.name for b in create_root(cfg).iterate()}
+    assert placement.needs_upright(cfg) is changeover
+    assert ("ChangeOver" in names) is changeover
+
+
 def test_the_snapshot_tree_is_plain_data() -> None:
     node = tree_dict(create_root(CellConfig()))
     json.dumps(node)

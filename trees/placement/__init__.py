@@ -1,8 +1,12 @@
 """Placement subtrees, chosen by `placement.mode`; `placement.custom` plugs in your own.
 
 A placement factory is `create(cfg: CellConfig) -> py_trees.behaviour.Behaviour`. It starts
-with the pellet held upright at transit height and must end with the gripper open and
-empty. Name your own with `placement.custom = "package.module:create"`.
+with the pellet held at transit height and must end with the gripper open and empty. A
+placement declares the grasp it needs (`needs_upright`): grid and hole need the pellet
+upright, so lying pellets go through the change-over first; the bin takes any grasp
+(unless `placement.bin.upright`). Name your own with `placement.custom =
+"package.module:create"`; it gets upright pellets unless the factory has an attribute
+`needs_upright = False`.
 
 Part of the controller (`trees`), under the same rules: the station layout comes from
 `cell.stations`, never from the sim.
@@ -41,6 +45,15 @@ def load_custom(spec: str) -> Factory:
     if not callable(factory):
         raise ValueError(f"placement.custom: {spec!r} is not callable")
     return factory
+
+
+def needs_upright(cfg: CellConfig) -> bool:
+    """Whether the configured placement needs the pellet held upright (the change-over)."""
+    if cfg.placement.custom:
+        return bool(getattr(load_custom(cfg.placement.custom), "needs_upright", True))
+    if cfg.placement.mode == "bin":
+        return cfg.placement.bin.upright
+    return True
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
