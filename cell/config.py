@@ -215,6 +215,9 @@ class CameraSection(_Model):
     capture_height: PosFloat = 0.40
     # sim only: render at supersample x the size and area-average down (anti-aliasing)
     supersample: Annotated[int, Field(ge=1, le=4)] = 2
+    # sim only, on the wall clock: the sim time a capture takes (exposure and read-out of a
+    # 30 fps camera); the renderer's own time is the simulator's cost, not the cell's
+    frame_time_s: Annotated[float, Field(ge=0, le=1)] = 0.033
 
 
 class BoardSection(_Model):

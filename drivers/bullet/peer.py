@@ -253,13 +253,23 @@ class SimPeer:
         self.frame_id += 1
         data, attachment = np.ascontiguousarray(rgb, dtype=np.uint8).tobytes(), encode(header)
         if self._action is None and self.cfg.sim.idle_clock == "wall":
-            # the exposure took this long: the clock catches up before the frame is delivered,
-            # so the capture's time is the capture's (not the next stage's)
-            self._keep_time()
-            self._publish_state()
+            self._expose()
         query.reply(query.key_expr, data, attachment=attachment)
         query.drop()
         self._image_pub.put(data, attachment=attachment)
+
+    def _expose(self) -> None:
+        """Idle on the wall clock: the capture costs the camera's frame time, not the render's.
+
+        Rendering a synthetic frame is the simulator's work (a real camera has the frame
+        after its exposure and read-out), so the clock skips it and steps `frame_time_s`
+        before the frame is delivered: the capture's time is the capture's, not the next
+        stage's.
+        """
+        self._idle_since = time.monotonic()
+        for _ in range(int(round(self.cfg.camera.frame_time_s / self.world.dt))):
+            self.robot.step()
+        self._publish_state()
 
     def _on_truth(self, query: zenoh.Query) -> None:
         T_fc = mount_transform(self.cfg)

@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from cell.bus.client import request, request_json
-from cell.bus.codec import encode
+from cell.bus.codec import decode_object, encode
 from cell.config import load_config
 from tests.e2e.conftest import Cell
 
@@ -258,6 +258,21 @@ def test_the_idle_clock_keeps_wall_time(sim_cell: Cell) -> None:
     ratio = (last["stamp"] - first["stamp"]) / (last["_arrived"] - first["_arrived"])
     assert 0.7 < ratio < 1.3, ratio
     assert all(s["mode"] == "idle" and np.max(np.abs(s["qd"])) < 1e-3 for s in states)
+
+
+def test_a_capture_costs_the_camera_frame_time_not_the_render_time(sim_cell: Cell) -> None:
+    # rendering a synthetic frame is the simulator's work: the clock steps the camera's
+    # exposure and read-out (camera.frame_time_s) and skips the renderer's own time
+    assert move(sim_cell, joints=HOME)["ok"]
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    raw = request(sim_cell.session, sim_cell.key("camera/capture"), timeout=30.0)
+    assert raw.attachment is not None
+    shot = decode_object(raw.attachment)["stamp"]
+    states = log.wait_for(lambda ss: any(s["stamp"] > shot for s in ss), timeout=20.0)
+    log.close()
+    after = next(s["stamp"] for s in states if s["stamp"] > shot)  # published before the reply
+    dt = 1.0 / CFG.sim.physics_hz
+    assert after - shot == pytest.approx(round(CFG.camera.frame_time_s / dt) * dt, abs=1e-6)
 
 
 BAD_MOVES: list[tuple[bytes, str]] = [
