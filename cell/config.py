@@ -112,7 +112,9 @@ class LayoutSection(_Model):
     hole_pitch: PosFloat = 0.06  # m between neighbouring pipes
     hole_clearance: PosFloat = 0.002  # pipe inner diameter = pellet diameter + this
     pipe_height: PosFloat = 0.03  # pipes stand this high on the plate
-    changeover_height: PosFloat = 0.06  # a pedestal: the tool turns horizontal above the table
+    # a pedestal: the tool turns horizontal above it, the wrist camera below the tool stays
+    # clear of the table (at 0.06 the camera and the forearm hit the table and the tray)
+    changeover_height: PosFloat = 0.10
 
     @field_validator("holes", mode="before")
     @classmethod

@@ -21,7 +21,9 @@ XYZ = tuple[float, float, float]
 
 TRAY_RIM_HEIGHT = 0.012
 TRAY_RIM_THICKNESS = 0.008
-PEDESTAL_SIZE = 0.12  # side of the square change-over pedestal
+# side of the square change-over pedestal: a laid-down pellet fits with margin, and the
+# wrist camera under a horizontal tool (77 mm behind the TCP) passes beside it
+PEDESTAL_SIZE = 0.06
 BIN_INNER = 0.14  # inner side of the square bin
 BIN_WALL_HEIGHT = 0.08  # the walls stand on the table: this is their top z
 BIN_WALL = 0.006

@@ -7,10 +7,16 @@ pedestal. A slant pellet is held at its (estimated) inclination: like the paper,
 lays an inclined pellet down "horizontally like a Sleeping pellet" when it is not near
 upright, it is first laid flat on the pedestal with the tool down, so the second
 attempt stands it up as a sleeping one — turning by the estimated π/2 − θ instead
-would carry the estimate's error into the standing pellet. After each release a fresh
-capture of the pedestal tells (Hough circles of the top face) whether the pellet stands
-or lies; a standing one is gripped upright, a lying one as it lies, and the change-over
-is tried again (bounded).
+would carry the estimate's error into the standing pellet.
+
+A pellet stood up is let go where the TCP is, and the fingers had centred it across
+their closing axis and along the tool axis, so it stands at the pedestal centre to
+about a millimetre. It is gripped again there from above without a look: closing at the
+height of its top either holds it (it stands) or meets nothing (it fell over: a lying
+pellet is below the fingers). Only then, and after a slant pellet was laid flat, a
+capture of the pedestal tells (Hough circles of the top face) whether it stands or
+lies; a standing one is gripped upright (and centred both ways), a lying one as it
+lies, and the change-over is tried again (bounded).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from cell.geometry import view_tcp
 from cell.pellet import SLANT_MIN
 from cell.stations import Stations
 from trees import board
+from trees.bus_action import Failure
 from trees.common import (
     APPROACH_DZ,
     DESCENT_SPEED,
@@ -37,7 +44,6 @@ from trees.common import (
     Condition,
     Emit,
     base_yaw,
-    down,
     move,
     release_width,
     view,
@@ -104,8 +110,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         place = place_point(cfg, held)
         above = place + np.array([0, 0, APPROACH_DZ]) - tool * (0.0 if lays_down(held) else 0.02)
         return [
-            down(cx, cy, max(SAFE_Z, top + 0.12), yaw),
-            _pose(above, R),
+            _pose(above, R),  # from transit height, turning on the way
             _pose(place, R, speed=DESCENT_SPEED),  # a short joint move: no wrist singularity
         ]
 
@@ -208,6 +213,64 @@ def decide_regrasp(cfg: CellConfig) -> Any:
     return fn
 
 
+def stood_up(cfg: CellConfig) -> Any:
+    """The pellet let go standing is where the TCP let it go: grip it there, as standing."""
+    (cx, cy), top = _pedestal(cfg)
+    L = cfg.pellet.length
+
+    def fn(bb: Any) -> str | None:
+        board.REGRASP.write(bb, Grasp.down(cx, cy, top + L - STANDING_GRIP_DOWN,
+                                           base_yaw(cfg, cx, cy)))
+        board.HELD.write(bb, HeldPellet(upright=True, inclination=math.pi / 2))
+        return None
+
+    return fn
+
+
+class GripIfStanding(Gripper):
+    """A close at a standing pellet's top: holding says it stands; nothing is an answer."""
+
+    def __init__(self, name: str, force: float) -> None:
+        super().__init__(name, "close", force=force, expect_holding=True)
+
+    def reports(self, failure: Failure) -> bool:
+        """Closing on nothing means the pellet fell over: the look that follows finds it."""
+        return failure.code != "grasp_failed"
+
+
+def grip_blind(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Grip a pellet stood up where it was let go, without a look (a slant one laid flat: no)."""
+    t = make_targets(cfg)
+    return py_trees.composites.Sequence("GripWhereLetGo", memory=True, children=[
+        Condition("StoodUp", lambda bb: not lays_down(board.HELD.read(bb)), reads=(board.HELD,)),
+        Compute("AsStanding", stood_up(cfg), writes=(board.REGRASP, board.HELD)),
+        Moves("RegraspStanding", t["regrasp"], reads=(board.REGRASP, board.HELD)),
+        GripIfStanding("CloseOnStanding", cfg.robot.gripper_default_force),
+    ])
+
+
+def look_and_grip(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Look at the pedestal and grip the pellet as it is seen: upright (centred) or lying."""
+    t = make_targets(cfg)
+    force = cfg.robot.gripper_default_force
+    top = Stations.from_config(cfg).pedestal.top_z
+    return py_trees.composites.Sequence("LookAndGrip", memory=True, children=[
+        Gripper("OpenToLook", "open", width=release_width(cfg)),
+        Moves("LookAtPedestal", t["look"]),
+        Capture("CapturePedestal", view="changeover"),
+        Detect("DetectPedestal", plane_z=top),
+        Compute(
+            "DecideRegrasp",
+            decide_regrasp(cfg),
+            reads=(board.DETECTIONS,),
+            writes=(board.REGRASP, board.HELD),
+        ),
+        Moves("Regrasp", t["regrasp"], reads=(board.REGRASP, board.HELD)),
+        Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
+        centre_upright(cfg),
+    ])
+
+
 def _upright(bb: Any) -> str | None:
     held = board.HELD.read(bb)
     return (
@@ -220,8 +283,6 @@ def _upright(bb: Any) -> str | None:
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """ChangeOver: skipped for pellets already held upright."""
     t = make_targets(cfg)
-    force = cfg.robot.gripper_default_force
-    top = Stations.from_config(cfg).pedestal.top_z
     attempt = py_trees.composites.Sequence(
         "ChangeOverAttempt",
         memory=True,
@@ -229,18 +290,10 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Moves("ToPedestal", t["to_pedestal"], reads=(board.HELD,)),
             Gripper("Release", "open", width=release_width(cfg)),
             Moves("Retreat", t["retreat"], reads=(board.HELD,)),
-            Moves("LookAtPedestal", t["look"]),
-            Capture("CapturePedestal", view="changeover"),
-            Detect("DetectPedestal", plane_z=top),
-            Compute(
-                "DecideRegrasp",
-                decide_regrasp(cfg),
-                reads=(board.DETECTIONS,),
-                writes=(board.REGRASP, board.HELD),
-            ),
-            Moves("Regrasp", t["regrasp"], reads=(board.REGRASP, board.HELD)),
-            Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),
-            centre_upright(cfg),
+            py_trees.composites.Selector("Regrip", memory=True, children=[
+                grip_blind(cfg),
+                look_and_grip(cfg),
+            ]),
             Moves("LiftFromPedestal", t["lift"], reads=(board.REGRASP, board.HELD)),
             Compute("HeldUpright", _upright, reads=(board.HELD,)),
             Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -11,6 +12,8 @@ from cell.bus import keys
 from trees import board
 from trees.board import KeyLike
 from trees.bus_action import BusAction, Failure, Reply, Request
+
+logger = logging.getLogger(__name__)
 
 Target = dict[str, Any]  # a robot/move request body
 TargetsFn = Callable[[Client], Sequence[Target]]  # blackboard client -> move bodies
@@ -47,6 +50,9 @@ class Moves(BusAction):
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
         duration = float(body.get("duration", 0.0))
+        logger.debug("%s move %d/%d: %.3f s (fastest %.3f s)", self.name,
+                     self._total - len(self._queue), self._total, duration,
+                     float(body.get("min_duration") or 0.0))
         board.LAST_MOVE_S.write(self.bb, board.LAST_MOVE_S.read(self.bb) + duration)
         if self.ctx is not None and self.ctx.timing is not None:
             self.ctx.timing.on_motion(duration, float(body.get("min_duration") or 0.0))

@@ -29,11 +29,15 @@ def approach_targets(plan: PickPlan) -> list[dict[str, Any]]:
 
 
 def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
-    """Descend at the first point, sweep the path at the plan's push height, end at the grasp."""
+    """Descend at the first point, sweep the path at the plan's push height, end at the grasp.
+
+    A sweep pushes pellets, so it goes at the descent speed; a straight descent between the
+    planned free sections touches nothing until the fingers close, so it goes at full speed.
+    """
     g = plan.grasp
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
     moves = [move(g.pose(w.x, w.y, plan.push_z), linear=True, speed=DESCENT_SPEED) for w in sweep]
-    moves.append(move(g.pose(), linear=True, speed=DESCENT_SPEED))
+    moves.append(move(g.pose(), linear=True, speed=DESCENT_SPEED if sweep else 1.0))
     return moves
 
 

@@ -64,8 +64,9 @@ class Child:
 def child_args(
     command: str, config: str | None, sets: list[str], endpoint: str, peer_listen: list[str]
 ) -> list[str]:
-    """Arguments of a child: the same config, connected to the launcher's endpoint."""
-    args = [sys.executable, "-m", "cell.cli", command]
+    """Arguments of a child: the same config and log level, connected to the launcher's endpoint."""
+    level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
+    args = [sys.executable, "-m", "cell.cli", command, "--log-level", level]
     if config:
         args += ["--config", config]
     for s in sets:

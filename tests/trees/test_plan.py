@@ -70,10 +70,10 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     assert lift["pose"] == pick.grasp.pose(z=SAFE_Z)
 
 
-def test_a_straight_pick_descends_at_the_grasp() -> None:
+def test_a_straight_pick_descends_at_the_grasp_at_full_speed() -> None:
     pick, _ = plan_next_pick([pellet(0.05, 0.05, "standing")])
     assert pick is not None and not pick.path
-    assert push_targets(pick) == [{"pose": pick.grasp.pose(), "linear": True, "speed": 0.5}]
+    assert push_targets(pick) == [{"pose": pick.grasp.pose(), "linear": True}]
     assert approach_targets(pick)[0]["pose"][:2] == [pick.grasp.x, pick.grasp.y]
 
 
