@@ -34,7 +34,6 @@ from sim.world import World
 logger = logging.getLogger(__name__)
 
 WRIST_CLEARANCE = 0.25  # rad: |A6| below this is near the wrist singularity
-LIMIT_CLEARANCE = 0.1  # rad: a joint move's goal keeps every joint this far inside its limits
 
 __all__ = ["MotionError", "SimKuka", "load_kuka"]
 
@@ -206,11 +205,6 @@ class SimKuka(Robot):
                 f"outside the workspace box {ws.min}..{ws.max}",
             )
 
-    def _clear_of_limits(self, q: np.ndarray) -> bool:
-        """Every joint at least LIMIT_CLEARANCE inside its position limits."""
-        lo, hi = self.limits.lower + LIMIT_CLEARANCE, self.limits.upper - LIMIT_CLEARANCE
-        return bool(np.all(q > lo) and np.all(q < hi))
-
     def _check_collision(self, kin: Kinematics, q: np.ndarray, what: str) -> None:
         assert self.gripper is not None
         hits = kin.self_collision(q, self.gripper.width)
@@ -290,15 +284,12 @@ class SimKuka(Robot):
         self._check_workspace(T, "target")
         if not linear:
             seeds = [self.cfg.robot.home]
-            try:  # keep A6 off its singularity and every joint off its limits, so that the
-                # straight-line moves that follow (a descent, a lift) can be followed
+            try:  # keep A6 off its singularity, so later straight-line moves can follow
                 q = kin.ik(
                     T,
                     self._cmd[0],
                     extra_seeds=seeds,
-                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
-                    and self._clear_of_limits(q)
-                    and not kin.self_collision(q),
+                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE and not kin.self_collision(q),
                 )
             except MotionError:
                 q = kin.ik(
