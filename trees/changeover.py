@@ -121,8 +121,11 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         place = place_point(cfg, held)
         if lays_down(held):  # the tool points down: straight up
             return [_pose(place + [0, 0, 0.10], R, speed=DESCENT_SPEED)]
-        back = place - R[:, 2] * RETREAT
-        return [_pose(back, R, speed=DESCENT_SPEED), _pose(back + [0, 0, 0.08], R)]
+        # back along the tool and up in one line: the pellet leaves the open fingers
+        # through their lower side
+        back = place - R[:, 2] * RETREAT + [0, 0, 0.08]
+        return [move([*back.tolist(), *Rotation.from_matrix(R).as_quat().tolist()],
+                     linear=True, speed=DESCENT_SPEED)]
 
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
@@ -134,6 +137,12 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
             move(g.pose(), linear=True, speed=DESCENT_SPEED, free_yaw=free),
         ]
 
+    def regrasp_standing(bb: Any) -> list[dict[str, Any]]:
+        # where it was let go, to a millimetre: the descent needs no care
+        g = board.REGRASP.read(bb)
+        return [move(g.pose(z=g.z + APPROACH_DZ), free_yaw=True),
+                move(g.pose(), linear=True, free_yaw=True)]
+
     def lift(bb: Any) -> list[dict[str, Any]]:
         g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
         return [move(g.pose(z=max(SAFE_Z, top + 0.12)), linear=True, free_yaw=free)]
@@ -143,6 +152,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         "retreat": retreat,
         "look": look,
         "regrasp": regrasp,
+        "regrasp_standing": regrasp_standing,
         "lift": lift,
         "quarter_turn": quarter_turn,
     }
@@ -244,7 +254,7 @@ def grip_blind(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     return py_trees.composites.Sequence("GripWhereLetGo", memory=True, children=[
         Condition("StoodUp", lambda bb: not lays_down(board.HELD.read(bb)), reads=(board.HELD,)),
         Compute("AsStanding", stood_up(cfg), writes=(board.REGRASP, board.HELD)),
-        Moves("RegraspStanding", t["regrasp"], reads=(board.REGRASP, board.HELD)),
+        Moves("RegraspStanding", t["regrasp_standing"], reads=(board.REGRASP,)),
         GripIfStanding("CloseOnStanding", cfg.robot.gripper_default_force),
     ])
 

@@ -12,7 +12,6 @@ from cell.stations import Stations
 from trees import board
 from trees.common import (
     APPROACH_DZ,
-    DESCENT_SPEED,
     SAFE_Z,
     STANDING_GRIP_DOWN,
     Compute,
@@ -56,7 +55,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         z = z_floor + L - STANDING_GRIP_DOWN + 0.002
         return [
             down(x, y, z + APPROACH_DZ, 0.0, free_yaw=True),
-            down(x, y, z, 0.0, linear=True, speed=DESCENT_SPEED, free_yaw=True),
+            down(x, y, z, 0.0, linear=True, free_yaw=True),  # a straight line: full speed
         ]
 
     def up(bb: Any) -> list[dict[str, Any]]:
