@@ -90,6 +90,23 @@ def perception_baselines(cfg: CellConfig, scenes: int, seed: int) -> dict[str, A
             "scenes": scenes, "seed": seed}
 
 
+def add_floors(cfg: CellConfig, runs: list[dict[str, Any]],
+               per_run: list[dict[str, Any]]) -> None:
+    """Each run's lower bound of the task (`floor_s`, cell/bench/floor.py)."""
+    from cell.bench.floor import Floor, run_floor_s
+    from cell.bench.metrics import placed_ids
+
+    floor = Floor(cfg)
+    try:
+        for run, metrics in zip(runs, per_run, strict=True):
+            initial = (run.get("initial") or {}).get("pellets") or []
+            final = (run.get("final") or {}).get("pellets") or []
+            metrics["floor_s"] = run_floor_s(floor, run["mode"], initial, final,
+                                             placed_ids(run, cfg.pellet.length))
+    finally:
+        floor.close()
+
+
 def run_cell_bench(cfg: CellConfig, preset: str = "quick", seed: int = 0,
                    scenes: int | None = None, out_dir: Path | None = None,
                    config: str | None = None, sets: list[str] | None = None,
@@ -103,6 +120,7 @@ def run_cell_bench(cfg: CellConfig, preset: str = "quick", seed: int = 0,
     folder.mkdir(parents=True, exist_ok=True)
     runs = run_scenes(plan, list(sets or []), config, folder / "runs", progress)
     per_run = [run_metrics(r, cfg.pellet.length) for r in runs]
+    add_floors(cfg, runs, per_run)
     result = aggregate(per_run)
     by_mode: dict[str, int] = {}
     for r in per_run:

@@ -104,6 +104,15 @@ def at_target(t: dict[str, Any], mode: str, layout: dict[str, Any],
     return True
 
 
+def placed_ids(run: dict[str, Any], length: float = 0.04) -> set[int]:
+    """Ids of the pellets a recorded run left where its placement mode puts them."""
+    final_truth = run.get("final") or {}
+    final = final_truth.get("pellets") or []
+    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
+    shared = _shared_slots(final)
+    return {int(t["id"]) for t in final if at_target(t, run["mode"], layout, shared, length)}
+
+
 def _shared_slots(final: Sequence[dict[str, Any]]) -> set[tuple[str, int]]:
     c = Counter((t["location"], t["slot"]) for t in final if t.get("slot") is not None)
     return {k for k, n in c.items() if n > 1}
@@ -278,13 +287,15 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
     for r in runs:
         failures.update(r["failures"])
     modes = sorted({r["mode"] for r in runs})
-    cycle, pph = {}, {}
+    cycle, pph, floor = {}, {}, {}
     for m in modes:
         rs = [r for r in runs if r["mode"] == m]
         placed = sum(r["placed"] for r in rs)
         sim = sum(r["sim_time_s"] for r in rs)
         cycle[m] = sim / placed if placed else None
         pph[m] = 3600.0 * placed / sim if sim else None
+        floor_m = sum(r.get("floor_s") or 0.0 for r in rs)
+        floor[m] = sim / floor_m if floor_m else None
     breakdown = {m: mean_breakdown([b for r in runs if r["mode"] == m
                                     for b in r.get("breakdowns", [])]) for m in modes}
     sim_all = sum(r["sim_time_s"] for r in runs)
@@ -317,6 +328,9 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "picks_per_hour": {"all": 3600.0 * placed_all / sim_all if sim_all else None, **pph},
         "motion_share": motion / sim_all if sim_all else None,
         "limit_ratio": sim_all / min_motion if min_motion else None,
+        # the cycle over the task's stated lower bound (cell/bench/floor.py), all and by mode
+        "floor_ratio": {"all": (sim_all / floor_all) if (floor_all := sum(
+            r.get("floor_s") or 0.0 for r in runs)) else None, **floor},
         "perception_ms": {"median": float(np.median(perc)) if perc else None,
                           "runs": len(perc)},
         "sim_time_s": sim_all,

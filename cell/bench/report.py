@@ -57,7 +57,10 @@ def format_markdown(result: dict[str, Any]) -> str:
         "",
         *_breakdown_table(r.get("cycle_breakdown_s") or {}),
         f"Arm moving: {_pct(r['motion_share'])} of the cycle; cycle / Ruckig minimum-time "
-        f"motion: {_num(r['limit_ratio'])}×; perception {_num(r['perception_ms']['median'], '.1f')}"
+        f"motion: {_num(r['limit_ratio'])}×; cycle / the task's lower bound (floor): "
+        f"{_num((r.get('floor_ratio') or {}).get('all'))}× (" + ", ".join(
+            f"{m} {_num(v)}×" for m, v in (r.get("floor_ratio") or {}).items() if m != "all")
+        + f"); perception {_num(r['perception_ms']['median'], '.1f')}"
         f" ms per frame (median of the runs' medians); detections matched "
         f"{r['detections']['matched']}, missed {r['detections']['missed']}, "
         f"false {r['detections']['false']}.",

@@ -93,6 +93,7 @@ class PerceptionWorker:
         self.name = name
         self.spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
         self.calibration: Calibration | None = None
+        self._after_reply: list[Callable[[], None]] = []  # work once the reply is out
         self._calibration_mtime = 0.0
         self._reload_calibration()
         self.model = load_model(cfg) if cfg.perception.isolated == "pca_svr" else None
@@ -161,6 +162,8 @@ class PerceptionWorker:
             query.reply(query.key_expr, body, encoding=JSON)
         finally:
             query.drop()
+        while self._after_reply:  # off the critical path: the requester has its answer
+            self._after_reply.pop(0)()
 
     # -- decoding --------------------------------------------------------------------------
     def decode(self, query: zenoh.Query) -> Frame:
@@ -266,7 +269,7 @@ class PerceptionWorker:
         for det in result.pellets:  # back from the shifted camera to the world
             det.position = (det.position[0], det.position[1], det.position[2] + plane_z)
         self._publish_overlay(
-            frame, draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec)
+            frame, lambda: draw(frame.rgb, result.regions, result.pellets, frame.cam, self.spec)
         )
         return {
             "frame_id": frame.header.frame_id,
@@ -284,7 +287,7 @@ class PerceptionWorker:
         holes = detect_holes(frame.rgb, frame.cam, top_z, plate.inner_diameter)
         ms = (time.perf_counter() - t0) * 1000
         circles = [(h.pixel[0], h.pixel[1], h.radius_px) for h in holes]
-        self._publish_overlay(frame, draw(frame.rgb, [], [], holes=circles))
+        self._publish_overlay(frame, lambda: draw(frame.rgb, [], [], holes=circles))
         return {
             "frame_id": frame.header.frame_id,
             "holes": [h.to_json() for h in holes],
@@ -309,7 +312,11 @@ class PerceptionWorker:
         regions: list[Region] = regions_from_mask(mask, single_area_px(frame.cam, self.spec))
         return FrameResult(mask, regions)
 
-    def _publish_overlay(self, frame: Frame, bgr: np.ndarray) -> None:
+    def _publish_overlay(self, frame: Frame, draw_it: Callable[[], np.ndarray]) -> None:
+        """Draw, encode and publish the overlay once the reply is sent."""
+        self._after_reply.append(lambda: self._put_overlay(frame, draw_it()))
+
+    def _put_overlay(self, frame: Frame, bgr: np.ndarray) -> None:
         png = to_png(bgr)
         self._overlay.put(png, attachment=encode({"frame_id": frame.header.frame_id}))
         if frame.extra.get("save_overlay"):

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from cell.bench.metrics import aggregate, at_target, run_metrics, score_detections
+from cell.bench.metrics import aggregate, at_target, placed_ids, run_metrics, score_detections
 
 LAYOUT = {"holes": {"bottom_z": 0.01}}
 
@@ -100,6 +100,10 @@ def test_a_run_gives_picks_clearance_and_causes() -> None:
     assert len(m["pairs"]) == 3 and m["missed"] == 0
 
 
+def test_placed_ids_are_the_pellets_at_their_target() -> None:
+    assert placed_ids(_run()) == {0, 1}
+
+
 def test_aggregate_over_runs() -> None:
     a = run_metrics(_run())
     out = aggregate([a, a])
@@ -110,6 +114,9 @@ def test_aggregate_over_runs() -> None:
     assert out["picks_per_hour"]["bin"] == pytest.approx(120.0)
     assert out["motion_share"] == pytest.approx(0.75)
     assert out["limit_ratio"] == pytest.approx(2.0)
+    assert out["floor_ratio"] == {"all": None, "bin": None}  # no floor computed for these runs
+    assert aggregate([{**a, "floor_s": 24.0}] * 2)["floor_ratio"] == {
+        "all": pytest.approx(2.5), "bin": pytest.approx(2.5)}
     assert out["orientation_error_deg"]["n"] == 6
     assert out["classification_accuracy"] == 1.0
     assert out["failures"]["pick: grasp missed"] == 2

@@ -13,18 +13,23 @@ import py_trees
 from cell.config import CellConfig
 from cell.stations import Stations
 from trees import board
-from trees.common import Emit, base_yaw, down
+from trees.common import Emit, base_yaw, down, release_width
 from trees.motion import Gripper, Moves
 
 SPREAD = 0.035  # m from the bin centre: 9 drop points, a pellet length inside the walls
 PATTERN = ((0, 0), (1, 1), (-1, -1), (1, -1), (-1, 1), (1, 0), (-1, 0), (0, 1), (0, -1))
 
 
+def drop_z(cfg: CellConfig) -> float:
+    """TCP height over the bin where the pellet is let go."""
+    return (Stations.from_config(cfg).bin.wall_height + cfg.placement.bin.drop_height * 0.5
+            + cfg.pellet.length)
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Move over the bin and let go."""
-    bin_ = Stations.from_config(cfg).bin
-    x, y = bin_.centre
-    z = bin_.wall_height + cfg.placement.bin.drop_height * 0.5 + cfg.pellet.length
+    x, y = Stations.from_config(cfg).bin.centre
+    z = drop_z(cfg)
 
     def over_bin(bb: Any) -> list[dict[str, Any]]:
         i, j = PATTERN[board.PLACED.get(bb, 0) % len(PATTERN)]
@@ -36,7 +41,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             Moves("OverBin", over_bin, reads=(board.PLACED,)),
-            Gripper("Drop", "open", expect_holding=False),
+            # just wide enough to let go: the next pick opens only a little wider
+            Gripper("Drop", "open", expect_holding=False, width=release_width(cfg)),
             Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
         ],
     )
