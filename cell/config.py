@@ -136,9 +136,9 @@ class SimSection(_Model):
     real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
     # between actions: "wall" keeps physics stepping in step with the wall clock (the arm
     # holding), so that perception, planning and the bus count in every cycle as on a real
-    # cell; "frozen" stops the clock until the next action (the default until the cell's
-    # figures on the wall clock are measured: see BENCHMARKS.md)
-    idle_clock: Literal["wall", "frozen"] = "frozen"
+    # cell; "frozen" stops the clock until the next action (for debugging: a cycle time
+    # measured on it leaves out everything but the arm and the gripper)
+    idle_clock: Literal["wall", "frozen"] = "wall"
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
 
