@@ -240,7 +240,7 @@ class SimKuka(Robot):
         traj = plan_joint_move(self._cmd[0], target, self.limits, speed)
         samples = traj.sample_all(self.world.dt)
         self._validate_path(kin, samples[1])
-        logger.debug("joint move %.3f s", traj.duration)
+        logger.debug("joint move %.3f s to %s", traj.duration, np.round(target, 2).tolist())
         fastest = traj if speed >= 1.0 else plan_joint_move(self._cmd[0], target, self.limits)
         return self._start(samples, fastest.duration)
 
@@ -284,12 +284,17 @@ class SimKuka(Robot):
         self._check_workspace(T, "target")
         if not linear:
             seeds = [self.cfg.robot.home]
-            try:  # keep A6 off its singularity, so later straight-line moves can follow
+            elbow = math.copysign(1.0, self.cfg.robot.home[3])
+            try:  # keep A6 off its singularity, so later straight-line moves can follow, and
+                # the elbow bent the way it is at home: a flipped elbow reaches the same pose,
+                # but the joint move back to home from it swings the arm up over the cell
                 q = kin.ik(
                     T,
                     self._cmd[0],
                     extra_seeds=seeds,
-                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE and not kin.self_collision(q),
+                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
+                    and q[3] * elbow > 0
+                    and not kin.self_collision(q),
                 )
             except MotionError:
                 q = kin.ik(

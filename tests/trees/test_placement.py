@@ -137,7 +137,7 @@ def test_hole_placement_uses_each_hole_once(
     tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
     for _ in range(2):
         assert tick_until_done(tree) == Status.SUCCESS
-    assert driver.captures == 4  # the plate, then a close look at the chosen pipe, each time
+    assert driver.captures == 3  # the plate once, then a close look at the chosen pipe each time
     used = sorted(holes_worker)  # the lowest (x, y) first
     assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
     assert bb_get("/place/holes_used") == used
@@ -147,7 +147,7 @@ def test_hole_placement_uses_each_hole_once(
     assert last_error("code") == "holes_full"
     assert [e["code"] for e in events if e["kind"] == "error"] == ["no_holes", "no_holes",
                                                                   "holes_full"]
-    assert driver.captures == 4 + 1 + 2  # one wide view, two close looks
+    assert driver.captures == 3 + 2  # the plate is known: two close looks
 
 
 def test_openings_off_the_plate_are_ignored(cfg: CellConfig) -> None:

@@ -1,9 +1,10 @@
 """Hole insertion (paper §3.4.3): look at the hole plate, find the pipes, insert one per hole.
 
-Openings found outside the plate's footprint (the station layout) are ignored. Before
-each insertion the camera looks straight down at the chosen pipe from closer: the
-opening found there (the nearest within REFINE_GATE) is where the pellet goes, so the
-perspective of the first, wide view does not bias the insertion.
+Openings found outside the plate's footprint (the station layout) are ignored. The plate
+does not move, so its wide view is taken once, at the first insertion, and remembered.
+Before each insertion the camera looks straight down at the chosen pipe from closer:
+the opening found there (the nearest within REFINE_GATE) is where the pellet goes, so
+the perspective of the wide view does not bias the insertion.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from trees.common import (
     SAFE_Z,
     STANDING_GRIP_DOWN,
     Compute,
+    Condition,
     Emit,
     Stage,
     base_yaw,
@@ -59,6 +61,7 @@ def plate_pipes(cfg: CellConfig) -> list[list[float]]:
 HOLE: board.Key[list[float]] = board.Key("/place/hole")  # the opening [x, y, z] aimed at
 HOLE_GUESSED: board.Key[bool] = board.Key("/place/hole_guessed")  # from the layout, not seen
 HOLES_USED: board.Key[list[list[float]]] = board.Key("/place/holes_used")  # filled openings
+PLATE: board.Key[list[list[float]]] = board.Key("/place/plate_holes")  # the wide view's, on it
 
 
 def _unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
@@ -73,14 +76,12 @@ class ChooseHole(Stage):
     unfilled pipe is chosen, and the close look must confirm it.
     """
 
-    reads = (board.HOLES, HOLES_USED)
+    reads = (PLATE, HOLES_USED)
     writes = (HOLE, HOLE_GUESSED)
 
     def run(self) -> Status:
         used = HOLES_USED.get(self.bb, [])
-        seen = [h.position for h in board.HOLES.get(self.bb, [])
-                if on_plate(self.cfg, h.position)]
-        free = _unused(seen, used)
+        free = _unused(PLATE.get(self.bb, []), used)
         guess = not free
         if guess:
             free = _unused(plate_pipes(self.cfg), used)
@@ -114,6 +115,15 @@ class RefineHole(Stage):
             HOLES_USED.write(self.bb, [*HOLES_USED.get(self.bb, []), chosen])
             return self.fail("no_holes", f"no opening seen at the layout's pipe {chosen[:2]}")
         return Status.SUCCESS
+
+
+def _remember_plate(cfg: CellConfig) -> Callable[[Client], str | None]:
+    def fn(bb: Client) -> str | None:
+        PLATE.write(bb, [h.position for h in board.HOLES.get(bb, [])
+                         if on_plate(cfg, h.position)])
+        return None
+
+    return fn
 
 
 def _mark_used(bb: Client) -> str | None:
@@ -157,10 +167,17 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Holes("FindHole"),
         RefineHole("RefineHole", cfg),
     ])
-    return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
+    look_at_plate = py_trees.composites.Sequence("LookAtPlate", memory=True, children=[
         Moves("LookAtHoles", t["look"]),
         Capture("CaptureHoles", view="holes"),
         Holes("FindHoles"),
+        Compute("RememberPlate", _remember_plate(cfg), reads=(board.HOLES,), writes=(PLATE,)),
+    ])
+    return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
+        py_trees.composites.Selector("KnowThePlate", memory=True, children=[
+            Condition("PlateSeen", lambda bb: PLATE.get(bb, None) is not None, reads=(PLATE,)),
+            look_at_plate,
+        ]),
         # a layout pipe the close look does not confirm is marked and the next tried
         RetryOnCode("UntilAHoleIsSeen", locate, code="no_holes",
                     attempts=hole_plate(cfg).count + 1),
