@@ -31,13 +31,15 @@ def approach_targets(plan: PickPlan) -> list[dict[str, Any]]:
 def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
     """Descend at the first point, sweep the path at the plan's push height, end at the grasp.
 
-    A sweep pushes pellets, so it goes at the descent speed; a straight descent between the
-    planned free sections touches nothing until the fingers close, so it goes at full speed.
+    A sweep that pushes pellets (hurdles, a nudge) goes at the descent speed, so that they
+    slide rather than fly; a path through free sections, or a straight descent, touches
+    nothing until the fingers close, so it goes at full speed.
     """
     g = plan.grasp
+    speed = DESCENT_SPEED if plan.hurdles or plan.is_nudge else 1.0
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
-    moves = [move(g.pose(w.x, w.y, plan.push_z), linear=True, speed=DESCENT_SPEED) for w in sweep]
-    moves.append(move(g.pose(), linear=True, speed=DESCENT_SPEED if sweep else 1.0))
+    moves = [move(g.pose(w.x, w.y, plan.push_z), linear=True, speed=speed) for w in sweep]
+    moves.append(move(g.pose(), linear=True, speed=speed))
     return moves
 
 

@@ -63,6 +63,11 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     assert moves[-1]["pose"] == pick.grasp.pose()
     assert all(m["pose"][3:] == pick.grasp.quat for m in moves)
     assert all(m["linear"] for m in moves)
+    # it pushes hurdles: the sweep goes at the descent speed; with none, at full speed
+    assert pick.hurdles and all(m["speed"] == 0.5 for m in moves)
+    free = push_targets(pick.model_copy(update={"hurdles": []}))
+    assert [m["pose"] for m in free] == [m["pose"] for m in moves]
+    assert all("speed" not in m for m in free)
     (approach,) = approach_targets(pick)
     assert approach["pose"][:3] == [pick.path[0].x, pick.path[0].y,
                                     max(push_height + APPROACH_DZ, MIN_APPROACH_Z)]
