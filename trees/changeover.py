@@ -130,18 +130,17 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
 
+    def approach_and_descend(g: Grasp, free: bool, speed: float) -> list[dict[str, Any]]:
+        return [move(g.pose(z=g.z + APPROACH_DZ), free_yaw=free),
+                move(g.pose(), linear=True, speed=speed, free_yaw=free)]
+
     def regrasp(bb: Any) -> list[dict[str, Any]]:
-        g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
-        return [
-            move(g.pose(z=g.z + APPROACH_DZ), free_yaw=free),
-            move(g.pose(), linear=True, speed=DESCENT_SPEED, free_yaw=free),
-        ]
+        return approach_and_descend(board.REGRASP.read(bb), board.HELD.read(bb).upright,
+                                    DESCENT_SPEED)
 
     def regrasp_standing(bb: Any) -> list[dict[str, Any]]:
         # where it was let go, to a millimetre: the descent needs no care
-        g = board.REGRASP.read(bb)
-        return [move(g.pose(z=g.z + APPROACH_DZ), free_yaw=True),
-                move(g.pose(), linear=True, free_yaw=True)]
+        return approach_and_descend(board.REGRASP.read(bb), True, 1.0)
 
     def lift(bb: Any) -> list[dict[str, Any]]:
         g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
@@ -195,10 +194,17 @@ def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     )
 
 
+def standing_grip(cfg: CellConfig, x: float, y: float) -> tuple[Grasp, HeldPellet]:
+    """The grasp of a pellet standing on the pedestal at (x, y), and how it is then held."""
+    (cx, cy), top = _pedestal(cfg)
+    grasp = Grasp.down(x, y, top + cfg.pellet.length - STANDING_GRIP_DOWN, base_yaw(cfg, cx, cy))
+    return grasp, HeldPellet(upright=True, inclination=math.pi / 2)
+
+
 def decide_regrasp(cfg: CellConfig) -> Any:
     """From the pedestal detections: grip upright (standing) or as it lies (lying)."""
     (cx, cy), top = _pedestal(cfg)
-    L, d = cfg.pellet.length, cfg.pellet.diameter
+    d = cfg.pellet.diameter
 
     def fn(bb: Any) -> str | None:
         dets = [
@@ -211,8 +217,7 @@ def decide_regrasp(cfg: CellConfig) -> Any:
         p = min(dets, key=lambda q: np.hypot(q.position[0] - cx, q.position[1] - cy))
         x, y = p.position[:2]
         if p.state == "standing":
-            grasp = Grasp.down(x, y, top + L - STANDING_GRIP_DOWN, base_yaw(cfg, cx, cy))
-            held = HeldPellet(upright=True, inclination=math.pi / 2)
+            grasp, held = standing_grip(cfg, x, y)
         else:
             grasp = Grasp.down(x, y, top + d / 2, p.yaw or 0.0)
             held = HeldPellet(upright=False)
@@ -225,13 +230,11 @@ def decide_regrasp(cfg: CellConfig) -> Any:
 
 def stood_up(cfg: CellConfig) -> Any:
     """The pellet let go standing is where the TCP let it go: grip it there, as standing."""
-    (cx, cy), top = _pedestal(cfg)
-    L = cfg.pellet.length
+    grasp, held = standing_grip(cfg, *_pedestal(cfg)[0])
 
     def fn(bb: Any) -> str | None:
-        board.REGRASP.write(bb, Grasp.down(cx, cy, top + L - STANDING_GRIP_DOWN,
-                                           base_yaw(cfg, cx, cy)))
-        board.HELD.write(bb, HeldPellet(upright=True, inclination=math.pi / 2))
+        board.REGRASP.write(bb, grasp)
+        board.HELD.write(bb, held)
         return None
 
     return fn

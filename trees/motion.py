@@ -50,12 +50,12 @@ class Moves(BusAction):
     def on_reply(self, reply: Reply) -> Request | None:
         body = reply.body or {}
         duration = float(body.get("duration", 0.0))
+        fastest = float(body.get("min_duration") or 0.0)
         logger.debug("%s move %d/%d: %.3f s (fastest %.3f s)", self.name,
-                     self._total - len(self._queue), self._total, duration,
-                     float(body.get("min_duration") or 0.0))
+                     self._total - len(self._queue), self._total, duration, fastest)
         board.LAST_MOVE_S.write(self.bb, board.LAST_MOVE_S.read(self.bb) + duration)
         if self.ctx is not None and self.ctx.timing is not None:
-            self.ctx.timing.on_motion(duration, float(body.get("min_duration") or 0.0))
+            self.ctx.timing.on_motion(duration, fastest)
         return self._next() if self._queue else None
 
     def _next(self) -> Request:

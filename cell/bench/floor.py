@@ -13,7 +13,6 @@ that needed none of them and ran every move at the arm's limit would take this l
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -85,6 +84,5 @@ def run_floor_s(floor: Floor, mode: str, initial: list[dict[str, Any]],
     for t in final:
         pid = int(t["id"])
         if pid in placed_ids and pid in start:
-            s = floor.pellet_s(mode, start[pid], t["position"])
-            total += 0.0 if s is None or not math.isfinite(s) else s
+            total += floor.pellet_s(mode, start[pid], t["position"]) or 0.0
     return total

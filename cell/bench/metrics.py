@@ -104,11 +104,16 @@ def at_target(t: dict[str, Any], mode: str, layout: dict[str, Any],
     return True
 
 
+def _final_and_layout(run: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """A recorded run's pellets at the end and the cell's layout."""
+    final_truth = run.get("final") or {}
+    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
+    return final_truth.get("pellets") or [], layout
+
+
 def placed_ids(run: dict[str, Any], length: float = 0.04) -> set[int]:
     """Ids of the pellets a recorded run left where its placement mode puts them."""
-    final_truth = run.get("final") or {}
-    final = final_truth.get("pellets") or []
-    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
+    final, layout = _final_and_layout(run)
     shared = _shared_slots(final)
     return {int(t["id"]) for t in final if at_target(t, run["mode"], layout, shared, length)}
 
@@ -137,9 +142,7 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
     mode = run["mode"]
     records = run["records"]
     initial = (run.get("initial") or {}).get("pellets") or []
-    final_truth = run.get("final") or {}
-    final = final_truth.get("pellets") or []
-    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
+    final, layout = _final_and_layout(run)
     present = [t for t in initial if t["location"] == "pick_area"]
     failures: Counter[str] = Counter()
 
@@ -299,6 +302,7 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
     breakdown = {m: mean_breakdown([b for r in runs if r["mode"] == m
                                     for b in r.get("breakdowns", [])]) for m in modes}
     sim_all = sum(r["sim_time_s"] for r in runs)
+    floor_all = sum(r.get("floor_s") or 0.0 for r in runs)
     placed_all = sum(r["placed"] for r in runs)
     motion = sum(r["motion_s"] for r in runs)
     min_motion = sum(r["min_motion_s"] for r in runs)
@@ -329,8 +333,7 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "motion_share": motion / sim_all if sim_all else None,
         "limit_ratio": sim_all / min_motion if min_motion else None,
         # the cycle over the task's stated lower bound (cell/bench/floor.py), all and by mode
-        "floor_ratio": {"all": (sim_all / floor_all) if (floor_all := sum(
-            r.get("floor_s") or 0.0 for r in runs)) else None, **floor},
+        "floor_ratio": {"all": sim_all / floor_all if floor_all else None, **floor},
         "perception_ms": {"median": float(np.median(perc)) if perc else None,
                           "runs": len(perc)},
         "sim_time_s": sim_all,
