@@ -293,6 +293,9 @@ class TreeSection(_Model):
     # (and with 0 from the start: the paper's way) the sweep and the pick are one motion;
     # a slant pellet (it leans on others) always gets at least one look after a push
     looks_after_push: Annotated[int, Field(ge=0, le=5)] = 0
+    # picks one look serves while they touch no other pellet (trees/look.py); 1: a look
+    # before every pick (the paper's way)
+    picks_per_look: Annotated[int, Field(ge=1, le=10)] = 3
 
 
 class CellConfig(_Model):

@@ -78,6 +78,7 @@ VIEW: Key[str] = Key("/perception/view")  # what the capture looked at
 DETECTIONS: Key[list[Pellet]] = Key("/perception/detections")
 PERCEPTION_MS: Key[float] = Key("/perception/timing_ms")  # worker time of the last look
 HOLES: Key[list[Hole]] = Key("/perception/holes")
+LOOK_PICKS: Key[int] = Key("/perception/look_picks")  # picks the look in use served (0: new)
 
 # -- /plan: what the planner decided ---------------------------------------------------------
 PICK: Key[PickPlan] = Key("/plan/pick")

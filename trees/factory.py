@@ -8,21 +8,15 @@ import py_trees
 from py_trees.blackboard import Client
 
 from cell.config import CellConfig
-from cell.geometry import view_tcp
-from trees import board, changeover, pick, placement, plan
+from trees import board, changeover, look, pick, placement, plan
 from trees.calibrate import Calibrate
-from trees.common import Condition, view
+from trees.common import Condition
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Detect
 
 
 def _home(cfg: CellConfig) -> Any:
     return lambda bb: [{"joints": list(cfg.robot.home)}]
-
-
-def _view(cfg: CellConfig) -> Any:
-    return lambda bb: [view(view_tcp(cfg, 0.0, 0.0))]
 
 
 def _clear_or_stuck(bb: Client) -> bool:
@@ -35,7 +29,8 @@ def _pick_planned(bb: Client) -> bool:
 
 
 def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """One pick cycle: capture → segment → pose → plan → push → pick → change over → place."""
+    """One pick cycle: look (capture → segment → pose, or the kept look) → plan → push → pick →
+    change over → place."""
     work = py_trees.composites.Sequence(
         "PickAndPlace",
         memory=True,
@@ -47,6 +42,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             # named "Place" whatever the placement: the run report's stage of its time
             py_trees.composites.Sequence("Place", memory=True, children=[placement.create(cfg)]),
             plan.Verify("Verify", cfg),
+            look.KeepLook("KeepLook", cfg),
         ],
     )
     act = py_trees.composites.Selector(
@@ -63,9 +59,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
-            Moves("ToPickView", _view(cfg)),
-            Capture("Capture", view="pick_area"),
-            Detect("Detect"),
+            look.create(cfg),
             plan.create(cfg),
             act,
         ],

@@ -20,26 +20,48 @@ NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can w
 MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the straight descent
 
 
-def approach_targets(plan: PickPlan) -> list[dict[str, Any]]:
-    """Above the first point of the path (or the grasp) at transit height, then lower."""
+def approach_targets(plan: PickPlan, linear: bool = False) -> list[dict[str, Any]]:
+    """Above the first point of the path (or the grasp), a little over the pellets.
+
+    From the pick view, high above the tray, a joint move; from a station (a kept look:
+    no view between), a straight line, since a joint move between two low poses may sag
+    into the tray on its way.
+    """
     g = plan.grasp
     first = plan.path[0] if plan.path else Waypoint(section=0, x=g.x, y=g.y)
-    z_first = plan.push_z if plan.path else g.z
-    return [move(g.pose(first.x, first.y, max(z_first + APPROACH_DZ, MIN_APPROACH_Z)))]
+    pose = g.pose(first.x, first.y, max(sweep_z(plan) + APPROACH_DZ, MIN_APPROACH_Z))
+    return [move(pose, linear=linear)]
+
+
+def _approach(bb: Client) -> list[dict[str, Any]]:
+    return approach_targets(board.PICK.read(bb), linear=board.LOOK_PICKS.get(bb, 0) > 0)
+
+
+def pushes(plan: PickPlan) -> bool:
+    """Whether the sweep of the plan pushes pellets (hurdles, or a nudge)."""
+    return bool(plan.hurdles) or plan.is_nudge
+
+
+def sweep_z(plan: PickPlan) -> float:
+    """TCP height of the sweep: the push height where it pushes, else the grasp's own."""
+    return plan.push_z if pushes(plan) else plan.grasp.z
 
 
 def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
-    """Descend at the first point, sweep the path at the plan's push height, end at the grasp.
+    """Descend at the first point, sweep the path, end at the grasp.
 
-    A sweep that pushes pellets (hurdles, a nudge) goes at the descent speed, so that they
-    slide rather than fly; a path through free sections, or a straight descent, touches
-    nothing until the fingers close, so it goes at full speed.
+    A sweep that pushes pellets (hurdles, a nudge) runs at the plan's push height and at
+    the descent speed, so that they slide rather than fly, and then goes down to the
+    grasp. A path through free sections, or a straight descent, touches nothing until
+    the fingers close: it runs at the grasp's height and at full speed, and ends there.
     """
     g = plan.grasp
-    speed = DESCENT_SPEED if plan.hurdles or plan.is_nudge else 1.0
+    speed = DESCENT_SPEED if pushes(plan) else 1.0
+    z = sweep_z(plan)
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
-    moves = [move(g.pose(w.x, w.y, plan.push_z), linear=True, speed=speed) for w in sweep]
-    moves.append(move(g.pose(), linear=True, speed=speed))
+    moves = [move(g.pose(w.x, w.y, z), linear=True, speed=speed) for w in sweep]
+    if z != g.z or not moves:
+        moves.append(move(g.pose(), linear=True, speed=speed))
     return moves
 
 
@@ -109,7 +131,7 @@ def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             _tool_for_sweep(cfg, name),
-            Moves(f"{name}Approach", _planned(approach_targets), reads=(board.PICK,)),
+            Moves(f"{name}Approach", _approach, reads=(board.PICK, board.LOOK_PICKS)),
             PushEvent(f"{name}Event", cfg),
             Moves(f"{name}Path", _planned(push_targets), reads=(board.PICK,)),
         ],

@@ -71,14 +71,15 @@ def tracks_of(bb: py_trees.blackboard.Client) -> Tracks:
 class TrackPellets(Stage):
     """The look's pick-area pellets, matched to the tracks; emits `perceived` and `lost`."""
 
-    reads = (board.DETECTIONS,)
+    reads = (board.DETECTIONS, board.LOOK_PICKS)
     writes = (LOOK, LOOK_IDS, board.TRACKS, board.CLEAR, board.STUCK)
 
     def run(self) -> Status:
         seen = board.DETECTIONS.get(self.bb, [])
         look = [p for p in seen if in_pick_area(self.cfg, p)]
         logger.info("plan: %d detections, %d in the pick area", len(seen), len(look))
-        ids, lost = tracks_of(self.bb).observe(look)
+        fresh = board.LOOK_PICKS.get(self.bb, 0) == 0
+        ids, lost = tracks_of(self.bb).observe(look, fresh=fresh)
         LOOK.write(self.bb, look)
         LOOK_IDS.write(self.bb, ids)
         board.CLEAR.write(self.bb, False)

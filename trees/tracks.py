@@ -44,8 +44,14 @@ class Tracks:
     current: int | None = None
     held: bool = False  # the current pellet was lifted (a later failure is no failed pick)
 
-    def observe(self, pellets: Sequence[Pellet]) -> tuple[list[int], list[int]]:
-        """Track ids of a look's pellets (new pellets get new tracks), and the tracks lost."""
+    def observe(
+        self, pellets: Sequence[Pellet], fresh: bool = True
+    ) -> tuple[list[int], list[int]]:
+        """Track ids of a look's pellets (new pellets get new tracks), and the tracks lost.
+
+        A look kept from an earlier cycle (`fresh` False) is no new sighting: it counts no
+        track missing again.
+        """
         live = [t for t in self.tracks if t.in_play]
         xy = [(p.position[0], p.position[1]) for p in pellets]
         ids = [-1] * len(pellets)
@@ -55,7 +61,7 @@ class Tracks:
         seen = set(ids)
         lost = []
         for t in live:
-            if t.id in seen:
+            if t.id in seen or not fresh:
                 continue
             t.missing += 1
             if t.missing >= MISSES_TO_LOSE and t.id != self.current:

@@ -242,7 +242,7 @@ class PickPlan(Message):
 
     The gripper comes down at `path[0]` to `push_z` (at the grasp xy when `path` is empty),
     sweeps the path at `push_z` (pushing `hurdles` aside), moves to the grasp xy and
-    descends to the grasp. A nudge (`case` "nudge") is a push-only sweep with no target.
+    descends to the grasp. A path that pushes nothing is swept at the grasp's own height. A nudge (`case` "nudge") is a push-only sweep with no target.
     """
 
     index: int = Field(description="the target's index in the detections (-1: a nudge)")

@@ -65,9 +65,14 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     assert all(m["linear"] for m in moves)
     # it pushes hurdles: the sweep goes at the descent speed; with none, at full speed
     assert pick.hurdles and all(m["speed"] == 0.5 for m in moves)
-    free = push_targets(pick.model_copy(update={"hurdles": []}))
-    assert [m["pose"] for m in free] == [m["pose"] for m in moves]
+    # with none to push, the same path at the grasp's height and no last step down
+    free_plan = pick.model_copy(update={"hurdles": []})
+    free = push_targets(free_plan)
+    assert [m["pose"][:2] for m in free] == [m["pose"][:2] for m in moves[:-1]]
+    assert all(m["pose"][2] == pick.grasp.z for m in free) and free[-1]["pose"] == moves[-1]["pose"]
     assert all("speed" not in m for m in free)
+    assert approach_targets(free_plan)[0]["pose"][2] == max(pick.grasp.z + APPROACH_DZ,
+                                                            MIN_APPROACH_Z)
     (approach,) = approach_targets(pick)
     assert approach["pose"][:3] == [pick.path[0].x, pick.path[0].y,
                                     max(push_height + APPROACH_DZ, MIN_APPROACH_Z)]

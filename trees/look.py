@@ -1,0 +1,101 @@
+"""Look once, pick several: a look stays good for the pellets no motion has touched since.
+
+A pellet on the table moves only when something touches it. A pick that pushed no hurdle
+(its fingers came down and travelled through free sections only), of a pellet that
+touched no other (not in a cluster) and leaned on none (not slant), leaves every other
+pellet where the look saw it; and a placement works away from the pick area. So the
+rest of that look is still what a new look would show, and the next cycle can plan from
+it without going back to the view pose, capturing and waiting for perception: about a
+second and a half of every such cycle.
+
+`tree.picks_per_look` bounds how many picks one look serves (1: look before every pick,
+the paper's way). Anything else — a push, a nudge, a failed stage, a retry, a look that
+would be empty (only a new look may say the tray is clear) — ends the kept look, and the
+next cycle looks again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import py_trees
+from py_trees.common import Status
+
+from cell.bus.messages import Pellet, PickPlan
+from cell.config import CellConfig
+from cell.geometry import view_tcp
+from trees import board
+from trees.common import Stage, view
+from trees.motion import Moves
+from trees.perceive import Capture, Detect
+from trees.plan import LOOK
+
+
+@dataclass(frozen=True)
+class KeptLook:
+    """The pick-area pellets of a look that no motion has touched since, and its picks."""
+
+    pellets: list[Pellet]
+    picks: int
+
+
+KEPT: board.Key[KeptLook | None] = board.Key("/perception/kept")  # for the next cycle
+
+
+def untouched_by(plan: PickPlan) -> bool:
+    """Whether the pick of this plan left every other pellet where the look saw it."""
+    target = plan.target
+    return (target is not None and not plan.hurdles and not plan.is_nudge
+            and not target.in_cluster and target.state != "slant")
+
+
+def kept_after(plan: PickPlan, look: list[Pellet], picks: int, limit: int) -> KeptLook | None:
+    """The look for the next cycle after this pick was placed, or None: look again."""
+    rest = [p for i, p in enumerate(look) if i != plan.index]
+    if not untouched_by(plan) or picks >= limit or not rest:
+        return None
+    return KeptLook(rest, picks)
+
+
+class UseKeptLook(Stage):
+    """The last look still holds: its pellets are the detections (else FAILURE: look)."""
+
+    writes = (KEPT, board.LOOK_PICKS, board.DETECTIONS)
+
+    def run(self) -> Status:
+        kept = KEPT.get(self.bb, None)
+        KEPT.write(self.bb, None)  # one cycle only: a failure on the way means a new look
+        if kept is None:
+            board.LOOK_PICKS.write(self.bb, 0)
+            return Status.FAILURE
+        board.DETECTIONS.write(self.bb, kept.pellets)
+        board.LOOK_PICKS.write(self.bb, kept.picks)
+        self.feedback_message = f"the last look, after {kept.picks} picks"
+        self.emit("look.kept", picks=kept.picks, pellets=len(kept.pellets))
+        return Status.SUCCESS
+
+
+class KeepLook(Stage):
+    """After a placed pellet: keep the look for the next cycle if the pick touched no other."""
+
+    reads = (board.PICK, LOOK, board.LOOK_PICKS)
+    writes = (KEPT,)
+
+    def run(self) -> Status:
+        picks = board.LOOK_PICKS.get(self.bb, 0) + 1
+        kept = kept_after(board.PICK.read(self.bb), LOOK.read(self.bb), picks,
+                          self.cfg.tree.picks_per_look)
+        KEPT.write(self.bb, kept)
+        return Status.SUCCESS
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """The look of a cycle: the kept one, or the pick view, a capture and perception."""
+    return py_trees.composites.Selector("Look", memory=True, children=[
+        UseKeptLook("UseKeptLook", cfg),
+        py_trees.composites.Sequence("LookAgain", memory=True, children=[
+            Moves("ToPickView", lambda bb: [view(view_tcp(cfg, 0.0, 0.0))]),
+            Capture("Capture", view="pick_area"),
+            Detect("Detect"),
+        ]),
+    ])
