@@ -90,6 +90,7 @@ NUDGES: Key[int] = Key("/plan/nudges")  # nudges of a blocked clutter since the 
 ROBOT_STATE: Key[dict[str, Any]] = Key("/robot/state")  # the last robot/state sample
 HOLDING: Key[bool] = Key("/robot/holding")
 LAST_MOVE_S: Key[float] = Key("/robot/last_move_s")
+REFUSED: Key[bool] = Key("/robot/refused")  # the last cycle failed on a refused move
 
 # -- /cell: the run ------------------------------------------------------------------------
 ALIVE: Key[set[str]] = Key("/cell/alive")  # liveliness tokens under alive/

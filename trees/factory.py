@@ -10,13 +10,26 @@ from py_trees.blackboard import Client
 from cell.config import CellConfig
 from trees import board, changeover, look, pick, placement, plan
 from trees.calibrate import Calibrate
-from trees.common import Condition
+from trees.common import Compute, Condition
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
 from trees.motion import Gripper, Moves
 
 
 def _home(cfg: CellConfig) -> Any:
     return lambda bb: [{"joints": list(cfg.robot.home)}]
+
+
+def _recover(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """After a cycle failed on a refused move: home first (a new start), else nothing."""
+    return py_trees.composites.Selector("Recover", memory=True, children=[
+        Condition("NothingRefused", lambda bb: not board.REFUSED.get(bb, False),
+                  reads=(board.REFUSED,)),
+        py_trees.composites.Sequence("HomeFirst", memory=True, children=[
+            Moves("RecoverHome", _home(cfg)),
+            Compute("Recovered", lambda bb: board.REFUSED.write(bb, False),
+                    writes=(board.REFUSED,)),
+        ]),
+    ])
 
 
 def _clear_or_stuck(bb: Client) -> bool:
@@ -59,6 +72,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
+            _recover(cfg),
             look.create(cfg),
             plan.create(cfg),
             act,

@@ -12,6 +12,7 @@ from py_trees.common import Status
 
 from trees import board
 from trees.bus_action import Context, record_failure
+from trees.motion import REFUSALS
 
 logger = logging.getLogger(__name__)
 
@@ -29,7 +30,9 @@ class UntilClear(py_trees.decorators.Decorator):
 
     A failed cycle is retried from a fresh capture; more than `retries` failures in a
     row fail the loop (a clear failure status and an `error` event). A cycle cut short
-    by the e-stop is not counted.
+    by the e-stop is not counted. A cycle that failed on a refused move sets
+    /robot/refused: the next one starts from home, not again from where the arm was
+    refused (the same request from the same place is refused the same way).
     """
 
     def __init__(self, name: str, child: py_trees.behaviour.Behaviour, retries: int) -> None:
@@ -39,7 +42,8 @@ class UntilClear(py_trees.decorators.Decorator):
         self.ctx: Context | None = None
         self.bb = self.attach_blackboard_client(name=name)
         board.register(self.bb, reads=(board.CLEAR, board.STUCK),
-                       writes=(board.ERROR, board.CYCLES, board.RETRIES, board.TRACKS))
+                       writes=(board.ERROR, board.CYCLES, board.RETRIES, board.TRACKS,
+                               board.REFUSED))
 
     def setup(self, **kwargs: Any) -> None:
         """Keep the context for events."""
@@ -64,6 +68,7 @@ class UntilClear(py_trees.decorators.Decorator):
         stage, code, message = error.stage, error.code, error.message
         if code in NOT_COUNTED:
             return Status.RUNNING
+        board.REFUSED.write(self.bb, code in REFUSALS)
         tracks = board.TRACKS.get(self.bb, None)
         if tracks is not None:
             tracks.pick_failed()

@@ -19,6 +19,9 @@ Target = dict[str, Any]  # a robot/move request body
 TargetsFn = Callable[[Client], Sequence[Target]]  # blackboard client -> move bodies
 
 MOVE_TIMEOUT_S = 60.0
+# robot/move error codes that refuse a target the arm cannot take from where it stands
+# (nothing moved): another way there may work
+REFUSALS = frozenset({"out_of_limits", "unreachable", "outside_workspace", "self_collision"})
 
 
 class Moves(BusAction):
@@ -64,6 +67,14 @@ class Moves(BusAction):
         req = Request.json(keys.ROBOT_MOVE, target, timeout=MOVE_TIMEOUT_S)
         self.feedback_message = f"move {done}/{self._total}"
         return req
+
+
+class TryMoves(Moves):
+    """Moves whose refusal the tree expects and handles (another way there): no error event."""
+
+    def reports(self, failure: Failure) -> bool:
+        """Only what is not a refusal of the target is an error to report."""
+        return failure.code not in REFUSALS
 
 
 class Gripper(BusAction):

@@ -11,9 +11,19 @@ from py_trees.common import Status
 
 from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
+from cell.geometry import view_tcp
 from trees import board
-from trees.common import APPROACH_DZ, DESCENT_SPEED, SAFE_Z, Condition, Stage, grasp_width, move
-from trees.motion import Gripper, Moves
+from trees.common import (
+    APPROACH_DZ,
+    DESCENT_SPEED,
+    SAFE_Z,
+    Condition,
+    Stage,
+    grasp_width,
+    move,
+    view,
+)
+from trees.motion import Gripper, Moves, TryMoves
 from trees.plan import tracks_of
 
 NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can wedge into
@@ -23,9 +33,10 @@ MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the strai
 def approach_targets(plan: PickPlan, linear: bool = False) -> list[dict[str, Any]]:
     """Above the first point of the path (or the grasp), a little over the pellets.
 
-    From the pick view, high above the tray, a joint move; from a station (a kept look:
-    no view between), a straight line, since a joint move between two low poses may sag
-    into the tray on its way.
+    From the pick view, high above the tray, a joint move. From a station (a kept look:
+    no view between) a straight line, since a joint move between two low poses may sag
+    into the tray on its way; where the arm cannot follow that line it goes by the pick
+    view instead (`_approach`).
     """
     g = plan.grasp
     first = plan.path[0] if plan.path else Waypoint(section=0, x=g.x, y=g.y)
@@ -33,8 +44,25 @@ def approach_targets(plan: PickPlan, linear: bool = False) -> list[dict[str, Any
     return [move(pose, linear=linear)]
 
 
-def _approach(bb: Client) -> list[dict[str, Any]]:
-    return approach_targets(board.PICK.read(bb), linear=board.LOOK_PICKS.get(bb, 0) > 0)
+def _from_station(bb: Client) -> bool:
+    return board.LOOK_PICKS.get(bb, 0) > 0
+
+
+def _approach(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
+    """From a station the straight line, or (refused) by the pick view; from the view, down."""
+    line = _planned(lambda plan: approach_targets(plan, linear=True))
+
+    def by_view(bb: Client) -> list[dict[str, Any]]:
+        transit = [view(view_tcp(cfg, 0.0, 0.0))] if _from_station(bb) else []
+        return transit + approach_targets(board.PICK.read(bb))
+
+    return py_trees.composites.Selector(f"{name}Approach", memory=True, children=[
+        py_trees.composites.Sequence(f"{name}Line", memory=True, children=[
+            Condition(f"{name}FromStation", _from_station, reads=(board.LOOK_PICKS,)),
+            TryMoves(f"{name}StraightIn", line, reads=(board.PICK,)),
+        ]),
+        Moves(f"{name}Down", by_view, reads=(board.PICK, board.LOOK_PICKS)),
+    ])
 
 
 def pushes(plan: PickPlan) -> bool:
@@ -131,7 +159,7 @@ def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             _tool_for_sweep(cfg, name),
-            Moves(f"{name}Approach", _approach, reads=(board.PICK, board.LOOK_PICKS)),
+            _approach(cfg, name),
             PushEvent(f"{name}Event", cfg),
             Moves(f"{name}Path", _planned(push_targets), reads=(board.PICK,)),
         ],

@@ -19,6 +19,7 @@ import math
 import numpy as np
 import py_trees
 from py_trees.common import Status
+from scipy.spatial.transform import Rotation
 
 from cell.bus.messages import Grasp, HeldPellet, Pellet, PickPlan, Waypoint
 from cell.config import CellConfig
@@ -121,6 +122,21 @@ class RunPlanner(Stage):
         return Status.SUCCESS
 
 
+def nearer_turn(grasp: Grasp, tcp: list[float] | None) -> Grasp:
+    """Of the grasp and its half turn (the same grasp, the gripper is symmetric), the one
+    whose yaw is within a quarter turn of the tool's now (`tcp` of robot/state, if known).
+
+    A straight line from a station turns the wrist on the way; the nearer yaw keeps that
+    turn, and so the last joint, within reach.
+    """
+    if tcp is None or len(tcp) != 7:
+        return grasp
+    R = Rotation.from_quat(tcp[3:7]).as_matrix()
+    now = math.atan2(R[1, 0], R[0, 0])
+    turn = (grasp.yaw - now + math.pi) % (2 * math.pi) - math.pi
+    return grasp.turned_half() if abs(turn) > math.pi / 2 else grasp
+
+
 def look_target(bb: py_trees.blackboard.Client, plan: PickPlan) -> Pellet:
     """The pellet a plan picks, as the look saw it."""
     return plan.target if plan.target is not None else LOOK.read(bb)[plan.index]
@@ -144,13 +160,16 @@ class MarkClear(Stage):
 class TakePick(Stage):
     """The candidate becomes the plan; a pellet with pushed hurdles may look again first."""
 
-    reads = (CANDIDATE, LOOK)
+    reads = (CANDIDATE, LOOK, board.LOOK_PICKS, board.ROBOT_STATE)
     writes = (board.TRACKS, board.PICK, board.HELD, board.NUDGES)
 
     def run(self) -> Status:
         plan = CANDIDATE.read(self.bb)
         if plan is None:
             return Status.FAILURE
+        if board.LOOK_PICKS.get(self.bb, 0) > 0:  # the arm comes from a station, not the view
+            tcp = board.ROBOT_STATE.get(self.bb, {}).get("tcp")
+            plan = plan.model_copy(update={"grasp": nearer_turn(plan.grasp, tcp)})
         target = look_target(self.bb, plan)
         tracks = tracks_of(self.bb)
         track = tracks.get(plan.track)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import py_trees
@@ -107,3 +108,22 @@ def test_without_a_kept_look_the_cycle_goes_to_the_view_and_captures(
     reader = py_trees.blackboard.Client(name="test-read")
     board.register(reader, reads=(board.LOOK_PICKS,))
     assert board.LOOK_PICKS.read(reader) == 0
+
+
+@pytest.mark.parametrize("now_deg", [-170.0, -60.0, 0.0, 80.0, 175.0])
+@pytest.mark.parametrize("grasp_deg", [-90.0, -30.0, 45.0, 120.0])
+def test_from_a_station_the_grasp_turns_to_within_a_quarter_turn_of_the_tool(
+    now_deg: float, grasp_deg: float
+) -> None:
+    from cell.bus.messages import Grasp
+    from trees.plan import nearer_turn
+
+    tcp = Grasp.down(0.1, 0.2, 0.15, math.radians(now_deg)).pose()
+    grasp = Grasp.down(0.0, 0.0, 0.01, math.radians(grasp_deg))
+    chosen = nearer_turn(grasp, tcp)
+    turn = (chosen.yaw - math.radians(now_deg) + math.pi) % (2 * math.pi) - math.pi
+    assert abs(turn) <= math.pi / 2 + 1e-9
+    # the same grasp: the same point and the same line of the fingers
+    assert chosen.pose()[:3] == grasp.pose()[:3]
+    assert math.isclose(math.cos(2 * chosen.yaw), math.cos(2 * grasp.yaw), abs_tol=1e-9)
+    assert nearer_turn(grasp, None) == grasp
