@@ -30,18 +30,19 @@ NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can w
 MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the straight descent
 
 
-def approach_targets(plan: PickPlan, linear: bool = False) -> list[dict[str, Any]]:
-    """Above the first point of the path (or the grasp), a little over the pellets.
+def approach_targets(plan: PickPlan, from_station: bool = False) -> list[dict[str, Any]]:
+    """Above the first point of the path (or the grasp): a joint move, then straight down.
 
-    From the pick view, high above the tray, a joint move. From a station (a kept look:
-    no view between) a straight line, since a joint move between two low poses may sag
-    into the tray on its way; where the arm cannot follow that line it goes by the pick
-    view instead (`_approach`).
+    From the pick view, high above the tray, the move ends a little over the pellets.
+    From a station (a kept look: no view between) it ends at transit height: a joint
+    move between two low poses may sag into the tray on its way (one from the bin to
+    8 cm over the tray dipped to the table), one to transit height stays well above the
+    pellets; the straight descent is then longer.
     """
     g = plan.grasp
     first = plan.path[0] if plan.path else Waypoint(section=0, x=g.x, y=g.y)
-    pose = g.pose(first.x, first.y, max(sweep_z(plan) + APPROACH_DZ, MIN_APPROACH_Z))
-    return [move(pose, linear=linear)]
+    z = SAFE_Z if from_station else max(sweep_z(plan) + APPROACH_DZ, MIN_APPROACH_Z)
+    return [move(g.pose(first.x, first.y, z))]
 
 
 def _from_station(bb: Client) -> bool:
@@ -49,17 +50,17 @@ def _from_station(bb: Client) -> bool:
 
 
 def _approach(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
-    """From a station the straight line, or (refused) by the pick view; from the view, down."""
-    line = _planned(lambda plan: approach_targets(plan, linear=True))
+    """From a station to transit height over the pellet, or (refused) by the pick view."""
+    hover = _planned(lambda plan: approach_targets(plan, from_station=True))
 
     def by_view(bb: Client) -> list[dict[str, Any]]:
         transit = [view(view_tcp(cfg, 0.0, 0.0))] if _from_station(bb) else []
         return transit + approach_targets(board.PICK.read(bb))
 
     return py_trees.composites.Selector(f"{name}Approach", memory=True, children=[
-        py_trees.composites.Sequence(f"{name}Line", memory=True, children=[
-            Condition(f"{name}FromStation", _from_station, reads=(board.LOOK_PICKS,)),
-            TryMoves(f"{name}StraightIn", line, reads=(board.PICK,)),
+        py_trees.composites.Sequence(f"{name}FromStation", memory=True, children=[
+            Condition(f"{name}KeptLook", _from_station, reads=(board.LOOK_PICKS,)),
+            TryMoves(f"{name}Hover", hover, reads=(board.PICK,)),
         ]),
         Moves(f"{name}Down", by_view, reads=(board.PICK, board.LOOK_PICKS)),
     ])
@@ -80,16 +81,19 @@ def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
 
     A sweep that pushes pellets (hurdles, a nudge) runs at the plan's push height and at
     the descent speed, so that they slide rather than fly, and then goes down to the
-    grasp. A path through free sections, or a straight descent, touches nothing until
-    the fingers close: it runs at the grasp's height and at full speed, and ends there.
+    grasp; the way down to the sweep and the last step to the grasp push nothing and go
+    at full speed. A path through free sections, or a straight descent, touches nothing
+    until the fingers close: it runs at the grasp's height and at full speed, and ends
+    there.
     """
     g = plan.grasp
-    speed = DESCENT_SPEED if pushes(plan) else 1.0
+    sweep_speed = DESCENT_SPEED if pushes(plan) else 1.0
     z = sweep_z(plan)
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
-    moves = [move(g.pose(w.x, w.y, z), linear=True, speed=speed) for w in sweep]
+    moves = [move(g.pose(w.x, w.y, z), linear=True, speed=sweep_speed if i else 1.0)
+             for i, w in enumerate(sweep)]
     if z != g.z or not moves:
-        moves.append(move(g.pose(), linear=True, speed=speed))
+        moves.append(move(g.pose(), linear=True))
     return moves
 
 

@@ -16,6 +16,7 @@ from tests.trees.conftest import FakeDriver, make_tree, tick_until, tick_until_d
 from tests.trees.test_plan import hurdle_scene, pellet
 from trees import board, look
 from trees.bus_action import Context
+from trees.common import SAFE_Z
 from trees.look import KEPT, KeptLook, kept_after, untouched_by
 from trees.pick import approach_targets
 from trees.tracks import MISSES_TO_LOSE, Tracks
@@ -67,10 +68,12 @@ def test_a_kept_look_counts_no_track_missing_again() -> None:
     assert tracks.observe(apart()[1:])[1] == [ids[0]]
 
 
-def test_from_a_kept_look_the_approach_is_a_straight_line() -> None:
+def test_from_a_station_the_approach_ends_at_transit_height() -> None:
     plan = first_pick(apart())
-    assert not approach_targets(plan)[0].get("linear")
-    assert approach_targets(plan, linear=True)[0]["linear"] is True
+    (view_path,) = approach_targets(plan)
+    (station,) = approach_targets(plan, from_station=True)
+    assert station["pose"][:2] == view_path["pose"][:2] and station["pose"][2] == SAFE_Z
+    assert view_path["pose"][2] < SAFE_Z and not station.get("linear")
 
 
 def _keep(pellets: list[Pellet] | None, picks: int = 1) -> None:

@@ -63,8 +63,10 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     assert moves[-1]["pose"] == pick.grasp.pose()
     assert all(m["pose"][3:] == pick.grasp.quat for m in moves)
     assert all(m["linear"] for m in moves)
-    # it pushes hurdles: the sweep goes at the descent speed; with none, at full speed
-    assert pick.hurdles and all(m["speed"] == 0.5 for m in moves)
+    # it pushes hurdles: the sweep goes at the descent speed; the way down to it and the
+    # last step to the grasp push nothing: full speed; with no hurdles, all at full speed
+    assert pick.hurdles and all(m["speed"] == 0.5 for m in moves[1:-1])
+    assert "speed" not in moves[0] and "speed" not in moves[-1]
     # with none to push, the same path at the grasp's height and no last step down
     free_plan = pick.model_copy(update={"hurdles": []})
     free = push_targets(free_plan)
