@@ -9,6 +9,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from cell.bus.messages import MoveStep
+from drivers.errors import MotionError
+
 Mode = Literal["idle", "moving", "estop", "fault"]
 GripperCommand = Literal["open", "close"]
 
@@ -66,6 +69,13 @@ class Robot(Device):
         free_yaw: bool = False,
     ) -> float:
         """Start a move of the TCP to [x, y, z, qx, qy, qz, qw]; returns the planned duration."""
+
+    def begin_move_path(self, steps: Sequence[MoveStep]) -> float:
+        """Start one motion through several targets, not stopping between; returns duration.
+
+        A driver that cannot blend refuses it, changing nothing.
+        """
+        raise MotionError("invalid", "this driver moves to one target at a time")
 
     @abstractmethod
     def begin_gripper(

@@ -378,3 +378,83 @@ def _central_derivatives(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarr
         qd[1:-1] = (q[2:] - q[:-2]) / (2 * dt)
         qdd[1:-1] = (q[2:] - 2 * q[1:-1] + q[:-2]) / dt**2
     return qd, qdd
+
+
+# -- blending ----------------------------------------------------------------------------------
+BLEND_TRIES = 6  # switch-over points tried on each side of a corner
+
+
+def _state(samples: Samples, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return samples[1][i], samples[2][i], samples[3][i]
+
+
+def _connection(
+    start: tuple[np.ndarray, np.ndarray, np.ndarray],
+    goal: tuple[np.ndarray, np.ndarray, np.ndarray],
+    limits: JointLimits,
+    duration: float | None = None,
+) -> RuckigTrajectory | None:
+    """The fastest jerk-limited motion from one moving state to another (or None)."""
+    n = len(start[0])
+    inp = InputParameter(n)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = (
+        [float(v) for v in x] for x in start)
+    inp.target_position, inp.target_velocity, inp.target_acceleration = (
+        [float(v) for v in x] for x in goal)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
+        list(limits.velocity), list(limits.acceleration), list(limits.jerk))
+    if duration is not None:
+        inp.minimum_duration = duration
+    try:
+        return _calculate(inp, n)
+    except MotionError:
+        return None
+
+
+def blend(a: Samples, b: Samples, limits: JointLimits, dt: float,
+          max_share: float = 0.4) -> tuple[Samples, slice]:
+    """One motion through the corner where a ends and b begins, without stopping there.
+
+    The arm leaves a before its end and joins b after its start, moving all the time:
+    the connection between the two moving states is Ruckig's, so it keeps the velocity,
+    acceleration and jerk limits. Of the switch-over points tried (within `max_share` of
+    either segment) the pair that ends soonest wins. Before and after the connection
+    the motion is exactly a's and b's, so b's last part (a straight line's end) is kept.
+    Returns the samples and the slice of them that is the connection (empty: no gain,
+    b follows a's stop).
+    """
+    na, nb = len(a[1]), len(b[1])
+    stop = (na - 1) + (nb - 1)  # samples after the first when b follows a's stop
+    best: tuple[int, int, int] | None = None
+    for ka in sorted({round(max_share * (na - 1) * (j + 1) / BLEND_TRIES)
+                      for j in range(BLEND_TRIES)}):
+        for kb in sorted({round(max_share * (nb - 1) * (j + 1) / BLEND_TRIES)
+                          for j in range(BLEND_TRIES)}):
+            if ka < 1 or kb < 1:
+                continue
+            conn = _connection(_state(a, na - 1 - ka), _state(b, kb), limits)
+            if conn is None:
+                continue
+            steps = math.ceil(conn.duration / dt - 1e-9)
+            total = (na - 1 - ka) + steps + (nb - 1 - kb)
+            if total < stop and (best is None or total < best[2]):
+                best = (ka, kb, total)
+    if best is not None:
+        ka, kb, _ = best
+        i = na - 1 - ka
+        steps = best[2] - i - (nb - 1 - kb)
+        conn = _connection(_state(a, i), _state(b, kb), limits, duration=steps * dt)
+        if conn is not None and math.ceil(conn.duration / dt - 1e-9) == steps:
+            rows = [conn.sample(j * dt) for j in range(steps)]
+            parts = [(x[:i], np.array([r[c] for r in rows]), y[kb:])
+                     for c, (x, y) in enumerate(zip(a[1:], b[1:], strict=True))]
+            q, qd, qdd = (np.concatenate(p) for p in parts)
+            check_positions(q, limits, "blended trajectory")
+            return (np.arange(len(q)) * dt, q, qd, qdd), slice(i, i + steps)
+    return chain(a, b, dt), slice(na, na)
+
+
+def chain(a: Samples, b: Samples, dt: float) -> Samples:
+    """b after a, stopping between (b starts at rest where a ends)."""
+    q, qd, qdd = (np.concatenate((x, y[1:])) for x, y in zip(a[1:], b[1:], strict=True))
+    return np.arange(len(q)) * dt, q, qd, qdd

@@ -44,6 +44,7 @@ from trees.common import (
     Condition,
     Emit,
     base_yaw,
+    blended,
     move,
     release_width,
     view,
@@ -109,10 +110,10 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         tool = R[:, 2]
         place = place_point(cfg, held)
         above = place + np.array([0, 0, APPROACH_DZ]) - tool * (0.0 if lays_down(held) else 0.02)
-        return [
+        return blended(
             _pose(above, R),  # from transit height, turning on the way
-            _pose(place, R, speed=DESCENT_SPEED),  # a short joint move: no wrist singularity
-        ]
+            _pose(place, R),  # a short joint move (no wrist singularity), to rest at the place
+        )
 
     def retreat(bb: Any) -> list[dict[str, Any]]:
         held = board.HELD.read(bb)
@@ -122,17 +123,18 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         if lays_down(held):  # the tool points down: straight up
             return [_pose(place + [0, 0, 0.10], R, speed=DESCENT_SPEED)]
         # back along the tool and up in one line: the pellet leaves the open fingers
-        # through their lower side
+        # through their lower side (a line followed to the sample: full speed touches
+        # nothing the slow one would not)
         back = place - R[:, 2] * RETREAT + [0, 0, 0.08]
         return [move([*back.tolist(), *Rotation.from_matrix(R).as_quat().tolist()],
-                     linear=True, speed=DESCENT_SPEED)]
+                     linear=True)]
 
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
 
     def approach_and_descend(g: Grasp, free: bool, speed: float) -> list[dict[str, Any]]:
-        return [move(g.pose(z=g.z + APPROACH_DZ), free_yaw=free),
-                move(g.pose(), linear=True, speed=speed, free_yaw=free)]
+        return blended(move(g.pose(z=g.z + APPROACH_DZ), free_yaw=free),
+                       move(g.pose(), linear=True, speed=speed, free_yaw=free))
 
     def regrasp(bb: Any) -> list[dict[str, Any]]:
         return approach_and_descend(board.REGRASP.read(bb), board.HELD.read(bb).upright,

@@ -59,6 +59,16 @@ def move(
     return body
 
 
+def blended(*targets: dict[str, Any]) -> list[dict[str, Any]]:
+    """Move bodies the arm passes through without stopping, to a stop at the last one.
+
+    For a way in to a straight line whose first part is clear of everything (a descent
+    from above): the corner between two moves is cut, only within the first half of
+    the next one, so the line's last half is exact.
+    """
+    return [*({**t, "blend": True} for t in targets[:-1]), *targets[-1:]]
+
+
 def down(
     x: float,
     y: float,

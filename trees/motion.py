@@ -29,6 +29,8 @@ class Moves(BusAction):
 
     `targets(bb)` reads the blackboard (keys named in `reads`) and returns the move bodies
     ({"pose": [7], "linear": bool, "speed": s} or {"joints": [7]}). An empty list succeeds.
+    A body marked `"blend": True` (`trees.common.blended`) goes with the next one in one
+    request (robot/move's `then`): the arm passes through it without stopping.
     A target function that raises ValueError (no target for this data) fails the stage
     as `no_target`; any other exception is a bug and propagates.
     """
@@ -62,9 +64,13 @@ class Moves(BusAction):
         return self._next() if self._queue else None
 
     def _next(self) -> Request:
-        target = self._queue.pop(0)
+        group = [self._queue.pop(0)]
+        while group[-1].get("blend") and self._queue:  # one motion through them: no stop
+            group.append(self._queue.pop(0))
+        first, *then = ({k: v for k, v in t.items() if k != "blend"} for t in group)
         done = self._total - len(self._queue)
-        req = Request.json(keys.ROBOT_MOVE, target, timeout=MOVE_TIMEOUT_S)
+        req = Request.json(keys.ROBOT_MOVE, {**first, "then": then} if then else first,
+                           timeout=MOVE_TIMEOUT_S)
         self.feedback_message = f"move {done}/{self._total}"
         return req
 

@@ -19,6 +19,7 @@ from trees.common import (
     SAFE_Z,
     Condition,
     Stage,
+    blended,
     grasp_width,
     move,
     view,
@@ -50,12 +51,15 @@ def _from_station(bb: Client) -> bool:
 
 
 def _approach(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
-    """From a station to transit height over the pellet, or (refused) by the pick view."""
-    hover = _planned(lambda plan: approach_targets(plan, from_station=True))
+    """Over the pellet and down to the sweep (or the grasp) in one motion: from a station
+    by transit height, or (refused) by the pick view; from the view, straight there."""
+    hover = _planned(lambda plan: blended(*approach_targets(plan, from_station=True),
+                                          push_targets(plan)[0]))
 
     def by_view(bb: Client) -> list[dict[str, Any]]:
+        plan = board.PICK.read(bb)
         transit = [view(view_tcp(cfg, 0.0, 0.0))] if _from_station(bb) else []
-        return transit + approach_targets(board.PICK.read(bb))
+        return blended(*transit, *approach_targets(plan), push_targets(plan)[0])
 
     return py_trees.composites.Selector(f"{name}Approach", memory=True, children=[
         py_trees.composites.Sequence(f"{name}FromStation", memory=True, children=[
@@ -165,7 +169,8 @@ def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
             _tool_for_sweep(cfg, name),
             _approach(cfg, name),
             PushEvent(f"{name}Event", cfg),
-            Moves(f"{name}Path", _planned(push_targets), reads=(board.PICK,)),
+            Moves(f"{name}Path", _planned(lambda plan: push_targets(plan)[1:]),
+                  reads=(board.PICK,)),
         ],
     )
 

@@ -45,20 +45,19 @@ class ErrorReply(Message):
     error: ErrorBody
 
 
-class MoveRequest(Message):
-    """`robot/move`: a joint target or a TCP pose target; the reply comes when the motion ends."""
+class MoveStep(Message):
+    """One target of a motion: joints, or a TCP pose reached by a joint move or a line."""
 
     joints: Vec7 | None = None
     pose: Vec7 | None = Field(None, description="TCP target [x, y, z, qx, qy, qz, qw] (world)")
     linear: bool = Field(False, description="straight-line Cartesian path (pose targets only)")
     speed: Annotated[float, Field(gt=0, le=1)] = 1.0
-    record: bool = Field(False, description="reply with the commanded trajectory samples")
     free_yaw: bool = Field(
         False, description="the tool may turn about its own axis: the nearest reachable yaw is used"
     )
 
     @model_validator(mode="after")
-    def _one_target(self) -> MoveRequest:
+    def _one_target(self) -> MoveStep:
         if (self.joints is None) == (self.pose is None):
             raise ValueError("give exactly one of 'joints' or 'pose'")
         if (self.linear or self.free_yaw) and self.pose is None:
@@ -68,6 +67,25 @@ class MoveRequest(Message):
             if abs(norm - 1.0) > 1e-3:
                 raise ValueError(f"pose quaternion must be unit length (norm {norm:.4f})")
         return self
+
+
+MAX_THEN = 8  # further targets one robot/move may carry
+
+
+class MoveRequest(MoveStep):
+    """`robot/move`: a joint target or a TCP pose target; the reply comes when the motion ends.
+
+    `then` adds further targets to the same motion: the arm passes through each target
+    before the last without stopping, the next segment starting while the one before
+    slows down (as far as the joint limits allow, and at most over half of either
+    segment, so a straight line's second half stays on its line).
+    """
+
+    record: bool = Field(False, description="reply with the commanded trajectory samples")
+    then: Annotated[list[MoveStep], Field(max_length=MAX_THEN)] = Field(
+        default_factory=list,
+        description="further targets of the same motion, blended: no stop in between",
+    )
 
 
 class GripperRequest(Message):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
+from cell.bus.messages import MoveStep
 from cell.config import CellConfig
 from drivers.base import Mode, Robot
 from drivers.bullet.kinematics import Kinematics
@@ -21,6 +22,8 @@ from drivers.motion import (
     LinearLimits,
     Samples,
     as_joint_vector,
+    blend,
+    chain,
     check_positions,
     check_speed,
     linear_min_duration,
@@ -44,6 +47,7 @@ SETTLE_TIMEOUT = 1.0  # s after a trajectory's end before the move is declared d
 BLOCKED_AFTER = 0.15  # s at rest short of the target after the end: blocked, done at once
 REST_SPEED = 1e-3  # rad/s: every joint slower than this is at rest
 COLLISION_CHECK_EVERY = 4  # control samples between self-collision checks along a path
+BLEND_DIP = 0.002  # m: a blend's connection may take the TCP this far below both its ends
 
 
 class SimKuka(Robot):
@@ -231,18 +235,8 @@ class SimKuka(Robot):
 
     def begin_move_joints(self, q: Sequence[float] | np.ndarray, speed: float = 1.0) -> float:
         """Validate and start a jerk-limited joint move; returns its duration (s)."""
-        kin = self._ready()
-        target = as_joint_vector(q)
-        check_speed(speed)
-        check_positions(target, self.limits)
-        self._check_collision(kin, target, "joint target")
-        self._check_workspace(kin.fk(target), "target")
-        traj = plan_joint_move(self._cmd[0], target, self.limits, speed)
-        samples = traj.sample_all(self.world.dt)
-        self._validate_path(kin, samples[1])
-        logger.debug("joint move %.3f s to %s", traj.duration, np.round(target, 2).tolist())
-        fastest = traj if speed >= 1.0 else plan_joint_move(self._cmd[0], target, self.limits)
-        return self._start(samples, fastest.duration)
+        self._ready()
+        return self._start(*self._plan_joints(self._cmd[0], q, speed))
 
     def begin_move_pose(
         self,
@@ -256,10 +250,88 @@ class SimKuka(Robot):
         With `free_yaw` the tool may turn about its own axis (a symmetric tool and part):
         the yaw nearest the current one that can be reached is used.
         """
+        self._ready()
+        return self._start(*self._plan_pose(self._cmd[0], pose, linear, speed, free_yaw))
+
+    def begin_move_path(self, steps: Sequence[MoveStep]) -> float:
+        """Validate and start one motion through several targets, blended (no stop between).
+
+        Each segment is planned from where the one before ends, as a move of its own would
+        be; then each next one starts while the one before slows down (`blend`). Only the
+        overlaps are new samples: they are checked like any path. Returns the duration.
+        """
+        kin = self._ready()
+        q0 = self._cmd[0]
+        total: Samples | None = None
+        fastest = 0.0
+        for step in steps:
+            start = q0 if total is None else total[1][-1]
+            if step.joints is not None:
+                seg, f = self._plan_joints(start, step.joints, step.speed)
+            else:
+                assert step.pose is not None
+                seg, f = self._plan_pose(start, step.pose, step.linear, step.speed, step.free_yaw)
+            fastest += f
+            if total is None:
+                total = seg
+                continue
+            total = self._blended(kin, total, seg)
+        assert total is not None
+        return self._start(total, fastest)
+
+    def _blended(self, kin: Kinematics, a: Samples, b: Samples) -> Samples:
+        """a into b without a stop where the connection is clear, else b after a's stop.
+
+        The connection is new path: it is checked like any, and it must not take the TCP
+        lower than both of its ends (a corner cut above a descent stays above it).
+        """
+        samples, conn = blend(a, b, self.limits, self.world.dt)
+        if conn.stop == conn.start:
+            return samples
+        qs = samples[1][conn.start - 1:conn.stop + 1]
+        z = [kin.fk(q)[2, 3] for q in qs]
+        try:
+            self._validate_path(kin, qs)
+        except MotionError as exc:
+            logger.debug("no blend: %s", exc)
+            return chain(a, b, self.world.dt)
+        if min(z) < min(z[0], z[-1]) - BLEND_DIP:
+            logger.debug("no blend: the corner dips %.4f m", min(z[0], z[-1]) - min(z))
+            return chain(a, b, self.world.dt)
+        saved = (len(a[1]) + len(b[1]) - 1 - len(samples[1])) * self.world.dt
+        logger.debug("blended: %.3f s saved", saved)
+        return samples
+
+    def _plan_joints(
+        self, q0: np.ndarray, q: Sequence[float] | np.ndarray, speed: float
+    ) -> tuple[Samples, float]:
+        """Samples of a checked joint move q0 -> q, and its duration at full speed."""
+        kin = self._require()
+        target = as_joint_vector(q)
+        check_speed(speed)
+        check_positions(target, self.limits)
+        self._check_collision(kin, target, "joint target")
+        self._check_workspace(kin.fk(target), "target")
+        traj = plan_joint_move(q0, target, self.limits, speed)
+        samples = traj.sample_all(self.world.dt)
+        self._validate_path(kin, samples[1])
+        logger.debug("joint move %.3f s to %s", traj.duration, np.round(target, 2).tolist())
+        fastest = traj if speed >= 1.0 else plan_joint_move(q0, target, self.limits)
+        return samples, fastest.duration
+
+    def _plan_pose(
+        self,
+        q0: np.ndarray,
+        pose: Sequence[float] | np.ndarray,
+        linear: bool,
+        speed: float,
+        free_yaw: bool,
+    ) -> tuple[Samples, float]:
+        """Samples of a checked TCP move from q0 (free yaw: the nearest reachable turn)."""
         if not free_yaw:
-            return self._move_pose(_parse_pose(pose), linear, speed)
+            return self._plan_pose_exact(q0, _parse_pose(pose), linear, speed)
         T = _parse_pose(pose)
-        now = self._ready().fk(self._cmd[0])
+        now = self._require().fk(q0)
         spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
         last: MotionError | None = None
         # the current yaw first (a pure translation needs no wrist turn), then 30° steps away
@@ -270,7 +342,7 @@ class SimKuka(Robot):
             Tc = T.copy()
             Tc[:3, :3] = T[:3, :3] @ Rz
             try:
-                return self._move_pose(Tc, linear, speed)
+                return self._plan_pose_exact(q0, Tc, linear, speed)
             except MotionError as exc:
                 if exc.code in ("invalid", "estop", "outside_workspace"):
                     raise
@@ -278,8 +350,10 @@ class SimKuka(Robot):
         assert last is not None
         raise last
 
-    def _move_pose(self, T: np.ndarray, linear: bool, speed: float) -> float:
-        kin = self._ready()
+    def _plan_pose_exact(
+        self, q0: np.ndarray, T: np.ndarray, linear: bool, speed: float
+    ) -> tuple[Samples, float]:
+        kin = self._require()
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
@@ -290,24 +364,22 @@ class SimKuka(Robot):
                 # but the joint move back to home from it swings the arm up over the cell
                 q = kin.ik(
                     T,
-                    self._cmd[0],
+                    q0,
                     extra_seeds=seeds,
                     accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
                     and q[3] * elbow > 0
                     and not kin.self_collision(q),
                 )
             except MotionError:
-                q = kin.ik(
-                    T, self._cmd[0], accept=lambda q: not kin.self_collision(q), extra_seeds=seeds
-                )
-            return self.begin_move_joints(q, speed)
-        T0 = kin.fk(self._cmd[0])
+                q = kin.ik(T, q0, accept=lambda q: not kin.self_collision(q), extra_seeds=seeds)
+            return self._plan_joints(q0, q, speed)
+        T0 = kin.fk(q0)
         traj, poses = plan_linear_move(
-            T0, T, self._cmd[0], kin.refine, self.limits, self.linear_limits, speed, self.world.dt
+            T0, T, q0, kin.refine, self.limits, self.linear_limits, speed, self.world.dt
         )
         samples = (np.arange(len(traj.q)) * self.world.dt, traj.q, traj.qd, traj.qdd)
         self._validate_path(kin, traj.q, poses)
-        return self._start(samples, linear_min_duration(T0, T, self.linear_limits))
+        return samples, linear_min_duration(T0, T, self.linear_limits)
 
     def begin_gripper(
         self, command: str, force: float | None = None, width: float | None = None

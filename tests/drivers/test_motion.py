@@ -12,6 +12,7 @@ from drivers.errors import MotionError
 from drivers.motion import (
     JointLimits,
     LinearLimits,
+    blend,
     finite_differences,
     limit_ratio,
     plan_brake,
@@ -125,3 +126,39 @@ def test_linear_move_unreachable() -> None:
     with pytest.raises(MotionError) as err:
         plan_linear_move(T0, T1, _fake_ik(T0, HOME), ik, LIMITS, lin, 1.0, DT)
     assert err.value.code == "unreachable"
+
+
+def _samples(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, ...]:
+    return plan_joint_move(q0, q1, LIMITS).sample_all(DT)
+
+
+def test_a_blend_cuts_the_corner_within_the_limits_and_keeps_both_ends() -> None:
+    mid = HOME + np.array([0.6, 0.2, 0.0, 0.3, 0.0, 0.2, 0.5])
+    end = mid + np.array([0.0, 0.3, 0.0, 0.2, 0.0, 0.3, 0.0])  # on the same way, not back
+    a, b = _samples(HOME, mid), _samples(mid, end)
+    (t, q, qd, _), conn = blend(a, b, LIMITS, DT)
+    assert conn.stop > conn.start
+    # sooner than stopping at `mid`, and within every limit, jerk too
+    assert len(q) < len(a[1]) + len(b[1]) - 1
+    assert limit_ratio(q, DT, LIMITS) <= TOL
+    assert np.all(np.abs(qd) <= LIMITS.velocity * TOL)
+    np.testing.assert_allclose(q[0], HOME, atol=1e-12)
+    np.testing.assert_allclose(q[-1], end, atol=1e-9)
+    # before the connection exactly a, after it exactly b, at least b's last 60 %
+    np.testing.assert_allclose(q[:conn.start], a[1][:conn.start])
+    tail = len(q) - conn.stop
+    np.testing.assert_allclose(q[conn.stop:], b[1][-tail:], atol=1e-12)
+    assert tail >= 0.6 * (len(b[1]) - 1)
+    # and it does not stop on the way
+    assert np.max(np.abs(qd[conn]), axis=1).min() > 0.05
+
+
+def test_a_blend_that_gains_nothing_stops_between() -> None:
+    mid = HOME + np.array([1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    a, back = _samples(HOME, mid), _samples(mid, HOME)
+    (_, q, _, _), conn = blend(a, back, LIMITS, DT, max_share=0.0)
+    assert conn.stop == conn.start and len(q) == len(a[1]) + len(back[1]) - 1
+    np.testing.assert_allclose(q[len(a[1]) - 1], mid, atol=1e-12)  # it stops at mid
+    (_, q2, _, _), _ = blend(a, back, LIMITS, DT)  # straight back: whatever it does, in limits
+    assert limit_ratio(q2, DT, LIMITS) <= TOL
+    np.testing.assert_allclose(q2[-1], HOME, atol=1e-9)

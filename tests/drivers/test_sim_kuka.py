@@ -8,11 +8,12 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from cell.bus.messages import MoveStep
 from cell.config import CellConfig
 from drivers.bullet.kuka_model import capture_pose
 from drivers.bullet.sim_kuka import SimKuka
 from drivers.errors import MotionError
-from drivers.motion import JointLimits, finite_differences
+from drivers.motion import JointLimits, finite_differences, limit_ratio
 from drivers.transforms import matrix_to_pose
 from sim.world import World
 
@@ -181,3 +182,45 @@ def test_linear_path_through_unreachable_region_rejected(robot: SimKuka) -> None
         robot.begin_move_pose(top_down(-0.40, 0.0, 0.2), linear=True)
     assert err.value.code in ("unreachable", "self_collision", "out_of_limits")
     assert not robot.busy
+
+
+def _path(*bodies: dict[str, object]) -> list[MoveStep]:
+    return [MoveStep.model_validate(b) for b in bodies]
+
+
+def test_a_blended_approach_and_descent_is_sooner_and_ends_on_its_line(
+    robot: SimKuka, cfg: CellConfig
+) -> None:
+    view = matrix_to_pose(capture_pose(cfg)).tolist()
+    above, grasp = top_down(0.05, -0.04, 0.08, 0.7), top_down(0.05, -0.04, 0.012, 0.7)
+    _go(robot, view, linear=False)
+    t_apart = robot.begin_move_pose(above)
+    assert robot.run_until_idle(10.0)
+    t_apart += robot.begin_move_pose(grasp, linear=True)
+    assert robot.run_until_idle(10.0)
+    end_apart = robot.tcp_pose()
+
+    _go(robot, view, linear=False)
+    steps = _path({"pose": above}, {"pose": grasp, "linear": True})
+    t_blend = robot.begin_move_path(steps)
+    assert t_blend < t_apart - 0.05  # no stop above the grasp
+    tcp = []
+    while not robot.step():
+        tcp.append(robot.tcp_pose()[:3, 3].copy())
+    np.testing.assert_allclose(robot.tcp_pose()[:3, 3], end_apart[:3, 3], atol=1e-3)
+    limits = JointLimits.from_config(cfg.robot)
+    _, q, _, _ = robot.last_trajectory
+    assert limit_ratio(q, robot.world.dt, limits) <= TOL
+    # the last 5 cm are the straight descent: x, y those of the grasp
+    low = [p for p in tcp if p[2] < 0.062]
+    assert low and max(np.hypot(p[0] - 0.05, p[1] + 0.04) for p in low) < 1e-3
+    assert min(p[2] for p in tcp) > 0.012 - 1e-3
+
+
+def test_a_path_with_an_unreachable_step_changes_nothing(robot: SimKuka) -> None:
+    before = robot.state()["q"]
+    steps = _path({"pose": top_down(0.0, 0.0, 0.1)}, {"pose": top_down(0.0, 0.0, -0.2)})
+    with pytest.raises(MotionError) as err:
+        robot.begin_move_path(steps)
+    assert err.value.code == "outside_workspace"
+    assert not robot.busy and robot.state()["q"] == before

@@ -148,6 +148,24 @@ def test_linear_move_stays_on_line(sim_cell: Cell) -> None:
     assert np.linalg.norm(np.asarray(reply["state"]["tcp"][:3]) - b) < 1e-3
 
 
+def test_a_move_with_then_passes_through_without_stopping(sim_cell: Cell) -> None:
+    # over the bare table beside the tray: nothing is touched
+    above = [-0.05, -0.19, 0.10, *tool_down(0.4)]
+    down_ = [-0.05, -0.19, 0.03, *tool_down(0.4)]
+    assert move(sim_cell, joints=HOME)["ok"]
+    apart = move(sim_cell, pose=above)["duration"] + move(sim_cell, pose=down_, linear=True)[
+        "duration"]
+    assert move(sim_cell, joints=HOME)["ok"]
+    reply = move(sim_cell, pose=above, then=[{"pose": down_, "linear": True}], record=True)
+    assert reply["ok"], reply
+    assert reply["duration"] < apart - 0.05
+    assert reply["min_duration"] > reply["duration"] - 0.05  # the stops' fastest, both moves
+    check_limits(reply["trajectory"])
+    assert np.linalg.norm(np.asarray(reply["state"]["tcp"][:3]) - down_[:3]) < 1e-3
+    speeds = np.abs(np.asarray(reply["trajectory"]["qd"])).max(axis=1)
+    assert speeds[len(speeds) // 4:-len(speeds) // 4].min() > 1e-3  # no stop on the way
+
+
 def _isolated(t: dict[str, Any], state: str) -> dict[str, Any] | None:
     for pel in t["pellets"]:
         if pel["state"] == state and not pel["touching"] and pel["location"] == "pick_area":
@@ -294,6 +312,16 @@ BAD_MOVES: list[tuple[bytes, str]] = [
     (b'{"pose": [0.58, 0.58, 0.05, 1, 0, 0, 0]}', "unreachable"),
     (b'{"joints": [0, 0.5, 0, -2.09, 0, -2.09, 0]}', "self_collision"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "linear": true}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"speed": 0.5}]}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": {"joints": [0, 0, 0, -1, 0, 1, 0]}}',
+     "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"pose": [0.1, 0.1, -0.1, 1, 0, 0, 0]}]}',
+     "outside_workspace"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"joints": [0, 0, 0, -1, 0, 1, 0]}, '
+     b'{"joints": [0, 0, 0, -1, 0, 1, 0]}, {"joints": [0, 0, 0, -1, 0, 1, 0]}, '
+     b'{"joints": [0, 0, 0, -1, 0, 1, 0]}, {"joints": [0, 0, 0, -1, 0, 1, 0]}, '
+     b'{"joints": [0, 0, 0, -1, 0, 1, 0]}, {"joints": [0, 0, 0, -1, 0, 1, 0]}, '
+     b'{"joints": [0, 0, 0, -1, 0, 1, 0]}, {"joints": [0, 0, 0, -1, 0, 1, 0]}]}', "invalid"),
 ]
 BAD_GRIPPER: list[tuple[bytes, str]] = [
     (b'{"command": "squeeze"}', "invalid"),
@@ -324,9 +352,10 @@ def test_bad_requests_get_structured_errors(sim_cell: Cell) -> None:
         assert body["error"]["code"] == code, (suffix, payload, body)
         assert body["error"]["message"]
     after = truth(sim_cell)
-    # the clock runs on while idle: the held joints move by servo noise (~1e-8 rad), far
-    # below anything a request could have moved (the settle tolerance is 2e-4 rad)
-    assert np.allclose(before["robot"]["q"], after["robot"]["q"], atol=1e-6)
+    # the clock runs on while idle: the held joints move by servo noise and the last of
+    # the settling after the move home (~1e-6 rad), far below anything one of these
+    # requests would have moved (each at least 0.5 rad; the settle tolerance is 2e-4 rad)
+    assert np.allclose(before["robot"]["q"], after["robot"]["q"], atol=1e-4)
     for p0, p1 in zip(before["pellets"], after["pellets"], strict=True):
         assert np.allclose(p0["position"], p1["position"], atol=1e-9)
     # a good request is still served

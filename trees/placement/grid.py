@@ -17,6 +17,7 @@ from trees.common import (
     Compute,
     Emit,
     Stage,
+    blended,
     down,
     release_width,
 )
@@ -53,10 +54,10 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     def targets(bb: Any) -> list[dict[str, Any]]:
         x, y = tray.slot_xy(SLOT.read(bb))
         z = z_floor + L - STANDING_GRIP_DOWN + 0.002
-        return [
+        return blended(
             down(x, y, z + APPROACH_DZ, 0.0, free_yaw=True),
             down(x, y, z, 0.0, linear=True, free_yaw=True),  # a straight line: full speed
-        ]
+        )
 
     def up(bb: Any) -> list[dict[str, Any]]:
         x, y = tray.slot_xy(SLOT.read(bb))

@@ -30,6 +30,7 @@ from trees.common import (
     Emit,
     Stage,
     base_yaw,
+    blended,
     down,
     release_width,
     view,
@@ -140,10 +141,10 @@ def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any
         x, y, top = HOLE.read(bb)
         yaw = base_yaw(cfg, x, y)
         z = top - INSERT_DEPTH + grip_to_foot
-        return [
+        return blended(
             down(x, y, z + APPROACH_DZ, yaw, free_yaw=True),
             down(x, y, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
-        ]
+        )
 
     def up(bb: Client) -> list[dict[str, Any]]:
         x, y, _ = HOLE.read(bb)
