@@ -19,6 +19,7 @@ from tests.trees.conftest import Bus, FakeDriver, bb_get, last_error, make_tree,
 from trees import placement
 from trees.bus_action import Context
 from trees.motion import Gripper
+from trees.placement.hole import INSERT_SLOW, INSERT_SPEED
 
 CUSTOM = "tests.trees.custom_placement:create"
 
@@ -138,6 +139,14 @@ def test_hole_placement_uses_each_hole_once(
     for _ in range(2):
         assert tick_until_done(tree) == Status.SUCCESS
     assert driver.captures == 3  # the plate once, then a close look at the chosen pipe each time
+    # each insertion is one motion: over the pipe, fast to just above it, slowly in
+    inserts = [m for m in driver.moves if m.get("then")]
+    assert len(inserts) == 2
+    for m in inserts:
+        fast, slow = m["then"]
+        assert fast["linear"] and "speed" not in fast and slow["speed"] == INSERT_SPEED
+        assert fast["pose"][2] - slow["pose"][2] == pytest.approx(INSERT_SLOW)
+        assert m["pose"][:2] == fast["pose"][:2] == slow["pose"][:2]
     used = sorted(holes_worker)  # the lowest (x, y) first
     assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
     assert bb_get("/place/holes_used") == used

@@ -41,6 +41,7 @@ from trees.perceive import Capture, Holes
 
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
 INSERT_SPEED = 0.3
+INSERT_SLOW = 0.02  # m of the way down at INSERT_SPEED: from 8 mm over the pipe into it
 USED_GAP = 0.01  # m: a detected hole this close to a filled one is that one
 REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
 REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen one
@@ -141,8 +142,10 @@ def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any
         x, y, top = HOLE.read(bb)
         yaw = base_yaw(cfg, x, y)
         z = top - INSERT_DEPTH + grip_to_foot
+        # fast down to just over the pipe, then slowly in: one motion, no stop
         return blended(
             down(x, y, z + APPROACH_DZ, yaw, free_yaw=True),
+            down(x, y, z + INSERT_SLOW, yaw, linear=True, free_yaw=True),
             down(x, y, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
         )
 
