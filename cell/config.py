@@ -295,7 +295,7 @@ class TreeSection(_Model):
     looks_after_push: Annotated[int, Field(ge=0, le=5)] = 0
     # picks one look serves while they touch no other pellet (trees/look.py); 1: a look
     # before every pick (the paper's way)
-    picks_per_look: Annotated[int, Field(ge=1, le=10)] = 3
+    picks_per_look: Annotated[int, Field(ge=1, le=10)] = 5
 
 
 class CellConfig(_Model):
