@@ -12,11 +12,25 @@ from trees import board, changeover, look, pick, placement, plan
 from trees.calibrate import Calibrate
 from trees.common import Compute, Condition
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
-from trees.motion import Gripper, Moves
+from trees.motion import Gripper, Moves, TryMoves
 
 
 def _home(cfg: CellConfig) -> Any:
     return lambda bb: [{"joints": list(cfg.robot.home)}]
+
+
+RECOVER_UP = 0.05  # m straight up before going home after a refused move
+
+
+def _up(cfg: CellConfig) -> Any:
+    top = cfg.robot.workspace.max[2]
+
+    def fn(bb: Client) -> list[dict[str, Any]]:
+        tcp = board.ROBOT_STATE.read(bb)["tcp"]
+        return [{"pose": [tcp[0], tcp[1], min(tcp[2] + RECOVER_UP, top), *tcp[3:7]],
+                 "linear": True}]
+
+    return fn
 
 
 def _recover(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -25,6 +39,10 @@ def _recover(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Condition("NothingRefused", lambda bb: not board.REFUSED.get(bb, False),
                   reads=(board.REFUSED,)),
         py_trees.composites.Sequence("HomeFirst", memory=True, children=[
+            # straight up first, out of whatever the fingers are around (a pellet on the
+            # pedestal, in a pocket); where that is refused too, home all the same
+            py_trees.decorators.FailureIsSuccess(
+                "UpIfItCan", TryMoves("RecoverUp", _up(cfg), reads=(board.ROBOT_STATE,))),
             Moves("RecoverHome", _home(cfg)),
             Compute("Recovered", lambda bb: board.REFUSED.write(bb, False),
                     writes=(board.REFUSED,)),

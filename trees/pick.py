@@ -42,8 +42,12 @@ def approach_targets(plan: PickPlan, from_station: bool = False) -> list[dict[st
     """
     g = plan.grasp
     first = plan.path[0] if plan.path else Waypoint(section=0, x=g.x, y=g.y)
-    z = SAFE_Z if from_station else max(sweep_z(plan) + APPROACH_DZ, MIN_APPROACH_Z)
-    return [move(g.pose(first.x, first.y, z))]
+    if from_station:
+        # in the arm configuration nearest home, as it would be coming from the view: one
+        # carried over from the station leads later moves (the change-over's retreat) into
+        # self-collision
+        return [{**move(g.pose(first.x, first.y, SAFE_Z)), "near_home": True}]
+    return [move(g.pose(first.x, first.y, max(sweep_z(plan) + APPROACH_DZ, MIN_APPROACH_Z)))]
 
 
 def _from_station(bb: Client) -> bool:

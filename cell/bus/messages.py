@@ -55,13 +55,18 @@ class MoveStep(Message):
     free_yaw: bool = Field(
         False, description="the tool may turn about its own axis: the nearest reachable yaw is used"
     )
+    near_home: bool = Field(
+        False, description="a joint move to the solution nearest home, not the current joints"
+    )
 
     @model_validator(mode="after")
     def _one_target(self) -> MoveStep:
         if (self.joints is None) == (self.pose is None):
             raise ValueError("give exactly one of 'joints' or 'pose'")
-        if (self.linear or self.free_yaw) and self.pose is None:
+        if (self.linear or self.free_yaw or self.near_home) and self.pose is None:
             raise ValueError("'linear' needs a 'pose' target")
+        if self.linear and self.near_home:
+            raise ValueError("'near_home' is for joint moves, not 'linear' ones")
         if self.pose is not None:
             norm = math.sqrt(sum(v * v for v in self.pose[3:]))
             if abs(norm - 1.0) > 1e-3:
@@ -260,7 +265,8 @@ class PickPlan(Message):
 
     The gripper comes down at `path[0]` to `push_z` (at the grasp xy when `path` is empty),
     sweeps the path at `push_z` (pushing `hurdles` aside), moves to the grasp xy and
-    descends to the grasp. A path that pushes nothing is swept at the grasp's own height. A nudge (`case` "nudge") is a push-only sweep with no target.
+    descends to the grasp. A path that pushes nothing is swept at the grasp's own height.
+    A nudge (`case` "nudge") is a push-only sweep with no target.
     """
 
     index: int = Field(description="the target's index in the detections (-1: a nudge)")

@@ -212,7 +212,7 @@ class SimPeer:
     # -- handlers --------------------------------------------------------------------------
     def _on_move(self, query: zenoh.Query) -> None:
         req = parse(MoveRequest, _payload(query))
-        if req.then:
+        if req.then or req.near_home:
             self.robot.begin_move_path([req, *req.then])
         elif req.joints is not None:
             self.robot.begin_move_joints(np.asarray(req.joints), req.speed)

@@ -270,7 +270,8 @@ class SimKuka(Robot):
                 seg, f = self._plan_joints(start, step.joints, step.speed)
             else:
                 assert step.pose is not None
-                seg, f = self._plan_pose(start, step.pose, step.linear, step.speed, step.free_yaw)
+                seg, f = self._plan_pose(start, step.pose, step.linear, step.speed, step.free_yaw,
+                                         step.near_home)
             fastest += f
             if total is None:
                 total = seg
@@ -326,10 +327,11 @@ class SimKuka(Robot):
         linear: bool,
         speed: float,
         free_yaw: bool,
+        near_home: bool = False,
     ) -> tuple[Samples, float]:
         """Samples of a checked TCP move from q0 (free yaw: the nearest reachable turn)."""
         if not free_yaw:
-            return self._plan_pose_exact(q0, _parse_pose(pose), linear, speed)
+            return self._plan_pose_exact(q0, _parse_pose(pose), linear, speed, near_home)
         T = _parse_pose(pose)
         now = self._require().fk(q0)
         spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
@@ -342,7 +344,7 @@ class SimKuka(Robot):
             Tc = T.copy()
             Tc[:3, :3] = T[:3, :3] @ Rz
             try:
-                return self._plan_pose_exact(q0, Tc, linear, speed)
+                return self._plan_pose_exact(q0, Tc, linear, speed, near_home)
             except MotionError as exc:
                 if exc.code in ("invalid", "estop", "outside_workspace"):
                     raise
@@ -351,27 +353,30 @@ class SimKuka(Robot):
         raise last
 
     def _plan_pose_exact(
-        self, q0: np.ndarray, T: np.ndarray, linear: bool, speed: float
+        self, q0: np.ndarray, T: np.ndarray, linear: bool, speed: float, near_home: bool = False
     ) -> tuple[Samples, float]:
         kin = self._require()
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
             seeds = [self.cfg.robot.home]
+            # the solution nearest the current joints, or (near_home) nearest home: then
+            # the arm is in the configuration it has wherever it came from
+            seed = np.asarray(self.cfg.robot.home) if near_home else q0
             elbow = math.copysign(1.0, self.cfg.robot.home[3])
             try:  # keep A6 off its singularity, so later straight-line moves can follow, and
                 # the elbow bent the way it is at home: a flipped elbow reaches the same pose,
                 # but the joint move back to home from it swings the arm up over the cell
                 q = kin.ik(
                     T,
-                    q0,
+                    seed,
                     extra_seeds=seeds,
                     accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
                     and q[3] * elbow > 0
                     and not kin.self_collision(q),
                 )
             except MotionError:
-                q = kin.ik(T, q0, accept=lambda q: not kin.self_collision(q), extra_seeds=seeds)
+                q = kin.ik(T, seed, accept=lambda q: not kin.self_collision(q), extra_seeds=seeds)
             return self._plan_joints(q0, q, speed)
         T0 = kin.fk(q0)
         traj, poses = plan_linear_move(

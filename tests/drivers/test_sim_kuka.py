@@ -224,3 +224,18 @@ def test_a_path_with_an_unreachable_step_changes_nothing(robot: SimKuka) -> None
         robot.begin_move_path(steps)
     assert err.value.code == "outside_workspace"
     assert not robot.busy and robot.state()["q"] == before
+
+
+def test_near_home_reaches_a_pose_in_the_same_configuration_from_anywhere(
+    robot: SimKuka, cfg: CellConfig
+) -> None:
+    pose = top_down(0.06, 0.05, cfg.robot.workspace.min[2] + 0.15, 0.5)
+    ends = []
+    for start in ([*cfg.robot.home], [0.9, 0.6, -1.2, -1.3, 1.0, 1.1, -1.5]):
+        robot.begin_move_joints(start)
+        assert robot.run_until_idle(10.0)
+        robot.begin_move_path(_path({"pose": pose, "near_home": True}))
+        assert robot.run_until_idle(10.0)
+        ends.append(np.array(robot.state()["q"]))
+        assert np.linalg.norm(robot.tcp_pose()[:3, 3] - pose[:3]) < 1e-3
+    np.testing.assert_allclose(ends[0], ends[1], atol=2e-2)

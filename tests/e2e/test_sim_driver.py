@@ -312,6 +312,8 @@ BAD_MOVES: list[tuple[bytes, str]] = [
     (b'{"pose": [0.58, 0.58, 0.05, 1, 0, 0, 0]}', "unreachable"),
     (b'{"joints": [0, 0.5, 0, -2.09, 0, -2.09, 0]}', "self_collision"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "linear": true}', "invalid"),
+    (b'{"pose": [0.1, 0.1, 0.2, 1, 0, 0, 0], "linear": true, "near_home": true}', "invalid"),
+    (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "near_home": true}', "invalid"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"speed": 0.5}]}', "invalid"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": {"joints": [0, 0, 0, -1, 0, 1, 0]}}',
      "invalid"),

@@ -74,6 +74,8 @@ def test_from_a_station_the_approach_ends_at_transit_height() -> None:
     (station,) = approach_targets(plan, from_station=True)
     assert station["pose"][:2] == view_path["pose"][:2] and station["pose"][2] == SAFE_Z
     assert view_path["pose"][2] < SAFE_Z and not station.get("linear")
+    # in the configuration it would have coming from the view, not the station's
+    assert station["near_home"] is True and "near_home" not in view_path
 
 
 def _keep(pellets: list[Pellet] | None, picks: int = 1) -> None:
