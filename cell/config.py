@@ -9,7 +9,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
@@ -59,12 +68,38 @@ class BusSecurity(_Model):
     config_file: str | None = None  # a zenoh JSON5 file merged over the generated config
 
 
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+PORTED = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(value: str) -> str:
+    """A Zenoh endpoint `protocol/address` (`host:port` with a port 0–65535 where it has one)."""
+    proto, sep, address = value.partition("/")
+    if not sep or proto not in ENDPOINT_PROTOCOLS or not address:
+        raise ValueError(f"{value!r} is not an endpoint like 'tcp/127.0.0.1:7447' "
+                         f"(protocols: {', '.join(ENDPOINT_PROTOCOLS)})")
+    if proto in PORTED:
+        host, colon, port = address.split("#", 1)[0].rpartition(":")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"{value!r}: expected {proto}/HOST:PORT with a port 0-65535")
+    return value
+
+
+def _one_or_many(value: Any) -> Any:
+    """A single endpoint given as a plain string is a list of one."""
+    return [value] if isinstance(value, str) else value
+
+
+Endpoints = Annotated[list[Annotated[str, AfterValidator(check_endpoint)]],
+                      BeforeValidator(_one_or_many)]
+
+
 class BusSection(_Model):
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = ["tcp/127.0.0.1:7447"]
-    connect: list[str] = []
+    listen: Endpoints = ["tcp/127.0.0.1:7447"]
+    connect: Endpoints = []
     # where the other peers listen so that gossip can mesh them (port 0: any free port)
-    peer_listen: list[str] = ["tcp/127.0.0.1:0"]
+    peer_listen: Endpoints = ["tcp/127.0.0.1:0"]
     multicast_scouting: bool = False
     security: BusSecurity = BusSecurity()
 
@@ -348,9 +383,16 @@ def load_config(path: str | Path | None = None, sets: Iterable[str] = ()) -> Cel
     data = tomllib.loads(default_toml())
     if path is not None:
         try:
-            override = tomllib.loads(Path(path).read_text())
+            override = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except FileNotFoundError as exc:
             raise ConfigError("--config", f"no such file: {path}") from exc
+        except IsADirectoryError as exc:
+            raise ConfigError("--config", f"{path} is a directory, not a TOML file") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError("--config", f"{path} is not UTF-8 text ({exc.reason} at byte "
+                              f"{exc.start})") from exc
+        except OSError as exc:
+            raise ConfigError("--config", f"cannot read {path}: {exc.strerror}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("--config", f"{path} is not valid TOML: {exc}") from exc
         _merge(data, override)

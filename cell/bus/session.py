@@ -33,11 +33,24 @@ def zenoh_config(bus: BusSection, *, listen: bool) -> zenoh.Config:
     return conf
 
 
+class BusOpenError(RuntimeError):
+    """The session could not be opened (an endpoint in use, not bindable): says which."""
+
+
 def open_session(bus: BusSection, *, listen: bool = False) -> zenoh.Session:
-    """Open a session; the first peer (listen=True) binds the listen endpoints."""
+    """Open a session; the first peer (listen=True) binds the listen endpoints.
+
+    A session that cannot be opened (a listen port in use, an address not on this host)
+    raises BusOpenError with Zenoh's reason in one line.
+    """
     conf = zenoh_config(bus, listen=listen)
     logger.debug("opening zenoh session (listen=%s)", listen)
-    return zenoh.open(conf)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        # Zenoh appends its source location and brackets the OS's reason
+        reason = str(exc).split(" at /", 1)[0].replace("[", "").rstrip(".]")
+        raise BusOpenError(f"cannot open the bus: {reason}") from exc
 
 
 def track_alive(alive: set[str], sample: zenoh.Sample, prefix: str) -> tuple[str, bool]:

@@ -102,7 +102,12 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
                           f"{run['wall_s']:.0f} s wall")
 
         preset = "full" if args.full else "quick"
-        modes = tuple(args.modes.split(",")) if args.modes else None
+        modes = tuple(m.strip() for m in args.modes.split(",")) if args.modes else None
+        known = ("bin", "grid", "hole")
+        if modes is not None and (not modes or any(m not in known for m in modes)):
+            print(f"cell: --modes: {args.modes!r}: give placement modes from "
+                  f"{', '.join(known)}, comma-separated", file=sys.stderr)
+            return EXIT_CONFIG
         result = run_cell_bench(cfg, preset=preset, seed=args.bench_seed, scenes=args.scenes,
                                 out_dir=Path(args.out), config=args.config, sets=args.sets,
                                 baselines=not args.no_baselines, modes=modes,
@@ -266,7 +271,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"cell: invalid configuration: {exc}", file=sys.stderr)
             return EXIT_CONFIG
     func: Command = args.func
-    return func(args, cfg)
+    from cell.bus.session import BusOpenError
+
+    try:
+        return func(args, cfg)
+    except BusOpenError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
 
 
 def _setup_logging(level: str) -> None:

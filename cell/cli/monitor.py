@@ -37,7 +37,8 @@ def describe(sample: zenoh.Sample) -> str:
 class View:
     """The latest of everything the monitor shows (filled from zenoh callbacks)."""
 
-    def __init__(self) -> None:
+    def __init__(self, where: str = "") -> None:
+        self.where = where  # the cell and the endpoint watched, for the "nobody here" hint
         self.lock = threading.Lock()
         self.tree = "(no tree snapshot yet)"
         self.status = "?"
@@ -94,7 +95,9 @@ class View:
                 f"gripper {grip.get('width', 0):.3f} m "
                 f"{'holding' if grip.get('holding') else 'empty'}"
             )
-            peers = Text("peers: " + ", ".join(sorted(self.alive)) if self.alive else "peers: none")
+            peers = Text("peers: " + ", ".join(sorted(self.alive)) if self.alive else
+                         f"peers: none — no cell is alive {self.where}; is `cell run` running "
+                         "there (or another cell.id / bus.connect meant)?")
             return Group(
                 head,
                 robot,
@@ -125,7 +128,8 @@ def main(
                     continue
                 console.print(describe(sample), markup=False, highlight=False)
             return 0
-        view = View()
+        endpoints = ", ".join(cfg.bus.connect or cfg.bus.listen)
+        view = View(f"as cell {cfg.cell.id!r} on {endpoints}")
         session.declare_subscriber(keys.key(cfg.cell.id, "**"), view.on_sample)
         session.liveliness().declare_subscriber(
             prefix + "**", lambda s: view.on_alive(s, prefix), history=True

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -39,6 +40,10 @@ def test_file_and_set_overrides(tmp_path: Path) -> None:
         ("bogus.key=1", "bogus"),
         ("robot.workspace.min=[1,1,1]", "robot.workspace"),
         ("cell.id='bad id!'", "cell.id"),
+        ("bus.listen=['tcp/127.0.0.1:99999']", "bus.listen.0"),
+        ("bus.connect='tcp/localhost'", "bus.connect.0"),
+        ("bus.listen='carrier-pigeon/coop:1'", "bus.listen.0"),
+        ("bus.peer_listen=[7447]", "bus.peer_listen.0"),
     ],
 )
 def test_bad_values_name_the_field(assignment: str, field: str) -> None:
@@ -79,6 +84,18 @@ def test_bad_file(tmp_path: Path) -> None:
     bad.write_text("[sim\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+    with pytest.raises(ConfigError, match="is a directory") as info:
+        load_config(tmp_path)
+    assert info.value.field == "--config"
+    latin = tmp_path / "latin1.toml"
+    latin.write_bytes("[cell]\nid = 'caf\xe9'\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_config(latin)
+
+
+def test_a_single_endpoint_may_be_a_plain_string() -> None:
+    cfg = load_config(sets=["bus.listen=tcp/127.0.0.1:7450", "bus.connect='tcp/10.0.0.2:7447'"])
+    assert cfg.bus.listen == ["tcp/127.0.0.1:7450"] and cfg.bus.connect == ["tcp/10.0.0.2:7447"]
 
 
 def test_cli_exits_2_naming_the_field() -> None:
@@ -90,6 +107,27 @@ def test_cli_exits_2_naming_the_field() -> None:
     )
     assert proc.returncode == 2
     assert "sim.physics_hz" in proc.stderr
+
+
+def test_cli_exits_2_in_one_line_when_the_listen_port_is_taken() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = subprocess.run(
+            [sys.executable, "-m", "cell.cli", "run", "--set", f"bus.listen=tcp/127.0.0.1:{port}"],
+            capture_output=True, text=True, timeout=60,
+        )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    (line,) = [x for x in proc.stderr.splitlines() if x.startswith("cell:")]
+    assert f"tcp/127.0.0.1:{port}" in line and "in use" in line
+
+
+def test_cli_bench_refuses_unknown_modes() -> None:
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "bench", "--modes", "bni"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--modes: 'bni'" in proc.stderr
 
 
 def test_cli_help_lists_commands() -> None:
