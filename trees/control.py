@@ -15,6 +15,7 @@ from py_trees.common import Status
 
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
+from cell.bus.messages import RobotState
 from cell.bus.session import open_session, track_alive
 from cell.config import CellConfig
 from trees import board
@@ -67,6 +68,7 @@ class Controller:
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._state: dict[str, Any] | None = None
+        self.bad_states = 0  # robot/state samples dropped as malformed
         self._estop = False
         self._state_sub = session.declare_subscriber(k(keys.ROBOT_STATE), self._on_state)
         self._live_sub = session.liveliness().declare_subscriber(
@@ -79,13 +81,21 @@ class Controller:
 
     # -- bus callbacks (zenoh threads) -------------------------------------------------------
     def _on_state(self, sample: zenoh.Sample) -> None:
+        """A robot/state sample, validated as the driver publishes it; a bad one is dropped
+        and counted (the controller keeps the last good state)."""
         try:
-            state = json.loads(sample.payload.to_bytes())
-        except ValueError:
+            state = RobotState.model_validate_json(sample.payload.to_bytes(), strict=True)
+        except ValueError as exc:
+            with self._lock:
+                self.bad_states += 1
+                first = self.bad_states == 1
+            if first:
+                logger.warning("dropped a malformed robot/state sample: %s",
+                               str(exc).splitlines()[0])
             return
         with self._lock:
-            self._state = state
-            self._estop = state.get("mode") == "estop"
+            self._state = state.model_dump(mode="json")
+            self._estop = state.mode == "estop"
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -125,7 +135,8 @@ class Controller:
         )
 
     def _publish_metrics(self) -> None:
-        self._metrics.put(encode(self.report.metrics(time.monotonic() - self._started)))
+        metrics = self.report.metrics(time.monotonic() - self._started)
+        self._metrics.put(encode({**metrics, "dropped_states": self.bad_states}))
 
     # -- the scheduler -----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> Status:

@@ -33,6 +33,9 @@ MAX_CATCH_UP_S = 1.0  # idle: at most this much sim time is stepped at once to c
 POLL_EVERY_STEPS = 2
 
 
+ACTIONS = (keys.ROBOT_MOVE, keys.ROBOT_GRIPPER)  # requests that start an action: one at a time
+
+
 @dataclass
 class _Action:
     """A motion or gripper action in progress and the query waiting for its end."""
@@ -74,8 +77,10 @@ class SimPeer:
         self._idle_state_period = (
             1.0 / cfg.robot.state_rate_hz if cfg.sim.idle_clock == "wall" else IDLE_STATE_PERIOD_S
         )
+        # complete: this peer answers every key under them, so a get that wants one
+        # complete answer (robot/move, camera/capture) comes here and not to a stranger
         self._queryables = {
-            name: session.declare_queryable(self._k(name))
+            name: session.declare_queryable(self._k(name), complete=True)
             for name in (
                 keys.ROBOT_MOVE,
                 keys.ROBOT_GRIPPER,
@@ -146,13 +151,18 @@ class SimPeer:
             self._on_estop(sample.payload.to_bytes())
         for name, queryable in self._queryables.items():
             while (query := queryable.try_recv()) is not None:
-                if self._action is None:
+                if self._action is None and not (name in ACTIONS and self._action_pending()):
                     self._pending.append((name, query))
                 elif name in (keys.CAMERA_CAPTURE, SIM_TRUTH):
                     self._dispatch(name, query)  # answered between physics steps
                 else:
-                    busy = f"a {self._action.kind} action is in progress; retry when it ends"
+                    what = self._action.kind if self._action else "move or gripper"
+                    busy = f"a {what} action is in progress; retry when it ends"
                     self._reply(query, error_reply("busy", busy))
+
+    def _action_pending(self) -> bool:
+        """A move or gripper request waits to start: a second one is refused, not queued."""
+        return any(name in ACTIONS for name, _ in self._pending)
 
     def _dispatch(self, name: str, query: zenoh.Query) -> None:
         try:
@@ -334,10 +344,24 @@ def _payload(query: zenoh.Query) -> bytes | None:
     return query.payload.to_bytes() if query.payload is not None else None
 
 
+def driver_alive(session: zenoh.Session, cfg: CellConfig, timeout: float = 1.0) -> bool:
+    """Whether another driver of this cell id holds its liveliness token on the bus."""
+    replies = session.liveliness().get(keys.alive(cfg.cell.id, "driver"), timeout=timeout)
+    return any(r.ok is not None for r in replies)
+
+
 def main(cfg: CellConfig, stop: threading.Event | None = None) -> int:
-    """Run the sim driver peer until stopped (SIGINT/SIGTERM or `stop`)."""
+    """Run the sim driver peer until stopped (SIGINT/SIGTERM or `stop`).
+
+    A second driver for the same cell id would obey every move too: it refuses to start
+    (exit status 2).
+    """
     stop = stop or threading.Event()
     with open_session(cfg.bus, listen=True) as session:
+        if driver_alive(session, cfg):
+            logger.error("a driver for cell %r is already on the bus; not starting a second "
+                         "(another cell.id, or stop the other one)", cfg.cell.id)
+            return 2
         peer = SimPeer(cfg, session)
         try:
             peer.run(stop)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 import threading
 import time
 from typing import Any
@@ -14,7 +17,7 @@ import zenoh
 from cell.bus.client import request, request_json
 from cell.bus.codec import decode_object, encode
 from cell.config import load_config
-from tests.e2e.conftest import Cell
+from tests.e2e.conftest import ROOT, Cell, free_port
 
 pytestmark = pytest.mark.e2e
 
@@ -236,7 +239,6 @@ def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
     assert fast, "the arm never got going"
     sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": True, "reason": "test"}))
     reply = next(iter(replies))
-    import json
 
     body = json.loads(reply.ok.payload.to_bytes())
     assert body["ok"] is False and body["error"]["code"] == "estop"
@@ -338,7 +340,6 @@ BAD_RESET: list[tuple[bytes, str]] = [
 
 
 def test_bad_requests_get_structured_errors(sim_cell: Cell) -> None:
-    import json
 
     assert move(sim_cell, joints=HOME)["ok"]
     before = truth(sim_cell)
@@ -362,3 +363,33 @@ def test_bad_requests_get_structured_errors(sim_cell: Cell) -> None:
         assert np.allclose(p0["position"], p1["position"], atol=1e-9)
     # a good request is still served
     assert move(sim_cell, joints=HOME)["ok"]
+
+
+def test_two_moves_at_once_one_runs_the_other_is_busy(sim_cell: Cell) -> None:
+    assert move(sim_cell, joints=HOME)["ok"]
+    key = sim_cell.key("robot/move")
+    bodies = [encode({"pose": [0.02, 0.0, 0.25, *tool_down(0.0)]}),
+              encode({"pose": [-0.02, 0.0, 0.25, *tool_down(0.0)]})]
+    pending = [sim_cell.session.get(key, payload=b, timeout=60.0) for b in bodies]
+    answers = []
+    for replies in pending:
+        for reply in replies:
+            assert reply.ok is not None, reply
+            answers.append(decode_object(reply.ok.payload.to_bytes()))
+    oks = [a for a in answers if a.get("ok")]
+    busy = [a for a in answers if not a.get("ok")]
+    assert len(oks) == 1 and len(busy) == 1, answers
+    assert busy[0]["error"]["code"] == "busy"
+
+
+def test_a_second_driver_for_the_same_cell_refuses_to_start(sim_cell: Cell) -> None:
+    sets = {"cell.id": json.dumps(sim_cell.cell_id),
+            "bus.listen": json.dumps([f"tcp/127.0.0.1:{free_port()}"]),
+            "bus.connect": json.dumps([sim_cell.endpoint]), "sim.pellets": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "cell.cli", "sim", *[a for k, v in sets.items()
+                                                    for a in ("--set", f"{k}={v}")]],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "already on the bus" in proc.stderr
+    assert move(sim_cell, joints=HOME)["ok"]  # the first one serves on
