@@ -40,7 +40,7 @@ from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Holes
 
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
-INSERT_SPEED = 0.3
+INSERT_SPEED = 0.5  # the last 2 cm: slow at the pipe (jerk-limited: about 0.05 m/s at most)
 INSERT_SLOW = 0.02  # m of the way down at INSERT_SPEED: from 8 mm over the pipe into it
 USED_GAP = 0.01  # m: a detected hole this close to a filled one is that one
 REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
