@@ -28,6 +28,7 @@ IkStep = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]  # (pose 4x4, s
 KNOT_M = 0.002  # m between IK knots of a straight-line move
 KNOT_RAD = 0.02  # rad between IK knots of its rotation
 MAX_TIME_SCALE = 25.0  # a line needing more stretch than this passes too near a singularity
+MAX_MOTION_S = 30.0  # a motion planned longer than this is refused (a slow crawl blocks the arm)
 
 
 @dataclass(frozen=True)
@@ -194,12 +195,21 @@ def limit_ratio(q: np.ndarray, dt: float, limits: JointLimits) -> float:
 
 
 # -- planners ----------------------------------------------------------------------------------
+def check_duration(duration: float) -> None:
+    """Refuse a motion longer than MAX_MOTION_S (`out_of_range`), before it is sampled."""
+    if duration > MAX_MOTION_S:
+        raise MotionError("out_of_range", f"the motion would take {duration:.1f} s; at most "
+                          f"{MAX_MOTION_S:.0f} s (raise speed)")
+
+
 def _calculate(inp: InputParameter, dofs: int) -> RuckigTrajectory:
     traj = _RuckigTrajectory(dofs)
     try:
         result = Ruckig(dofs).calculate(inp, traj)
     except RuckigError as exc:
         raise MotionError("invalid", f"trajectory generation failed: {exc}") from exc
+    except ValueError as exc:  # a result code the binding does not know (e.g. -101)
+        raise MotionError("invalid", f"trajectory generation failed numerically: {exc}") from exc
     if result not in (Result.Working, Result.Finished):
         raise MotionError("invalid", f"trajectory generation failed: {result}")
     return RuckigTrajectory(traj)
@@ -221,6 +231,7 @@ def plan_joint_move(
     start, goal = as_joint_vector(q0), as_joint_vector(q1)
     check_positions(goal, limits)
     lim = limits.scaled(speed)
+    check_duration(float(np.max(np.abs(goal - start) / lim.velocity)))  # a lower bound
     n = len(goal)
     inp = InputParameter(n)
     inp.current_position = list(start)
@@ -235,6 +246,7 @@ def plan_joint_move(
         list(lim.jerk),
     )
     traj = _calculate(inp, n)
+    check_duration(traj.duration)
     if dt is not None:
         check_positions(traj.sample_all(dt)[1], limits, "trajectory")
     return traj
@@ -341,7 +353,10 @@ def plan_linear_move(
     if length < 1e-6 and angle < 1e-6:
         z = np.zeros((1, len(q_start)))
         return SampledTrajectory(dt, q_start[None, :], z, z), [T0]
+    check_duration(max(length / (linear.velocity * speed),
+                       angle / (linear.angular_velocity * speed)))  # a lower bound
     profile = _line_profile(length, angle, linear, speed)
+    check_duration(profile.duration)
     s_knots, Q = _line_knots(T0, T1, q_start, ik, length, angle)
     check_positions(Q, limits, "linear path")
     spline = CubicSpline(s_knots, Q, axis=0)  # C2 in s, so sampled jerk stays finite
@@ -365,6 +380,7 @@ def plan_linear_move(
         k *= ratio * 1.02
         if k > MAX_TIME_SCALE:
             break
+        check_duration(profile.duration * k)
     raise MotionError(
         "unreachable",
         "the line passes too close to a singularity to be followed within the joint limits",

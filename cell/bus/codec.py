@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 JSON = "application/json"
+MAX_JSON_BYTES = 1_000_000  # a JSON request or attachment larger than this is refused
 
 
 class BusError(Exception):
@@ -49,10 +50,14 @@ def decode(data: bytes | bytearray | None) -> Any:
     """Decode JSON bytes; NaN/Infinity and non-JSON raise BusError('malformed')."""
     if not data:
         raise BusError("malformed", "empty payload; expected a JSON object")
+    if len(data) > MAX_JSON_BYTES:
+        raise BusError("too_large", f"JSON of {len(data)} bytes; at most {MAX_JSON_BYTES}")
     try:
         return json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as exc:
         raise BusError("malformed", f"payload is not valid JSON: {exc}") from exc
+    except RecursionError as exc:
+        raise BusError("malformed", "payload JSON is nested too deep") from exc
 
 
 def decode_object(data: bytes | bytearray | None) -> dict[str, Any]:

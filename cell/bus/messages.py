@@ -342,10 +342,13 @@ M = TypeVar("M", bound=Message)
 
 
 def parse(model: type[M], data: bytes | bytearray | None) -> M:
-    """Decode and validate a request payload, or raise BusError naming the bad field."""
+    """Decode and validate a request payload, or raise BusError naming the bad field.
+
+    Strictly: a string or a boolean where a number belongs is `invalid`, not converted.
+    """
     obj = decode_object(data)
     try:
-        return model.model_validate(obj)
+        return model.model_validate(obj, strict=True)
     except ValidationError as exc:
         err = exc.errors()[0]
         loc = ".".join(str(p) for p in err["loc"]) or "payload"

@@ -55,6 +55,9 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
 
 
 EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z")
+MAX_REGIONS = 64  # regions a request may send for reuse
+MAX_CONTOUR_POINTS = 4000  # points of one such contour (a pellet's has a few hundred)
+MAX_PLANE_Z = 0.5  # m: the highest surface pellets may lie on (the pedestal is 0.10)
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -63,6 +66,14 @@ def _check_extra(extra: dict[str, Any]) -> None:
         raise BusError("invalid", "camera: expected an object {K, dist?, T_world_camera}")
     if "regions" in extra and not isinstance(extra["regions"], list):
         raise BusError("invalid", "regions: expected a list of {contour: [[u, v], ...]}")
+    regions = extra.get("regions") or []
+    if len(regions) > MAX_REGIONS:
+        raise BusError("too_large", f"regions: {len(regions)}; at most {MAX_REGIONS}")
+    for i, r in enumerate(regions):
+        n = len(r.get("contour") or []) if isinstance(r, dict) else 0
+        if n > MAX_CONTOUR_POINTS:
+            raise BusError("too_large",
+                           f"regions.{i}.contour: {n} points; at most {MAX_CONTOUR_POINTS}")
     if "save_overlay" in extra and not isinstance(extra["save_overlay"], bool):
         raise BusError("invalid", "save_overlay: expected true or false")
     for name in ("top_z", "plane_z"):
@@ -70,6 +81,8 @@ def _check_extra(extra: dict[str, Any]) -> None:
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not number or not math.isfinite(value):
             raise BusError("invalid", f"{name}: expected a finite number (m)")
+        if not 0.0 <= value <= MAX_PLANE_Z:
+            raise BusError("out_of_range", f"{name}: {value} m; expected 0..{MAX_PLANE_Z} m")
 
 
 class Frame:
@@ -176,7 +189,7 @@ class PerceptionWorker:
         extra: dict[str, Any] = {k: raw.pop(k) for k in EXTRA_FIELDS if k in raw}
         _check_extra(extra)
         try:
-            header = FrameHeader.model_validate(raw)
+            header = FrameHeader.model_validate(raw, strict=True)
         except ValidationError as exc:
             err = exc.errors()[0]
             loc = ".".join(str(p) for p in err["loc"]) or "header"

@@ -86,6 +86,13 @@ def test_joint_move_rejections(target: object, code: str) -> None:
     assert err.value.code == code
 
 
+def test_a_crawl_is_refused_before_it_is_sampled() -> None:
+    with pytest.raises(MotionError) as info:
+        plan_joint_move(HOME, FAR, LIMITS, 5e-5, dt=DT)
+    assert info.value.code == "out_of_range" and "at most" in info.value.message
+    assert plan_joint_move(HOME, FAR, LIMITS, 0.2, dt=DT).duration < 30.0  # slow, not a crawl
+
+
 @pytest.mark.parametrize("speed", [0.0, 1.5, math.nan])
 def test_bad_speed(speed: float) -> None:
     with pytest.raises(MotionError) as err:

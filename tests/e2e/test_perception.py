@@ -186,6 +186,13 @@ BAD = {
     "camera not an object": ("segment", "pixels", {"camera": [1, 2]}, "invalid"),
     "top_z not a number": ("holes", "pixels", {"top_z": "high"}, "invalid"),
     "regions not a list": ("pose", "pixels", {"regions": {"contour": []}}, "invalid"),
+    # bounded cost: refused up front, the worker is not kept busy
+    "a 20,000-point contour": ("pose", "pixels", {"regions": [
+        {"contour": [[i % 640, i % 480] for i in range(20_000)]}]}, "too_large"),
+    "200 regions": ("pose", "pixels", {"regions": [{"contour": [[1, 1], [2, 2], [3, 1]]}] * 200},
+                    "too_large"),
+    "plane_z far below the table": ("detect", "pixels", {"plane_z": -5.0}, "out_of_range"),
+    "frame_id a string": ("detect", "pixels", {"frame_id": "7"}, "invalid"),
 }
 
 

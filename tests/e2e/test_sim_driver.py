@@ -317,6 +317,9 @@ BAD_MOVES: list[tuple[bytes, str]] = [
     (b'{"pose": [0.1, 0.1, 0.2, 1, 0, 0, 0], "linear": true, "near_home": true}', "invalid"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "near_home": true}', "invalid"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"speed": 0.5}]}', "invalid"),
+    (b'{"joints": [0.5, 0.35, 0, -1.6, 0, 1.2, 0], "speed": 5e-05}', "out_of_range"),
+    (b'{"joints": ["0", 0, 0, -1, 0, 1, 0]}', "invalid"),
+    (b'[' * 50000 + b']' * 50000, "malformed"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": {"joints": [0, 0, 0, -1, 0, 1, 0]}}',
      "invalid"),
     (b'{"joints": [0, 0, 0, -1, 0, 1, 0], "then": [{"pose": [0.1, 0.1, -0.1, 1, 0, 0, 0]}]}',
@@ -331,11 +334,13 @@ BAD_GRIPPER: list[tuple[bytes, str]] = [
     (b'{"command": "squeeze"}', "invalid"),
     (b'{"command": "close", "force": -5}', "invalid"),
     (b'{"command": "close", "force": 5000}', "out_of_range"),
+    (b'{"command": "close", "force": "30"}', "invalid"),
     (b"{}", "missing_field"),
 ]
 BAD_RESET: list[tuple[bytes, str]] = [
     (b'{"seed": -1}', "invalid"),
     (b'{"seed": 1, "pellets": 1000}', "invalid"),
+    (b'{"seed": "1"}', "invalid"),
 ]
 
 
