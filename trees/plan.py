@@ -85,7 +85,8 @@ class TrackPellets(Stage):
         LOOK_IDS.write(self.bb, ids)
         board.CLEAR.write(self.bb, False)
         board.STUCK.write(self.bb, False)
-        self.emit("perceived", pellets=[p.model_dump(mode="json") for p in look], tracks=ids)
+        self.emit("perceived", pellets=[p.model_dump(mode="json") for p in look], tracks=ids,
+                  kept=not fresh)
         for track in lost:
             self.emit("lost", track=track, detail="no longer seen in the pick area")
         return Status.SUCCESS

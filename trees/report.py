@@ -109,7 +109,8 @@ class RunReport:
             rec = self.pellets.setdefault(
                 int(track), PelletRecord(int(track), str(pellet["state"]), list(pellet["position"]))
             )
-            rec.seen += 1
+            if not event.get("kept"):  # a kept look is no new sighting
+                rec.seen += 1
             rec.position = list(pellet["position"])
 
     def _on_lost(self, event: dict[str, Any]) -> None:

@@ -5,8 +5,11 @@ after `tree.retries` failed picks, and a pellet whose hurdles were pushed gets i
 fresh look only so many times. Each look's detections are matched to the tracks that
 are still in play (Hungarian assignment on the table-plane distance, gated at
 `TRACK_GATE_M`: a pellet seen again within that of where it was is the same pellet; a
-larger gate would swap neighbours that touch). A track missed by two looks in a row,
-and not the one in the gripper, has left the pick area (knocked out or lost).
+larger gate would swap neighbours that touch). Then a track and a detection that are
+both left over, within `TRACK_REGATE_M`, are one pellet that moved further (a pushed
+hurdle): pellets do not appear from nowhere, and counting it twice, once lost and once
+new, is the miscount to avoid. A track missed by two new looks in a row, and not the one
+in the gripper, has left the pick area (knocked out or lost).
 
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
@@ -21,6 +24,7 @@ from cell.bus.messages import Pellet
 from cell.geometry import match_gated
 
 TRACK_GATE_M = 0.03
+TRACK_REGATE_M = 0.06  # a track and a detection both left over, this near: the pellet moved
 MISSES_TO_LOSE = 2
 
 
@@ -58,6 +62,13 @@ class Tracks:
         for i, j in match_gated(xy, [t.position for t in live], TRACK_GATE_M):
             ids[i] = live[j].id
             live[j].position, live[j].missing = xy[i], 0
+        left = [i for i in range(len(xy)) if ids[i] < 0]
+        in_hand = self.current if self.held else None  # it is not on the table
+        unmatched = [t for t in live if t.id not in set(ids) and t.id != in_hand]
+        for a, b in match_gated([xy[i] for i in left], [t.position for t in unmatched],
+                                TRACK_REGATE_M):
+            ids[left[a]] = unmatched[b].id
+            unmatched[b].position, unmatched[b].missing = xy[left[a]], 0
         seen = set(ids)
         lost = []
         for t in live:

@@ -80,6 +80,26 @@ def test_a_pellet_moved_a_centimetre_keeps_its_id(tracker: Cell) -> None:
     assert [t.initial_state for t in tracker.records] == ["sleeping", "standing"]
 
 
+def test_a_pushed_pellet_moved_further_is_still_the_same_pellet(tracker: Cell) -> None:
+    assert tracker.observe([det(0.0, 0.0), det(0.03, 0.0)]) == [0, 1]
+    # the hurdle at 0.03 was pushed 5 cm: beyond the gate, but the only pellet left over
+    assert tracker.observe([det(0.0, 0.0), det(0.08, 0.0)]) == [0, 1]
+    assert len(tracker.records) == 2 and tracker.run.report()["totals"]["present"] == 2
+    # touching neighbours still keep their own ids: the near match comes first
+    assert tracker.observe([det(0.012, 0.0), det(0.08, 0.0)]) == [0, 1]
+
+
+def test_a_kept_look_is_no_second_sighting(tracker: Cell) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    ids, _ = tracker.tracks.observe([det(0.0, 0.0), det(0.05, 0.05)], fresh=False)
+    tracker.run.on_event(event("perceived", pellets=[det(0.0, 0.0).model_dump(mode="json"),
+                                                     det(0.05, 0.05).model_dump(mode="json")],
+                               tracks=ids, kept=True))
+    assert tracker.run.report()["totals"]["present"] == 0  # each seen in one capture only
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    assert tracker.run.report()["totals"]["present"] == 2
+
+
 def test_a_new_pellet_gets_a_new_id(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0)])
     assert tracker.observe([det(0.0, 0.0), det(0.08, 0.08)]) == [0, 1]
