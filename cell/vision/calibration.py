@@ -15,7 +15,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -86,11 +86,35 @@ class Calibration:
             raise CalibrationError(f"{path} is not a monopick calibration: {exc}") from exc
         if cal.version != CALIBRATION_VERSION:
             raise CalibrationError(f"{path}: calibration version {cal.version} is not supported")
-        if len(cal.K) != 9 or len(cal.T_flange_camera) != 16:
-            raise CalibrationError(f"{path}: K needs 9 numbers and T_flange_camera 16")
-        if not all(math.isfinite(v) for v in [*cal.K, *cal.dist, *cal.T_flange_camera]):
-            raise CalibrationError(f"{path}: calibration holds non-finite numbers")
+        _check_fields(cal, path)
         return cal
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_fields(cal: Calibration, path: str | Path) -> None:
+    """Every field of a loaded calibration, by name: types, shapes, finite, physical."""
+    lists = {"K": (cal.K, 9), "T_flange_camera": (cal.T_flange_camera, 16), "dist": (cal.dist, 0)}
+    for name, (values, n) in lists.items():
+        if not isinstance(values, list) or (n and len(values) != n):
+            raise CalibrationError(f"{path}: {name} must be a list of {n or 'some'} numbers")
+        if not all(_number(v) for v in values):
+            raise CalibrationError(f"{path}: {name} must hold finite numbers only")
+    for name in ("table_z", "rms_px", "hand_eye_residual_mm"):
+        if not _number(getattr(cal, name)):
+            raise CalibrationError(f"{path}: {name} must be a finite number")
+    for name in ("width", "height", "views"):
+        value = getattr(cal, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise CalibrationError(f"{path}: {name} must be a positive integer")
+    K = np.asarray(cal.K, dtype=float).reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or abs(np.linalg.det(K)) < 1e-9:
+        raise CalibrationError(f"{path}: K is not a camera matrix (fx, fy > 0, K[2][2] = 1)")
+    R = np.asarray(cal.T_flange_camera, dtype=float).reshape(4, 4)[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{path}: T_flange_camera does not hold a rotation")
 
 
 def board_points(pattern: tuple[int, int], square: float) -> np.ndarray:

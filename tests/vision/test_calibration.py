@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -71,10 +72,30 @@ def test_bad_numbers_and_missing_file_raise(tmp_path: Path) -> None:
         Calibration.load(tmp_path / "absent.json")
     path = tmp_path / "short.json"
     _calibration(K=[1.0, 2.0, 3.0, 4.0, 5.0]).save(path)
-    with pytest.raises(CalibrationError, match="K needs 9"):
+    with pytest.raises(CalibrationError, match="K must be a list of 9"):
         Calibration.load(path)
     _calibration(version=99).save(path)
     with pytest.raises(CalibrationError, match="version 99"):
+        Calibration.load(path)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"K": ["800"] * 9}, "K must hold finite numbers"),
+        ({"K": [0.0] * 9}, "K is not a camera matrix"),
+        ({"dist": [float("nan")]}, "dist must hold finite numbers"),
+        ({"table_z": float("nan")}, "table_z must be a finite number"),
+        ({"width": "640"}, "width must be a positive integer"),
+        ({"T_flange_camera": [2.0] * 16}, "T_flange_camera does not hold a rotation"),
+    ],
+)
+def test_each_bad_field_is_named(tmp_path: Path, changes: dict[str, object], match: str) -> None:
+    path = tmp_path / "cal.json"
+    data = dataclasses.asdict(_calibration())
+    data.update(changes)
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match=match):
         Calibration.load(path)
 
 
