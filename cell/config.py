@@ -142,9 +142,10 @@ class LayoutSection(_Model):
     # between the robot base and the tray: a camera above it stays within reach
     checkerboard: XY = [-0.31, 0.0]
     grid_pitch: PosFloat = 0.045  # m between neighbouring grid pockets
-    hole_count: Annotated[int, Field(ge=1, le=24)] = 4  # pipes on the hole plate
+    # 3 rows of 4 pipes: the default scene's 10 pellets fit, like the 3 x 4 grid tray
+    hole_count: Annotated[int, Field(ge=1, le=24)] = 12  # pipes on the hole plate
     hole_cols: Annotated[int, Field(ge=1, le=12)] = 4  # pipes per row; more holes, more rows
-    hole_pitch: PosFloat = 0.06  # m between neighbouring pipes
+    hole_pitch: PosFloat = 0.05  # m between neighbouring pipes
     hole_clearance: PosFloat = 0.002  # pipe inner diameter = pellet diameter + this
     pipe_height: PosFloat = 0.03  # pipes stand this high on the plate
     # a pedestal: the tool turns horizontal above it, the wrist camera below the tool stays

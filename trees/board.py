@@ -98,6 +98,7 @@ HALTED: Key[bool] = Key("/cell/halted")  # the e-stop is engaged
 CLEAR: Key[bool] = Key("/cell/clear")  # the pick area was seen empty
 STUCK: Key[bool] = Key("/cell/stuck")  # only pellets that cannot be picked are left
 STUCK_REASONS: Key[list[str]] = Key("/cell/stuck_reasons")
+FULL: Key[bool] = Key("/cell/full")  # the placement has no room left: a normal end
 PLACED: Key[int] = Key("/cell/placed")
 CYCLES: Key[int] = Key("/cell/cycles")
 RETRIES: Key[int] = Key("/cell/retries")

@@ -110,8 +110,11 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         tool = R[:, 2]
         place = place_point(cfg, held)
         above = place + np.array([0, 0, APPROACH_DZ]) - tool * (0.0 if lays_down(held) else 0.02)
+        # from transit height, turning on the way, in the arm configuration nearest home:
+        # one carried over from the pick (1 in 40 of them, sampled) led the retreat's
+        # straight line into self-collision
         return blended(
-            _pose(above, R),  # from transit height, turning on the way
+            {**_pose(above, R), "near_home": True},
             _pose(place, R),  # a short joint move (no wrist singularity), to rest at the place
         )
 

@@ -85,15 +85,30 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             work,
         ],
     )
+    room, room_keys = placement.has_room(cfg)
+    full = py_trees.composites.Sequence("PlacementFull", memory=True, children=[
+        Condition("NoRoom", lambda bb: not room(bb), reads=room_keys),
+        # a new look at what is left, so the report counts those pellets as it saw them
+        look.ForgetKeptLook("NewLookAtTheRest", cfg),
+        look.create(cfg),
+        plan.TrackPellets("TrackTheRest", cfg),
+        plan.MarkFull("MarkFull", cfg),
+    ])
     return py_trees.composites.Sequence(
         "Cycle",
         memory=True,
         children=[
             WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
             _recover(cfg),
-            look.create(cfg),
-            plan.create(cfg),
-            act,
+            # before a look and a pick: a full placement ends the job, with nothing in hand
+            py_trees.composites.Selector("FullOrOn", memory=True, children=[
+                full,
+                py_trees.composites.Sequence("LookPlanAct", memory=True, children=[
+                    look.create(cfg),
+                    plan.create(cfg),
+                    act,
+                ]),
+            ]),
         ],
     )
 

@@ -89,6 +89,17 @@ class KeepLook(Stage):
         return Status.SUCCESS
 
 
+class ForgetKeptLook(Stage):
+    """The next look is a new one (a kept look would be no new sighting)."""
+
+    writes = (KEPT, board.LOOK_PICKS)
+
+    def run(self) -> Status:
+        KEPT.write(self.bb, None)
+        board.LOOK_PICKS.write(self.bb, 0)
+        return Status.SUCCESS
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """The look of a cycle: the kept one, or the pick view, a capture and perception."""
     return py_trees.composites.Selector("Look", memory=True, children=[

@@ -26,7 +26,7 @@ def failed_with(bb: py_trees.blackboard.Client, code: str) -> bool:
 
 
 class UntilClear(py_trees.decorators.Decorator):
-    """Runs the pick cycle again and again until /cell/clear or /cell/stuck is set.
+    """Runs the pick cycle again and again until /cell/clear, /cell/stuck or /cell/full is set.
 
     A failed cycle is retried from a fresh capture; more than `retries` failures in a
     row fail the loop (a clear failure status and an `error` event). A cycle cut short
@@ -41,7 +41,7 @@ class UntilClear(py_trees.decorators.Decorator):
         self.failures = 0
         self.ctx: Context | None = None
         self.bb = self.attach_blackboard_client(name=name)
-        board.register(self.bb, reads=(board.CLEAR, board.STUCK),
+        board.register(self.bb, reads=(board.CLEAR, board.STUCK, board.FULL),
                        writes=(board.ERROR, board.CYCLES, board.RETRIES, board.TRACKS,
                                board.REFUSED))
 
@@ -60,7 +60,7 @@ class UntilClear(py_trees.decorators.Decorator):
         if status == Status.SUCCESS:
             self.failures = 0
             board.CYCLES.write(self.bb, board.CYCLES.read(self.bb) + 1)
-            if board.CLEAR.get(self.bb, False) or board.STUCK.get(self.bb, False):
+            if any(k.get(self.bb, False) for k in (board.CLEAR, board.STUCK, board.FULL)):
                 return Status.SUCCESS
             return Status.RUNNING  # next tick re-initialises the cycle: a fresh capture
         error = board.ERROR.get(self.bb, None) or board.StageError("?", "unknown", "")

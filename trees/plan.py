@@ -235,6 +235,18 @@ class MarkStuck(Stage):
         return Status.SUCCESS
 
 
+class MarkFull(Stage):
+    """The placement has no room left: a normal end; the pellets left are reported skipped."""
+
+    writes = (board.FULL,)
+
+    def run(self) -> Status:
+        board.FULL.write(self.bb, True)
+        self.feedback_message = "placement full: the pellets left stay in the pick area"
+        self.emit("full", detail="placement full")
+        return Status.SUCCESS
+
+
 def nudge_plan(cfg: CellConfig, pellets: list[Pellet], attempt: int) -> PickPlan:
     """A sweep that pushes one blocked pellet towards the tray centre (push only, no pick).
 

@@ -174,6 +174,11 @@ class RunReport:
                 rec.result = "skipped"
                 rec.detail = "surrounded on all sides (Algorithm 3, case 5)"
 
+    def _on_full(self, event: dict[str, Any]) -> None:
+        for rec in self.pellets.values():
+            if rec.result == "pending" and rec.id != (self.current if self.held else None):
+                rec.result, rec.detail = "skipped", "placement full"
+
     def _on_done(self, event: dict[str, Any]) -> None:
         for rec in self.pellets.values():
             if rec.result == "pending":

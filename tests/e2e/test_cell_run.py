@@ -96,6 +96,24 @@ def test_grid(tmp_path: Path, calibration: Path) -> None:
     check_report(report, "grid", PELLETS)
 
 
+def test_a_full_plate_is_a_normal_end(tmp_path: Path, calibration: Path) -> None:
+    # 6 pellets, a plate of 4 pipes: 4 inserted, 2 left where they lie, nothing failed
+    args = ["placement.mode=hole", "layout.hole_count=4", "sim.pellets=6", f"sim.seed={SEED}"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.run(cell_run_args(tmp_path, endpoint, calibration, *args), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    locations = sorted(p["location"] for p in truth["pellets"])
+    assert locations == ["hole"] * 4 + ["pick_area"] * 2, locations
+    totals = report["totals"]
+    assert (totals["placed"], totals["failed"], totals["skipped"]) == (4, 0, 2), totals
+    assert [p["detail"] for p in report["pellets"] if p["result"] == "skipped"] == [
+        "placement full"] * 2
+
+
 def test_hole(tmp_path: Path, calibration: Path) -> None:
     # a plate of 8 pipes (two rows) for the 8 pellets
     report, truth = run_cell(tmp_path, calibration, "hole", "layout.hole_count=8",

@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from cell.bus.messages import HeldPellet
+from cell.bus.messages import HeldPellet, MoveStep
 from cell.config import CellConfig
 from cell.geometry import tool_down
 from drivers.bullet.kuka_model import load_kuka
@@ -61,20 +61,31 @@ def station_contacts(world: World, robot: SimKuka) -> list[tuple[str, int]]:
                    if c[2] in names})
 
 
+# where the pellet was lifted (x, y, yaw): the centre, and a pick whose arm configuration,
+# carried over to the pedestal, led the retreat into self-collision
+LIFTS = {"centre": (0.0, 0.0, 0.0), "far side": (0.104, -0.044, -0.58)}
+
+
+@pytest.mark.parametrize("lift", list(LIFTS))
 @pytest.mark.parametrize("held", list(HELD), ids=list(HELD))
 def test_the_change_over_moves_touch_no_station(
-    cell: tuple[CellConfig, World, SimKuka], held: str
+    cell: tuple[CellConfig, World, SimKuka], held: str, lift: str
 ) -> None:
     cfg, world, robot = cell
     world.reset(pellets=0)
     robot.on_reset()
     targets = make_targets(cfg)
     bb = Board({board.HELD.path: HELD[held]})
-    moves = [{"pose": tool_down(0.0, 0.0, 0.16, 0.0)},  # lifted from the pick area
+    x, y, yaw = LIFTS[lift]
+    robot.begin_move_pose(np.asarray(tool_down(x, y, 0.05, yaw)))  # at the pellet
+    assert robot.run_until_idle(10.0)
+    # lifted, then to the pedestal one move at a time (as robot/move with `then` would
+    # plan them, without the blend), then the retreat
+    moves = [{"pose": tool_down(x, y, 0.16, yaw), "linear": True},
              *targets["to_pedestal"](bb), *targets["retreat"](bb)]
     for i, body in enumerate(moves):
-        robot.begin_move_pose(np.asarray(body["pose"]), body.get("linear", False),
-                              body.get("speed", 1.0))
+        step = MoveStep.model_validate({k: v for k, v in body.items() if k != "blend"})
+        robot.begin_move_path([step])
         assert robot.run_until_idle(10.0), f"move {i} did not end"
         assert not robot.fault, f"move {i} stopped short: {robot.motion_error}"
         assert station_contacts(world, robot) == [], f"move {i}"

@@ -16,12 +16,20 @@ from cell.bus.codec import JSON, encode
 from cell.config import CellConfig
 from cell.stations import hole_plate
 from tests.trees.conftest import Bus, FakeDriver, bb_get, last_error, make_tree, tick_until_done
-from trees import placement
+from trees import board, placement
 from trees.bus_action import Context
 from trees.motion import Gripper
 from trees.placement.hole import INSERT_SLOW, INSERT_SPEED
 
 CUSTOM = "tests.trees.custom_placement:create"
+
+
+@pytest.fixture()
+def cfg(cfg: CellConfig) -> CellConfig:
+    """The test's config with a hole plate of one row of 4 pipes, 6 cm apart."""
+    data = cfg.model_dump()
+    data["layout"].update(hole_count=4, hole_pitch=0.06)
+    return CellConfig.model_validate(data)
 
 
 def with_placement(cfg: CellConfig, **placement_fields: Any) -> CellConfig:
@@ -118,6 +126,27 @@ def test_grid_placement_fills_the_next_free_slot(
         ("place.done", "grid", 1),
     ]
     assert driver.grips[-1]["command"] == "open"
+
+
+def test_each_placement_says_whether_it_has_room(cfg: CellConfig) -> None:
+    bb = py_trees.blackboard.Client(name="test-room")
+    grid = with_placement(cfg, mode="grid")
+    room, keys_ = placement.has_room(grid)
+    board.register(bb, writes=keys_)
+    assert room(bb)
+    py_trees.blackboard.Blackboard.set("/place/filled", list(range(11)))
+    assert room(bb)
+    py_trees.blackboard.Blackboard.set("/place/filled", list(range(12)))
+    assert not room(bb)
+    hole = with_placement(cfg, mode="hole")
+    room, keys_ = placement.has_room(hole)
+    board.register(bb, writes=keys_)
+    used = [[0.0, 0.0, 0.0]] * hole_plate(hole).count
+    py_trees.blackboard.Blackboard.set("/place/holes_used", used[:-1])
+    assert room(bb)
+    py_trees.blackboard.Blackboard.set("/place/holes_used", used)
+    assert not room(bb)
+    assert placement.has_room(with_placement(cfg, mode="bin"))[0](bb)
 
 
 def test_grid_placement_fails_grid_full(driver: FakeDriver, ctx: Context) -> None:

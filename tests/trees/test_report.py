@@ -327,3 +327,17 @@ def test_every_behaviour_of_the_cycle_has_its_stage() -> None:
     assert {name: stage_of(nodes[name]) for name in expected} == expected
     in_loop = [n for n in root.iterate() if stage_of(n) is not None]
     assert {stage_of(n) for n in in_loop} <= set(STAGES)
+
+
+def test_a_full_placement_skips_the_pellets_left(tracker: Cell) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("pick.done", track=0))
+    tracker.on_event(event("place.done", mode="hole"))
+    tracker.on_event(event("full", detail="placement full"))
+    tracker.on_event(event("done", status="SUCCESS"))
+    totals = tracker.run.report()["totals"]
+    assert (totals["present"], totals["placed"], totals["skipped"], totals["failed"]) == (
+        2, 1, 1, 0)
+    assert tracker.records[1].detail == "placement full"

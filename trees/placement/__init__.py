@@ -18,6 +18,7 @@ import importlib
 from collections.abc import Callable
 
 import py_trees
+from py_trees.blackboard import Client
 
 from cell.config import CellConfig
 
@@ -53,6 +54,37 @@ def needs_upright(cfg: CellConfig) -> bool:
         return bool(getattr(load_custom(cfg.placement.custom), "needs_upright", True))
     if cfg.placement.mode == "bin":
         return cfg.placement.bin.upright
+    return True
+
+
+RoomFn = Callable[[Client], bool]  # blackboard -> the placement can take one more pellet
+
+
+def has_room(cfg: CellConfig) -> tuple[RoomFn, tuple[str, ...]]:
+    """Whether the placement can take one more pellet, and the blackboard keys that says.
+
+    Grid pockets and plate pipes are counted from what the placement filled; the bin never
+    fills. A custom factory may carry `has_room(bb) -> bool` and `room_keys` (paths).
+    """
+    if cfg.placement.custom:
+        factory = load_custom(cfg.placement.custom)
+        room = getattr(factory, "has_room", None)
+        return (room, tuple(getattr(factory, "room_keys", ()))) if room else (_always, ())
+    if cfg.placement.mode == "grid":
+        from trees.placement.grid import FILLED
+
+        total = cfg.placement.grid.rows * cfg.placement.grid.cols
+        return (lambda bb: len(FILLED.get(bb, [])) < total), (FILLED.path,)
+    if cfg.placement.mode == "hole":
+        from cell.stations import hole_plate
+        from trees.placement.hole import HOLES_USED
+
+        pipes = hole_plate(cfg).count
+        return (lambda bb: len(HOLES_USED.get(bb, [])) < pipes), (HOLES_USED.path,)
+    return _always, ()
+
+
+def _always(bb: Client) -> bool:
     return True
 
 
