@@ -28,6 +28,7 @@ IkStep = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]  # (pose 4x4, s
 KNOT_M = 0.002  # m between IK knots of a straight-line move
 KNOT_RAD = 0.02  # rad between IK knots of its rotation
 MAX_TIME_SCALE = 25.0  # a line needing more stretch than this passes too near a singularity
+SAME_POSITION = 1e-12  # rad: joints this close are in the same place
 MAX_MOTION_S = 30.0  # a motion planned longer than this is refused (a slow crawl blocks the arm)
 
 
@@ -195,6 +196,18 @@ def limit_ratio(q: np.ndarray, dt: float, limits: JointLimits) -> float:
 
 
 # -- planners ----------------------------------------------------------------------------------
+def _lowered(inp: InputParameter) -> InputParameter:
+    """The same input with the acceleration and jerk limits RETRY_MARGIN lower."""
+    out = InputParameter(inp.degrees_of_freedom)
+    for name in ("control_interface", "synchronization", "current_position", "current_velocity",
+                 "current_acceleration", "target_position", "target_velocity",
+                 "target_acceleration", "max_velocity", "minimum_duration"):
+        setattr(out, name, getattr(inp, name))
+    out.max_acceleration = [v * RETRY_MARGIN for v in inp.max_acceleration]
+    out.max_jerk = [v * RETRY_MARGIN for v in inp.max_jerk]
+    return out
+
+
 def check_duration(duration: float) -> None:
     """Refuse a motion longer than MAX_MOTION_S (`out_of_range`), before it is sampled."""
     if duration > MAX_MOTION_S:
@@ -202,12 +215,21 @@ def check_duration(duration: float) -> None:
                           f"{MAX_MOTION_S:.0f} s (raise speed)")
 
 
+RETRY_MARGIN = 0.9999  # limits a hair lower for the one retry of a numerical failure
+
+
 def _calculate(inp: InputParameter, dofs: int) -> RuckigTrajectory:
     traj = _RuckigTrajectory(dofs)
     try:
         result = Ruckig(dofs).calculate(inp, traj)
-    except RuckigError as exc:
-        raise MotionError("invalid", f"trajectory generation failed: {exc}") from exc
+    except RuckigError:
+        # Ruckig's community build fails on some valid inputs by rounding (e.g. joint 6
+        # from 1.2000000000000002 to 1.0 in a 7-joint move, "error in step 1"); the same
+        # move a hair below the acceleration and jerk limits goes through
+        try:
+            result = Ruckig(dofs).calculate(_lowered(inp), traj)
+        except RuckigError as exc2:
+            raise MotionError("invalid", f"trajectory generation failed: {exc2}") from exc2
     except ValueError as exc:  # a result code the binding does not know (e.g. -101)
         raise MotionError("invalid", f"trajectory generation failed numerically: {exc}") from exc
     if result not in (Result.Working, Result.Finished):
@@ -230,6 +252,9 @@ def plan_joint_move(
     """
     start, goal = as_joint_vector(q0), as_joint_vector(q1)
     check_positions(goal, limits)
+    # a joint already there to within rounding (1e-17 left by the last move's end) stays
+    # exactly put: no profile of a rounding's length for Ruckig to synchronise
+    start = np.where(np.abs(goal - start) < SAME_POSITION, goal, start)
     lim = limits.scaled(speed)
     check_duration(float(np.max(np.abs(goal - start) / lim.velocity)))  # a lower bound
     n = len(goal)

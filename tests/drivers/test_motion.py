@@ -169,3 +169,15 @@ def test_a_blend_that_gains_nothing_stops_between() -> None:
     (_, q2, _, _), _ = blend(a, back, LIMITS, DT)  # straight back: whatever it does, in limits
     assert limit_ratio(q2, DT, LIMITS) <= TOL
     np.testing.assert_allclose(q2[-1], HOME, atol=1e-9)
+
+
+@pytest.mark.parametrize("a6", [1.2, np.nextafter(1.2, 2.0)])
+def test_a_move_off_by_rounding_still_plans(a6: float) -> None:
+    # the end of a move leaves joints a rounding off their targets; Ruckig's community
+    # build failed on A6 at 1.2000000000000002 going to 1.0 ("error in step 1")
+    start = np.array([-1.04e-17, 0.35, -1.73e-17, -1.6, -2.26e-17, a6, 1.04e-17])
+    goal = [0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0]
+    traj = plan_joint_move(start, goal, LIMITS, dt=DT)
+    assert 0.7 < traj.duration < 0.75
+    np.testing.assert_allclose(traj.sample(traj.duration)[0], goal, atol=1e-9)
+    assert limit_ratio(traj.sample_all(DT)[1], DT, LIMITS) <= TOL
