@@ -11,6 +11,7 @@ angle θ, a representation without wrap-around (θ and θ + π are the same pell
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +45,10 @@ def crop_features(mask: np.ndarray, centroid: np.ndarray, length_px: float) -> n
 def angle_targets(theta: np.ndarray) -> np.ndarray:
     """(cos 2θ, sin 2θ) of axis angles."""
     return np.c_[np.cos(2 * theta), np.sin(2 * theta)]
+
+
+class ModelError(ValueError):
+    """An orientation model file that cannot be used (the message names the file)."""
 
 
 @dataclass
@@ -85,18 +90,42 @@ class OrientationModel:
 
     @classmethod
     def load(cls, path: str | Path) -> OrientationModel:
-        """Read a model written by `save` (plain arrays only; no pickle)."""
-        with np.load(path, allow_pickle=False) as f:
-            if int(f["version"]) != MODEL_VERSION or int(f["crop"]) != CROP:
-                raise ValueError(f"{path}: model version or crop size does not match")
-            return cls(
-                f["mean"],
-                f["components"],
-                [f["support0"], f["support1"]],
-                [f["dual0"], f["dual1"]],
-                f["intercept"],
-                f["gamma"],
-            )
+        """Read a model written by `save` (plain arrays only; no pickle), checked array by
+        array: a truncated, foreign or non-finite file is a ModelError naming the file."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                if int(f["version"]) != MODEL_VERSION or int(f["crop"]) != CROP:
+                    raise ModelError(f"{path}: model version or crop size does not match")
+                model = cls(
+                    f["mean"].astype(float),
+                    f["components"].astype(float),
+                    [f["support0"].astype(float), f["support1"].astype(float)],
+                    [f["dual0"].astype(float), f["dual1"].astype(float)],
+                    f["intercept"].astype(float),
+                    f["gamma"].astype(float),
+                )
+        except ModelError:
+            raise
+        except (OSError, EOFError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+            raise ModelError(f"{path} is not a readable orientation model: {exc}") from exc
+        model._check(path)
+        return model
+
+    def _check(self, path: str | Path) -> None:
+        k = self.components.shape[0] if self.components.ndim == 2 else -1
+        shapes_ok = (
+            self.mean.shape == (CROP * CROP,)
+            and self.components.shape == (k, CROP * CROP)
+            and all(s.ndim == 2 and s.shape[1] == k for s in self.support)
+            and all(d.shape == (s.shape[0],) for d, s in zip(self.dual, self.support, strict=True))
+            and self.intercept.shape == (2,) and self.gamma.shape == (2,)
+        )
+        if not shapes_ok:
+            raise ModelError(f"{path}: the model's arrays do not fit together")
+        arrays = [self.mean, self.components, *self.support, *self.dual, self.intercept,
+                  self.gamma]
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ModelError(f"{path}: the model holds non-finite numbers")
 
 
 def fit(

@@ -28,7 +28,7 @@ from cell.vision.calibration import (
 )
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes
-from cell.vision.learned import OrientationModel
+from cell.vision.learned import ModelError, OrientationModel
 from cell.vision.overlay import draw, to_png
 from cell.vision.pipeline import FrameResult, pose_regions, segment_frame
 from cell.vision.pose import PelletSpec
@@ -51,7 +51,11 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
     if not path.exists():
         logger.warning("no orientation model at %s: isolated pellets fall back to SVD", path)
         return None
-    return OrientationModel.load(path)
+    try:
+        return OrientationModel.load(path)
+    except ModelError as exc:
+        logger.error("orientation model refused: %s; isolated pellets fall back to SVD", exc)
+        return None
 
 
 EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z")

@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cell.config import CellConfig
 from cell.vision.evaluate import true_yaw
 from cell.vision.geometry import axis_error, yaw_to_image_angle
-from cell.vision.learned import CROP, OrientationModel, crop_features
+from cell.vision.learned import CROP, ModelError, OrientationModel, crop_features
 from cell.vision.pipeline import segment_frame
 from cell.vision.pose import PelletSpec
-from cell.workers.perception import PACKAGED_MODEL
+from cell.workers.perception import PACKAGED_MODEL, load_model
 from tests.vision.conftest import Scene
 
 
@@ -59,6 +60,27 @@ def test_load_refuses_other_versions(model: OrientationModel, tmp_path: Path) ->
     _rewrite(good, bad, version=np.array(2))
     with pytest.raises(ValueError, match="version"):
         OrientationModel.load(bad)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "nan weights", "a short mean", "not a zip"])
+def test_a_damaged_model_file_is_refused_and_perception_falls_back(
+    model: OrientationModel, tmp_path: Path, damage: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    good, bad = tmp_path / "good.npz", tmp_path / "bad.npz"
+    model.save(good)
+    if damage == "truncated":
+        bad.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    elif damage == "nan weights":
+        _rewrite(good, bad, dual0=np.full(model.dual[0].shape, np.nan))
+    elif damage == "a short mean":
+        _rewrite(good, bad, mean=model.mean[:10])
+    else:
+        bad.write_text("orientation model, honest")
+    with pytest.raises(ModelError, match=str(bad)):
+        OrientationModel.load(bad)
+    cfg = CellConfig.model_validate({"perception": {"model_path": str(bad)}})
+    assert load_model(cfg) is None  # the worker uses SVD for isolated pellets instead
+    assert str(bad) in caplog.text
 
 
 def test_packaged_model_on_isolated_sleeping_pellets(
