@@ -30,6 +30,7 @@ KNOT_RAD = 0.02  # rad between IK knots of its rotation
 MAX_TIME_SCALE = 25.0  # a line needing more stretch than this passes too near a singularity
 SAME_POSITION = 1e-12  # rad: joints this close are in the same place
 MAX_MOTION_S = 30.0  # a motion planned longer than this is refused (a slow crawl blocks the arm)
+RETRY_MARGIN = 0.9999  # limits a hair lower for the one retry of a numerical failure
 
 
 @dataclass(frozen=True)
@@ -213,9 +214,6 @@ def check_duration(duration: float) -> None:
     if duration > MAX_MOTION_S:
         raise MotionError("out_of_range", f"the motion would take {duration:.1f} s; at most "
                           f"{MAX_MOTION_S:.0f} s (raise speed)")
-
-
-RETRY_MARGIN = 0.9999  # limits a hair lower for the one retry of a numerical failure
 
 
 def _calculate(inp: InputParameter, dofs: int) -> RuckigTrajectory:
@@ -462,7 +460,7 @@ def blend(a: Samples, b: Samples, limits: JointLimits, dt: float,
     either segment) the pair that ends soonest wins. Before and after the connection
     the motion is exactly a's and b's, so b's last part (a straight line's end) is kept.
     Returns the samples and the slice of them that is the connection (empty: no gain,
-    b follows a's stop).
+    b follows a's stop); the caller checks the connection's positions and path.
     """
     na, nb = len(a[1]), len(b[1])
     stop = (na - 1) + (nb - 1)  # samples after the first when b follows a's stop
@@ -490,7 +488,6 @@ def blend(a: Samples, b: Samples, limits: JointLimits, dt: float,
             parts = [(x[:i], np.array([r[c] for r in rows]), y[kb:])
                      for c, (x, y) in enumerate(zip(a[1:], b[1:], strict=True))]
             q, qd, qdd = (np.concatenate(p) for p in parts)
-            check_positions(q, limits, "blended trajectory")
             return (np.arange(len(q)) * dt, q, qd, qdd), slice(i, i + steps)
     return chain(a, b, dt), slice(na, na)
 

@@ -11,7 +11,7 @@ from py_trees.blackboard import Client
 from py_trees.common import Status
 
 from cell.config import CellConfig
-from cell.geometry import tool_down
+from cell.geometry import tool_down, view_tcp
 from trees import board
 from trees.board import KeyLike
 from trees.bus_action import Context, record_failure
@@ -80,6 +80,11 @@ def down(
 ) -> dict[str, Any]:
     """A robot/move body: the TCP straight down at (x, y, z) with a yaw."""
     return move(tool_down(x, y, z, yaw), linear, speed, free_yaw)
+
+
+def pick_view(cfg: CellConfig) -> dict[str, Any]:
+    """A robot/move body to the view of the whole pick area."""
+    return view(view_tcp(cfg, 0.0, 0.0))
 
 
 def view(pose: list[float]) -> dict[str, Any]:

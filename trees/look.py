@@ -23,9 +23,8 @@ from py_trees.common import Status
 
 from cell.bus.messages import Pellet, PickPlan
 from cell.config import CellConfig
-from cell.geometry import view_tcp
 from trees import board
-from trees.common import Stage, view
+from trees.common import Stage, pick_view
 from trees.motion import Moves
 from trees.perceive import Capture, Detect
 from trees.plan import LOOK
@@ -92,11 +91,10 @@ class KeepLook(Stage):
 class ForgetKeptLook(Stage):
     """The next look is a new one (a kept look would be no new sighting)."""
 
-    writes = (KEPT, board.LOOK_PICKS)
+    writes = (KEPT,)
 
     def run(self) -> Status:
-        KEPT.write(self.bb, None)
-        board.LOOK_PICKS.write(self.bb, 0)
+        KEPT.write(self.bb, None)  # UseKeptLook then finds none and counts a new look
         return Status.SUCCESS
 
 
@@ -105,7 +103,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     return py_trees.composites.Selector("Look", memory=True, children=[
         UseKeptLook("UseKeptLook", cfg),
         py_trees.composites.Sequence("LookAgain", memory=True, children=[
-            Moves("ToPickView", lambda bb: [view(view_tcp(cfg, 0.0, 0.0))]),
+            Moves("ToPickView", lambda bb: [pick_view(cfg)]),
             Capture("Capture", view="pick_area"),
             Detect("Detect"),
         ]),

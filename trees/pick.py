@@ -11,7 +11,6 @@ from py_trees.common import Status
 
 from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
-from cell.geometry import view_tcp
 from trees import board
 from trees.common import (
     APPROACH_DZ,
@@ -22,7 +21,7 @@ from trees.common import (
     blended,
     grasp_width,
     move,
-    view,
+    pick_view,
 )
 from trees.motion import Gripper, Moves, TryMoves
 from trees.plan import tracks_of
@@ -62,7 +61,7 @@ def _approach(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
 
     def by_view(bb: Client) -> list[dict[str, Any]]:
         plan = board.PICK.read(bb)
-        transit = [view(view_tcp(cfg, 0.0, 0.0))] if _from_station(bb) else []
+        transit = [pick_view(cfg)] if _from_station(bb) else []
         return blended(*transit, *approach_targets(plan), push_targets(plan)[0])
 
     return py_trees.composites.Selector(f"{name}Approach", memory=True, children=[

@@ -127,8 +127,8 @@ def nearer_turn(grasp: Grasp, tcp: list[float] | None) -> Grasp:
     """Of the grasp and its half turn (the same grasp, the gripper is symmetric), the one
     whose yaw is within a quarter turn of the tool's now (`tcp` of robot/state, if known).
 
-    From a station the arm comes straight to the pellet, turning the wrist on the way;
-    the nearer yaw keeps that turn short and the last joint within reach.
+    From a station the arm comes to the pellet without the view between, turning the
+    wrist on the way; the nearer yaw keeps that turn short and the last joint in reach.
     """
     if tcp is None or len(tcp) != 7:
         return grasp

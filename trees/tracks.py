@@ -64,7 +64,8 @@ class Tracks:
             live[j].position, live[j].missing = xy[i], 0
         left = [i for i in range(len(xy)) if ids[i] < 0]
         in_hand = self.current if self.held else None  # it is not on the table
-        unmatched = [t for t in live if t.id not in set(ids) and t.id != in_hand]
+        matched = set(ids)
+        unmatched = [t for t in live if t.id not in matched and t.id != in_hand]
         for a, b in match_gated([xy[i] for i in left], [t.position for t in unmatched],
                                 TRACK_REGATE_M):
             ids[left[a]] = unmatched[b].id

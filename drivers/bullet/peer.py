@@ -222,13 +222,7 @@ class SimPeer:
     # -- handlers --------------------------------------------------------------------------
     def _on_move(self, query: zenoh.Query) -> None:
         req = parse(MoveRequest, _payload(query))
-        if req.then or req.near_home:
-            self.robot.begin_move_path([req, *req.then])
-        elif req.joints is not None:
-            self.robot.begin_move_joints(np.asarray(req.joints), req.speed)
-        else:
-            assert req.pose is not None
-            self.robot.begin_move_pose(np.asarray(req.pose), req.linear, req.speed, req.free_yaw)
+        self.robot.begin_move_path([req, *req.then])  # one target is a path of one
         self._action = _Action("move", query, req.record, self.world.sim_time)
 
     def _on_gripper(self, query: zenoh.Query) -> None:

@@ -290,12 +290,12 @@ class SimKuka(Robot):
         if conn.stop == conn.start:
             return samples
         qs = samples[1][conn.start - 1:conn.stop + 1]
-        z = [kin.fk(q)[2, 3] for q in qs]
         try:
             self._validate_path(kin, qs)
         except MotionError as exc:
             logger.debug("no blend: %s", exc)
             return chain(a, b, self.world.dt)
+        z = [kin.fk(q)[2, 3] for q in qs]
         if min(z) < min(z[0], z[-1]) - BLEND_DIP:
             logger.debug("no blend: the corner dips %.4f m", min(z[0], z[-1]) - min(z))
             return chain(a, b, self.world.dt)
