@@ -338,10 +338,20 @@ def _payload(query: zenoh.Query) -> bytes | None:
     return query.payload.to_bytes() if query.payload is not None else None
 
 
-def driver_alive(session: zenoh.Session, cfg: CellConfig, timeout: float = 1.0) -> bool:
-    """Whether another driver of this cell id holds its liveliness token on the bus."""
-    replies = session.liveliness().get(keys.alive(cfg.cell.id, "driver"), timeout=timeout)
-    return any(r.ok is not None for r in replies)
+def driver_alive(session: zenoh.Session, cfg: CellConfig, timeout: float = 1.5) -> bool:
+    """Whether another driver of this cell id holds its liveliness token on the bus.
+
+    Asked again until `timeout`: right after `open` the link to the other peers may not
+    be up yet, and a get with no route returns no reply at once.
+    """
+    key = keys.alive(cfg.cell.id, "driver")
+    deadline = time.monotonic() + timeout
+    while True:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.1)
 
 
 def main(cfg: CellConfig, stop: threading.Event | None = None) -> int:
