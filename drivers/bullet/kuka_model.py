@@ -226,14 +226,14 @@ def load_kuka(client: int, cfg: CellConfig) -> RobotHandle:
         physicsClientId=client,
     )
     for link in links.pads:
-        # A friction anchor stops the held pellet creeping along the pads during fast moves.
+        # No friction anchor: an anchored contact outlives the grip, and an opened pad
+        # carried the released pellet off the change-over pedestal (1 set-down in 30)
         p.changeDynamics(
             body,
             link,
             lateralFriction=PAD_FRICTION,
             spinningFriction=0.01,
             rollingFriction=0.001,
-            frictionAnchor=True,
             physicsClientId=client,
         )
     for link in (*links.fingers, links.palm):

@@ -1,29 +1,36 @@
-"""The change-over's moves in a real PyBullet world: reached, touching no station.
+"""The change-over's moves in a real PyBullet world: reached, touching no station, and a
+pellet stood up on the pedestal stays standing there.
 
 A pedestal too low or too wide makes the wrist camera (below a horizontal tool) or the
 forearm press on the table; the arm then stops short and every change-over waits out
-the settle timeout with the pellet at the wrong height.
+the settle timeout with the pellet at the wrong height. A released pellet that clings
+to a pad leaves with the retreat and falls off the pedestal.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import random
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pybullet as p
 import pytest
+from scipy.spatial.transform import Rotation
 
-from cell.bus.messages import HeldPellet, MoveStep
+from cell.bus.messages import Grasp, HeldPellet, MoveStep
 from cell.config import CellConfig
 from cell.geometry import tool_down
+from cell.stations import Stations
 from drivers.bullet.kuka_model import load_kuka
 from drivers.bullet.sim_kuka import SimKuka
+from sim.truth import inclination
 from sim.world import World
 from trees import board
 from trees.changeover import make_targets
+from trees.common import release_width
 
 HELD = {
     "sleeping": HeldPellet(upright=False, inclination=0.0, sign=1.0),
@@ -92,3 +99,60 @@ def test_the_change_over_moves_touch_no_station(
         reached = robot.tcp_pose()[:3, 3]
         assert np.linalg.norm(reached - body["pose"][:3]) < 1e-3, f"move {i}"
     assert math.isfinite(robot.max_tracking_error)
+
+
+def follow(robot: SimKuka, bodies: list[dict[str, Any]]) -> None:
+    """Move through target bodies as `Moves` sends them: a blended run is one path."""
+    group: list[MoveStep] = []
+    for body in bodies:
+        group.append(MoveStep.model_validate({k: v for k, v in body.items() if k != "blend"}))
+        if not body.get("blend"):
+            robot.begin_move_path(group)
+            assert robot.run_until_idle(10.0) and not robot.fault, robot.motion_error
+            group = []
+
+
+def gripper(robot: SimKuka, command: str, **kwargs: float) -> None:
+    robot.begin_gripper(command, **kwargs)
+    assert robot.run_until_idle(3.0)
+
+
+SET_DOWNS = 16
+
+
+def test_a_pellet_stood_up_on_the_pedestal_stays_there(
+    cell: tuple[CellConfig, World, SimKuka]
+) -> None:
+    # seeded sleeping pellets, gripped a little off their centre at either wrist turn, are
+    # carried to the pedestal, stood up, let go and left by the retreat
+    cfg, world, robot = cell
+    targets = make_targets(cfg)
+    bb = Board({board.HELD.path: HeldPellet(upright=False, inclination=0.0, sign=1.0)})
+    ped = Stations.from_config(cfg).pedestal
+    d, length = cfg.pellet.diameter, cfg.pellet.length
+    rng = random.Random(0)
+    fallen = []
+    for k in range(SET_DOWNS):
+        yaw, turned = rng.uniform(-math.pi, math.pi), rng.random() < 0.5
+        along, across = rng.uniform(-0.002, 0.002), rng.uniform(-0.001, 0.001)
+        world.reset(pellets=0)
+        robot.on_reset()
+        axis = Rotation.from_euler("z", yaw) * Rotation.from_euler("y", math.pi / 2)
+        body = world.add_pellet([0.0, 0.0, d / 2], axis.as_quat().tolist())
+        world.settle()
+        x = along * math.cos(yaw) - across * math.sin(yaw)
+        y = along * math.sin(yaw) + across * math.cos(yaw)
+        g = Grasp.down(x, y, d / 2, yaw + (math.pi if turned else 0.0))
+        gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
+        follow(robot, [{"pose": g.pose(z=0.08)}, {"pose": g.pose(), "linear": True}])
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
+        gripper(robot, "open", width=release_width(cfg))
+        follow(robot, targets["retreat"](bb))
+        world.settle()
+        pos, quat = world.pellet_pose(body)
+        standing = math.degrees(inclination(quat)) > 80
+        if not (standing and abs(pos[2] - (ped.top_z + length / 2)) < 2e-3
+                and math.dist(pos[:2], ped.centre) < 5e-3):
+            fallen.append((k, pos.round(4).tolist(), round(math.degrees(inclination(quat)), 1)))
+    assert fallen == []
