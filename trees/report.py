@@ -55,6 +55,7 @@ class PelletRecord:
     seen: int = 0
     detail: str = ""
     breakdown_s: dict[str, float] | None = None  # its cycle by stage (placed pellets)
+    lost: bool = False  # failed for being unseen: a later sighting puts it back in play
 
 
 @dataclass
@@ -112,11 +113,14 @@ class RunReport:
             if not event.get("kept"):  # a kept look is no new sighting
                 rec.seen += 1
             rec.position = list(pellet["position"])
+            if rec.lost:  # seen again: back in play
+                rec.result, rec.detail, rec.lost = "pending", "", False
 
     def _on_lost(self, event: dict[str, Any]) -> None:
         rec = self._get(event.get("track"))
         if rec is not None and rec.result == "pending" and rec.id != self.current:
             rec.result, rec.detail = "failed", str(event.get("detail", "lost"))
+            rec.lost = True
 
     def _on_pick_started(self, event: dict[str, Any]) -> None:
         self.current, self.held = int(event["track"]), False
@@ -255,7 +259,7 @@ class RunReport:
         for t in tracks:
             c[t.result] = c.get(t.result, 0) + 1
             d = asdict(t)
-            for key in ("started_sim", "seen"):
+            for key in ("started_sim", "seen", "lost"):
                 d.pop(key)
             pellets.append(d)
         return {

@@ -7,9 +7,11 @@ are still in play (Hungarian assignment on the table-plane distance, gated at
 `TRACK_GATE_M`: a pellet seen again within that of where it was is the same pellet; a
 larger gate would swap neighbours that touch). Then a track and a detection that are
 both left over, within `TRACK_REGATE_M`, are one pellet that moved further (a pushed
-hurdle): pellets do not appear from nowhere, and counting it twice, once lost and once
-new, is the miscount to avoid. A track missed by two new looks in a row, and not the one
-in the gripper, has left the pick area (knocked out or lost).
+hurdle, a pellet nudged off the wall): pellets do not appear from nowhere, and counting
+it twice, once lost and once new, is the miscount to avoid. A track missed by two new
+looks in a row, and not the one in the gripper, has left the pick area (knocked out) or
+is no longer seen (a slant pellet lost in its cluster); seen again near where it was
+last, it is that pellet back in play, not a new one.
 
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
@@ -24,7 +26,9 @@ from cell.bus.messages import Pellet
 from cell.geometry import match_gated
 
 TRACK_GATE_M = 0.03
-TRACK_REGATE_M = 0.06  # a track and a detection both left over, this near: the pellet moved
+# a track and a detection both left over, this near, are a pellet the cell moved: a nudge
+# sweeps one from 4 cm behind it to 3 cm past, a pushed hurdle goes a pellet length
+TRACK_REGATE_M = 0.10
 MISSES_TO_LOSE = 2
 
 
@@ -38,6 +42,7 @@ class Track:
     pushes: int = 0  # sweeps that pushed its hurdles aside
     missing: int = 0  # looks in a row that did not see it
     in_play: bool = True  # False once placed or lost
+    lost: bool = False  # left play unseen (it may be seen again)
 
 
 @dataclass
@@ -52,6 +57,9 @@ class Tracks:
         self, pellets: Sequence[Pellet], fresh: bool = True
     ) -> tuple[list[int], list[int]]:
         """Track ids of a look's pellets (new pellets get new tracks), and the tracks lost.
+
+        A lost track seen again (within `TRACK_GATE_M` of where it was last) is back in
+        play under its id.
 
         A look kept from an earlier cycle (`fresh` False) is no new sighting: it counts no
         track missing again.
@@ -70,6 +78,12 @@ class Tracks:
                                 TRACK_REGATE_M):
             ids[left[a]] = unmatched[b].id
             unmatched[b].position, unmatched[b].missing = xy[left[a]], 0
+        left = [i for i in range(len(xy)) if ids[i] < 0]
+        gone = [t for t in self.tracks if t.lost]
+        for a, b in match_gated([xy[i] for i in left], [t.position for t in gone], TRACK_GATE_M):
+            ids[left[a]] = gone[b].id
+            gone[b].position, gone[b].missing = xy[left[a]], 0
+            gone[b].in_play, gone[b].lost = True, False
         seen = set(ids)
         lost = []
         for t in live:
@@ -77,7 +91,7 @@ class Tracks:
                 continue
             t.missing += 1
             if t.missing >= MISSES_TO_LOSE and t.id != self.current:
-                t.in_play = False
+                t.in_play, t.lost = False, True
                 lost.append(t.id)
         for i, p in enumerate(xy):
             if ids[i] < 0:

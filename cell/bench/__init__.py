@@ -93,8 +93,8 @@ def perception_baselines(cfg: CellConfig, scenes: int, seed: int) -> dict[str, A
 def add_floors(cfg: CellConfig, runs: list[dict[str, Any]],
                per_run: list[dict[str, Any]]) -> None:
     """Each run's lower bound of the task (`floor_s`, cell/bench/floor.py)."""
+    from cell.bench.accounting import placed_ids
     from cell.bench.floor import Floor, run_floor_s
-    from cell.bench.metrics import placed_ids
 
     floor = Floor(cfg)
     try:

@@ -29,11 +29,10 @@ from typing import Any
 
 import numpy as np
 
+from cell.bench.accounting import account, at_target, final_and_layout, shared_slots
 from cell.geometry import match_gated
 from cell.vision.evaluate import MATCH_GATE_M, axis_diff_deg, true_yaw
 
-UPRIGHT_MIN_DEG = 70.0
-SEATED_TOL_M = 0.004  # a pellet resting on the pipe bottom: centre within this of bottom + L/2
 # a detection this far off the truth misjudged the pellet (a grasp on it is perception's fault)
 MISJUDGED_MM = 4.0
 MISJUDGED_DEG = 10.0
@@ -86,43 +85,6 @@ def misjudged(pair: dict[str, Any] | None) -> bool:
 
 
 # -- one run ----------------------------------------------------------------------------
-def _upright(t: dict[str, Any]) -> bool:
-    return math.degrees(float(t["inclination"])) >= UPRIGHT_MIN_DEG
-
-
-def at_target(t: dict[str, Any], mode: str, layout: dict[str, Any],
-              shared: set[tuple[str, int]], length: float) -> bool:
-    """The pellet ended where its placement mode puts it (a pipe: seated on its bottom)."""
-    loc = t["location"]
-    if mode == "bin":
-        return loc == "bin"
-    if loc != mode or (loc, t.get("slot")) in shared or not _upright(t):
-        return False
-    if mode == "hole":
-        seat = float(layout["holes"]["bottom_z"]) + length / 2
-        return float(t["position"][2]) <= seat + SEATED_TOL_M
-    return True
-
-
-def _final_and_layout(run: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """A recorded run's pellets at the end and the cell's layout."""
-    final_truth = run.get("final") or {}
-    layout = final_truth.get("layout") or (run.get("initial") or {}).get("layout") or {}
-    return final_truth.get("pellets") or [], layout
-
-
-def placed_ids(run: dict[str, Any], length: float = 0.04) -> set[int]:
-    """Ids of the pellets a recorded run left where its placement mode puts them."""
-    final, layout = _final_and_layout(run)
-    shared = _shared_slots(final)
-    return {int(t["id"]) for t in final if at_target(t, run["mode"], layout, shared, length)}
-
-
-def _shared_slots(final: Sequence[dict[str, Any]]) -> set[tuple[str, int]]:
-    c = Counter((t["location"], t["slot"]) for t in final if t.get("slot") is not None)
-    return {k for k, n in c.items() if n > 1}
-
-
 def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None) -> str:
     code = (error or {}).get("code", "no_pick_done")
     stage = (error or {}).get("stage", "")
@@ -139,10 +101,11 @@ def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None)
 
 def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
     """Everything one recorded run says: picks, placement, perception, timing, failures."""
+
     mode = run["mode"]
     records = run["records"]
     initial = (run.get("initial") or {}).get("pellets") or []
-    final, layout = _final_and_layout(run)
+    final, layout = final_and_layout(run)
     present = [t for t in initial if t["location"] == "pick_area"]
     failures: Counter[str] = Counter()
 
@@ -159,7 +122,7 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
             false += f
             last_seen = {p["truth_id"] for p in pairs}
 
-    shared = _shared_slots(final)
+    shared = shared_slots(final)
     by_id = {int(t["id"]): t for t in final}
 
     def seated(pid: int | None) -> bool:
@@ -262,6 +225,7 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
         "perception_ms": totals.get("perception_ms"),
         "wall_s": float(run.get("wall_s") or 0.0),
         "report_placed": int(totals.get("placed") or 0),
+        "accounting": account(run, length),
         "failures": dict(failures),
         # every placed pellet's cycle by stage, in placing order (the report's view)
         "breakdowns": [pel["breakdown_s"] for pel in report.get("pellets", [])
@@ -339,6 +303,12 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "sim_time_s": sim_all,
         "wall_time_s": sum(r["wall_s"] for r in runs),
         "failures": dict(failures.most_common()),
+        "accounting": {
+            "present": sum(r["accounting"]["present"] for r in runs),
+            "reported": sum(r["accounting"]["reported"] for r in runs),
+            "mismatches": [f"{r['mode']} seed {r['seed']}: {m}" for r in runs
+                           for m in r["accounting"]["mismatches"]],
+        },
         "trials": {
             "pick_yaw_err_deg": [e for r in runs for e in r["pick_yaw_err_deg"]],
             "yaw_true_vs_pred_deg": [[p["true_yaw_deg"], p["yaw_deg"]] for p in pairs

@@ -79,6 +79,12 @@ def format_markdown(result: dict[str, Any]) -> str:
         "|---|---|",
     ]
     lines += [f"| {k} | {v} |" for k, v in r["failures"].items()] or ["| none | 0 |"]
+    acc = r.get("accounting")
+    if acc:
+        lines += ["", "### Every pellet accounted for (the run reports against the truth)", "",
+                  f"{acc['present']} pellets present, {acc['reported']} report lines, "
+                  f"{len(acc['mismatches'])} disagreements" + (":" if acc["mismatches"] else ".")]
+        lines += [f"- {m}" for m in acc["mismatches"]]
     base = r.get("baselines") or {}
     if base:
         lines += ["", "### Baselines (same run)", ""]

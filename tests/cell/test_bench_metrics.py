@@ -7,7 +7,8 @@ from typing import Any
 
 import pytest
 
-from cell.bench.metrics import aggregate, at_target, placed_ids, run_metrics, score_detections
+from cell.bench.accounting import at_target, placed_ids
+from cell.bench.metrics import aggregate, run_metrics, score_detections
 
 LAYOUT = {"holes": {"bottom_z": 0.01}}
 

@@ -89,6 +89,29 @@ def test_a_pushed_pellet_moved_further_is_still_the_same_pellet(tracker: Cell) -
     assert tracker.observe([det(0.012, 0.0), det(0.08, 0.0)]) == [0, 1]
 
 
+def test_a_pellet_nudged_off_the_wall_is_still_the_same_pellet(tracker: Cell) -> None:
+    assert tracker.observe([det(0.0, 0.0), det(0.11, 0.11)]) == [0, 1]
+    # a nudge swept the one at the wall 8 cm towards the centre
+    assert tracker.observe([det(0.0, 0.0), det(0.055, 0.05)]) == [0, 1]
+    assert tracker.run.report()["totals"]["present"] == 2
+
+
+def test_a_lost_pellet_seen_again_is_back_in_play(tracker: Cell) -> None:
+    tracker.observe([det(0.0, 0.0), det(0.05, 0.05, "slant")])
+    tracker.observe([det(0.0, 0.0)])
+    tracker.observe([det(0.0, 0.0)])  # missed twice (lost in its cluster): failed
+    assert tracker.records[1].result == "failed"
+    assert tracker.observe([det(0.0, 0.0), det(0.052, 0.05, "slant")]) == [0, 1]
+    assert tracker.records[1].result == "pending" and tracker.records[1].detail == ""
+    tracker.on_event(event("pick.started", track=1, state="slant", case=1, pushes=0))
+    tracker.on_event(event("pick.done", track=1))
+    tracker.on_event(event("place.done", mode="bin"))
+    report = tracker.run.report()
+    assert report["totals"]["present"] == 2
+    assert [p["result"] for p in report["pellets"]] == ["pending", "placed"]
+    assert "lost" not in report["pellets"][1]
+
+
 def test_a_kept_look_is_no_second_sighting(tracker: Cell) -> None:
     tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     ids, _ = tracker.tracks.observe([det(0.0, 0.0), det(0.05, 0.05)], fresh=False)
