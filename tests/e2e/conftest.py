@@ -8,7 +8,7 @@ import socket
 import subprocess
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -37,6 +37,7 @@ class Cell:
     cell_id: str
     endpoint: str
     log: Path
+    helpers: list[subprocess.Popen[bytes]] = field(default_factory=list)  # workers beside it
 
     def key(self, suffix: str) -> str:
         return f"cell/{self.cell_id}/{suffix}"

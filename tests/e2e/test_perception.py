@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
 from cell.bus.client import request, request_json, wait_alive
@@ -24,6 +26,7 @@ from cell.config import load_config
 from cell.geometry import pose7, tcp_for_camera
 from sim.render import capture_pose
 from tests.e2e.conftest import ROOT, Cell, start_cell, stop_cell
+from tests.fuzz import LIVE_EXAMPLES, Tally, all_finite, bodies, rss_kib
 
 pytestmark = pytest.mark.e2e
 logger = logging.getLogger(__name__)
@@ -64,6 +67,7 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
     worker = subprocess.Popen(
         args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env
     )
+    sim.helpers.append(worker)
     try:
         if not wait_alive(sim.session, sim.key("alive/perception/0"), timeout=60):
             raise RuntimeError(f"perception worker never came up; log:\n{log.read_text()[-3000:]}")
@@ -222,3 +226,43 @@ def test_holes_answers(cell: Cell, shot: Shot) -> None:
     reply = ask(cell, "holes", shot.pixels, shot.attachment(top_z=0.04))
     assert "error" not in reply, reply
     assert isinstance(reply["holes"], list) and reply["timing_ms"] >= 0
+
+
+PERCEPTION_CODES = {"missing_header", "malformed", "missing_field", "invalid", "too_large",
+                    "out_of_range", "bad_frame", "no_calibration", "calibration_mismatch"}
+
+
+@pytest.fixture(scope="module")
+def tally(cell: Cell, shot: Shot) -> Iterator[Tally]:
+    for service in ("detect", "segment", "pose", "holes"):  # warm: what every service loads
+        ask(cell, service, shot.pixels, shot.attachment())
+    t = Tally(rss_kib(cell.helpers[0].pid))
+    yield t
+    print("\nperception fuzz:\n" + t.summary())
+
+
+@settings(max_examples=LIVE_EXAMPLES, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(service=st.sampled_from(["detect", "segment", "pose", "holes"]), data=st.data(),
+       pixels=st.booleans())
+def test_the_worker_answers_anything_and_serves_on(
+    cell: Cell, shot: Shot, tally: Tally, service: str, data: st.DataObject, pixels: bool
+) -> None:
+    valid = {**shot.header, "camera": shot.camera}
+    attachment = data.draw(st.none() | bodies(valid))
+    payload = shot.pixels if pixels else data.draw(st.binary(max_size=4096))
+    raw = request(cell.session, cell.key(f"perception/{service}"), payload or None, attachment,
+                  timeout=30)
+    body = tally.reply(f"perception/{service}", raw.payload, PERCEPTION_CODES)
+    if body.get("ok", True):
+        assert all_finite(body), body
+
+
+def test_after_the_fuzz_the_worker_is_whole(cell: Cell, shot: Shot, tally: Tally) -> None:
+    # (runs after the fuzz above: pytest keeps a module's order)
+    rss = rss_kib(cell.helpers[0].pid)
+    print(f"\nworker RSS before the fuzz {tally.rss_before >> 10} MiB, after {rss >> 10} MiB")
+    assert rss < 1.25 * tally.rss_before, (tally.rss_before, rss)
+    assert cell.helpers[0].poll() is None
+    good = ask(cell, "detect", shot.pixels, shot.attachment())
+    assert "error" not in good and good["pellets"], good

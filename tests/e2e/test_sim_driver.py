@@ -8,16 +8,20 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cell.bus.client import request, request_json
 from cell.bus.codec import decode_object, encode
 from cell.config import load_config
 from tests.e2e.conftest import ROOT, Cell, free_port
+from tests.fuzz import LIVE_EXAMPLES, Tally, all_finite, bodies, rss_kib
 
 pytestmark = pytest.mark.e2e
 
@@ -398,3 +402,60 @@ def test_a_second_driver_for_the_same_cell_refuses_to_start(sim_cell: Cell) -> N
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "already on the bus" in proc.stderr
     assert move(sim_cell, joints=HOME)["ok"]  # the first one serves on
+
+
+DRIVER_CODES = {"malformed", "unknown_field", "missing_field", "invalid", "out_of_range",
+                "too_large", "out_of_limits", "outside_workspace", "unreachable",
+                "self_collision", "estop", "busy"}
+FUZZED = {  # key: a valid body the fuzz mutates
+    "robot/move": {"pose": [0.0, 0.0, 0.3, *tool_down(0.0)], "speed": 0.8},
+    "robot/gripper": {"command": "open", "width": 0.04},
+    "sim/reset": {"seed": 1, "pellets": 4},
+    "sim/truth": {},
+    "camera/capture": {},
+}
+
+
+@pytest.fixture(scope="module")
+def tally(sim_cell: Cell) -> Iterator[Tally]:
+    # warm: a frame rendered, a move and a reset done
+    request(sim_cell.session, sim_cell.key("camera/capture"))
+    assert move(sim_cell, joints=HOME)["ok"] and reset(sim_cell, 1, 4)["ok"]
+    t = Tally(rss_kib(sim_cell.proc.pid))
+    yield t
+    print("\ndriver fuzz:\n" + t.summary())
+
+
+@settings(max_examples=LIVE_EXAMPLES, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(key=st.sampled_from(list(FUZZED)), data=st.data(),
+       attachment=st.none() | st.binary(max_size=64), estop=st.none() | bodies({"engaged": False}))
+def test_the_driver_answers_anything_and_serves_on(
+    sim_cell: Cell, tally: Tally, key: str, data: st.DataObject, attachment: bytes | None,
+    estop: bytes | None,
+) -> None:
+    payload = data.draw(bodies(FUZZED[key]))
+    if estop is not None:  # anything on the e-stop topic too
+        sim_cell.session.put(sim_cell.key("robot/estop"), estop)
+    raw = request(sim_cell.session, sim_cell.key(key), payload or None, attachment, timeout=60)
+    if key == "camera/capture" and raw.attachment is not None:  # a frame: pixels + header
+        header = decode_object(raw.attachment)
+        assert len(raw.payload) == header["width"] * header["height"] * 3
+        tally.codes[(key, "ok")] += 1
+        return
+    body = tally.reply(key, raw.payload, DRIVER_CODES)
+    if body.get("ok"):
+        assert all_finite(body), body
+
+
+def test_after_the_fuzz_the_driver_is_whole(sim_cell: Cell, tally: Tally) -> None:
+    # (runs after the fuzz above: pytest keeps a module's order)
+    rss = rss_kib(sim_cell.proc.pid)
+    print(f"\nsim RSS before the fuzz {tally.rss_before >> 10} MiB, after {rss >> 10} MiB")
+    assert rss < 1.25 * tally.rss_before, (tally.rss_before, rss)
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": False}))
+    StateLog(sim_cell.session, sim_cell.key("robot/state")).wait_for(
+        lambda s: any(x["mode"] != "estop" for x in s), timeout=10)
+    assert sim_cell.proc.poll() is None
+    assert move(sim_cell, joints=HOME)["ok"]
+    assert reset(sim_cell, 1, 4)["ok"]
