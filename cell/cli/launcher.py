@@ -49,11 +49,10 @@ class Child:
         out.close()
         logger.info("started %s (pid %d)", self.name, self.proc.pid)
 
-    def stop(self) -> None:
-        """SIGTERM, then kill after a grace period."""
-        if self.proc is None or self.proc.poll() is not None:
+    def wait(self) -> None:
+        """Wait for a process told to stop; kill it after the grace period."""
+        if self.proc is None:
             return
-        self.proc.terminate()
         try:
             self.proc.wait(timeout=STOP_GRACE_S)
         except subprocess.TimeoutExpired:
@@ -129,8 +128,13 @@ def main(
             from cell.bench.truth import save_truth  # ground truth is the bench's to read
 
             save_truth(session, cfg.cell.id, Path(truth))
-        for name in ("control", "perception", "sim"):
-            children[name].stop()
+        # all at once: the controller asks nothing of the others when it stops (it drops
+        # what is in flight and writes its report)
+        for child in children.values():
+            if child.proc is not None and child.proc.poll() is None:
+                child.proc.terminate()
+        for child in children.values():
+            child.wait()
     console.print(f"logs: {logs}")
     if report_path.exists():
         _summary(console, json.loads(report_path.read_text()), report_path)

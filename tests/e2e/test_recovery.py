@@ -301,6 +301,32 @@ def test_perception_killed_mid_run(tmp_path: Path, calibration: Path) -> None:
         assert perception_log.count("perception worker 0 ready") == 2, perception_log[-2000:]
 
 
+STOP_BOUND_S = 5.0  # a stop must not hang; the figure (~1 s) is in BENCHMARKS.md
+
+
+def test_sigterm_mid_run_stops_every_process_and_writes_the_report(
+    tmp_path: Path, calibration: Path
+) -> None:
+    """SIGTERM to `cell run` mid-pick: it stops its children, writes its report, exits."""
+    with cell_run(tmp_path, calibration, "recovery-term", ("events",)) as run:
+        picked = run.recorder.wait("events", event_kind("pick.done"), FIRST_EVENT_TIMEOUT_S)
+        assert picked is not None, f"no pick.done\n{run.log_tail()}"
+        children = cell_pids(run.proc.pid, run.cell_id)
+        assert len(children) >= 3, children  # sim, perception, control
+        t0 = time.monotonic()
+        run.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = run.proc.wait(timeout=STOP_BOUND_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"cell run still running {STOP_BOUND_S} s after SIGTERM\n{run.log_tail()}")
+        print(f"\ncell run stopped {time.monotonic() - t0:.2f} s after SIGTERM (exit {rc})")
+        assert rc != 0  # an interrupted run is no success
+        assert not [pid for pid in children if Path(f"/proc/{pid}").exists()
+                    and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()]
+        report = json.loads((tmp_path / "report.json").read_text())
+        assert report["totals"]["present"] >= 1 and report["pellets"], report["totals"]
+
+
 def test_estop_mid_move(tmp_path: Path, calibration: Path) -> None:
     """E-stop while the arm moves fast: halted tree, braked to rest, still; resumes after."""
     keys = ("events", "robot/state", "tree/snapshot")
