@@ -8,7 +8,7 @@ import py_trees
 from py_trees.blackboard import Client
 
 from cell.config import CellConfig
-from trees import board, changeover, look, pick, placement, plan
+from trees import board, changeover, look, pick, placement, plan, setdown
 from trees.calibrate import Calibrate
 from trees.common import Compute, Condition
 from trees.loop import EstopTolerant, UntilClear, WaitForPeers
@@ -100,6 +100,9 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             WaitForPeers("Peers", ["driver", "perception"], cfg.tree.timeout_s),
             _recover(cfg),
+            # a pellet still in hand (a cycle failed after its pick, a restarted controller)
+            # goes back into the pick area, not dropped by the next pick's open
+            setdown.create(cfg),
             # before a look and a pick: a full placement ends the job, with nothing in hand
             py_trees.composites.Selector("FullOrOn", memory=True, children=[
                 full,
@@ -120,7 +123,11 @@ def create_root(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             WaitForPeers("DriverUp", ["driver"], cfg.tree.timeout_s),
-            EstopTolerant(Gripper("OpenAtStart", "open")),
+            # open, unless something is held: the first cycle sets that down
+            py_trees.composites.Selector("OpenUnlessHolding", memory=True, children=[
+                setdown.KnowsHolding("HoldingAtStart", cfg.tree.timeout_s),
+                EstopTolerant(Gripper("OpenAtStart", "open")),
+            ]),
             EstopTolerant(Moves("Home", _home(cfg))),
             Calibrate("Calibrate"),
             UntilClear("UntilClear", create_cycle(cfg), cfg.tree.retries),

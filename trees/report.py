@@ -116,6 +116,12 @@ class RunReport:
             if rec.lost:  # seen again: back in play
                 rec.result, rec.detail, rec.lost = "pending", "", False
 
+    def _on_set_down(self, event: dict[str, Any]) -> None:
+        rec = self._get(event.get("track"))
+        if rec is not None:
+            rec.position = [*event["position"], rec.position[2]]
+        self.current, self.held = None, False
+
     def _on_lost(self, event: dict[str, Any]) -> None:
         rec = self._get(event.get("track"))
         if rec is not None and rec.result == "pending" and rec.id != self.current:

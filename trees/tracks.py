@@ -125,6 +125,12 @@ class Tracks:
         if not self.held and (t := self.get(self.current)):
             t.failed_picks += 1
 
+    def set_down(self, xy: tuple[float, float]) -> None:
+        """The pellet in hand was set down at `xy` in the pick area: in play there again."""
+        if self.held and (t := self.get(self.current)):
+            t.position, t.in_play, t.lost, t.missing = xy, True, False, 0
+        self.current, self.held = None, False
+
     def placed(self) -> None:
         """The current pellet was placed: it leaves play."""
         if t := self.get(self.current):

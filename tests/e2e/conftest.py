@@ -70,15 +70,31 @@ def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t") -> Cell:
     return Cell(proc, session, cell_id, endpoint, log)
 
 
+def start_peer(cell: Cell, tmp: Path, command: str, *args: str) -> subprocess.Popen[bytes]:
+    """Start `cell <command>` connected to the cell's bus (a worker or the controller beside it)."""
+    sets = [f"cell.id={json.dumps(cell.cell_id)}", "bus.listen=[]",
+            f"bus.connect=[{json.dumps(cell.endpoint)}]"]
+    argv = [sys.executable, "-m", "cell.cli", command, *[a for s in sets for a in ("--set", s)],
+            *args]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=(tmp / f"{command}.log").open("wb"),
+                            stderr=subprocess.STDOUT, env=env)
+    cell.helpers.append(proc)
+    return proc
+
+
 def stop_cell(cell: Cell) -> None:
-    """Stop the process (SIGTERM, then kill) and close the session."""
+    """Stop the process and its helpers (SIGTERM, then kill) and close the session."""
     cell.session.close()
-    cell.proc.terminate()
-    try:
-        cell.proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        cell.proc.kill()
-        cell.proc.wait(timeout=5)
+    for proc in (*cell.helpers, cell.proc):
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in (*cell.helpers, cell.proc):
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
 
 
 @pytest.fixture(scope="module")

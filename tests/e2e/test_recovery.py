@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -482,3 +483,60 @@ def test_monitor_whole_run(tmp_path: Path, calibration: Path) -> None:
     snapshots = [s.json() for s in by_key["tree/snapshot"]]
     assert snapshots[-1]["status"] == "SUCCESS"
     assert not any(s["halted"] for s in snapshots)
+
+
+def test_a_pellet_in_hand_at_start_is_set_down_not_dropped(
+    tmp_path: Path, calibration: Path
+) -> None:
+    """A controller that starts with a pellet in the gripper sets it down, then clears all."""
+    from cell.bus.client import request_json
+    from cell.vision.evaluate import true_yaw
+    from tests.e2e.conftest import start_cell, start_peer, stop_cell
+
+    cell = start_cell(tmp_path, "sim", f"sim.pellets={PELLETS}", f"sim.seed={SEED}",
+                      cell_id=f"setdown-{os.getpid()}")
+    try:
+        def ask(suffix: str, body: dict[str, Any]) -> dict[str, Any]:
+            reply = request_json(cell.session, cell.key(suffix), body, timeout=60)
+            assert reply.get("ok"), (suffix, body, reply)
+            return reply
+
+        # grip one pellet (a standing one at its top, a sleeping one across) and lift it
+        pellets = ask("sim/truth", {})["pellets"]
+        p = next(q for q in pellets if q["state"] in ("standing", "sleeping"))
+        x, y, _ = p["position"]
+        yaw = 0.0 if p["state"] == "standing" else true_yaw(p["quat"])
+        z = 0.027 if p["state"] == "standing" else 0.01
+        quat = [math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0]  # tool down, x at yaw
+        ask("robot/gripper", {"command": "open", "width": 0.04})
+        ask("robot/move", {"pose": [x, y, 0.1, *quat]})
+        ask("robot/move", {"pose": [x, y, z, *quat], "linear": True, "speed": 0.3})
+        assert ask("robot/gripper", {"command": "close"})["holding"]
+        ask("robot/move", {"pose": [x, y, 0.2, *quat], "linear": True})
+        assert [q["location"] for q in ask("sim/truth", {})["pellets"]].count("gripper") == 1
+
+        start_peer(cell, tmp_path, "perception",
+                   "--set", f"perception.calibration_path={json.dumps(str(calibration))}")
+        control = start_peer(
+            cell, tmp_path, "control",
+            "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
+            "--set", "placement.mode=bin",
+            "--report", str(tmp_path / "report.json"), "--events", str(tmp_path / "events.jsonl"))
+        try:
+            rc = control.wait(timeout=RUN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail("cell control still running\n"
+                        + (tmp_path / "control.log").read_text(errors="replace")[-3000:])
+        log = (tmp_path / "control.log").read_text(errors="replace")[-3000:]
+        assert rc == 0, log
+        events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+        kinds = [e["kind"] for e in events]
+        assert kinds.count("set_down") == 1, kinds
+        # set down before any pick, and never dropped: every pellet ends in the bin
+        assert kinds.index("set_down") < kinds.index("pick.started")
+        truth = ask("sim/truth", {})
+        assert [q["location"] for q in truth["pellets"]] == ["bin"] * PELLETS
+        report = json.loads((tmp_path / "report.json").read_text())
+        assert report["totals"]["placed"] == PELLETS, report["totals"]
+    finally:
+        stop_cell(cell)
