@@ -177,6 +177,9 @@ class SimSection(_Model):
     idle_clock: Literal["wall", "frozen"] = "wall"
     physics_hz: Annotated[int, Field(ge=120, le=2000)] = 240
     gui: bool = False
+    # the world snapshot the sim writes as it runs and a restarted sim comes back to
+    # (`sim/snapshot.py`); none: every start is a fresh seeded scene (`cell run` sets it)
+    state_path: str | None = None
 
 
 class WorkspaceBox(_Model):

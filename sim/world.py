@@ -65,10 +65,9 @@ class World:
         self.planned_states: list[str] = []
 
     # -- lifecycle -------------------------------------------------------------------------
-    def reset(self, seed: int | None = None, pellets: int | None = None) -> None:
-        """Rebuild the whole world and drop a seeded clutter of pellets into the pick area."""
-        self.seed = self.cfg.sim.seed if seed is None else seed
-        count = self.cfg.sim.pellets if pellets is None else pellets
+    def _rebuild(self, seed: int) -> None:
+        """An empty world: physics settings, the stations, the robot, the seed's lighting."""
+        self.seed = seed
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -79,8 +78,14 @@ class World:
         self.stations = build_stations(c, self.cfg)
         self.robot = self.robot_loader(c) if self.robot_loader else None
         self.lighting = sample_lighting(self.cfg.sim.lighting, self.seed)
-        rng = np.random.default_rng(self.seed)
         self.pellets = []
+
+    def reset(self, seed: int | None = None, pellets: int | None = None) -> None:
+        """Rebuild the whole world and drop a seeded clutter of pellets into the pick area."""
+        self._rebuild(self.cfg.sim.seed if seed is None else seed)
+        count = self.cfg.sim.pellets if pellets is None else pellets
+        c = self.client
+        rng = np.random.default_rng(self.seed)
         obstacles = [self.stations.bodies["tray"]] + ([self.robot.body] if self.robot else [])
         bodies, plans = spawn_pellets(c, self.cfg, rng, count, self._create_pellet, obstacles)
         self.pellets = [PelletInfo(b, pl.diameter, pl.length)
@@ -89,6 +94,23 @@ class World:
         self.settle(max_time=3.0)
         logger.info("reset seed=%d: %d pellets settled at t=%.2fs", self.seed, count,
                     self.sim_time)
+
+    def snapshot_pellets(self) -> list[dict[str, Any]]:
+        """Every pellet's pose and true size, in id order (for `sim.snapshot`)."""
+        out = []
+        for info in self.pellets:
+            pos, quat = self.pellet_pose(info.body)
+            out.append({"position": pos.tolist(), "quat": quat.tolist(),
+                        "diameter": info.diameter, "length": info.length})
+        return out
+
+    def restore(self, seed: int, sim_time: float, pellets: Sequence[dict[str, Any]]) -> None:
+        """Rebuild the world with its pellets where a snapshot had them (at rest), the clock on."""
+        self._rebuild(seed)
+        for rec in pellets:
+            self.add_pellet(rec["position"], rec["quat"], rec["diameter"], rec["length"])
+        self.sim_time = sim_time
+        logger.info("restored seed=%d: %d pellets at t=%.2fs", seed, len(pellets), sim_time)
 
     def close(self) -> None:
         """Disconnect from the physics server."""

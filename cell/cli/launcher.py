@@ -89,11 +89,16 @@ def main(
     logs.mkdir(parents=True, exist_ok=True)
     report_path = Path(report) if report else logs / "report.json"
     endpoint = cfg.bus.listen[0]
+    # the sim's world snapshot: a restarted sim comes back to this run's world (a new run
+    # starts from its seed, so an old file goes)
+    world = logs / "sim-world.json"
+    world.unlink(missing_ok=True)
     with open_session(cfg.bus, listen=True) as session:
         children = {
             "sim": Child(
                 "sim",
-                child_args("sim", config, sets, endpoint, cfg.bus.peer_listen),
+                child_args("sim", config, [*sets, f"sim.state_path={json.dumps(str(world))}"],
+                           endpoint, cfg.bus.peer_listen),
                 logs / "sim.log",
             ),
             "perception": Child(

@@ -9,6 +9,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,7 @@ from cell.config import CellConfig
 from drivers.bullet.kinematics import mount_transform
 from drivers.bullet.sim_kuka import SimKuka, load_kuka
 from drivers.motion import MotionError
+from sim import snapshot
 from sim.render import intrinsics
 from sim.truth import SIM_TRUTH
 from sim.world import World
@@ -31,6 +33,10 @@ logger = logging.getLogger(__name__)
 IDLE_STATE_PERIOD_S = 1.0
 MAX_CATCH_UP_S = 1.0  # idle: at most this much sim time is stepped at once to catch up
 POLL_EVERY_STEPS = 2
+# the world snapshot (sim.state_path) while the arm moves and while idle; and after
+# every action, reset and e-stop change
+SNAPSHOT_EVERY_S = 0.25
+IDLE_SNAPSHOT_EVERY_S = 1.0
 
 
 ACTIONS = (keys.ROBOT_MOVE, keys.ROBOT_GRIPPER)  # requests that start an action: one at a time
@@ -59,12 +65,22 @@ class SimPeer:
         self.cfg = cfg
         self.session = session
         self.world = World(cfg, robot_loader=partial(load_kuka, cfg=cfg))
-        self.world.reset()
         self.robot = SimKuka(self.world, cfg)
-        self.robot.on_reset()
+        self.frame_id = 0
+        self._snapshot_path = Path(cfg.sim.state_path) if cfg.sim.state_path else None
+        self._last_snapshot = 0.0
+        if self._snapshot_path is not None and self._snapshot_path.exists():
+            snap = snapshot.load(self._snapshot_path)  # SnapshotError names the file
+            self.world.restore(snap.seed, snap.sim_time, [q.model_dump() for q in snap.pellets])
+            self.robot.restore(snap.robot.model_dump())
+            self.frame_id = snap.frame_id
+            logger.warning("restored the world of %s (t=%.2f s, %d pellets)",
+                           self._snapshot_path, snap.sim_time, len(snap.pellets))
+        else:
+            self.world.reset()
+            self.robot.on_reset()
         cam = cfg.camera
         self.K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
-        self.frame_id = 0
         self._k = partial(keys.key, cfg.cell.id)
         self._pending: deque[tuple[str, zenoh.Query]] = deque()
         self._action: _Action | None = None
@@ -120,6 +136,7 @@ class SimPeer:
             now = time.monotonic()
             if now - self._last_state_wall >= self._idle_state_period:
                 self._publish_state()
+            self._save_snapshot(every=IDLE_SNAPSHOT_EVERY_S)
             time.sleep(0.001)
 
     def _keep_time(self) -> None:
@@ -188,6 +205,7 @@ class SimPeer:
             if done:
                 self._finish(action)
                 return
+        self._save_snapshot(every=SNAPSHOT_EVERY_S)
         rtf = self.cfg.sim.real_time_factor
         if rtf > 0:
             ahead = (self.world.sim_time - sim0) / rtf - (time.monotonic() - wall0)
@@ -198,6 +216,7 @@ class SimPeer:
         self._action = None
         self._idle_since = time.monotonic()
         self._publish_state()
+        self._save_snapshot()
         state = self.robot.state()
         if action.kind == "move":
             if self.robot.interrupted:
@@ -303,6 +322,7 @@ class SimPeer:
         self.robot.on_reset()
         self.frame_id = 0
         self._publish_state()
+        self._save_snapshot()
         self._reply(query, {"ok": True, "seed": req.seed, "pellets": len(self.world.pellets)})
 
     def _on_estop(self, payload: bytes) -> None:
@@ -322,8 +342,19 @@ class SimPeer:
             logger.info("e-stop released")
             self.robot.release_estop()
         self._publish_state()
+        self._save_snapshot()
 
     # -- helpers ---------------------------------------------------------------------------
+    def _save_snapshot(self, every: float = 0.0) -> None:
+        """Write the world snapshot (`sim.state_path`), at most once per `every` s of wall time."""
+        now = time.monotonic()
+        if self._snapshot_path is None or now - self._last_snapshot < every:
+            return
+        self._last_snapshot = now
+        snapshot.save(self._snapshot_path, snapshot.WorldSnapshot.model_validate({
+            "seed": self.world.seed, "sim_time": self.world.sim_time, "frame_id": self.frame_id,
+            "pellets": self.world.snapshot_pellets(), "robot": self.robot.snapshot()}))
+
     def _publish_state(self) -> None:
         self._steps_since_state = 0
         self._last_state_wall = time.monotonic()
@@ -366,7 +397,12 @@ def main(cfg: CellConfig, stop: threading.Event | None = None) -> int:
             logger.error("a driver for cell %r is already on the bus; not starting a second "
                          "(another cell.id, or stop the other one)", cfg.cell.id)
             return 2
-        peer = SimPeer(cfg, session)
+        try:
+            peer = SimPeer(cfg, session)
+        except snapshot.SnapshotError as exc:
+            logger.error("cannot come back to the saved world: %s (remove the file to start "
+                         "a fresh scene)", exc)
+            return 2
         try:
             peer.run(stop)
         finally:

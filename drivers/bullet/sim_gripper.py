@@ -65,6 +65,11 @@ class SimGripper:
         return np.array([s[0] for s in st]), np.array([s[1] for s in st])
 
     @property
+    def positions(self) -> list[float]:
+        """The two finger joints (m), measured."""
+        return [float(v) for v in self._joint_states()[0]]
+
+    @property
     def width(self) -> float:
         """Distance between the finger pads (m), measured."""
         return float(np.sum(self._joint_states()[0]))

@@ -105,6 +105,33 @@ class SimKuka(Robot):
         self._setpoints, self._index, self._log = None, 0, []
         self.estop, self.fault, self.motion_error = False, False, None
 
+    def snapshot(self) -> dict[str, Any]:
+        """Joints, fingers and the gripper's command (for `sim.snapshot`)."""
+        assert self.gripper is not None
+        g = self.gripper
+        return {"q": self._measured()[0].tolist(), "estop": self.estop,
+                "gripper": {"fingers": g.positions, "command": g.command, "force": g.force,
+                            "open_width": g.open_width}}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """After `world.restore()`: the arm and fingers where they were, the grip as it was."""
+        c = self.world.client
+        body = self.world.robot.body if self.world.robot is not None else None
+        if body is None:
+            raise MotionError("not_connected", "the world has no robot to restore")
+        links = robot_links(c, body)
+        for j, q in zip(links.arm, snap["q"], strict=True):
+            p.resetJointState(body, j, float(q), physicsClientId=c)
+        g = snap["gripper"]
+        for j, w in zip(links.fingers, g["fingers"], strict=True):
+            p.resetJointState(body, j, float(w), physicsClientId=c)
+        self.on_reset()
+        assert self.gripper is not None
+        # a close goes on squeezing what it held; an open holds its opening
+        self.gripper.command, self.gripper.force = g["command"], float(g["force"])
+        self.gripper.open_width = float(g["open_width"])
+        self.estop = bool(snap.get("estop", False))
+
     def _require(self) -> Kinematics:
         if self.kin is None or self.world.robot is None:
             raise MotionError("not_connected", "the robot driver is not connected")

@@ -328,6 +328,24 @@ def test_sigterm_mid_run_stops_every_process_and_writes_the_report(
         assert report["totals"]["present"] >= 1 and report["pellets"], report["totals"]
 
 
+def test_sim_killed_mid_run_comes_back_to_its_world(tmp_path: Path, calibration: Path) -> None:
+    """SIGKILL the sim after the first placement: restarted on its saved world, nothing lost."""
+    with cell_run(tmp_path, calibration, "recovery-sim", ("events",)) as run:
+        rec = run.recorder
+        placed = rec.wait("events", event_kind("place.done"), FIRST_EVENT_TIMEOUT_S)
+        assert placed is not None, f"no place.done\n{run.log_tail()}"
+        sims = [pid for pid, cmd in cell_pids(run.proc.pid, run.cell_id).items()
+                if " cell.cli sim " in cmd]
+        assert len(sims) == 1, sims
+        os.kill(sims[0], signal.SIGKILL)
+        report, truth = run.finish()
+        # the restarted sim has the placed pellet in the bin, not a fresh scene of five
+        check_all_in_bin(report, truth)
+        sim_log = (tmp_path / "logs" / "sim.log").read_text(errors="replace")
+        assert "restored the world of" in sim_log, sim_log[-2000:]
+        assert [e["kind"] for e in rec.events()].count("place.done") == PELLETS
+
+
 def test_estop_mid_move(tmp_path: Path, calibration: Path) -> None:
     """E-stop while the arm moves fast: halted tree, braked to rest, still; resumes after."""
     keys = ("events", "robot/state", "tree/snapshot")
