@@ -259,6 +259,9 @@ class CameraSection(_Model):
     # sim only, on the wall clock: the sim time a capture takes (exposure and read-out of a
     # 30 fps camera); the renderer's own time is the simulator's cost, not the cell's
     frame_time_s: Annotated[float, Field(ge=0, le=1)] = 0.033
+    # a capture that waited this long in the driver's queue is refused (`busy`), not
+    # rendered: its requester has given up (the controller waits 10 s for a frame)
+    max_wait_s: PosFloat = 10.0
 
 
 class BoardSection(_Model):

@@ -82,7 +82,7 @@ class SimPeer:
         cam = cfg.camera
         self.K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
         self._k = partial(keys.key, cfg.cell.id)
-        self._pending: deque[tuple[str, zenoh.Query]] = deque()
+        self._pending: deque[tuple[str, zenoh.Query, float]] = deque()  # + arrival (monotonic)
         self._action: _Action | None = None
         self._last_state_wall = 0.0
         self._idle_since: float | None = None  # wall time the idle clock has stepped up to
@@ -128,7 +128,11 @@ class SimPeer:
                 continue
             self._keep_time()
             if self._pending:
-                name, query = self._pending.popleft()
+                name, query, arrived = self._pending.popleft()
+                if name == keys.CAMERA_CAPTURE and self._stale(arrived):
+                    self._reply(query, error_reply("busy", "this capture waited longer than "
+                                                   "camera.max_wait_s for the camera; retry"))
+                    continue
                 self._dispatch(name, query)
                 if self._action is not None:
                     self._idle_since = None  # the action's own steps take over the clock
@@ -169,7 +173,7 @@ class SimPeer:
         for name, queryable in self._queryables.items():
             while (query := queryable.try_recv()) is not None:
                 if self._action is None and not (name in ACTIONS and self._action_pending()):
-                    self._pending.append((name, query))
+                    self._pending.append((name, query, time.monotonic()))
                 elif name in (keys.CAMERA_CAPTURE, SIM_TRUTH):
                     self._dispatch(name, query)  # answered between physics steps
                 else:
@@ -179,7 +183,11 @@ class SimPeer:
 
     def _action_pending(self) -> bool:
         """A move or gripper request waits to start: a second one is refused, not queued."""
-        return any(name in ACTIONS for name, _ in self._pending)
+        return any(name in ACTIONS for name, _, _ in self._pending)
+
+    def _stale(self, arrived: float) -> bool:
+        """A capture queued so long its requester has given up: not worth a render."""
+        return time.monotonic() - arrived > self.cfg.camera.max_wait_s
 
     def _dispatch(self, name: str, query: zenoh.Query) -> None:
         try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -459,3 +460,38 @@ def test_after_the_fuzz_the_driver_is_whole(sim_cell: Cell, tally: Tally) -> Non
     assert sim_cell.proc.poll() is None
     assert move(sim_cell, joints=HOME)["ok"]
     assert reset(sim_cell, 1, 4)["ok"]
+
+
+def test_captures_whose_requesters_gave_up_are_not_rendered(tmp_path: Any) -> None:
+    # 20 captures at once; the driver renders one at a time and refuses those that waited
+    # longer than camera.max_wait_s (0.2 s here): every request gets an answer, few frames
+    from tests.e2e.conftest import start_cell, stop_cell
+
+    cell = start_cell(tmp_path, "sim", "sim.pellets=1", "camera.max_wait_s=0.2",
+                      cell_id=f"cap-{os.getpid()}")
+    try:
+        frames: list[int] = []
+        sub = cell.session.declare_subscriber(cell.key("camera/image"),
+                                              lambda s: frames.append(len(s.payload)))
+        key = cell.key("camera/capture")
+        pending = [cell.session.get(key, timeout=30.0) for _ in range(20)]
+        rendered = refused = 0
+        for replies in pending:
+            got = list(replies)
+            assert len(got) == 1 and got[0].ok is not None, got
+            reply = got[0].ok
+            if reply.attachment is not None:
+                rendered += 1
+            else:
+                body = decode_object(reply.payload.to_bytes())
+                assert body["error"]["code"] == "busy", body
+                refused += 1
+        assert rendered >= 1 and refused >= 1, (rendered, refused)
+        # what was rendered is what was published (a little later): no frame for the refused
+        deadline = time.monotonic() + 10
+        while len(frames) < rendered and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(frames) == rendered, (frames, rendered)
+        sub.undeclare()
+    finally:
+        stop_cell(cell)
