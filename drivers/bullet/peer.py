@@ -7,6 +7,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -22,7 +23,7 @@ from cell.bus.session import open_session
 from cell.config import CellConfig
 from drivers.bullet.kinematics import mount_transform
 from drivers.bullet.sim_kuka import SimKuka, load_kuka
-from drivers.motion import MotionError
+from drivers.motion import MotionError, Samples
 from sim import snapshot
 from sim.render import intrinsics
 from sim.truth import SIM_TRUTH
@@ -44,12 +45,13 @@ ACTIONS = (keys.ROBOT_MOVE, keys.ROBOT_GRIPPER)  # requests that start an action
 
 @dataclass
 class _Action:
-    """A motion or gripper action in progress and the query waiting for its end."""
+    """A motion (being planned, or moving) or gripper action and the query waiting for its end."""
 
-    kind: str
+    kind: str  # "plan" (the motion's planning runs off the sim's thread), "move", "gripper"
     query: zenoh.Query
     record: bool = False
     started_sim: float = 0.0
+    plan: Future[tuple[Samples, float]] | None = None
 
 
 class SimPeer:
@@ -83,6 +85,8 @@ class SimPeer:
         self.K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
         self._k = partial(keys.key, cfg.cell.id)
         self._pending: deque[tuple[str, zenoh.Query, float]] = deque()  # + arrival (monotonic)
+        # motions are planned on this thread, so the e-stop is read while a long one plans
+        self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan")
         self._action: _Action | None = None
         self._last_state_wall = 0.0
         self._idle_since: float | None = None  # wall time the idle clock has stepped up to
@@ -123,6 +127,11 @@ class SimPeer:
         """Serve until `stop` is set."""
         while not stop.is_set():
             self._poll()
+            if self._action is not None and self._action.kind == "plan":
+                self._keep_time()  # the arm holds while its next motion is planned
+                self._start_planned(self._action)
+                time.sleep(0.0005)
+                continue
             if self._action is not None:
                 self._advance()
                 continue
@@ -162,6 +171,7 @@ class SimPeer:
 
     def close(self) -> None:
         """Undeclare everything and close the world."""
+        self._planner.shutdown(wait=True, cancel_futures=True)
         for q in self._queryables.values():
             q.undeclare()
         self._token.undeclare()
@@ -249,8 +259,27 @@ class SimPeer:
     # -- handlers --------------------------------------------------------------------------
     def _on_move(self, query: zenoh.Query) -> None:
         req = parse(MoveRequest, _payload(query))
-        self.robot.begin_move_path([req, *req.then])  # one target is a path of one
-        self._action = _Action("move", query, req.record, self.world.sim_time)
+        q0, width = self.robot.plan_start()  # refused here when moving or e-stopped
+        plan = self._planner.submit(self.robot.plan_path, [req, *req.then], q0, width)
+        self._action = _Action("plan", query, req.record, plan=plan)  # one target: a path of one
+
+    def _start_planned(self, action: _Action) -> None:
+        """A motion whose planning has finished starts (or its refusal is the reply)."""
+        assert action.plan is not None
+        if not action.plan.done():
+            return
+        self._action = None
+        try:
+            self.robot.start_plan(action.plan.result())
+        except MotionError as exc:
+            self._reply(action.query, error_reply(exc.code, exc.message))
+            return
+        except Exception as exc:  # a bug must not take the driver down; say what happened
+            logger.exception("planning a motion failed")
+            self._reply(action.query, error_reply("internal", f"{type(exc).__name__}: {exc}"))
+            return
+        self._idle_since = None  # the action's own steps take over the clock
+        self._action = _Action("move", action.query, action.record, self.world.sim_time)
 
     def _on_gripper(self, query: zenoh.Query) -> None:
         req = parse(GripperRequest, _payload(query))
@@ -342,6 +371,11 @@ class SimPeer:
         if msg.engaged:
             logger.warning("e-stop engaged%s", f": {msg.reason}" if msg.reason else "")
             self.robot.engage_estop(msg.reason or "")
+            if self._action is not None and self._action.kind == "plan":
+                # the arm has not moved: refused now, the plan's result is dropped
+                action, self._action = self._action, None
+                self._reply(action.query, error_reply("estop", "motion refused: e-stop engaged "
+                                                      "while it was being planned"))
             if self._action is not None and self._action.kind == "gripper":
                 self.robot.cancel_gripper()
                 action, self._action = self._action, None

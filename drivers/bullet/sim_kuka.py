@@ -70,6 +70,7 @@ class SimKuka(Robot):
         self.max_tracking_error = 0.0  # rad, of the current or last motion
         self.min_duration = 0.0  # s: the last motion at full speed (Ruckig's minimum time)
         self.gripper: SimGripper | None = None
+        self._plan_width: float | None = None  # the finger opening a plan off-thread checks
 
     # -- connection ----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -238,7 +239,8 @@ class SimKuka(Robot):
 
     def _check_collision(self, kin: Kinematics, q: np.ndarray, what: str) -> None:
         assert self.gripper is not None
-        hits = kin.self_collision(q, self.gripper.width)
+        width = self._plan_width if self._plan_width is not None else self.gripper.width
+        hits = kin.self_collision(q, width)
         if hits:
             raise MotionError("self_collision", f"{what} collides: {hits[0][0]} with {hits[0][1]}")
 
@@ -287,25 +289,49 @@ class SimKuka(Robot):
         be; then each next one starts while the one before slows down (`blend`). Only the
         overlaps are new samples: they are checked like any path. Returns the duration.
         """
-        kin = self._ready()
-        q0 = self._cmd[0]
-        total: Samples | None = None
-        fastest = 0.0
-        for step in steps:
-            start = q0 if total is None else total[1][-1]
-            if step.joints is not None:
-                seg, f = self._plan_joints(start, step.joints, step.speed)
-            else:
-                assert step.pose is not None
-                seg, f = self._plan_pose(start, step.pose, step.linear, step.speed, step.free_yaw,
-                                         step.near_home)
-            fastest += f
-            if total is None:
-                total = seg
-                continue
-            total = self._blended(kin, total, seg)
-        assert total is not None
-        return self._start(total, fastest)
+        self._ready()
+        return self.start_plan(self.plan_path(steps, *self.plan_start()))
+
+    def plan_start(self) -> tuple[np.ndarray, float]:
+        """Where a motion planned now starts (the commanded joints) and the finger opening.
+
+        Read on the sim's thread; `plan_path` then needs nothing of the sim's world.
+        """
+        self._ready()
+        assert self.gripper is not None
+        return self._cmd[0].copy(), self.gripper.width
+
+    def plan_path(self, steps: Sequence[MoveStep], q0: np.ndarray,
+                  width: float) -> tuple[Samples, float]:
+        """The validated samples of a motion from `q0` and its minimum duration; nothing starts.
+
+        It uses only the kinematic model's own physics client, so it may run off the sim's
+        thread (the sim steps and reads the e-stop meanwhile).
+        """
+        kin = self._require()
+        self._plan_width = width
+        try:
+            total: Samples | None = None
+            fastest = 0.0
+            for step in steps:
+                start = q0 if total is None else total[1][-1]
+                if step.joints is not None:
+                    seg, f = self._plan_joints(start, step.joints, step.speed)
+                else:
+                    assert step.pose is not None
+                    seg, f = self._plan_pose(start, step.pose, step.linear, step.speed,
+                                             step.free_yaw, step.near_home)
+                fastest += f
+                total = seg if total is None else self._blended(kin, total, seg)
+            assert total is not None
+            return total, fastest
+        finally:
+            self._plan_width = None
+
+    def start_plan(self, plan: tuple[Samples, float]) -> float:
+        """Start a planned motion (on the sim's thread); refused if one runs or the e-stop is on."""
+        self._ready()
+        return self._start(*plan)
 
     def _blended(self, kin: Kinematics, a: Samples, b: Samples) -> Samples:
         """a into b without a stop where the connection is clear, else b after a's stop.

@@ -271,6 +271,41 @@ def test_estop_brakes_and_blocks(sim_cell: Cell) -> None:
     assert move(sim_cell, joints=HOME)["ok"]
 
 
+@pytest.mark.parametrize("speed", [5e-5, 0.05])
+def test_the_estop_is_live_while_a_slow_move_is_planned(sim_cell: Cell, speed: float) -> None:
+    # 5e-5: a motion of hours, refused up front (out_of_range); 0.05: a 27 s straight line
+    # whose planning takes the driver ~0.5 s: the e-stop put right after it refuses it
+    # while it plans (or brakes it, had it started): either way the arm is at rest in 0.5 s
+    start = move(sim_cell, pose=[0.1, -0.2, 0.3, *tool_down(0.0)])
+    assert start["ok"], start
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": False}))
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    replies = sim_cell.session.get(
+        sim_cell.key("robot/move"),
+        payload=encode({"pose": [-0.1, 0.25, 0.25, *tool_down(1.0)], "linear": True,
+                        "speed": speed}), timeout=60.0)
+    t0 = time.monotonic()
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": True, "reason": "t"}))
+    body = json.loads(next(iter(replies)).ok.payload.to_bytes())
+    answered = time.monotonic() - t0
+    assert body["ok"] is False, body
+    # the e-stop may reach the driver before the move (refused as e-stopped) or after it
+    assert body["error"]["code"] in ({"out_of_range", "estop"} if speed < 1e-3 else {"estop"})
+    assert answered < 5.0, answered  # never waits for the plan of a long motion
+    states = log.wait_for(lambda ss: any(x["mode"] == "estop" for x in ss), timeout=10.0)
+    engaged = next(x for x in states if x["mode"] == "estop")
+    later = log.wait_for(lambda ss: ss[-1]["stamp"] >= engaged["stamp"] + 0.5, timeout=10.0)
+    log.close()
+    assert all(np.max(np.abs(x["qd"])) < 1e-2 for x in later
+               if x["stamp"] >= engaged["stamp"] + 0.5)
+    print(f"\nspeed {speed}: answered {answered:.3f} s after the e-stop: {body['error']['code']}")
+    sim_cell.session.put(sim_cell.key("robot/estop"), encode({"engaged": False}))
+    log = StateLog(sim_cell.session, sim_cell.key("robot/state"))
+    log.wait_for(lambda ss: any(x["mode"] != "estop" for x in ss), timeout=10.0)
+    log.close()
+    assert move(sim_cell, joints=HOME)["ok"]
+
+
 def test_the_idle_clock_keeps_wall_time(sim_cell: Cell) -> None:
     # between actions the sim steps in step with the wall clock, the arm at rest: what the
     # controller spends perceiving and planning is in the robot's time too
