@@ -109,12 +109,23 @@ def _check_fields(cal: Calibration, path: str | Path) -> None:
         value = getattr(cal, name)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise CalibrationError(f"{path}: {name} must be a positive integer")
-    K = np.asarray(cal.K, dtype=float).reshape(3, 3)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or abs(np.linalg.det(K)) < 1e-9:
+    if not is_camera_matrix(np.asarray(cal.K, dtype=float).reshape(3, 3)):
         raise CalibrationError(f"{path}: K is not a camera matrix (fx, fy > 0, K[2][2] = 1)")
-    R = np.asarray(cal.T_flange_camera, dtype=float).reshape(4, 4)[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+    if not is_rigid(np.asarray(cal.T_flange_camera, dtype=float).reshape(4, 4)):
         raise CalibrationError(f"{path}: T_flange_camera does not hold a rotation")
+
+
+def is_camera_matrix(K: np.ndarray) -> bool:
+    """A pinhole camera matrix: focal lengths > 0, K[2][2] = 1, invertible."""
+    return bool(K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1.0
+                and abs(np.linalg.det(K)) >= 1e-9)
+
+
+def is_rigid(T: np.ndarray) -> bool:
+    """A rigid transform: a rotation (orthonormal, det +1) and the last row 0 0 0 1."""
+    R = T[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0
+                and np.allclose(T[3], [0, 0, 0, 1]))
 
 
 def board_points(pattern: tuple[int, int], square: float) -> np.ndarray:

@@ -25,6 +25,8 @@ from cell.vision.calibration import (
     CalibrationError,
     calibration_path,
     default_state_dir,
+    is_camera_matrix,
+    is_rigid,
 )
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes
@@ -235,6 +237,11 @@ class PerceptionWorker:
                 np.all(np.isfinite(K)) and np.all(np.isfinite(T)) and np.all(np.isfinite(dist))
             ):
                 raise BusError("invalid", "camera: numbers must be finite")
+            if not is_camera_matrix(K):
+                raise BusError("invalid", "camera.K is not a camera matrix (fx, fy > 0, "
+                               "K[2][2] = 1, invertible)")
+            if not is_rigid(T):
+                raise BusError("invalid", "camera.T_world_camera is not a rigid transform")
             return CameraModel(K, dist, T)
         self._reload_calibration()
         if self.calibration is None:
@@ -246,7 +253,10 @@ class PerceptionWorker:
             self.calibration.check_fits(header.width, header.height)
         except CalibrationError as exc:
             raise BusError("calibration_mismatch", str(exc)) from exc
-        return self.calibration.camera(np.asarray(header.T_world_flange).reshape(4, 4))
+        T_world_flange = np.asarray(header.T_world_flange).reshape(4, 4)
+        if not is_rigid(T_world_flange):
+            raise BusError("invalid", "FrameHeader.T_world_flange is not a rigid transform")
+        return self.calibration.camera(T_world_flange)
 
     # -- services --------------------------------------------------------------------------
     def on_segment(self, frame: Frame) -> dict[str, Any]:

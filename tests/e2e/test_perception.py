@@ -188,6 +188,10 @@ BAD = {
                        "invalid"),
     "no calibration, no override": ("detect", "pixels", {"camera": None}, "no_calibration"),
     "camera not an object": ("segment", "pixels", {"camera": [1, 2]}, "invalid"),
+    "K all zeros (singular)": ("detect", "pixels", {"camera": {
+        "K": [0.0] * 9, "T_world_camera": list(np.eye(4).flat)}}, "invalid"),
+    "T_world_camera not rigid": ("detect", "pixels", {"camera": {
+        "K": [500.0, 0, 320, 0, 500, 240, 0, 0, 1], "T_world_camera": [2.0] * 16}}, "invalid"),
     "top_z not a number": ("holes", "pixels", {"top_z": "high"}, "invalid"),
     "regions not a list": ("pose", "pixels", {"regions": {"contour": []}}, "invalid"),
     # bounded cost: refused up front, the worker is not kept busy
