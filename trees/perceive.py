@@ -84,10 +84,14 @@ class Detect(BusAction):
 
 
 class Holes(BusAction):
-    """perception/holes of the last frame: /perception/holes."""
+    """perception/holes of the last frame: /perception/holes.
 
-    def __init__(self, name: str = "FindHoles") -> None:
+    `required`: finding none fails the stage (`no_holes`); else none is an answer too.
+    """
+
+    def __init__(self, name: str = "FindHoles", required: bool = True) -> None:
         super().__init__(name)
+        self.required = required
         self.bb = self.attach_blackboard_client(name=name)
         board.register(self.bb, reads=(board.FRAME, board.HEADER), writes=(board.HOLES,))
 
@@ -96,7 +100,7 @@ class Holes(BusAction):
 
     def on_reply(self, reply: Reply) -> Request | None:
         found: HolesReply = _parse(HolesReply, reply, keys.PERCEPTION_HOLES)
-        if not found.holes:
+        if not found.holes and self.required:
             raise Failure("no_holes", "no pipe openings found on the hole plate")
         board.HOLES.write(self.bb, found.holes)
         self.feedback_message = f"{len(found.holes)} holes"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -19,7 +20,7 @@ from tests.trees.conftest import Bus, FakeDriver, bb_get, last_error, make_tree,
 from trees import board, placement
 from trees.bus_action import Context
 from trees.motion import Gripper
-from trees.placement.hole import INSERT_SLOW, INSERT_SPEED
+from trees.placement.hole import INSERT_SLOW, INSERT_SPEED, plate_pipes
 
 CUSTOM = "tests.trees.custom_placement:create"
 
@@ -86,11 +87,17 @@ def test_a_malformed_custom_spec_is_refused_by_the_config(cfg: CellConfig, spec:
 
 
 @pytest.fixture()
-def holes_worker(bus: Bus, cfg: CellConfig) -> Iterator[list[list[float]]]:
-    """A perception/holes queryable answering two pipe openings of the hole plate."""
+def holes_worker(bus: Bus, cfg: CellConfig, request: pytest.FixtureRequest
+                 ) -> Iterator[list[list[float]]]:
+    """A perception/holes queryable answering two openings of the hole plate.
+
+    At x ± 0.03 of its centre (5 mm off two of the layout's pipes), or at the x offset
+    the test's parameter gives.
+    """
     plate = hole_plate(cfg)
     (hx, hy), top = plate.centre, plate.top_z
-    found = [[hx + 0.03, hy, top], [hx - 0.03, hy, top]]
+    dx = getattr(request, "param", 0.03)
+    found = [[hx + dx, hy, top], [hx - dx, hy, top]]
 
     def on_holes(query: zenoh.Query) -> None:
         holes = [{"pixel": [4, 3], "radius_px": 2.0, "position": p} for p in found]
@@ -179,13 +186,31 @@ def test_hole_placement_uses_each_hole_once(
     used = sorted(holes_worker)  # the lowest (x, y) first
     assert [e["hole"] for e in events if e["kind"] == "place.done"] == used
     assert bb_get("/place/holes_used") == used
-    # the worker sees no third opening: the close look checks the layout's other pipes
-    # (4 on the default plate), each once, before the plate counts as full
+    # the worker sees no third opening: the two it saw are where the layout has pipes,
+    # so the layout's next pipe is trusted though the close look sees nothing there
+    assert tick_until_done(tree) == Status.SUCCESS
+    third = [e["hole"] for e in events if e["kind"] == "place.done"][2]
+    free = [q for q in plate_pipes(ctx.cfg)
+            if all(math.dist(q[:2], u[:2]) > 0.01 for u in used)]
+    assert third == min(free, key=lambda q: (q[0], q[1]))
+    assert not [e for e in events if e["kind"] == "error"]
+
+
+@pytest.mark.parametrize("holes_worker", [0.05], indirect=True)
+def test_unseen_layout_pipes_of_a_plate_not_registered_are_each_tried_then_full(
+    driver: FakeDriver, holes_worker: list[list[float]], ctx: Context,
+    events: list[dict[str, Any]],
+) -> None:
+    # the two openings seen lie between the layout's pipes: nothing says the plate is
+    # where the layout has it, so a pipe only the layout knows must be seen up close
+    cfg = with_placement(ctx.cfg, mode="hole")
+    tree = make_tree(placement.create(cfg), ctx)
+    for _ in range(2):
+        assert tick_until_done(tree) == Status.SUCCESS
     assert tick_until_done(tree) == Status.FAILURE
     assert last_error("code") == "holes_full"
-    assert [e["code"] for e in events if e["kind"] == "error"] == ["no_holes", "no_holes",
-                                                                  "holes_full"]
-    assert driver.captures == 3 + 2  # the plate is known: two close looks
+    codes = [e["code"] for e in events if e["kind"] == "error"]
+    assert codes == ["no_holes"] * hole_plate(cfg).count + ["holes_full"]
 
 
 def test_openings_off_the_plate_are_ignored(cfg: CellConfig) -> None:
@@ -205,3 +230,16 @@ def test_a_custom_placement_runs_through(
     assert len(driver.moves) == 3
     assert driver.grips == [{"command": "open"}]
     assert events == [{"kind": "place.done", "mode": "lowered_into_bin"}]
+
+
+def test_openings_seen_where_the_layout_has_pipes_register_the_plate() -> None:
+    from cell.config import CellConfig
+    from trees.placement.hole import plate_pipes, registered
+
+    cfg = CellConfig()
+    pipes = plate_pipes(cfg)
+    assert registered(cfg, [[pipes[2][0] + 0.003, pipes[2][1] - 0.002, pipes[2][2]]])
+    # nothing seen, or openings only where the layout has none: no evidence of the plate
+    assert not registered(cfg, [])
+    far = [pipes[0][0] + 0.025, pipes[0][1] + 0.025, pipes[0][2]]  # between four pipes
+    assert not registered(cfg, [far])

@@ -94,14 +94,24 @@ class ChooseHole(Stage):
         return Status.SUCCESS
 
 
+def registered(cfg: CellConfig, seen: list[list[float]]) -> bool:
+    """Openings seen where the layout has pipes: the plate stands where the layout says."""
+    return any(math.hypot(p[0] - q[0], p[1] - q[1]) <= REFINE_GATE
+               for p in seen for q in plate_pipes(cfg))
+
+
 class RefineHole(Stage):
     """The close look's opening nearest the chosen one (within REFINE_GATE) is the target.
 
-    A guessed pipe that the close look does not confirm is marked used and fails with
-    `no_holes`, so that the next one is tried.
+    Not seen up close, a pipe of the wide view stands as the wide view saw it, and a pipe
+    of the layout (guessed: the wide view missed it) stands where the layout has it if
+    the wide view saw other openings where the layout has pipes: the plate is where the
+    layout says, and the hole detector, not the pipe, is what is missing (a harsh light
+    leaves it only a pipe's lit inner wall). With nothing to register the layout by, a
+    guessed pipe is marked used and fails with `no_holes`, so that the next one is tried.
     """
 
-    reads = (board.HOLES, HOLE_GUESSED)
+    reads = (board.HOLES, HOLE_GUESSED, PLATE)
     writes = (HOLE, HOLES_USED)
 
     def run(self) -> Status:
@@ -111,9 +121,10 @@ class RefineHole(Stage):
             return math.hypot(p[0] - chosen[0], p[1] - chosen[1])
 
         near = [h.position for h in board.HOLES.get(self.bb, []) if off(h.position) <= REFINE_GATE]
-        if near:  # else the wide view's opening stands
+        if near:
             HOLE.write(self.bb, min(near, key=off))
-        elif HOLE_GUESSED.get(self.bb, False):
+        elif HOLE_GUESSED.get(self.bb, False) and not registered(self.cfg,
+                                                                 PLATE.get(self.bb, [])):
             HOLES_USED.write(self.bb, [*HOLES_USED.get(self.bb, []), chosen])
             return self.fail("no_holes", f"no opening seen at the layout's pipe {chosen[:2]}")
         return Status.SUCCESS
@@ -168,7 +179,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         ChooseHole("ChooseHole", cfg),
         Moves("LookAtHole", t["close_look"], reads=(HOLE,)),
         Capture("CaptureHole", view="hole"),
-        Holes("FindHole"),
+        # seeing no opening up close is no failure: the wide view's one stands
+        Holes("FindHole", required=False),
         RefineHole("RefineHole", cfg),
     ])
     look_at_plate = py_trees.composites.Sequence("LookAtPlate", memory=True, children=[
