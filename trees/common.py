@@ -161,6 +161,23 @@ class Compute(Step):
         return status
 
 
+class StillHeld(Step):
+    """Before a placement lets go: the gripper still holds (else `dropped`: it fell on the way).
+
+    With no robot/state yet there is no evidence of a drop: it passes.
+    """
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name, reads=(board.ROBOT_STATE,))
+
+    def update(self) -> Status:
+        """Fail as `dropped` when the last state says the fingers hold nothing."""
+        state = board.ROBOT_STATE.get(self.bb, None)
+        if state is not None and not state.get("gripper", {}).get("holding", True):
+            return self.fail("dropped", "the pellet left the gripper on the way")
+        return Status.SUCCESS
+
+
 class Condition(py_trees.behaviour.Behaviour):
     """SUCCESS if `test(bb)` holds, else FAILURE (a branch choice, not an error)."""
 

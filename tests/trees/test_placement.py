@@ -243,3 +243,18 @@ def test_openings_seen_where_the_layout_has_pipes_register_the_plate() -> None:
     assert not registered(cfg, [])
     far = [pipes[0][0] + 0.025, pipes[0][1] + 0.025, pipes[0][2]]  # between four pipes
     assert not registered(cfg, [far])
+
+
+@pytest.mark.parametrize("mode", ["bin", "grid", "hole"])
+def test_a_pellet_that_fell_on_the_way_is_no_placement(
+    driver: FakeDriver, holes_worker: list[list[float]], ctx: Context,
+    events: list[dict[str, Any]], mode: str,
+) -> None:
+    # the last robot/state: the fingers closed on nothing (the pellet slipped out)
+    py_trees.blackboard.Blackboard.set(board.ROBOT_STATE.path, {
+        "gripper": {"width": 0.0, "holding": False}})
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode=mode)), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "dropped"
+    assert not [e for e in events if e["kind"] == "place.done"]
+    assert not [g for g in driver.grips if g["command"] == "open"]  # nothing let go

@@ -17,6 +17,7 @@ from trees.common import (
     Compute,
     Emit,
     Stage,
+    StillHeld,
     blended,
     down,
     release_width,
@@ -73,6 +74,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             NextSlot("NextSlot", cfg),
             Moves("IntoPocket", targets, reads=(SLOT,)),
+            StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             Moves("Up", up, reads=(SLOT,)),
             Compute("MarkFilled", mark, reads=(SLOT,), writes=(FILLED,)),

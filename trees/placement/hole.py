@@ -29,6 +29,7 @@ from trees.common import (
     Condition,
     Emit,
     Stage,
+    StillHeld,
     base_yaw,
     blended,
     down,
@@ -198,6 +199,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         RetryOnCode("UntilAHoleIsSeen", locate, code="no_holes",
                     attempts=hole_plate(cfg).count + 1),
         Moves("Insert", t["insert"], reads=(HOLE,)),
+        StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
         Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
         Moves("Up", t["up"], reads=(HOLE,)),
         Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED,)),
