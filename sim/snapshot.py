@@ -16,22 +16,15 @@ import os
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import ConfigDict, Field, ValidationError
 
-from cell.config import finite
-
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
-Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
+from cell.bus.messages import Message, Vec3, Vec4, Vec7
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+class _Model(Message):
+    """Unknown fields refused, numbers finite (the bus messages' rules), types strict."""
 
-    @field_validator("*", mode="after")
-    @classmethod
-    def _finite(cls, value: object) -> object:
-        return finite(value)
+    model_config = ConfigDict(strict=True)
 
 
 class PelletPose(_Model):

@@ -161,6 +161,12 @@ class Compute(Step):
         return status
 
 
+def holding(bb: Client) -> bool:
+    """The last robot/state says the gripper holds something."""
+    state = board.ROBOT_STATE.get(bb, None)
+    return bool(state and state.get("gripper", {}).get("holding"))
+
+
 class StillHeld(Step):
     """Before a placement lets go: the gripper still holds (else `dropped`: it fell on the way).
 
@@ -172,8 +178,7 @@ class StillHeld(Step):
 
     def update(self) -> Status:
         """Fail as `dropped` when the last state says the fingers hold nothing."""
-        state = board.ROBOT_STATE.get(self.bb, None)
-        if state is not None and not state.get("gripper", {}).get("holding", True):
+        if board.ROBOT_STATE.get(self.bb, None) is not None and not holding(self.bb):
             return self.fail("dropped", "the pellet left the gripper on the way")
         return Status.SUCCESS
 

@@ -32,6 +32,7 @@ from trees.common import (
     Emit,
     blended,
     down,
+    holding,
     pick_view,
     release_width,
 )
@@ -63,12 +64,6 @@ def free_spot(occupied: Sequence[Sequence[float]], half: float,
     score = clearance - 1e-6 * np.linalg.norm(pts, axis=1)
     best = pts[int(np.argmax(score))]
     return float(best[0]), float(best[1])
-
-
-def holding(bb: Client) -> bool:
-    """The last robot/state says the gripper holds something."""
-    state = board.ROBOT_STATE.get(bb, None)
-    return bool(state and state.get("gripper", {}).get("holding"))
 
 
 def set_down_height(cfg: CellConfig, bb: Client) -> float:

@@ -45,6 +45,20 @@ class Track:
     lost: bool = False  # left play unseen (it may be seen again)
 
 
+def _claim(ids: list[int], xy: Sequence[tuple[float, float]], tracks: Sequence[Track],
+           gate: float) -> list[Track]:
+    """Give the detections still without a track (id -1) the nearest of `tracks` within
+    `gate`; those tracks move there. Returns the tracks claimed."""
+    left = [i for i in range(len(xy)) if ids[i] < 0]
+    claimed = []
+    for a, b in match_gated([xy[i] for i in left], [t.position for t in tracks], gate):
+        t = tracks[b]
+        ids[left[a]] = t.id
+        t.position, t.missing = xy[left[a]], 0
+        claimed.append(t)
+    return claimed
+
+
 @dataclass
 class Tracks:
     """Every track of the run; `current` is the one being picked."""
@@ -67,23 +81,13 @@ class Tracks:
         live = [t for t in self.tracks if t.in_play]
         xy = [(p.position[0], p.position[1]) for p in pellets]
         ids = [-1] * len(pellets)
-        for i, j in match_gated(xy, [t.position for t in live], TRACK_GATE_M):
-            ids[i] = live[j].id
-            live[j].position, live[j].missing = xy[i], 0
-        left = [i for i in range(len(xy)) if ids[i] < 0]
+        _claim(ids, xy, live, TRACK_GATE_M)
         in_hand = self.current if self.held else None  # it is not on the table
         matched = set(ids)
-        unmatched = [t for t in live if t.id not in matched and t.id != in_hand]
-        for a, b in match_gated([xy[i] for i in left], [t.position for t in unmatched],
-                                TRACK_REGATE_M):
-            ids[left[a]] = unmatched[b].id
-            unmatched[b].position, unmatched[b].missing = xy[left[a]], 0
-        left = [i for i in range(len(xy)) if ids[i] < 0]
-        gone = [t for t in self.tracks if t.lost]
-        for a, b in match_gated([xy[i] for i in left], [t.position for t in gone], TRACK_GATE_M):
-            ids[left[a]] = gone[b].id
-            gone[b].position, gone[b].missing = xy[left[a]], 0
-            gone[b].in_play, gone[b].lost = True, False
+        _claim(ids, xy, [t for t in live if t.id not in matched and t.id != in_hand],
+               TRACK_REGATE_M)
+        for t in _claim(ids, xy, [t for t in self.tracks if t.lost], TRACK_GATE_M):
+            t.in_play, t.lost = True, False
         seen = set(ids)
         lost = []
         for t in live:

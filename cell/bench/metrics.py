@@ -101,7 +101,6 @@ def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None)
 
 def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
     """Everything one recorded run says: picks, placement, perception, timing, failures."""
-
     mode = run["mode"]
     records = run["records"]
     initial = (run.get("initial") or {}).get("pellets") or []

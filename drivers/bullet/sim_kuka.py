@@ -289,7 +289,6 @@ class SimKuka(Robot):
         be; then each next one starts while the one before slows down (`blend`). Only the
         overlaps are new samples: they are checked like any path. Returns the duration.
         """
-        self._ready()
         return self.start_plan(self.plan_path(steps, *self.plan_start()))
 
     def plan_start(self) -> tuple[np.ndarray, float]:
