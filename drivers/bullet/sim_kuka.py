@@ -381,28 +381,78 @@ class SimKuka(Robot):
         free_yaw: bool,
         near_home: bool = False,
     ) -> tuple[Samples, float]:
-        """Samples of a checked TCP move from q0 (free yaw: the nearest reachable turn)."""
+        """Samples of a checked TCP move from q0 (free yaw: the quickest reachable turn)."""
+        check_speed(speed)
         if not free_yaw:
             return self._plan_pose_exact(q0, _parse_pose(pose), linear, speed, near_home)
-        T = _parse_pose(pose)
-        now = self._require().fk(q0)
-        spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
+        turns = self._turns(q0, _parse_pose(pose))
         last: MotionError | None = None
-        # the current yaw first (a pure translation needs no wrist turn), then 30° steps away
-        steps = sorted(range(-5, 7), key=lambda k: (abs(k), -k))
-        for off in (spin + math.radians(30 * k) for k in steps):
-            c, s_ = math.cos(off), math.sin(off)
-            Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            Tc = T.copy()
-            Tc[:3, :3] = T[:3, :3] @ Rz
-            try:
-                return self._plan_pose_exact(q0, Tc, linear, speed, near_home)
-            except MotionError as exc:
-                if exc.code in ("invalid", "estop", "outside_workspace"):
-                    raise
-                last = exc
+        if not linear:
+            # Every turn has its own joint goal, and the nearest turn is not always the
+            # quickest: its goal can be a far configuration (the elbow flipped, A1 swung
+            # round) that a turn 30 degrees on reaches without. Fastest first, by Ruckig.
+            goals: list[tuple[float, np.ndarray]] = []
+            for T in turns:
+                try:
+                    q = self._joint_goal(q0, T, near_home)
+                except MotionError as exc:
+                    if exc.code in ("invalid", "estop", "outside_workspace"):
+                        raise
+                    last = exc
+                    continue
+                goals.append((plan_joint_move(q0, q, self.limits).duration, q))
+            for _, q in sorted(goals, key=lambda g: g[0]):
+                try:
+                    return self._plan_joints(q0, q, speed)
+                except MotionError as exc:
+                    if exc.code in ("invalid", "estop", "outside_workspace"):
+                        raise
+                    last = exc
+        else:
+            for T in turns:
+                try:
+                    return self._plan_pose_exact(q0, T, linear, speed, near_home)
+                except MotionError as exc:
+                    if exc.code in ("invalid", "estop", "outside_workspace"):
+                        raise
+                    last = exc
         assert last is not None
         raise last
+
+    def _turns(self, q0: np.ndarray, T: np.ndarray) -> list[np.ndarray]:
+        """The target turned about the tool axis: the current yaw, then 30 degree steps away."""
+        now = self._require().fk(q0)
+        spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
+        out = []
+        for k in sorted(range(-5, 7), key=lambda k: (abs(k), -k)):
+            c, s_ = math.cos(spin + math.radians(30 * k)), math.sin(spin + math.radians(30 * k))
+            Tc = T.copy()
+            Tc[:3, :3] = T[:3, :3] @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            out.append(Tc)
+        return out
+
+    def _joint_goal(self, q0: np.ndarray, T: np.ndarray, near_home: bool = False) -> np.ndarray:
+        """The joints a joint move to the TCP pose T ends at (nearest q0, or home)."""
+        kin = self._require()
+        self._check_workspace(T, "target")
+        seeds = [self.cfg.robot.home]
+        # the solution nearest the current joints, or (near_home) nearest home: then the
+        # arm is in the configuration it has wherever it came from
+        seed = np.asarray(self.cfg.robot.home) if near_home else q0
+        elbow = math.copysign(1.0, self.cfg.robot.home[3])
+        try:  # keep A6 off its singularity, so later straight-line moves can follow, and
+            # the elbow bent the way it is at home: a flipped elbow reaches the same pose,
+            # but the joint move back to home from it swings the arm up over the cell
+            return kin.ik(
+                T,
+                seed,
+                extra_seeds=seeds,
+                accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
+                and q[3] * elbow > 0
+                and not kin.self_collision(q),
+            )
+        except MotionError:
+            return kin.ik(T, seed, accept=lambda q: not kin.self_collision(q), extra_seeds=seeds)
 
     def _plan_pose_exact(
         self, q0: np.ndarray, T: np.ndarray, linear: bool, speed: float, near_home: bool = False
@@ -411,25 +461,7 @@ class SimKuka(Robot):
         check_speed(speed)
         self._check_workspace(T, "target")
         if not linear:
-            seeds = [self.cfg.robot.home]
-            # the solution nearest the current joints, or (near_home) nearest home: then
-            # the arm is in the configuration it has wherever it came from
-            seed = np.asarray(self.cfg.robot.home) if near_home else q0
-            elbow = math.copysign(1.0, self.cfg.robot.home[3])
-            try:  # keep A6 off its singularity, so later straight-line moves can follow, and
-                # the elbow bent the way it is at home: a flipped elbow reaches the same pose,
-                # but the joint move back to home from it swings the arm up over the cell
-                q = kin.ik(
-                    T,
-                    seed,
-                    extra_seeds=seeds,
-                    accept=lambda q: abs(q[5]) > WRIST_CLEARANCE
-                    and q[3] * elbow > 0
-                    and not kin.self_collision(q),
-                )
-            except MotionError:
-                q = kin.ik(T, seed, accept=lambda q: not kin.self_collision(q), extra_seeds=seeds)
-            return self._plan_joints(q0, q, speed)
+            return self._plan_joints(q0, self._joint_goal(q0, T, near_home), speed)
         T0 = kin.fk(q0)
         traj, poses = plan_linear_move(
             T0, T, q0, kin.refine, self.limits, self.linear_limits, speed, self.world.dt

@@ -10,11 +10,12 @@ import pytest
 
 from cell.bus.messages import MoveStep
 from cell.config import CellConfig
+from cell.geometry import tool_down
 from drivers.bullet.kuka_model import capture_pose
 from drivers.bullet.sim_kuka import SimKuka
 from drivers.errors import MotionError
 from drivers.motion import JointLimits, finite_differences, limit_ratio
-from drivers.transforms import matrix_to_pose
+from drivers.transforms import matrix_to_pose, pose_to_matrix
 from sim.world import World
 
 TOL = 1 + 1e-6
@@ -239,3 +240,27 @@ def test_near_home_reaches_a_pose_in_the_same_configuration_from_anywhere(
         ends.append(np.array(robot.state()["q"]))
         assert np.linalg.norm(robot.tcp_pose()[:3, 3] - pose[:3]) < 1e-3
     np.testing.assert_allclose(ends[0], ends[1], atol=2e-2)
+
+
+def test_a_free_yaw_joint_move_takes_the_quickest_turn(robot: SimKuka, cfg: CellConfig) -> None:
+    """The turn nearest the current yaw can need a far configuration (A4 flipped: a 2.5 s
+    swing up over the cell) where a turn 30 degrees on needs none: the quickest is taken."""
+    _go(robot, tool_down(0.0, 0.0, 0.16, 0.0), linear=False)  # a pellet lifted off the tray
+    q0, width = robot.plan_start()
+    target = pose_to_matrix(tool_down(0.005, -0.36, 0.115, math.atan2(-0.36, 0.555)))  # a pipe
+    spin = math.atan2(*(target[:3, :3].T @ robot.tcp_pose()[:3, :3])[[1, 0], 0])
+    c, s = math.cos(spin), math.sin(spin)
+    at_current_yaw = target.copy()  # the same pose with no wrist turn
+    at_current_yaw[:3, :3] = target[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+    def plan(pose: np.ndarray, free_yaw: bool) -> tuple[float, np.ndarray]:
+        step = MoveStep(pose=matrix_to_pose(pose).tolist(), free_yaw=free_yaw)
+        (t, q, _, _), _ = robot.plan_path([step], q0, width)
+        return float(t[-1]), q[-1]
+
+    nearest, _ = plan(at_current_yaw, free_yaw=False)
+    quickest, q1 = plan(target, free_yaw=True)
+    assert nearest > 2.0, nearest  # the case this test is about: the near turn swings
+    assert quickest < 0.5 * nearest, (quickest, nearest)
+    assert np.max(np.abs(q1[:6] - q0[:6])) < 1.0, np.round(q1 - q0, 2)
+    assert q1[3] * cfg.robot.home[3] > 0  # the elbow bent as at home
