@@ -8,7 +8,7 @@ from pydantic import ValidationError
 
 from cell.bus import keys
 from cell.bus.codec import decode_object, encode
-from cell.bus.messages import Detections, HolesReply
+from cell.bus.messages import Detections, HolesReply, SeatReply
 from trees import board
 from trees.bus_action import BusAction, Failure, Reply, Request
 
@@ -104,4 +104,34 @@ class Holes(BusAction):
             raise Failure("no_holes", "no pipe openings found on the hole plate")
         board.HOLES.write(self.bb, found.holes)
         self.feedback_message = f"{len(found.holes)} holes"
+        return None
+
+
+class Seat(BusAction):
+    """perception/seat: the last frame against one taken from the same pose before.
+
+    Fails `not_seated` when the pellet let go at `pipe` did not go in (it lies over the
+    rim), so that the cell never reports a jammed insertion placed.
+    """
+
+    def __init__(self, name: str, before: board.Key[bytes], before_header: board.Key[Any],
+                 pipe: board.Key[list[float]]) -> None:
+        super().__init__(name)
+        self.before, self.before_header, self.pipe = before, before_header, pipe
+        self.bb = self.attach_blackboard_client(name=name)
+        board.register(self.bb, reads=(board.FRAME, board.HEADER, before, before_header, pipe))
+
+    def first_request(self) -> Request:
+        header = {**board.HEADER.read(self.bb), "pipe": list(self.pipe.read(self.bb)[:2]),
+                  "reference": self.before_header.read(self.bb)}
+        payload = board.FRAME.read(self.bb) + self.before.read(self.bb)
+        return Request(keys.PERCEPTION_SEAT, payload, encode(header), PERCEPTION_TIMEOUT_S)
+
+    def on_reply(self, reply: Reply) -> Request | None:
+        found: SeatReply = _parse(SeatReply, reply, keys.PERCEPTION_SEAT)
+        self.feedback_message = f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark)"
+        if not found.seated:
+            raise Failure("not_seated", f"the pellet let go at {self.pipe.read(self.bb)[:2]} "
+                          f"did not go in: {found.dark_mm2:.0f} mm² of the plate around the "
+                          "pipe turned black")
         return None

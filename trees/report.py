@@ -165,7 +165,10 @@ class RunReport:
         code = str(event.get("code", "error"))
         self.errors[code] = self.errors.get(code, 0) + 1
         rec = self._get(self.current)
-        if rec is not None and not self.held and code != "estop":
+        if rec is not None and code == "not_seated":  # let go, but jammed: out of play
+            rec.result, rec.detail = "failed", f"not seated: {event.get('message', '')}"
+            self.current, self.held = None, False
+        elif rec is not None and not self.held and code != "estop":
             rec.detail = f"last failed pick: {code}: {event.get('message', '')}"
 
     def _on_clear(self, event: dict[str, Any]) -> None:

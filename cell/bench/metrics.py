@@ -161,6 +161,9 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
             open_attempt = None
         if mode == "hole" and kind == "place.done":
             insertions.append(int(seated(held_ids[-1] if held_ids else None)))
+        elif mode == "hole" and kind == "error" and ev.get("stage") == "SeatCheck":
+            # let go and judged not seated: the truth says whether it went in
+            insertions.append(int(seated(held_ids[-1] if held_ids else None)))
         elif mode == "hole" and kind == "error" and str(ev.get("stage", "")).startswith(
                 ("Insert", "Release")):
             insertions.append(0)

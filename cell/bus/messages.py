@@ -212,6 +212,15 @@ class HolesReply(Message):
     timing_ms: float = 0.0
 
 
+class SeatReply(Message):
+    """`perception/seat` reply."""
+
+    model_config = ConfigDict(extra="allow")
+    seated: bool
+    dark_mm2: float
+    timing_ms: float = 0.0
+
+
 def _tool_down_quat(yaw: float) -> list[float]:
     """[qx, qy, qz, qw] of the tool pointing down, its x axis at `yaw` about +z."""
     return [math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0]

@@ -29,7 +29,7 @@ from cell.vision.calibration import (
     is_rigid,
 )
 from cell.vision.camera import CameraModel
-from cell.vision.holes import detect_holes
+from cell.vision.holes import detect_holes, seat_check
 from cell.vision.learned import ModelError, OrientationModel
 from cell.vision.overlay import draw, to_png
 from cell.vision.pipeline import FrameResult, pose_regions, segment_frame
@@ -43,6 +43,7 @@ SERVICES = (
     keys.PERCEPTION_POSE,
     keys.PERCEPTION_DETECT,
     keys.PERCEPTION_HOLES,
+    keys.PERCEPTION_SEAT,
 )
 PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "data" / "orientation.npz"
 
@@ -60,10 +61,12 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
         return None
 
 
-EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z")
+EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z", "pipe", "reference")
 MAX_REGIONS = 64  # regions a request may send for reuse
 MAX_CONTOUR_POINTS = 4000  # points of one such contour (a pellet's has a few hundred)
 MAX_PLANE_Z = 0.5  # m: the highest surface pellets may lie on (the pedestal is 0.10)
+MAX_REACH = 5.0  # m: a point asked about (a pipe) lies within this of the world origin
+SEAT_POSE_TOL = (0.002, math.radians(0.5))  # m, rad: the two frames of a seat check agree
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -89,6 +92,14 @@ def _check_extra(extra: dict[str, Any]) -> None:
             raise BusError("invalid", f"{name}: expected a finite number (m)")
         if not 0.0 <= value <= MAX_PLANE_Z:
             raise BusError("out_of_range", f"{name}: {value} m; expected 0..{MAX_PLANE_Z} m")
+    pipe = extra.get("pipe", [0.0, 0.0])
+    if not (isinstance(pipe, list) and len(pipe) in (2, 3) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            and abs(v) <= MAX_REACH for v in pipe)):
+        raise BusError("invalid", f"pipe: expected [x, y] or [x, y, z], finite, within "
+                       f"{MAX_REACH} m")
+    if "reference" in extra and not isinstance(extra["reference"], dict):
+        raise BusError("invalid", "reference: expected the FrameHeader of the frame before")
 
 
 class Frame:
@@ -101,6 +112,7 @@ class Frame:
         self.header = header
         self.cam = cam
         self.extra = extra
+        self.before: np.ndarray | None = None  # perception/seat: the frame before
 
 
 class PerceptionWorker:
@@ -127,6 +139,7 @@ class PerceptionWorker:
             keys.PERCEPTION_POSE: self.on_pose,
             keys.PERCEPTION_DETECT: self.on_detect,
             keys.PERCEPTION_HOLES: self.on_holes,
+            keys.PERCEPTION_SEAT: self.on_seat,
         }
 
     def _reload_calibration(self) -> None:
@@ -170,7 +183,7 @@ class PerceptionWorker:
     def _serve(self, service: str, query: zenoh.Query) -> None:
         """Answer one query; every query gets exactly one JSON reply, errors included."""
         try:
-            frame = self.decode(query)
+            frame = self.decode(query, frames=2 if service == keys.PERCEPTION_SEAT else 1)
             body = encode(self._handlers[service](frame))
         except BusError as exc:
             body = encode(exc.reply())
@@ -185,8 +198,12 @@ class PerceptionWorker:
             self._after_reply.pop(0)()
 
     # -- decoding --------------------------------------------------------------------------
-    def decode(self, query: zenoh.Query) -> Frame:
-        """Pixels + FrameHeader attachment → Frame, or BusError naming what is wrong."""
+    def decode(self, query: zenoh.Query, frames: int = 1) -> Frame:
+        """Pixels + FrameHeader attachment → Frame, or BusError naming what is wrong.
+
+        `frames` = 2 (perception/seat): the payload is two frames of the header's size, the
+        one the header is of, then the one before (`Frame.before`).
+        """
         if query.attachment is None:
             raise BusError(
                 "missing_header", "a frame request needs the FrameHeader JSON as attachment"
@@ -204,21 +221,26 @@ class PerceptionWorker:
         data = query.payload.to_bytes() if query.payload is not None else b""
         if not data:
             raise BusError("bad_frame", "empty payload: a frame request carries rgb8 pixels")
-        expected = header.width * header.height * 3
+        size = header.width * header.height * 3
+        expected = frames * size
         if len(data) != expected:
             raise BusError(
                 "bad_frame",
-                f"payload has {len(data)} bytes; {header.width}x{header.height} rgb8 "
-                f"needs {expected}",
+                f"payload has {len(data)} bytes; {frames} {header.width}x{header.height} "
+                f"rgb8 frame(s) need {expected}",
             )
-        rgb = np.frombuffer(data, np.uint8).reshape(header.height, header.width, 3)
+        pixels = np.frombuffer(data, np.uint8).reshape(frames, header.height, header.width, 3)
+        rgb = pixels[0]
         cam = self._camera(header, extra)
         plane_z = float(extra.get("plane_z", 0.0))
         if plane_z:  # pellets stand on a surface at plane_z (a pedestal): shift the camera
             T = cam.T_world_camera.copy()
             T[2, 3] -= plane_z
             cam = CameraModel(cam.K, cam.dist, T)
-        return Frame(rgb, header, cam, extra)
+        out = Frame(rgb, header, cam, extra)
+        if frames == 2:
+            out.before = pixels[1]
+        return out
 
     def _camera(self, header: FrameHeader, extra: dict[str, Any]) -> CameraModel:
         override = extra.get("camera")
@@ -320,6 +342,35 @@ class PerceptionWorker:
             "holes": [h.to_json() for h in holes],
             "timing_ms": round(ms, 3),
         }
+
+    def on_seat(self, frame: Frame) -> dict[str, Any]:
+        """Whether the pellet let go into the pipe at `pipe` is seated: the frame against the
+        one before it (`reference`, taken from the same pose before the insertion)."""
+        t0 = time.perf_counter()
+        if "pipe" not in frame.extra or "reference" not in frame.extra:
+            raise BusError("missing_field", "perception/seat needs pipe [x, y] and reference "
+                           "(the FrameHeader of the frame before) beside the FrameHeader")
+        try:
+            ref = FrameHeader.model_validate(frame.extra["reference"], strict=True)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) or "reference"
+            raise BusError("invalid", f"reference.{loc}: {err['msg']}") from exc
+        if (ref.width, ref.height) != (frame.header.width, frame.header.height):
+            raise BusError("invalid", "reference: the frame before has another size")
+        a = np.asarray(ref.T_world_flange, float).reshape(4, 4)
+        b = np.asarray(frame.header.T_world_flange, float).reshape(4, 4)
+        turn = math.acos(max(-1.0, min(1.0, (float(np.trace(a[:3, :3].T @ b[:3, :3])) - 1) / 2)))
+        if float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > SEAT_POSE_TOL[0] or turn > SEAT_POSE_TOL[1]:
+            raise BusError("invalid", "reference: the frame before was taken from another pose "
+                           "(a seat check compares one view)")
+        plate = hole_plate(self.cfg)
+        assert frame.before is not None
+        x, y = (float(v) for v in frame.extra["pipe"][:2])
+        seat = seat_check(frame.before, frame.rgb, frame.cam, (x, y), plate.thickness,
+                          plate.outer_diameter)
+        return {"frame_id": frame.header.frame_id, **seat.to_json(),
+                "timing_ms": round((time.perf_counter() - t0) * 1000, 3)}
 
     def _result_from_regions(self, frame: Frame) -> FrameResult:
         import cv2

@@ -13,10 +13,19 @@ from py_trees.common import Status
 from pydantic import ValidationError
 
 from cell.bus import keys
-from cell.bus.codec import JSON, encode
+from cell.bus.codec import JSON, decode_object, encode
 from cell.config import CellConfig
 from cell.stations import hole_plate
-from tests.trees.conftest import Bus, FakeDriver, bb_get, last_error, make_tree, tick_until_done
+from tests.trees.conftest import (
+    FRAME_H,
+    FRAME_W,
+    Bus,
+    FakeDriver,
+    bb_get,
+    last_error,
+    make_tree,
+    tick_until_done,
+)
 from trees import board, placement
 from trees.bus_action import Context
 from trees.motion import Gripper
@@ -87,12 +96,32 @@ def test_a_malformed_custom_spec_is_refused_by_the_config(cfg: CellConfig, spec:
 
 
 @pytest.fixture()
-def holes_worker(bus: Bus, cfg: CellConfig, request: pytest.FixtureRequest
-                 ) -> Iterator[list[list[float]]]:
+def seat(bus: Bus, cfg: CellConfig) -> Iterator[dict[str, Any]]:
+    """A perception/seat queryable answering `seated` as the test sets it; the requests."""
+    state: dict[str, Any] = {"seated": True, "asked": []}
+
+    def on_seat(query: zenoh.Query) -> None:
+        header = decode_object(query.attachment.to_bytes()) if query.attachment else {}
+        size = len(query.payload.to_bytes()) if query.payload is not None else 0
+        state["asked"].append({"pipe": header.get("pipe"), "reference": header.get("reference"),
+                               "bytes": size})
+        dark = 0.0 if state["seated"] else 800.0
+        body = {"frame_id": 0, "seated": state["seated"], "dark_mm2": dark}
+        query.reply(query.key_expr, encode(body), encoding=JSON)
+        query.drop()
+
+    q = bus.driver.declare_queryable(keys.key(cfg.cell.id, keys.PERCEPTION_SEAT), on_seat)
+    yield state
+    q.undeclare()
+
+
+@pytest.fixture()
+def holes_worker(bus: Bus, cfg: CellConfig, request: pytest.FixtureRequest,
+                 seat: dict[str, Any]) -> Iterator[list[list[float]]]:
     """A perception/holes queryable answering two openings of the hole plate.
 
     At x ± 0.03 of its centre (5 mm off two of the layout's pipes), or at the x offset
-    the test's parameter gives.
+    the test's parameter gives. Beside it, perception/seat (`seat`): seated.
     """
     plate = hole_plate(cfg)
     (hx, hy), top = plate.centre, plate.top_z
@@ -174,9 +203,10 @@ def test_hole_placement_uses_each_hole_once(
     tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
     for _ in range(2):
         assert tick_until_done(tree) == Status.SUCCESS
-    assert driver.captures == 3  # the plate once, then a close look at the chosen pipe each time
+    # the plate once, then a close look at the chosen pipe before each insertion and after
+    assert driver.captures == 5
     # each insertion is one motion: over the pipe, fast to just above it, slowly in
-    inserts = [m for m in driver.moves if m.get("then")]
+    inserts = [m for m in driver.moves if m.get("then") and not m.get("linear")]
     assert len(inserts) == 2
     for m in inserts:
         fast, slow = m["then"]
@@ -194,6 +224,26 @@ def test_hole_placement_uses_each_hole_once(
             if all(math.dist(q[:2], u[:2]) > 0.01 for u in used)]
     assert third == min(free, key=lambda q: (q[0], q[1]))
     assert not [e for e in events if e["kind"] == "error"]
+
+
+def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
+    driver: FakeDriver, holes_worker: list[list[float]], seat: dict[str, Any], ctx: Context,
+    events: list[dict[str, Any]],
+) -> None:
+    seat["seated"] = False
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "not_seated"
+    assert not [e for e in events if e["kind"] == "place.done"]
+    assert driver.grips[-1]["command"] == "open"  # it was let go: nothing to set down
+    chosen = min(holes_worker)
+    assert bb_get("/place/holes_used") == [chosen]  # the jammed pipe is not tried again
+    # the close look's frame went with the frame after, from the same view
+    (asked,) = seat["asked"]
+    assert asked["pipe"] == chosen[:2] and asked["reference"] is not None
+    assert asked["bytes"] == 2 * FRAME_W * FRAME_H * 3
+    up = driver.moves[-1]  # straight up out of the pipe, then the close look again
+    assert up["linear"] and up["then"][-1]["pose"] == driver.moves[-3]["pose"]
 
 
 @pytest.mark.parametrize("holes_worker", [0.05], indirect=True)

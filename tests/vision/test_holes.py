@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 
 from cell.config import CellConfig, load_config
+from cell.geometry import camera_down
+from cell.stations import hole_plate
 from cell.vision.camera import CameraModel
-from cell.vision.holes import detect_holes
+from cell.vision.holes import detect_holes, seat_check
 from sim.render import look_at
 from sim.world import World
+from trees.placement.hole import REFINE_DROP
 
 
 @pytest.fixture(scope="module")
@@ -45,3 +48,46 @@ def test_holes_found_within_a_millimetre(one_row: tuple[World, CellConfig], seed
     assert max(errors) < 1000 * holes["inner_diameter"] / 4, errors
     assert float(np.mean(errors)) < 1.0, errors
     assert all(abs(h.position[2] - top_z) < 1e-9 for h in found)
+
+
+def _jammed_quat_and_centre(pipe: list[float], incl_deg: float, azimuth: float,
+                            length: float) -> tuple[list[float], list[float]]:
+    """A pellet leaning out over a pipe's rim at `incl_deg` from the plate, toward `azimuth`."""
+    from scipy.spatial.transform import Rotation
+
+    tilt = math.radians(90 - incl_deg)
+    ax = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+    quat = Rotation.from_rotvec(tilt * np.array([-ax[1], ax[0], 0.0])).as_quat()
+    centre = (np.asarray(pipe) + ax * math.sin(tilt) * length * 0.3
+              + [0, 0, math.cos(tilt) * length * 0.2 + 0.004])
+    return quat.tolist(), centre.tolist()
+
+
+@pytest.mark.parametrize("seed", [0, 5, 8])
+def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed: int) -> None:
+    """The same close view before and after: seated stays seated whatever the light (its
+    shadow is no pellet), and a pellet that tipped over the rim (45 and 60 degrees, as the
+    jammed insertions of the soak lay) is not seated."""
+    cfg = load_config()
+    plate = hole_plate(cfg)
+    x, y, top = plate.openings[5]
+    L = cfg.pellet.length
+    T = np.asarray(camera_down(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))
+    verdicts = {}
+    with World(cfg) as world:
+        for case in ("seated", 45, 60):
+            world.reset(seed, 0)
+            frame = world.render_debug(T)
+            if case == "seated":
+                world.add_pellet([x, y, plate.thickness + L / 2 + 0.0005], [0, 0, 0, 1])
+            else:
+                quat, centre = _jammed_quat_and_centre([x, y, top], float(case), 1.1 * seed, L)
+                world.add_pellet(centre, quat)
+            world.settle(3.0)
+            z = world.pellet_pose(world.pellets[0].body)[0][2]
+            assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
+            seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
+                              (x, y), plate.thickness, plate.outer_diameter)
+            verdicts[case] = seat
+    assert verdicts["seated"].seated, verdicts
+    assert not verdicts[45].seated and not verdicts[60].seated, verdicts

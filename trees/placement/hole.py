@@ -4,7 +4,11 @@ Openings found outside the plate's footprint (the station layout) are ignored. T
 does not move, so its wide view is taken once, at the first insertion, and remembered.
 Before each insertion the camera looks straight down at the chosen pipe from closer:
 the opening found there (the nearest within REFINE_GATE) is where the pellet goes, so
-the perspective of the wide view does not bias the insertion.
+the perspective of the wide view does not bias the insertion. After letting go, the arm
+goes straight up and back to that close look: the frame then against the frame before
+(perception/seat) tells whether the pellet went in. One that tipped over the rim or fell
+beside the pipe fails the stage `not_seated`: the pipe counts as taken, the pellet is
+reported failed, never placed.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ from trees.common import (
 )
 from trees.loop import RetryOnCode
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Holes
+from trees.perceive import Capture, Holes, Seat
+from trees.plan import tracks_of
 
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
 INSERT_SPEED = 0.5  # the last 2 cm: slow at the pipe (jerk-limited: about 0.05 m/s at most)
@@ -65,6 +70,9 @@ HOLE: board.Key[list[float]] = board.Key("/place/hole")  # the opening [x, y, z]
 HOLE_GUESSED: board.Key[bool] = board.Key("/place/hole_guessed")  # from the layout, not seen
 HOLES_USED: board.Key[list[list[float]]] = board.Key("/place/holes_used")  # filled openings
 PLATE: board.Key[list[list[float]]] = board.Key("/place/plate_holes")  # the wide view's, on it
+LOOKED: board.Key[list[float]] = board.Key("/place/hole_looked")  # the close look's centre
+BEFORE: board.Key[bytes] = board.Key("/place/hole_before")  # the close look's frame
+BEFORE_HEADER: board.Key[dict[str, Any]] = board.Key("/place/hole_before_header")  # its header
 
 
 def _unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
@@ -140,6 +148,20 @@ def _remember_plate(cfg: CellConfig) -> Callable[[Client], str | None]:
     return fn
 
 
+def _remember_close_look(bb: Client) -> str | None:
+    """The close look's frame, kept to tell after the insertion whether the pellet went in."""
+    LOOKED.write(bb, HOLE.read(bb))
+    BEFORE.write(bb, board.FRAME.read(bb))
+    BEFORE_HEADER.write(bb, board.HEADER.read(bb))
+    return None
+
+
+def _out_of_play(bb: Client) -> str | None:
+    """A pellet let go over a pipe is out of the pick area for good, seated or not."""
+    tracks_of(bb).placed()
+    return None
+
+
 def _mark_used(bb: Client) -> str | None:
     HOLES_USED.write(bb, [*HOLES_USED.get(bb, []), HOLE.read(bb)])
     return None
@@ -161,13 +183,16 @@ def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any
             down(x, y, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
         )
 
-    def up(bb: Client) -> list[dict[str, Any]]:
-        x, y, _ = HOLE.read(bb)
-        return [down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True)]
-
     def close_look(bb: Client) -> list[dict[str, Any]]:
         x, y, _ = HOLE.read(bb)
         return [view(view_tcp(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))]
+
+    def up(bb: Client) -> list[dict[str, Any]]:
+        # straight up out of the pipe, then the close look again: the seat check's view
+        x, y, _ = HOLE.read(bb)
+        lx, ly, _ = LOOKED.read(bb)
+        return blended(down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True),
+                       view(view_tcp(cfg, lx, ly, cfg.camera.capture_height - REFINE_DROP)))
 
     return {"look": lambda bb: [view(view_tcp(cfg, hx, hy))], "close_look": close_look,
             "insert": insert, "up": up}
@@ -180,6 +205,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         ChooseHole("ChooseHole", cfg),
         Moves("LookAtHole", t["close_look"], reads=(HOLE,)),
         Capture("CaptureHole", view="hole"),
+        Compute("RememberCloseLook", _remember_close_look,
+                reads=(HOLE, board.FRAME, board.HEADER), writes=(LOOKED, BEFORE, BEFORE_HEADER)),
         # seeing no opening up close is no failure: the wide view's one stands
         Holes("FindHole", required=False),
         RefineHole("RefineHole", cfg),
@@ -201,8 +228,12 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Moves("Insert", t["insert"], reads=(HOLE,)),
         StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
         Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
-        Moves("Up", t["up"], reads=(HOLE,)),
+        # the pipe is taken and the pellet out of play, whether it went in or jammed
         Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED,)),
+        Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
+        Moves("Up", t["up"], reads=(HOLE, LOOKED)),
+        Capture("CaptureSeat", view="seat"),
+        Seat("SeatCheck", BEFORE, BEFORE_HEADER, HOLE),  # else `not_seated`: never reported placed
         Emit("PlacedEvent", "place.done", lambda bb: {"mode": "hole", "hole": HOLE.read(bb)},
              reads=(HOLE,)),
     ])
