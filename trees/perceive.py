@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import ValidationError
@@ -110,28 +111,38 @@ class Holes(BusAction):
 class Seat(BusAction):
     """perception/seat: the last frame against one taken from the same pose before.
 
-    Fails `not_seated` when the pellet let go at `pipe` did not go in (it lies over the
-    rim), so that the cell never reports a jammed insertion placed.
+    Fails `not_seated` when the pellet let go at `at()` (a pipe, a pocket of `station`) did
+    not go in (it lies over the rim or beside), so that the cell never reports it placed.
+    `filled()`: the places already filled (their pellets are no change to look for).
+    `chain`: the frame looked at becomes the next check's frame before, seated or not.
     """
 
-    def __init__(self, name: str, before: board.Key[bytes], before_header: board.Key[Any],
-                 pipe: board.Key[list[float]]) -> None:
+    def __init__(self, name: str, station: str, before: board.Key[bytes],
+                 before_header: board.Key[Any], at: Callable[[Any], list[float]],
+                 filled: Callable[[Any], list[list[float]]], reads: tuple[Any, ...],
+                 chain: bool = False) -> None:
         super().__init__(name)
-        self.before, self.before_header, self.pipe = before, before_header, pipe
+        self.station, self.before, self.before_header = station, before, before_header
+        self.at, self.filled, self.chain = at, filled, chain
         self.bb = self.attach_blackboard_client(name=name)
-        board.register(self.bb, reads=(board.FRAME, board.HEADER, before, before_header, pipe))
+        board.register(self.bb, reads=(board.FRAME, board.HEADER, before, before_header, *reads),
+                       writes=(before, before_header) if chain else ())
 
     def first_request(self) -> Request:
-        header = {**board.HEADER.read(self.bb), "pipe": list(self.pipe.read(self.bb)[:2]),
+        header = {**board.HEADER.read(self.bb), "at": list(self.at(self.bb)[:2]),
+                  "station": self.station, "filled": [list(f[:2]) for f in self.filled(self.bb)],
                   "reference": self.before_header.read(self.bb)}
         payload = board.FRAME.read(self.bb) + self.before.read(self.bb)
         return Request(keys.PERCEPTION_SEAT, payload, encode(header), PERCEPTION_TIMEOUT_S)
 
     def on_reply(self, reply: Reply) -> Request | None:
         found: SeatReply = _parse(SeatReply, reply, keys.PERCEPTION_SEAT)
+        if self.chain:
+            self.before.write(self.bb, board.FRAME.read(self.bb))
+            self.before_header.write(self.bb, board.HEADER.read(self.bb))
         self.feedback_message = f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark)"
         if not found.seated:
-            raise Failure("not_seated", f"the pellet let go at {self.pipe.read(self.bb)[:2]} "
-                          f"did not go in: {found.dark_mm2:.0f} mm² of the plate around the "
-                          "pipe turned black")
+            raise Failure("not_seated", f"the pellet let go at {self.at(self.bb)[:2]} did not "
+                          f"go in: {found.dark_mm2:.0f} mm² around the {self.station} place "
+                          "turned black")
         return None

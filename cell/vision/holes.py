@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -92,16 +93,16 @@ def _dedupe(holes: list[Hole], gap: float) -> list[Hole]:
 
 
 SEAT_DARK_RATIO = 0.27  # this much darker than before: the black pellet, not a shadow (>= 0.3)
-SEAT_RADIUS = 0.075  # m around the pipe: where a pellet that did not go in comes to lie
+SEAT_RADIUS = 0.075  # m around the place: where a pellet that did not go in comes to lie
 SEAT_MAX_DARK_MM2 = 25.0  # more plate turned black than this is a pellet (one lies on ~800)
 SEAT_GRID = 0.001  # m between the plate points looked at
 
 
 @dataclass
 class Seat:
-    """A seat check: how much of the plate around a pipe turned pellet-black."""
+    """A seat check: how much of the surface around a pipe or pocket turned pellet-black."""
 
-    dark_mm2: float  # plate area (outside the pipe) darker than SEAT_DARK_RATIO of before
+    dark_mm2: float  # area (outside pipes, pockets) darker than SEAT_DARK_RATIO of before
     seated: bool
 
     def to_json(self) -> dict[str, object]:
@@ -111,31 +112,51 @@ class Seat:
 
 def seat_check(
     before: np.ndarray, after: np.ndarray, cam: CameraModel, centre: tuple[float, float],
-    floor_z: float, outer_diameter: float,
+    floor_z: float, keep_out: float, height: float, radius: float,
+    filled: Sequence[Sequence[float]] = (),
 ) -> Seat:
-    """Whether a pellet let go into a pipe went in, from one view before and one after.
+    """Whether a pellet let go into a pipe or a pocket went in, from one view before and one after.
 
-    Both frames are taken from the same pose. A seated pellet stands inside the pipe: the
-    plate around it is as it was, or in its shadow, which keeps at least 30 % of the light
+    Both frames are taken from the same pose. A seated pellet stands inside its pipe or
+    pocket (the surface within `keep_out` of `centre` is not looked at, nor what a
+    pellet of `radius` standing there up to `height` over the surface hides from the
+    camera; the same for the `filled` ones): the surface
+    around it is as it was, or in its shadow, which keeps at least 30 % of the light
     (`lighting.shadow_strength` at most 0.7). One that did not go in tips over the rim or
-    falls beside the pipe and lies on the plate: where it lies, the plate turned black (the
-    pellet's albedo is a quarter of the dark plate's, a twentieth of the pipe's). Measured
-    on rendered plates (12 lights, 2 pipes each): a seated pellet darkens 0 mm² of plate,
-    one leaning over the rim at 45-60 degrees at least 53, one lying beside the pipe 183.
+    falls beside it and lies on the surface (at `floor_z`): where it lies, the surface
+    turned black (the pellet's albedo is a quarter of the dark hole plate's, a twentieth
+    of a pipe's). Measured on rendered hole plates (12 lights, 2 pipes each): a seated
+    pellet darkens 0 mm², one leaning over the rim at 45-60 degrees at least 53, one lying
+    beside the pipe 183.
     """
-    r_in = outer_diameter / 2 + 0.001
     axis = np.arange(-SEAT_RADIUS, SEAT_RADIUS + 1e-9, SEAT_GRID)
     gx, gy = np.meshgrid(axis, axis)
-    r = np.hypot(gx, gy).ravel()
-    keep = (r > r_in) & (r <= SEAT_RADIUS)
-    x, y = centre[0] + gx.ravel()[keep], centre[1] + gy.ravel()[keep]
+    x, y = centre[0] + gx.ravel(), centre[1] + gy.ravel()
+    keep = np.hypot(gx, gy).ravel() <= SEAT_RADIUS
+    # the ray to each surface point, from the surface up to `height`: a standing pellet
+    # hides the points whose ray passes it (A: on the surface, B: at the pellet's top)
+    c = cam.center
+    lift = height / (c[2] - floor_z)
+    bx, by = x + (c[0] - x) * lift, y + (c[1] - y) * lift
+    for cx, cy in [centre, *((float(f[0]), float(f[1])) for f in filled)]:
+        keep &= (np.hypot(x - cx, y - cy) > keep_out) & (
+            _segment_distance(x, y, bx, by, cx, cy) > radius)
+    x, y = x[keep], y[keep]
     uv = np.round(cam.project(np.column_stack([x, y, np.full_like(x, floor_z)]))).astype(int)
     h, w = after.shape[:2]
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     if inside.mean() < 0.5:
-        return Seat(0.0, False)  # the pipe is not in view: nothing says it is seated
+        return Seat(0.0, False)  # the place is not in view: nothing says it is seated
     u, v = uv[inside, 0], uv[inside, 1]
     g0 = to_gray(before)[v, u]
     g1 = to_gray(after)[v, u]
     dark = float(np.count_nonzero(g1 < SEAT_DARK_RATIO * g0 - 2)) * (SEAT_GRID * 1000) ** 2
     return Seat(dark, dark <= SEAT_MAX_DARK_MM2)
+
+
+def _segment_distance(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray,
+                      px: float, py: float) -> np.ndarray:
+    """Distance from (px, py) to each segment A-B (arrays of end points)."""
+    dx, dy = bx - ax, by - ay
+    t = np.clip(((px - ax) * dx + (py - ay) * dy) / np.maximum(dx * dx + dy * dy, 1e-18), 0, 1)
+    return np.hypot(ax + t * dx - px, ay + t * dy - py)

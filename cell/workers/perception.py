@@ -19,7 +19,7 @@ from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
 from cell.bus.messages import FrameHeader
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.stations import hole_plate
+from cell.stations import grid_tray, hole_plate
 from cell.vision.calibration import (
     Calibration,
     CalibrationError,
@@ -61,12 +61,15 @@ def load_model(cfg: CellConfig) -> OrientationModel | None:
         return None
 
 
-EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z", "pipe", "reference")
+EXTRA_FIELDS = ("camera", "regions", "save_overlay", "top_z", "plane_z", "at", "station",
+                "filled", "reference")
 MAX_REGIONS = 64  # regions a request may send for reuse
 MAX_CONTOUR_POINTS = 4000  # points of one such contour (a pellet's has a few hundred)
 MAX_PLANE_Z = 0.5  # m: the highest surface pellets may lie on (the pedestal is 0.10)
 MAX_REACH = 5.0  # m: a point asked about (a pipe) lies within this of the world origin
 SEAT_POSE_TOL = (0.002, math.radians(0.5))  # m, rad: the two frames of a seat check agree
+MAX_FILLED = 64  # places a seat check keeps out beside its own
+SEAT_MARGIN = 0.002  # m around a standing pellet that a seat check keeps out (size spread)
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -92,12 +95,19 @@ def _check_extra(extra: dict[str, Any]) -> None:
             raise BusError("invalid", f"{name}: expected a finite number (m)")
         if not 0.0 <= value <= MAX_PLANE_Z:
             raise BusError("out_of_range", f"{name}: {value} m; expected 0..{MAX_PLANE_Z} m")
-    pipe = extra.get("pipe", [0.0, 0.0])
-    if not (isinstance(pipe, list) and len(pipe) in (2, 3) and all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            and abs(v) <= MAX_REACH for v in pipe)):
-        raise BusError("invalid", f"pipe: expected [x, y] or [x, y, z], finite, within "
-                       f"{MAX_REACH} m")
+    points = [("at", extra["at"])] if "at" in extra else []
+    filled = extra.get("filled", [])
+    if not isinstance(filled, list) or len(filled) > MAX_FILLED:
+        raise BusError("invalid", f"filled: expected a list of at most {MAX_FILLED} [x, y]")
+    points += [(f"filled.{i}", f) for i, f in enumerate(filled)]
+    for name, point in points:
+        if not (isinstance(point, list) and len(point) in (2, 3) and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                and abs(v) <= MAX_REACH for v in point)):
+            raise BusError("invalid", f"{name}: expected [x, y] or [x, y, z], finite, within "
+                           f"{MAX_REACH} m")
+    if extra.get("station", "hole") not in ("hole", "grid"):
+        raise BusError("invalid", "station: expected \"hole\" or \"grid\"")
     if "reference" in extra and not isinstance(extra["reference"], dict):
         raise BusError("invalid", "reference: expected the FrameHeader of the frame before")
 
@@ -344,11 +354,11 @@ class PerceptionWorker:
         }
 
     def on_seat(self, frame: Frame) -> dict[str, Any]:
-        """Whether the pellet let go into the pipe at `pipe` is seated: the frame against the
-        one before it (`reference`, taken from the same pose before the insertion)."""
+        """Whether the pellet let go at `at` (a pipe or a grid pocket) is seated: the frame
+        against the one before it (`reference`, taken from the same pose)."""
         t0 = time.perf_counter()
-        if "pipe" not in frame.extra or "reference" not in frame.extra:
-            raise BusError("missing_field", "perception/seat needs pipe [x, y] and reference "
+        if "at" not in frame.extra or "reference" not in frame.extra:
+            raise BusError("missing_field", "perception/seat needs at [x, y] and reference "
                            "(the FrameHeader of the frame before) beside the FrameHeader")
         try:
             ref = FrameHeader.model_validate(frame.extra["reference"], strict=True)
@@ -364,11 +374,17 @@ class PerceptionWorker:
         if float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > SEAT_POSE_TOL[0] or turn > SEAT_POSE_TOL[1]:
             raise BusError("invalid", "reference: the frame before was taken from another pose "
                            "(a seat check compares one view)")
-        plate = hole_plate(self.cfg)
+        if frame.extra.get("station", "hole") == "grid":
+            tray = grid_tray(self.cfg)
+            floor_z, keep_out = tray.base + tray.pocket_depth, tray.slot_size / 2 + 0.001
+        else:
+            plate = hole_plate(self.cfg)
+            floor_z, keep_out = plate.thickness, plate.outer_diameter / 2 + 0.001
         assert frame.before is not None
-        x, y = (float(v) for v in frame.extra["pipe"][:2])
-        seat = seat_check(frame.before, frame.rgb, frame.cam, (x, y), plate.thickness,
-                          plate.outer_diameter)
+        x, y = (float(v) for v in frame.extra["at"][:2])
+        seat = seat_check(frame.before, frame.rgb, frame.cam, (x, y), floor_z, keep_out,
+                          self.cfg.pellet.length, self.cfg.pellet.diameter / 2 + SEAT_MARGIN,
+                          frame.extra.get("filled", []))
         return {"frame_id": frame.header.frame_id, **seat.to_json(),
                 "timing_ms": round((time.perf_counter() - t0) * 1000, 3)}
 

@@ -234,19 +234,19 @@ def test_holes_answers(cell: Cell, shot: Shot) -> None:
 
 def test_seat_compares_two_frames_of_one_pose(cell: Cell, shot: Shot) -> None:
     """perception/seat: the frame and the one before (the payload holds both, in that order)."""
-    same = ask(cell, "seat", shot.pixels * 2, shot.attachment(pipe=[0.0, 0.0],
+    same = ask(cell, "seat", shot.pixels * 2, shot.attachment(at=[0.0, 0.0],
                                                               reference=shot.header))
     assert "error" not in same, same
     assert same["seated"] is True and same["dark_mm2"] == 0.0, same  # nothing changed
     black = bytes(len(shot.pixels))  # the plate around the pipe gone black since
     toppled = ask(cell, "seat", black + shot.pixels,
-                  shot.attachment(pipe=[0.0, 0.0], reference=shot.header))
+                  shot.attachment(at=[0.0, 0.0], reference=shot.header))
     assert toppled["seated"] is False and toppled["dark_mm2"] > 5000, toppled
     moved = dict(shot.header, T_world_flange=list(shot.header["T_world_flange"]))
     moved["T_world_flange"][3] += 0.01  # 1 cm along x
-    other = ask(cell, "seat", shot.pixels * 2, shot.attachment(pipe=[0.0, 0.0], reference=moved))
+    other = ask(cell, "seat", shot.pixels * 2, shot.attachment(at=[0.0, 0.0], reference=moved))
     assert other["error"]["code"] == "invalid" and "pose" in other["error"]["message"], other
-    one = ask(cell, "seat", shot.pixels, shot.attachment(pipe=[0.0, 0.0], reference=shot.header))
+    one = ask(cell, "seat", shot.pixels, shot.attachment(at=[0.0, 0.0], reference=shot.header))
     assert one["error"]["code"] == "bad_frame", one
     nopipe = ask(cell, "seat", shot.pixels * 2, shot.attachment(reference=shot.header))
     assert nopipe["error"]["code"] == "missing_field", nopipe

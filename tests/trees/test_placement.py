@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from cell.bus import keys
 from cell.bus.codec import JSON, decode_object, encode
 from cell.config import CellConfig
-from cell.stations import hole_plate
+from cell.stations import grid_tray, hole_plate
 from tests.trees.conftest import (
     FRAME_H,
     FRAME_W,
@@ -103,8 +103,8 @@ def seat(bus: Bus, cfg: CellConfig) -> Iterator[dict[str, Any]]:
     def on_seat(query: zenoh.Query) -> None:
         header = decode_object(query.attachment.to_bytes()) if query.attachment else {}
         size = len(query.payload.to_bytes()) if query.payload is not None else 0
-        state["asked"].append({"pipe": header.get("pipe"), "reference": header.get("reference"),
-                               "bytes": size})
+        state["asked"].append({"at": header.get("at"), "filled": header.get("filled"),
+                               "reference": header.get("reference"), "bytes": size})
         dark = 0.0 if state["seated"] else 800.0
         body = {"frame_id": 0, "seated": state["seated"], "dark_mm2": dark}
         query.reply(query.key_expr, encode(body), encoding=JSON)
@@ -151,12 +151,20 @@ def test_bin_placement_runs_through(
 
 
 def test_grid_placement_fills_the_next_free_slot(
-    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]]
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]], seat: dict[str, Any]
 ) -> None:
-    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="grid")), ctx)
+    cfg = with_placement(ctx.cfg, mode="grid")
+    tree = make_tree(placement.create(cfg), ctx)
     for _ in range(2):
         assert tick_until_done(tree) == Status.SUCCESS
     assert bb_get("/place/filled") == [0, 1]
+    # the tray looked at once before the first pellet, then after each: the check's frames
+    assert driver.captures == 3
+    tray = grid_tray(cfg)
+    assert [a["at"] for a in seat["asked"]] == [list(tray.slot_xy(0)), list(tray.slot_xy(1))]
+    assert [a["filled"] for a in seat["asked"]] == [[], [list(tray.slot_xy(0))]]
+    # the second check's frame before is the first one's frame after
+    assert [a["reference"]["frame_id"] for a in seat["asked"]] == [0, 1]
     assert [(e["kind"], e["mode"], e["slot"]) for e in events] == [
         ("place.done", "grid", 0),
         ("place.done", "grid", 1),
@@ -226,6 +234,17 @@ def test_hole_placement_uses_each_hole_once(
     assert not [e for e in events if e["kind"] == "error"]
 
 
+def test_a_pellet_tipped_out_of_its_pocket_is_no_placement(
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]], seat: dict[str, Any]
+) -> None:
+    seat["seated"] = False
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="grid")), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "not_seated"
+    assert not [e for e in events if e["kind"] == "place.done"]
+    assert bb_get("/place/filled") == [0]  # its pocket is taken: the next goes to 1
+
+
 def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
     driver: FakeDriver, holes_worker: list[list[float]], seat: dict[str, Any], ctx: Context,
     events: list[dict[str, Any]],
@@ -240,7 +259,7 @@ def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
     assert bb_get("/place/holes_used") == [chosen]  # the jammed pipe is not tried again
     # the close look's frame went with the frame after, from the same view
     (asked,) = seat["asked"]
-    assert asked["pipe"] == chosen[:2] and asked["reference"] is not None
+    assert asked["at"] == chosen[:2] and asked["filled"] == [] and asked["reference"] is not None
     assert asked["bytes"] == 2 * FRAME_W * FRAME_H * 3
     up = driver.moves[-1]  # straight up out of the pipe, then the close look again
     assert up["linear"] and up["then"][-1]["pose"] == driver.moves[-3]["pose"]

@@ -10,7 +10,7 @@ import pytest
 
 from cell.config import CellConfig, load_config
 from cell.geometry import camera_down
-from cell.stations import hole_plate
+from cell.stations import grid_tray, hole_plate
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes, seat_check
 from sim.render import look_at
@@ -87,7 +87,38 @@ def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed
             z = world.pellet_pose(world.pellets[0].body)[0][2]
             assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
             seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
-                              (x, y), plate.thickness, plate.outer_diameter)
+                              (x, y), plate.thickness, plate.outer_diameter / 2 + 0.001, L,
+                              cfg.pellet.diameter / 2 + 0.002)
             verdicts[case] = seat
     assert verdicts["seated"].seated, verdicts
     assert not verdicts[45].seated and not verdicts[60].seated, verdicts
+
+
+@pytest.mark.parametrize("seed", [0, 5, 8])
+def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: int) -> None:
+    """The grid tray from above, before and after: a pellet standing in its pocket (beside
+    one placed before; both seen from aside, near the tray's corner) is seated; one lying
+    across the ribs next to its pocket is not."""
+    cfg = load_config()
+    tray = grid_tray(cfg)
+    x, y = tray.slot_xy(1)  # near a corner: the view over the tray sees it from aside
+    L, floor = cfg.pellet.length, tray.base + tray.pocket_depth
+    T = np.asarray(camera_down(cfg, *tray.centre, cfg.camera.capture_height))
+    verdicts = {}
+    with World(cfg) as world:
+        for case in ("seated", "tipped"):
+            world.reset(seed, 0)
+            world.add_pellet([*tray.slot_xy(0), tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
+            world.settle(2.0)
+            frame = world.render_debug(T)
+            if case == "seated":
+                world.add_pellet([x, y, tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
+            else:  # lying across the ribs on the far side of its pocket
+                quat = [0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)]
+                world.add_pellet([x + 0.02, y, floor + cfg.pellet.diameter / 2 + 0.001], quat)
+            world.settle(3.0)
+            seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
+                              (x, y), floor, tray.slot_size / 2 + 0.001, L,
+                              cfg.pellet.diameter / 2 + 0.002, [tray.slot_xy(0)])
+            verdicts[case] = seat
+    assert verdicts["seated"].seated and not verdicts["tipped"].seated, verdicts

@@ -1,4 +1,11 @@
-"""Grid making (paper §3.4.2): the next free slot of a rows × cols tray, set down upright."""
+"""Grid making (paper §3.4.2): the next free slot of a rows × cols tray, set down upright.
+
+The tray is looked at from above once, before the first pellet; after each pellet is let
+go, the arm goes straight up and to that view again, and the frame then against the one
+before (perception/seat) tells whether it stands in its pocket. One that tipped out over
+the ribs fails the stage `not_seated`: its pocket counts as taken, the pellet is reported
+failed, never placed. Each such frame is the next check's frame before.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +15,7 @@ import py_trees
 from py_trees.common import Status
 
 from cell.config import CellConfig
+from cell.geometry import view_tcp
 from cell.stations import Stations
 from trees import board
 from trees.common import (
@@ -15,17 +23,23 @@ from trees.common import (
     SAFE_Z,
     STANDING_GRIP_DOWN,
     Compute,
+    Condition,
     Emit,
     Stage,
     StillHeld,
     blended,
     down,
     release_width,
+    view,
 )
 from trees.motion import Gripper, Moves
+from trees.perceive import Capture, Seat
+from trees.plan import tracks_of
 
 SLOT: board.Key[int] = board.Key("/place/slot")  # the pocket being filled
 FILLED: board.Key[list[int]] = board.Key("/place/filled")  # pockets filled so far
+BEFORE: board.Key[bytes] = board.Key("/place/grid_before")  # the last view of the tray
+BEFORE_HEADER: board.Key[dict[str, Any]] = board.Key("/place/grid_before_header")  # its header
 
 
 class NextSlot(Stage):
@@ -46,8 +60,14 @@ class NextSlot(Stage):
         return Status.SUCCESS
 
 
+def _out_of_play(bb: Any) -> str | None:
+    """A pellet let go over a pocket is out of the pick area for good, standing or not."""
+    tracks_of(bb).placed()
+    return None
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """Lower the upright pellet into the next pocket and let go."""
+    """Lower the upright pellet into the next pocket, let go, and check it stands there."""
     L = cfg.pellet.length
     tray = Stations.from_config(cfg).grid
     z_floor = tray.base + 0.0005
@@ -60,24 +80,50 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             down(x, y, z, 0.0, linear=True, free_yaw=True),  # a straight line: full speed
         )
 
+    look = view(view_tcp(cfg, *tray.centre))
+
     def up(bb: Any) -> list[dict[str, Any]]:
+        # straight up out of the pocket, then the view of the tray: the seat check's
         x, y = tray.slot_xy(SLOT.read(bb))
-        return [down(x, y, SAFE_Z, 0.0, linear=True, free_yaw=True)]
+        return blended(down(x, y, SAFE_Z, 0.0, linear=True, free_yaw=True), look)
 
     def mark(bb: Any) -> str | None:
         FILLED.write(bb, [*FILLED.get(bb, []), SLOT.read(bb)])
         return None
+
+    def remember(bb: Any) -> str | None:
+        BEFORE.write(bb, board.FRAME.read(bb))
+        BEFORE_HEADER.write(bb, board.HEADER.read(bb))
+        return None
+
+    know_the_tray = py_trees.composites.Selector("KnowTheTray", memory=True, children=[
+        Condition("TraySeen", lambda bb: BEFORE.get(bb, None) is not None, reads=(BEFORE,)),
+        py_trees.composites.Sequence("LookAtTray", memory=True, children=[
+            Moves("LookAtGrid", lambda bb: [look]),
+            Capture("CaptureGrid", view="grid"),
+            Compute("RememberTray", remember, reads=(board.FRAME, board.HEADER),
+                    writes=(BEFORE, BEFORE_HEADER)),
+        ]),
+    ])
 
     return py_trees.composites.Sequence(
         "PlaceInGrid",
         memory=True,
         children=[
             NextSlot("NextSlot", cfg),
+            know_the_tray,
             Moves("IntoPocket", targets, reads=(SLOT,)),
             StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
-            Moves("Up", up, reads=(SLOT,)),
+            # the pocket is taken and the pellet out of play, whether it stands or tipped
             Compute("MarkFilled", mark, reads=(SLOT,), writes=(FILLED,)),
+            Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
+            Moves("Up", up, reads=(SLOT,)),
+            Capture("CaptureSeat", view="seat"),
+            Seat("SeatCheck", "grid", BEFORE, BEFORE_HEADER,
+                 lambda bb: list(tray.slot_xy(SLOT.read(bb))),
+                 lambda bb: [list(tray.slot_xy(i)) for i in FILLED.get(bb, [])[:-1]],
+                 reads=(SLOT, FILLED), chain=True),
             Emit(
                 "PlacedEvent",
                 "place.done",

@@ -233,7 +233,9 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
         Moves("Up", t["up"], reads=(HOLE, LOOKED)),
         Capture("CaptureSeat", view="seat"),
-        Seat("SeatCheck", BEFORE, BEFORE_HEADER, HOLE),  # else `not_seated`: never reported placed
+        # else `not_seated`: never reported placed
+        Seat("SeatCheck", "hole", BEFORE, BEFORE_HEADER, HOLE.read,
+             lambda bb: HOLES_USED.get(bb, [])[:-1], reads=(HOLE, HOLES_USED)),
         Emit("PlacedEvent", "place.done", lambda bb: {"mode": "hole", "hole": HOLE.read(bb)},
              reads=(HOLE,)),
     ])
