@@ -114,7 +114,8 @@ class Seat(BusAction):
     Fails `not_seated` when the pellet let go at `at()` (a pipe, a pocket of `station`) did
     not go in (it lies over the rim or beside), so that the cell never reports it placed.
     `filled()`: the places already filled (their pellets are no change to look for).
-    `chain`: the frame looked at becomes the next check's frame before, seated or not.
+    `chain`: the frame looked at becomes the next check's frame before; after a pellet
+    that did not go in, none (it may still roll: the next check must look anew first).
     """
 
     def __init__(self, name: str, station: str, before: board.Key[bytes],
@@ -137,9 +138,11 @@ class Seat(BusAction):
 
     def on_reply(self, reply: Reply) -> Request | None:
         found: SeatReply = _parse(SeatReply, reply, keys.PERCEPTION_SEAT)
-        if self.chain:
+        if self.chain and found.seated:
             self.before.write(self.bb, board.FRAME.read(self.bb))
             self.before_header.write(self.bb, board.HEADER.read(self.bb))
+        elif self.chain:  # a pellet left lying may still roll: the next check looks anew
+            self.before.write(self.bb, None)  # type: ignore[arg-type]
         self.feedback_message = f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark)"
         if not found.seated:
             raise Failure("not_seated", f"the pellet let go at {self.at(self.bb)[:2]} did not "

@@ -37,6 +37,9 @@ from sim.world import World
 logger = logging.getLogger(__name__)
 
 WRIST_CLEARANCE = 0.25  # rad: |A6| below this is near the wrist singularity
+# a free-yaw move may be this much slower to turn the tool less: a turn about a held upright
+# pellet's axis creeps it over in the fingers (about 0.85 degrees per rad in the sim)
+TURN_SLACK, TURN_SLACK_S = 1.5, 0.1
 
 __all__ = ["MotionError", "SimKuka", "load_kuka"]
 
@@ -390,7 +393,9 @@ class SimKuka(Robot):
         if not linear:
             # Every turn has its own joint goal, and the nearest turn is not always the
             # quickest: its goal can be a far configuration (the elbow flipped, A1 swung
-            # round) that a turn 30 degrees on reaches without. Fastest first, by Ruckig.
+            # round) that a turn 30 degrees on reaches without. Of the turns about as
+            # quick as the quickest (by Ruckig), the smallest: a held pellet is turned
+            # about its own axis no more than it must (each turn costs it grip).
             goals: list[tuple[float, np.ndarray]] = []
             for T in turns:
                 try:
@@ -401,7 +406,11 @@ class SimKuka(Robot):
                     last = exc
                     continue
                 goals.append((plan_joint_move(q0, q, self.limits).duration, q))
-            for _, q in sorted(goals, key=lambda g: g[0]):
+            quickest = min((d for d, _ in goals), default=0.0)
+            near = [g for g in goals if g[0] <= TURN_SLACK * quickest + TURN_SLACK_S]
+            rest = sorted((g for g in goals if all(g is not n for n in near)),
+                          key=lambda g: g[0])
+            for _, q in [*near, *rest]:  # near: in turn order, the smallest turn first
                 try:
                     return self._plan_joints(q0, q, speed)
                 except MotionError as exc:

@@ -243,6 +243,11 @@ def test_a_pellet_tipped_out_of_its_pocket_is_no_placement(
     assert last_error("code") == "not_seated"
     assert not [e for e in events if e["kind"] == "place.done"]
     assert bb_get("/place/filled") == [0]  # its pocket is taken: the next goes to 1
+    # the tipped pellet may still roll: the next placement looks at the tray anew first
+    captures = driver.captures
+    seat["seated"] = True
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert driver.captures == captures + 2 and bb_get("/place/filled") == [0, 1]
 
 
 def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(

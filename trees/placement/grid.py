@@ -4,7 +4,8 @@ The tray is looked at from above once, before the first pellet; after each pelle
 go, the arm goes straight up and to that view again, and the frame then against the one
 before (perception/seat) tells whether it stands in its pocket. One that tipped out over
 the ribs fails the stage `not_seated`: its pocket counts as taken, the pellet is reported
-failed, never placed. Each such frame is the next check's frame before.
+failed, never placed. Each such frame is the next check's frame before; after a pellet
+that tipped out, the tray is looked at anew before the next one (it may still roll).
 """
 
 from __future__ import annotations
