@@ -264,3 +264,25 @@ def test_a_free_yaw_joint_move_takes_the_quickest_turn(robot: SimKuka, cfg: Cell
     assert quickest < 0.5 * nearest, (quickest, nearest)
     assert np.max(np.abs(q1[:6] - q0[:6])) < 1.0, np.round(q1 - q0, 2)
     assert q1[3] * cfg.robot.home[3] > 0  # the elbow bent as at home
+
+
+def test_a_free_yaw_move_turns_the_tool_no_more_than_it_must(
+    robot: SimKuka, cfg: CellConfig
+) -> None:
+    """Over this pipe, a turn of 30 or 60 degrees is 0.1 s quicker than none: none is taken
+    (within TURN_SLACK), for a turn about a held upright pellet's axis costs it grip."""
+    from drivers.bullet.sim_kuka import TURN_SLACK, TURN_SLACK_S
+
+    _go(robot, tool_down(0.0, 0.0, 0.16, 0.0), linear=False)
+    q0, width = robot.plan_start()
+    before = robot.tcp_pose()[:3, :3]
+    target = tool_down(0.005, -0.26, 0.115, math.atan2(-0.26, 0.555))
+    step = MoveStep(pose=target, free_yaw=True)
+    (t, q, _, _), _ = robot.plan_path([step], q0, width)
+    after = robot._require().fk(q[-1])[:3, :3]
+    turn = math.degrees(math.atan2(*(after.T @ before)[[1, 0], 0]))
+    assert abs(turn) < 1.0, turn  # the tool's yaw kept
+    quickest = min(
+        float(robot.plan_path([MoveStep(pose=matrix_to_pose(T).tolist())], q0, width)[0][0][-1])
+        for T in robot._turns(q0, pose_to_matrix(target))[1:3])  # +-30 degrees
+    assert quickest < float(t[-1]) <= TURN_SLACK * quickest + TURN_SLACK_S, (quickest, t[-1])
