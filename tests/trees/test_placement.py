@@ -234,14 +234,21 @@ def test_hole_placement_uses_each_hole_once(
     assert not [e for e in events if e["kind"] == "error"]
 
 
-def test_a_pellet_tipped_out_of_its_pocket_is_no_placement(
-    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]], seat: dict[str, Any]
-) -> None:
+def _not_seated(ctx: Context, seat: dict[str, Any], events: list[dict[str, Any]],
+                mode: str) -> py_trees.trees.BehaviourTree:
+    """A placement whose seat check says the pellet did not go in: it fails, nothing placed."""
     seat["seated"] = False
-    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="grid")), ctx)
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode=mode)), ctx)
     assert tick_until_done(tree) == Status.FAILURE
     assert last_error("code") == "not_seated"
     assert not [e for e in events if e["kind"] == "place.done"]
+    return tree
+
+
+def test_a_pellet_tipped_out_of_its_pocket_is_no_placement(
+    driver: FakeDriver, ctx: Context, events: list[dict[str, Any]], seat: dict[str, Any]
+) -> None:
+    tree = _not_seated(ctx, seat, events, "grid")
     assert bb_get("/place/filled") == [0]  # its pocket is taken: the next goes to 1
     # the tipped pellet may still roll: the next placement looks at the tray anew first
     captures = driver.captures
@@ -254,11 +261,7 @@ def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
     driver: FakeDriver, holes_worker: list[list[float]], seat: dict[str, Any], ctx: Context,
     events: list[dict[str, Any]],
 ) -> None:
-    seat["seated"] = False
-    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
-    assert tick_until_done(tree) == Status.FAILURE
-    assert last_error("code") == "not_seated"
-    assert not [e for e in events if e["kind"] == "place.done"]
+    _not_seated(ctx, seat, events, "hole")
     assert driver.grips[-1]["command"] == "open"  # it was let go: nothing to set down
     chosen = min(holes_worker)
     assert bb_get("/place/holes_used") == [chosen]  # the jammed pipe is not tried again
