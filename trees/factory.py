@@ -67,6 +67,8 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             Condition("PickPlanned", _pick_planned, reads=(board.PICK,)),
+            # what the placement does with nothing in hand (the grid: a view of its tray)
+            *([ready] if (ready := placement.ready(cfg)) is not None else []),
             pick.create(cfg),
             # only where the placement needs it upright (grid, hole; the bin takes any grasp)
             *([changeover.create(cfg)] if placement.needs_upright(cfg) else []),

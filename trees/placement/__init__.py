@@ -88,6 +88,20 @@ def _always(bb: Client) -> bool:
     return True
 
 
+def ready(cfg: CellConfig) -> py_trees.behaviour.Behaviour | None:
+    """What the placement does before a pick, with nothing in hand (None: nothing).
+
+    The grid looks at its tray there when it has no view of it yet: a view taken with an
+    upright pellet in hand turns the tool about the pellet's axis, which creeps it over in
+    the fingers (the first pellet of test_grid then tipped out of its corner pocket).
+    """
+    if cfg.placement.custom or cfg.placement.mode != "grid":
+        return None
+    from trees.placement.grid import know_the_tray
+
+    return know_the_tray(cfg)
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """The placement subtree the config names."""
     if cfg.placement.custom:

@@ -61,6 +61,30 @@ class NextSlot(Stage):
         return Status.SUCCESS
 
 
+def tray_view(cfg: CellConfig) -> dict[str, Any]:
+    """The move body of the view of the whole tray from above: the seat checks' view."""
+    return view(view_tcp(cfg, *Stations.from_config(cfg).grid.centre))
+
+
+def _remember(bb: Any) -> str | None:
+    BEFORE.write(bb, board.FRAME.read(bb))
+    BEFORE_HEADER.write(bb, board.HEADER.read(bb))
+    return None
+
+
+def know_the_tray(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """A view of the tray to check the next placement against, taken unless there is one."""
+    return py_trees.composites.Selector("KnowTheTray", memory=True, children=[
+        Condition("TraySeen", lambda bb: BEFORE.get(bb, None) is not None, reads=(BEFORE,)),
+        py_trees.composites.Sequence("LookAtTray", memory=True, children=[
+            Moves("LookAtGrid", lambda bb: [tray_view(cfg)]),
+            Capture("CaptureGrid", view="grid"),
+            Compute("RememberTray", _remember, reads=(board.FRAME, board.HEADER),
+                    writes=(BEFORE, BEFORE_HEADER)),
+        ]),
+    ])
+
+
 def _out_of_play(bb: Any) -> str | None:
     """A pellet let go over a pocket is out of the pick area for good, standing or not."""
     tracks_of(bb).placed()
@@ -81,7 +105,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             down(x, y, z, 0.0, linear=True, free_yaw=True),  # a straight line: full speed
         )
 
-    look = view(view_tcp(cfg, *tray.centre))
+    look = tray_view(cfg)
 
     def up(bb: Any) -> list[dict[str, Any]]:
         # straight up out of the pocket, then the view of the tray: the seat check's
@@ -92,27 +116,13 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         FILLED.write(bb, [*FILLED.get(bb, []), SLOT.read(bb)])
         return None
 
-    def remember(bb: Any) -> str | None:
-        BEFORE.write(bb, board.FRAME.read(bb))
-        BEFORE_HEADER.write(bb, board.HEADER.read(bb))
-        return None
-
-    know_the_tray = py_trees.composites.Selector("KnowTheTray", memory=True, children=[
-        Condition("TraySeen", lambda bb: BEFORE.get(bb, None) is not None, reads=(BEFORE,)),
-        py_trees.composites.Sequence("LookAtTray", memory=True, children=[
-            Moves("LookAtGrid", lambda bb: [look]),
-            Capture("CaptureGrid", view="grid"),
-            Compute("RememberTray", remember, reads=(board.FRAME, board.HEADER),
-                    writes=(BEFORE, BEFORE_HEADER)),
-        ]),
-    ])
 
     return py_trees.composites.Sequence(
         "PlaceInGrid",
         memory=True,
         children=[
             NextSlot("NextSlot", cfg),
-            know_the_tray,
+            know_the_tray(cfg),  # seen before the pick (placement.ready), but after a restart
             Moves("IntoPocket", targets, reads=(SLOT,)),
             StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
