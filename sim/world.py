@@ -25,6 +25,7 @@ __all__ = [
 ]
 
 PELLET_RGBA = (0.045, 0.045, 0.05, 1.0)
+SOLVER_ITERATIONS = 80  # the driver raises them while the fingers hold (GRIP_SOLVER_ITERATIONS)
 PELLET_FRICTION = 0.8
 
 
@@ -72,8 +73,8 @@ class World:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(self.dt, physicsClientId=c)
-        p.setPhysicsEngineParameter(numSolverIterations=80, deterministicOverlappingPairs=1,
-                                    physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS,
+                                    deterministicOverlappingPairs=1, physicsClientId=c)
         self.sim_time = 0.0
         self.stations = build_stations(c, self.cfg)
         self.robot = self.robot_loader(c) if self.robot_loader else None
@@ -122,6 +123,10 @@ class World:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def solver_iterations(self, n: int) -> None:
+        """Set the physics solver's iterations per step (a stiff grip needs more)."""
+        p.setPhysicsEngineParameter(numSolverIterations=n, physicsClientId=self.client)
 
     def step(self, n: int = 1) -> None:
         """Advance physics by n fixed steps (simulation time moves only here)."""

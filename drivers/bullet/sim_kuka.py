@@ -32,11 +32,12 @@ from drivers.motion import (
     plan_linear_move,
 )
 from drivers.transforms import matrix_to_pose, pose_to_matrix
-from sim.world import World
+from sim.world import SOLVER_ITERATIONS, World
 
 logger = logging.getLogger(__name__)
 
 WRIST_CLEARANCE = 0.25  # rad: |A6| below this is near the wrist singularity
+GRIP_SOLVER_ITERATIONS = 200  # physics solver iterations while the fingers close or hold
 # a free-yaw move may be this much slower to turn the tool less: a turn about a held upright
 # pellet's axis creeps it over in the fingers (about 0.85 degrees per rad in the sim)
 TURN_SLACK, TURN_SLACK_S = 1.5, 0.1
@@ -134,6 +135,8 @@ class SimKuka(Robot):
         # a close goes on squeezing what it held; an open holds its opening
         self.gripper.command, self.gripper.force = g["command"], float(g["force"])
         self.gripper.open_width = float(g["open_width"])
+        self.world.solver_iterations(GRIP_SOLVER_ITERATIONS if g["command"] == "close"
+                                     else SOLVER_ITERATIONS)
         self.estop = bool(snap.get("estop", False))
 
     def _require(self) -> Kinematics:
@@ -487,7 +490,14 @@ class SimKuka(Robot):
         if self.estop:
             raise MotionError("estop", "e-stop engaged")
         assert self.gripper is not None
-        return self.gripper.begin(command, force, width)
+        force_applied = self.gripper.begin(command, force, width)
+        # A closed grip (two pads, the fingers' gear, their motors) does not converge in the
+        # world's 80 solver iterations while the tool turns: a held upright pellet crept
+        # over in the fingers, 3.4 degrees for a turn of 2 rad and back (200: 0.2), and
+        # jammed in its pipe. Letting go is back at the world's own, as every other contact.
+        self.world.solver_iterations(GRIP_SOLVER_ITERATIONS if command == "close"
+                                     else SOLVER_ITERATIONS)
+        return force_applied
 
     def cancel_gripper(self) -> None:
         """Stop a gripper action in flight (a close keeps squeezing, an open stops)."""

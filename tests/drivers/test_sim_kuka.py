@@ -286,3 +286,40 @@ def test_a_free_yaw_move_turns_the_tool_no_more_than_it_must(
         float(robot.plan_path([MoveStep(pose=matrix_to_pose(T).tolist())], q0, width)[0][0][-1])
         for T in robot._turns(q0, pose_to_matrix(target))[1:3])  # +-30 degrees
     assert quickest < float(t[-1]) <= TURN_SLACK * quickest + TURN_SLACK_S, (quickest, t[-1])
+
+
+def test_a_held_upright_pellet_does_not_creep_over_when_the_tool_turns(
+    robot: SimKuka, cfg: CellConfig
+) -> None:
+    """Turning the tool 2 rad about a held upright pellet's axis and back: the pellet keeps
+    its axis in the fingers (with the world's 80 solver iterations on the grip it crept
+    over by 3.4 degrees; the driver gives a closed grip 200)."""
+    from scipy.spatial.transform import Rotation
+
+    from cell.bus.messages import Grasp
+    from trees.common import STANDING_GRIP_DOWN
+
+    L = cfg.pellet.length
+    body = robot.world.add_pellet([0.0, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0])
+    robot.world.settle()
+    grasp = Grasp.down(0.0, 0.0, L - STANDING_GRIP_DOWN, 0.0)
+    robot.begin_gripper("open", width=0.03)
+    assert robot.run_until_idle(3.0)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=L + 0.06)),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(10.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0) and robot.gripper is not None and robot.gripper.holding
+    _go(robot, grasp.pose(z=0.16), linear=True)
+
+    def tilt() -> float:
+        axis = Rotation.from_quat(robot.world.pellet_pose(body)[1]).as_matrix()[:, 2]
+        return math.degrees(math.acos(min(1.0, abs(float(axis @ robot.tcp_pose()[:3, 2])))))
+
+    before = tilt()
+    q = list(robot.state()["q"])
+    for turn in (2.0, -2.0):
+        q[6] += turn
+        robot.begin_move_joints(q)
+        assert robot.run_until_idle(10.0)
+    assert tilt() - before < 0.5, (before, tilt())

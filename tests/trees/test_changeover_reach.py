@@ -118,6 +118,12 @@ def gripper(robot: SimKuka, command: str, **kwargs: float) -> None:
 
 
 SET_DOWNS = 16
+# A firm grip (200 solver iterations while the fingers hold, no creep) stands the pellet
+# where the grip has it: over 48 seeded set-downs 1.9 mm off the centre (median), 4.5 mm
+# (p90), 6.7 mm at most; with the creeping grip (80) the pellet slid straight in the
+# fingers: 1.5 / 2.5 / 2.8 mm. Upright on the pedestal's top (60 mm wide) within 10 mm.
+SET_DOWN_MAX_OFF = 0.010
+SET_DOWN_MEDIAN_OFF = 0.003
 
 
 def test_a_pellet_stood_up_on_the_pedestal_stays_there(
@@ -131,7 +137,7 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
     ped = Stations.from_config(cfg).pedestal
     d, length = cfg.pellet.diameter, cfg.pellet.length
     rng = random.Random(0)
-    fallen = []
+    fallen, offsets = [], []
     for k in range(SET_DOWNS):
         yaw, turned = rng.uniform(-math.pi, math.pi), rng.random() < 0.5
         along, across = rng.uniform(-0.002, 0.002), rng.uniform(-0.001, 0.001)
@@ -152,7 +158,11 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
         world.settle()
         pos, quat = world.pellet_pose(body)
         standing = math.degrees(inclination(quat)) > 80
+        offsets.append(math.dist(pos[:2], ped.centre))
         if not (standing and abs(pos[2] - (ped.top_z + length / 2)) < 2e-3
-                and math.dist(pos[:2], ped.centre) < 5e-3):
+                and offsets[-1] < SET_DOWN_MAX_OFF):
             fallen.append((k, pos.round(4).tolist(), round(math.degrees(inclination(quat)), 1)))
     assert fallen == []
+    # where it stands: the cell looks at the pedestal before the re-grasp, so any place on
+    # its top does; near the centre is what the set-down aims at
+    assert float(np.median(offsets)) < SET_DOWN_MEDIAN_OFF, offsets

@@ -62,13 +62,16 @@ def test_the_change_over_is_in_the_tree_only_where_the_placement_needs_upright(
 
 
 @pytest.mark.parametrize("mode", ["bin", "grid", "hole"])
-def test_the_grid_looks_at_its_tray_before_the_pick_with_nothing_in_hand(mode: str) -> None:
+def test_grid_and_hole_look_at_their_station_before_the_pick_with_nothing_in_hand(
+    mode: str
+) -> None:
     cfg = CellConfig.model_validate({"placement": {"mode": mode}})
     work = next(b for b in create_root(cfg).iterate() if b.name == "PickAndPlace")
     names = [c.name for c in work.children]
+    look = {"bin": None, "grid": "KnowTheTray", "hole": "KnowTheHole"}[mode]
     assert names[0] == "PickPlanned"
-    assert (names[1] == "KnowTheTray") is (mode == "grid"), names
-    assert "KnowTheTray" not in names[2:]  # in the placement only as the fallback
+    assert names[1] == look if look else names[1] == "Pick", names
+    assert look not in names[2:]  # in the placement only as the fallback
 
 
 def test_the_snapshot_tree_is_plain_data() -> None:

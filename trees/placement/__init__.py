@@ -91,12 +91,17 @@ def _always(bb: Client) -> bool:
 def ready(cfg: CellConfig) -> py_trees.behaviour.Behaviour | None:
     """What the placement does before a pick, with nothing in hand (None: nothing).
 
-    The grid looks at its tray there when it has no view of it yet: a view taken with an
-    upright pellet in hand turns the tool about the pellet's axis, which creeps it over in
-    the fingers (the first pellet of test_grid then tipped out of its corner pocket).
+    The grid looks at its tray there when it has no view of it yet, the hole placement at
+    its plate and the next pipe: a view taken with an upright pellet in hand turns the
+    tool about the pellet's axis, which creeps it over in the fingers (the first pellet of
+    test_grid then tipped out of its corner pocket, one of the full-plate test jammed).
     """
-    if cfg.placement.custom or cfg.placement.mode != "grid":
+    if cfg.placement.custom or cfg.placement.mode == "bin":
         return None
+    if cfg.placement.mode == "hole":
+        from trees.placement.hole import know_the_hole
+
+        return know_the_hole(cfg)
     from trees.placement.grid import know_the_tray
 
     return know_the_tray(cfg)

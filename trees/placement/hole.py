@@ -73,6 +73,7 @@ PLATE: board.Key[list[list[float]]] = board.Key("/place/plate_holes")  # the wid
 LOOKED: board.Key[list[float]] = board.Key("/place/hole_looked")  # the close look's centre
 BEFORE: board.Key[bytes] = board.Key("/place/hole_before")  # the close look's frame
 BEFORE_HEADER: board.Key[dict[str, Any]] = board.Key("/place/hole_before_header")  # its header
+READY: board.Key[bool] = board.Key("/place/hole_ready")  # HOLE located, its close look taken
 
 
 def _unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
@@ -164,6 +165,7 @@ def _out_of_play(bb: Client) -> str | None:
 
 def _mark_used(bb: Client) -> str | None:
     HOLES_USED.write(bb, [*HOLES_USED.get(bb, []), HOLE.read(bb)])
+    READY.write(bb, False)  # the next insertion locates its pipe anew
     return None
 
 
@@ -198,8 +200,13 @@ def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any
             "insert": insert, "up": up}
 
 
-def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """Capture the plate, choose a free hole, look closer, lower the pellet into it, let go."""
+def know_the_hole(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """The plate seen, the next pipe chosen and looked at closely, unless that is done.
+
+    Run before the pick, with nothing in hand (`placement.ready`): a view's fixed camera
+    yaw turns the tool, and a turn about a held upright pellet's axis creeps it over in
+    the fingers (a pellet jammed in its pipe in test_a_full_plate_is_a_normal_end).
+    """
     t = _targets(cfg)
     locate = py_trees.composites.Sequence("LocateHole", memory=True, children=[
         ChooseHole("ChooseHole", cfg),
@@ -217,19 +224,33 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Holes("FindHoles"),
         Compute("RememberPlate", _remember_plate(cfg), reads=(board.HOLES,), writes=(PLATE,)),
     ])
-    return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
+    return py_trees.composites.Sequence("KnowTheHole", memory=True, children=[
         py_trees.composites.Selector("KnowThePlate", memory=True, children=[
             Condition("PlateSeen", lambda bb: PLATE.get(bb, None) is not None, reads=(PLATE,)),
             look_at_plate,
         ]),
-        # a layout pipe the close look does not confirm is marked and the next tried
-        RetryOnCode("UntilAHoleIsSeen", locate, code="no_holes",
-                    attempts=hole_plate(cfg).count + 1),
+        py_trees.composites.Selector("HoleLocated", memory=True, children=[
+            Condition("HoleReady", lambda bb: READY.get(bb, False), reads=(READY,)),
+            py_trees.composites.Sequence("Locate", memory=True, children=[
+                # a layout pipe the close look does not confirm is marked and the next tried
+                RetryOnCode("UntilAHoleIsSeen", locate, code="no_holes",
+                            attempts=hole_plate(cfg).count + 1),
+                Compute("HoleIsReady", lambda bb: READY.write(bb, True), writes=(READY,)),
+            ]),
+        ]),
+    ])
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Lower the pellet into the pipe located (before the pick), let go, check the seat."""
+    t = _targets(cfg)
+    return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
+        know_the_hole(cfg),  # done before the pick (placement.ready), but after a restart
         Moves("Insert", t["insert"], reads=(HOLE,)),
         StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
         Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
         # the pipe is taken and the pellet out of play, whether it went in or jammed
-        Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED,)),
+        Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED, READY)),
         Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
         Moves("Up", t["up"], reads=(HOLE, LOOKED)),
         Capture("CaptureSeat", view="seat"),
