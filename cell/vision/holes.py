@@ -118,8 +118,8 @@ def seat_check(
     """Whether a pellet let go into a pipe or a pocket went in, from one view before and one after.
 
     Both frames are taken from the same pose. A seated pellet stands inside its pipe or
-    pocket (the surface within `keep_out` of `centre` is not looked at, nor what a
-    pellet of `radius` standing there up to `height` over the surface hides from the
+    pocket (the surface within `keep_out` of `centre` is not looked at, nor what a pellet
+    standing within `radius` of it, up to `height` over the surface, hides from the
     camera; the same for the `filled` ones): the surface
     around it is as it was, or in its shadow, which keeps at least 30 % of the light
     (`lighting.shadow_strength` at most 0.7). One that did not go in tips over the rim or

@@ -69,7 +69,7 @@ MAX_PLANE_Z = 0.5  # m: the highest surface pellets may lie on (the pedestal is 
 MAX_REACH = 5.0  # m: a point asked about (a pipe) lies within this of the world origin
 SEAT_POSE_TOL = (0.002, math.radians(0.5))  # m, rad: the two frames of a seat check agree
 MAX_FILLED = 64  # places a seat check keeps out beside its own
-SEAT_MARGIN = 0.002  # m around a standing pellet that a seat check keeps out (size spread)
+SEAT_MARGIN = 0.002  # m beyond a pipe's bore or a pocket that a seat check keeps out
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -374,17 +374,19 @@ class PerceptionWorker:
         if float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > SEAT_POSE_TOL[0] or turn > SEAT_POSE_TOL[1]:
             raise BusError("invalid", "reference: the frame before was taken from another pose "
                            "(a seat check compares one view)")
+        # kept out: the pipe or pocket, and what a pellet standing anywhere inside it hides
         if frame.extra.get("station", "hole") == "grid":
             tray = grid_tray(self.cfg)
             floor_z, keep_out = tray.base + tray.pocket_depth, tray.slot_size / 2 + 0.001
+            inside = tray.slot_size / 2 + SEAT_MARGIN
         else:
             plate = hole_plate(self.cfg)
             floor_z, keep_out = plate.thickness, plate.outer_diameter / 2 + 0.001
+            inside = plate.inner_diameter / 2 + SEAT_MARGIN
         assert frame.before is not None
         x, y = (float(v) for v in frame.extra["at"][:2])
         seat = seat_check(frame.before, frame.rgb, frame.cam, (x, y), floor_z, keep_out,
-                          self.cfg.pellet.length, self.cfg.pellet.diameter / 2 + SEAT_MARGIN,
-                          frame.extra.get("filled", []))
+                          self.cfg.pellet.length, inside, frame.extra.get("filled", []))
         return {"frame_id": frame.header.frame_id, **seat.to_json(),
                 "timing_ms": round((time.perf_counter() - t0) * 1000, 3)}
 

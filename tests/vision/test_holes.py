@@ -88,7 +88,7 @@ def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed
             assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
             seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
                               (x, y), plate.thickness, plate.outer_diameter / 2 + 0.001, L,
-                              cfg.pellet.diameter / 2 + 0.002)
+                              plate.inner_diameter / 2 + 0.002)
             verdicts[case] = seat
     assert verdicts["seated"].seated, verdicts
     assert not verdicts[45].seated and not verdicts[60].seated, verdicts
@@ -111,14 +111,15 @@ def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: i
             world.add_pellet([*tray.slot_xy(0), tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
             world.settle(2.0)
             frame = world.render_debug(T)
-            if case == "seated":
-                world.add_pellet([x, y, tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
+            if case == "seated":  # against the pocket's wall, as a soak's stood 4.5 mm off
+                off = tray.slot_size / 2 - cfg.pellet.diameter / 2 - 0.0002
+                world.add_pellet([x - off, y + off, tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
             else:  # lying across the ribs on the far side of its pocket
                 quat = [0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)]
                 world.add_pellet([x + 0.02, y, floor + cfg.pellet.diameter / 2 + 0.001], quat)
             world.settle(3.0)
             seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
                               (x, y), floor, tray.slot_size / 2 + 0.001, L,
-                              cfg.pellet.diameter / 2 + 0.002, [tray.slot_xy(0)])
+                              tray.slot_size / 2 + 0.002, [tray.slot_xy(0)])
             verdicts[case] = seat
     assert verdicts["seated"].seated and not verdicts["tipped"].seated, verdicts
