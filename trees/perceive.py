@@ -108,6 +108,13 @@ class Holes(BusAction):
         return None
 
 
+def keep_frame(bb: Any, frame: board.Key[bytes], header: board.Key[Any]) -> None:
+    """Keep the last capture (pixels and FrameHeader) under other keys: a seat check's
+    frame before."""
+    frame.write(bb, board.FRAME.read(bb))
+    header.write(bb, board.HEADER.read(bb))
+
+
 class Seat(BusAction):
     """perception/seat: the last frame against one taken from the same pose before.
 
@@ -139,8 +146,7 @@ class Seat(BusAction):
     def on_reply(self, reply: Reply) -> Request | None:
         found: SeatReply = _parse(SeatReply, reply, keys.PERCEPTION_SEAT)
         if self.chain and found.seated:
-            self.before.write(self.bb, board.FRAME.read(self.bb))
-            self.before_header.write(self.bb, board.HEADER.read(self.bb))
+            keep_frame(self.bb, self.before, self.before_header)
         elif self.chain:  # a pellet left lying may still roll: the next check looks anew
             self.before.write(self.bb, None)  # type: ignore[arg-type]
         self.feedback_message = f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark)"

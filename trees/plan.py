@@ -69,6 +69,13 @@ def tracks_of(bb: py_trees.blackboard.Client) -> Tracks:
     return tracks
 
 
+def out_of_play(bb: py_trees.blackboard.Client) -> str | None:
+    """A pellet let go over its pipe or pocket leaves the pick area for good, seated or not
+    (a `Compute` step)."""
+    tracks_of(bb).placed()
+    return None
+
+
 class TrackPellets(Stage):
     """The look's pick-area pellets, matched to the tracks; emits `perceived` and `lost`."""
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 import pybullet as p
@@ -43,6 +44,24 @@ GRIP_SOLVER_ITERATIONS = 200  # physics solver iterations while the fingers clos
 TURN_SLACK, TURN_SLACK_S = 1.5, 0.1
 
 __all__ = ["MotionError", "SimKuka", "load_kuka"]
+
+FATAL = ("invalid", "estop", "outside_workspace")  # no other turn of the tool can mend these
+
+R = TypeVar("R")
+
+
+def _tried(attempts: Iterable[Callable[[], R]], errors: list[MotionError]) -> Iterator[R]:
+    """The results of the attempts that succeed, in order; the others' errors into `errors`.
+
+    An error no other attempt can mend (FATAL) ends it at once.
+    """
+    for attempt in attempts:
+        try:
+            yield attempt()
+        except MotionError as exc:
+            if exc.code in FATAL:
+                raise
+            errors.append(exc)
 
 ARM_FORCE = 400.0  # N m: motor force limit of each arm joint
 POSITION_GAIN = 0.6
@@ -135,8 +154,7 @@ class SimKuka(Robot):
         # a close goes on squeezing what it held; an open holds its opening
         self.gripper.command, self.gripper.force = g["command"], float(g["force"])
         self.gripper.open_width = float(g["open_width"])
-        self.world.solver_iterations(GRIP_SOLVER_ITERATIONS if g["command"] == "close"
-                                     else SOLVER_ITERATIONS)
+        self._grip_physics(g["command"])
         self.estop = bool(snap.get("estop", False))
 
     def _require(self) -> Kinematics:
@@ -387,49 +405,33 @@ class SimKuka(Robot):
         free_yaw: bool,
         near_home: bool = False,
     ) -> tuple[Samples, float]:
-        """Samples of a checked TCP move from q0 (free yaw: the quickest reachable turn)."""
+        """Samples of a checked TCP move from q0 (free yaw: the smallest quick turn)."""
         check_speed(speed)
         if not free_yaw:
             return self._plan_pose_exact(q0, _parse_pose(pose), linear, speed, near_home)
         turns = self._turns(q0, _parse_pose(pose))
-        last: MotionError | None = None
-        if not linear:
+        errors: list[MotionError] = []
+        if linear:
+            plans = _tried((functools.partial(self._plan_pose_exact, q0, T, linear, speed,
+                                              near_home) for T in turns), errors)
+        else:
             # Every turn has its own joint goal, and the nearest turn is not always the
             # quickest: its goal can be a far configuration (the elbow flipped, A1 swung
             # round) that a turn 30 degrees on reaches without. Of the turns about as
             # quick as the quickest (by Ruckig), the smallest: a held pellet is turned
             # about its own axis no more than it must (each turn costs it grip).
-            goals: list[tuple[float, np.ndarray]] = []
-            for T in turns:
-                try:
-                    q = self._joint_goal(q0, T, near_home)
-                except MotionError as exc:
-                    if exc.code in ("invalid", "estop", "outside_workspace"):
-                        raise
-                    last = exc
-                    continue
-                goals.append((plan_joint_move(q0, q, self.limits).duration, q))
-            quickest = min((d for d, _ in goals), default=0.0)
-            near = [g for g in goals if g[0] <= TURN_SLACK * quickest + TURN_SLACK_S]
-            rest = sorted((g for g in goals if all(g is not n for n in near)),
-                          key=lambda g: g[0])
-            for _, q in [*near, *rest]:  # near: in turn order, the smallest turn first
-                try:
-                    return self._plan_joints(q0, q, speed)
-                except MotionError as exc:
-                    if exc.code in ("invalid", "estop", "outside_workspace"):
-                        raise
-                    last = exc
-        else:
-            for T in turns:
-                try:
-                    return self._plan_pose_exact(q0, T, linear, speed, near_home)
-                except MotionError as exc:
-                    if exc.code in ("invalid", "estop", "outside_workspace"):
-                        raise
-                    last = exc
-        assert last is not None
-        raise last
+            goals = list(_tried((functools.partial(self._joint_goal, q0, T, near_home)
+                                 for T in turns), errors))
+            times = [plan_joint_move(q0, q, self.limits).duration for q in goals]
+            limit = TURN_SLACK * min(times, default=0.0) + TURN_SLACK_S
+            # within the limit in turn order (goals are), then the rest quickest first
+            order = sorted(range(len(goals)),
+                           key=lambda i: (0.0, i) if times[i] <= limit else (1.0, times[i]))
+            plans = _tried((functools.partial(self._plan_joints, q0, goals[i], speed)
+                            for i in order), errors)
+        for plan in plans:
+            return plan
+        raise errors[-1]
 
     def _turns(self, q0: np.ndarray, T: np.ndarray) -> list[np.ndarray]:
         """The target turned about the tool axis: the current yaw, then 30 degree steps away."""
@@ -437,7 +439,8 @@ class SimKuka(Robot):
         spin = math.atan2(*(T[:3, :3].T @ now[:3, :3])[[1, 0], 0])  # current yaw about tool z
         out = []
         for k in sorted(range(-5, 7), key=lambda k: (abs(k), -k)):
-            c, s_ = math.cos(spin + math.radians(30 * k)), math.sin(spin + math.radians(30 * k))
+            turn = spin + math.radians(30 * k)
+            c, s_ = math.cos(turn), math.sin(turn)
             Tc = T.copy()
             Tc[:3, :3] = T[:3, :3] @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             out.append(Tc)
@@ -491,13 +494,19 @@ class SimKuka(Robot):
             raise MotionError("estop", "e-stop engaged")
         assert self.gripper is not None
         force_applied = self.gripper.begin(command, force, width)
-        # A closed grip (two pads, the fingers' gear, their motors) does not converge in the
-        # world's 80 solver iterations while the tool turns: a held upright pellet crept
-        # over in the fingers, 3.4 degrees for a turn of 2 rad and back (200: 0.2), and
-        # jammed in its pipe. Letting go is back at the world's own, as every other contact.
+        self._grip_physics(command)
+        return force_applied
+
+    def _grip_physics(self, command: str) -> None:
+        """The solver iterations for the fingers' command.
+
+        A closed grip (two pads, the fingers' gear, their motors) does not converge in the
+        world's 80 iterations while the tool turns: a held upright pellet crept over in
+        the fingers, 3.4 degrees for a turn of 2 rad and back (200: 0.2), and jammed in its
+        pipe. Letting go is back at the world's own, as every other contact.
+        """
         self.world.solver_iterations(GRIP_SOLVER_ITERATIONS if command == "close"
                                      else SOLVER_ITERATIONS)
-        return force_applied
 
     def cancel_gripper(self) -> None:
         """Stop a gripper action in flight (a close keeps squeezing, an open stops)."""

@@ -34,8 +34,8 @@ from trees.common import (
     view,
 )
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Seat
-from trees.plan import tracks_of
+from trees.perceive import Capture, Seat, keep_frame
+from trees.plan import out_of_play
 
 SLOT: board.Key[int] = board.Key("/place/slot")  # the pocket being filled
 FILLED: board.Key[list[int]] = board.Key("/place/filled")  # pockets filled so far
@@ -67,8 +67,7 @@ def tray_view(cfg: CellConfig) -> dict[str, Any]:
 
 
 def _remember(bb: Any) -> str | None:
-    BEFORE.write(bb, board.FRAME.read(bb))
-    BEFORE_HEADER.write(bb, board.HEADER.read(bb))
+    keep_frame(bb, BEFORE, BEFORE_HEADER)
     return None
 
 
@@ -83,12 +82,6 @@ def know_the_tray(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                     writes=(BEFORE, BEFORE_HEADER)),
         ]),
     ])
-
-
-def _out_of_play(bb: Any) -> str | None:
-    """A pellet let go over a pocket is out of the pick area for good, standing or not."""
-    tracks_of(bb).placed()
-    return None
 
 
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -128,7 +121,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
             # the pocket is taken and the pellet out of play, whether it stands or tipped
             Compute("MarkFilled", mark, reads=(SLOT,), writes=(FILLED,)),
-            Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
+            Compute("OutOfPlay", out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
             Moves("Up", up, reads=(SLOT,)),
             Capture("CaptureSeat", view="seat"),
             Seat("SeatCheck", "grid", BEFORE, BEFORE_HEADER,

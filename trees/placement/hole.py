@@ -42,8 +42,8 @@ from trees.common import (
 )
 from trees.loop import RetryOnCode
 from trees.motion import Gripper, Moves
-from trees.perceive import Capture, Holes, Seat
-from trees.plan import tracks_of
+from trees.perceive import Capture, Holes, Seat, keep_frame
+from trees.plan import out_of_play
 
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
 INSERT_SPEED = 0.5  # the last 2 cm: slow at the pipe (jerk-limited: about 0.05 m/s at most)
@@ -152,14 +152,7 @@ def _remember_plate(cfg: CellConfig) -> Callable[[Client], str | None]:
 def _remember_close_look(bb: Client) -> str | None:
     """The close look's frame, kept to tell after the insertion whether the pellet went in."""
     LOOKED.write(bb, HOLE.read(bb))
-    BEFORE.write(bb, board.FRAME.read(bb))
-    BEFORE_HEADER.write(bb, board.HEADER.read(bb))
-    return None
-
-
-def _out_of_play(bb: Client) -> str | None:
-    """A pellet let go over a pipe is out of the pick area for good, seated or not."""
-    tracks_of(bb).placed()
+    keep_frame(bb, BEFORE, BEFORE_HEADER)
     return None
 
 
@@ -251,7 +244,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
         # the pipe is taken and the pellet out of play, whether it went in or jammed
         Compute("MarkUsed", _mark_used, reads=(HOLE, HOLES_USED), writes=(HOLES_USED, READY)),
-        Compute("OutOfPlay", _out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
+        Compute("OutOfPlay", out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
         Moves("Up", t["up"], reads=(HOLE, LOOKED)),
         Capture("CaptureSeat", view="seat"),
         # else `not_seated`: never reported placed
