@@ -149,9 +149,10 @@ class Seat(BusAction):
             keep_frame(self.bb, self.before, self.before_header)
         elif self.chain:  # a pellet left lying may still roll: the next check looks anew
             self.before.write(self.bb, None)  # type: ignore[arg-type]
-        self.feedback_message = f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark)"
-        if not found.seated:
+        self.feedback_message = (f"seated {found.seated} ({found.dark_mm2:.0f} mm² dark "
+                                 f"around, the place at {found.filled_ratio:.2f} of its light)")
+        if not found.seated:  # a pellet lies around it, or nothing stands in it
             raise Failure("not_seated", f"the pellet let go at {self.at(self.bb)[:2]} did not "
                           f"go in: {found.dark_mm2:.0f} mm² around the {self.station} place "
-                          "turned black")
+                          f"turned black, the place kept {found.filled_ratio:.2f} of its light")
         return None

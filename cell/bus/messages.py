@@ -218,6 +218,7 @@ class SeatReply(Message):
     model_config = ConfigDict(extra="allow")
     seated: bool
     dark_mm2: float
+    filled_ratio: float = 0.0  # the place's own grey after / before (a pellet's top: < 0.88)
     timing_ms: float = 0.0
 
 
@@ -380,6 +381,7 @@ SCHEMAS: dict[str, type[Message]] = {
     "error reply": ErrorReply,
     "perception/detect, perception/pose (reply)": Detections,
     "perception/holes (reply)": HolesReply,
+    "perception/seat (reply)": SeatReply,
     "events: pick.started.plan": PickPlan,
     "events: changeover.held": HeldPellet,
     "events: place.done.target": PlaceTarget,

@@ -96,6 +96,9 @@ SEAT_DARK_RATIO = 0.27  # this much darker than before: the black pellet, not a 
 SEAT_RADIUS = 0.075  # m around the place: where a pellet that did not go in comes to lie
 SEAT_MAX_DARK_MM2 = 25.0  # more plate turned black than this is a pellet (one lies on ~800)
 SEAT_GRID = 0.001  # m between the plate points looked at
+SEAT_FILLED_RATIO = 0.88  # the place's own mean grey, after / before: a seated pellet's top
+# face in an empty bore keeps 0.13-0.35 of a pocket floor's light and 0.26-0.77 of a pipe
+# bore's (40 lights each); an empty place keeps all of it
 
 
 @dataclass
@@ -103,32 +106,51 @@ class Seat:
     """A seat check: how much of the surface around a pipe or pocket turned pellet-black."""
 
     dark_mm2: float  # area (outside pipes, pockets) darker than SEAT_DARK_RATIO of before
+    filled_ratio: float  # the place's own mean grey, after / before (a pellet's top: < 0.88)
     seated: bool
 
     def to_json(self) -> dict[str, object]:
         """The perception/seat reply's body."""
-        return {"seated": self.seated, "dark_mm2": round(self.dark_mm2, 1)}
+        return {"seated": self.seated, "dark_mm2": round(self.dark_mm2, 1),
+                "filled_ratio": round(self.filled_ratio, 3)}
 
 
-def seat_check(
-    before: np.ndarray, after: np.ndarray, cam: CameraModel, centre: tuple[float, float],
-    floor_z: float, keep_out: float, height: float, radius: float,
-    filled: Sequence[Sequence[float]] = (),
-) -> Seat:
+@dataclass(frozen=True)
+class SeatPlace:
+    """A pipe or pocket as the seat check sees it (all in m, world frame)."""
+
+    centre: tuple[float, float]
+    floor_z: float  # the surface around it, where a pellet that did not go in lies
+    top_z: float  # a seated pellet's top face
+    face: float  # radius about `centre` that a seated pellet's top face always covers
+    keep_out: float  # the pipe or pocket itself: not looked at for a pellet lying there
+    radius: float  # a pellet standing within this of `centre` hides what is behind it
+    height: float  # ... up to this over `floor_z`
+
+
+def seat_check(before: np.ndarray, after: np.ndarray, cam: CameraModel, place: SeatPlace,
+               filled: Sequence[Sequence[float]] = ()) -> Seat:
     """Whether a pellet let go into a pipe or a pocket went in, from one view before and one after.
 
-    Both frames are taken from the same pose. A seated pellet stands inside its pipe or
-    pocket (the surface within `keep_out` of `centre` is not looked at, nor what a pellet
-    standing within `radius` of it, up to `height` over the surface, hides from the
-    camera; the same for the `filled` ones): the surface
-    around it is as it was, or in its shadow, which keeps at least 30 % of the light
-    (`lighting.shadow_strength` at most 0.7). One that did not go in tips over the rim or
-    falls beside it and lies on the surface (at `floor_z`): where it lies, the surface
-    turned black (the pellet's albedo is a quarter of the dark hole plate's, a twentieth
-    of a pipe's). Measured on rendered hole plates (12 lights, 2 pipes each): a seated
-    pellet darkens 0 mm², one leaning over the rim at 45-60 degrees at least 53, one lying
-    beside the pipe 183.
+    Both frames are taken from the same pose. Two things must hold.
+
+    The place itself turned darker: a seated pellet's black top face now covers the
+    middle of the bore or the pocket floor (`face` about `centre`, at `top_z`). An empty
+    place keeps its light: a pellet that stayed in the fingers, or bounced off out of
+    sight, is no placement.
+
+    The surface around it is as it was, or in its shadow, which keeps at least 30 % of
+    the light (`lighting.shadow_strength` at most 0.7): the surface within `keep_out` of
+    `centre` is not looked at, nor what a pellet standing within `radius` of it, up to
+    `height` over the surface, hides from the camera; the same for the `filled` ones. One
+    that did not go in tips over the rim or falls beside it and lies on the surface (at
+    `floor_z`): where it lies, the surface turned black (the pellet's albedo is a quarter
+    of the dark hole plate's, a twentieth of a pipe's). Measured on rendered hole plates
+    (12 lights, 2 pipes each): a seated pellet darkens 0 mm², one leaning over the rim at
+    45-60 degrees at least 53, one lying beside the pipe 183.
     """
+    centre, floor_z, height, radius = place.centre, place.floor_z, place.height, place.radius
+    keep_out = place.keep_out
     axis = np.arange(-SEAT_RADIUS, SEAT_RADIUS + 1e-9, SEAT_GRID)
     gx, gy = np.meshgrid(axis, axis)
     x, y = centre[0] + gx.ravel(), centre[1] + gy.ravel()
@@ -145,13 +167,32 @@ def seat_check(
     uv = np.round(cam.project(np.column_stack([x, y, np.full_like(x, floor_z)]))).astype(int)
     h, w = after.shape[:2]
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    if inside.mean() < 0.5:
-        return Seat(0.0, False)  # the place is not in view: nothing says it is seated
+    face = _in_view(cam, _disc(centre, place.face, place.top_z), w, h)
+    if inside.mean() < 0.5 or face is None:
+        return Seat(0.0, 1.0, False)  # the place is not in view: nothing says it is seated
+    gray0, gray1 = to_gray(before), to_gray(after)
+    ratio = float(gray1[face[1], face[0]].mean() / max(gray0[face[1], face[0]].mean(), 1.0))
     u, v = uv[inside, 0], uv[inside, 1]
-    g0 = to_gray(before)[v, u]
-    g1 = to_gray(after)[v, u]
+    g0, g1 = gray0[v, u], gray1[v, u]
     dark = float(np.count_nonzero(g1 < SEAT_DARK_RATIO * g0 - 2)) * (SEAT_GRID * 1000) ** 2
-    return Seat(dark, dark <= SEAT_MAX_DARK_MM2)
+    return Seat(dark, ratio, dark <= SEAT_MAX_DARK_MM2 and ratio < SEAT_FILLED_RATIO)
+
+
+def _disc(centre: tuple[float, float], radius: float, z: float) -> np.ndarray:
+    """World points filling a horizontal disc, SEAT_GRID apart."""
+    axis = np.arange(-radius, radius + 1e-9, SEAT_GRID / 2)
+    gx, gy = (a.ravel() for a in np.meshgrid(axis, axis))
+    keep = np.hypot(gx, gy) <= radius
+    return np.column_stack([centre[0] + gx[keep], centre[1] + gy[keep],
+                            np.full(int(keep.sum()), z)])
+
+
+def _in_view(cam: CameraModel, points: np.ndarray, w: int, h: int) -> tuple[np.ndarray, ...] | None:
+    """Pixel columns and rows of world points, or None unless all of them are in the image."""
+    uv = np.round(cam.project(points)).astype(int)
+    if not ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)).all():
+        return None
+    return uv[:, 0], uv[:, 1]
 
 
 def _segment_distance(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray,

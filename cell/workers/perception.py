@@ -29,7 +29,7 @@ from cell.vision.calibration import (
     is_rigid,
 )
 from cell.vision.camera import CameraModel
-from cell.vision.holes import detect_holes, seat_check
+from cell.vision.holes import SeatPlace, detect_holes, seat_check
 from cell.vision.learned import ModelError, OrientationModel
 from cell.vision.overlay import draw, to_png
 from cell.vision.pipeline import FrameResult, pose_regions, segment_frame
@@ -70,6 +70,27 @@ MAX_REACH = 5.0  # m: a point asked about (a pipe) lies within this of the world
 SEAT_POSE_TOL = (0.002, math.radians(0.5))  # m, rad: the two frames of a seat check agree
 MAX_FILLED = 64  # places a seat check keeps out beside its own
 SEAT_MARGIN = 0.002  # m beyond a pipe's bore or a pocket that a seat check keeps out
+
+
+def seat_place(cfg: CellConfig, station: str, at: tuple[float, float]) -> SeatPlace:
+    """The pipe (`hole`) or grid pocket (`grid`) at `at` as the seat check sees it.
+
+    Kept out: the pipe or pocket, and what a pellet standing anywhere inside it hides.
+    The face looked at for the seated pellet's top is what its top covers however far it
+    stands off the centre (1 mm to spare).
+    """
+    r, length = cfg.pellet.diameter / 2, cfg.pellet.length
+    if station == "grid":
+        tray = grid_tray(cfg)
+        slack = tray.slot_size / 2 - r
+        return SeatPlace(at, tray.base + tray.pocket_depth, tray.base + length,
+                         max(r - slack - 0.001, 0.002), tray.slot_size / 2 + 0.001,
+                         tray.slot_size / 2 + SEAT_MARGIN, length)
+    plate = hole_plate(cfg)
+    slack = plate.inner_diameter / 2 - r
+    return SeatPlace(at, plate.thickness, plate.thickness + length,
+                     max(r - slack - 0.001, 0.002), plate.outer_diameter / 2 + 0.001,
+                     plate.inner_diameter / 2 + SEAT_MARGIN, length)
 
 
 def _check_extra(extra: dict[str, Any]) -> None:
@@ -374,19 +395,11 @@ class PerceptionWorker:
         if float(np.linalg.norm(a[:3, 3] - b[:3, 3])) > SEAT_POSE_TOL[0] or turn > SEAT_POSE_TOL[1]:
             raise BusError("invalid", "reference: the frame before was taken from another pose "
                            "(a seat check compares one view)")
-        # kept out: the pipe or pocket, and what a pellet standing anywhere inside it hides
-        if frame.extra.get("station", "hole") == "grid":
-            tray = grid_tray(self.cfg)
-            floor_z, keep_out = tray.base + tray.pocket_depth, tray.slot_size / 2 + 0.001
-            inside = tray.slot_size / 2 + SEAT_MARGIN
-        else:
-            plate = hole_plate(self.cfg)
-            floor_z, keep_out = plate.thickness, plate.outer_diameter / 2 + 0.001
-            inside = plate.inner_diameter / 2 + SEAT_MARGIN
         assert frame.before is not None
         x, y = (float(v) for v in frame.extra["at"][:2])
-        seat = seat_check(frame.before, frame.rgb, frame.cam, (x, y), floor_z, keep_out,
-                          self.cfg.pellet.length, inside, frame.extra.get("filled", []))
+        seat = seat_check(frame.before, frame.rgb, frame.cam,
+                          seat_place(self.cfg, frame.extra.get("station", "hole"), (x, y)),
+                          frame.extra.get("filled", []))
         return {"frame_id": frame.header.frame_id, **seat.to_json(),
                 "timing_ms": round((time.perf_counter() - t0) * 1000, 3)}
 

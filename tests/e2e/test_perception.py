@@ -237,7 +237,9 @@ def test_seat_compares_two_frames_of_one_pose(cell: Cell, shot: Shot) -> None:
     same = ask(cell, "seat", shot.pixels * 2, shot.attachment(at=[0.0, 0.0],
                                                               reference=shot.header))
     assert "error" not in same, same
-    assert same["seated"] is True and same["dark_mm2"] == 0.0, same  # nothing changed
+    # nothing changed: nothing lies around the pipe, and nothing went into it either
+    assert same["seated"] is False and same["dark_mm2"] == 0.0, same
+    assert same["filled_ratio"] == 1.0, same
     black = bytes(len(shot.pixels))  # the plate around the pipe gone black since
     toppled = ask(cell, "seat", black + shot.pixels,
                   shot.attachment(at=[0.0, 0.0], reference=shot.header))

@@ -13,6 +13,7 @@ from cell.geometry import camera_down
 from cell.stations import grid_tray, hole_plate
 from cell.vision.camera import CameraModel
 from cell.vision.holes import detect_holes, seat_check
+from cell.workers.perception import seat_place
 from sim.render import look_at
 from sim.world import World
 from trees.placement.hole import REFINE_DROP
@@ -66,8 +67,9 @@ def _jammed_quat_and_centre(pipe: list[float], incl_deg: float, azimuth: float,
 @pytest.mark.parametrize("seed", [0, 5, 8])
 def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed: int) -> None:
     """The same close view before and after: seated stays seated whatever the light (its
-    shadow is no pellet), and a pellet that tipped over the rim (45 and 60 degrees, as the
-    jammed insertions of the soak lay) is not seated."""
+    shadow is no pellet); a pellet that tipped over the rim (45 and 60 degrees, as the
+    jammed insertions of the soak lay) is not seated, nor an empty pipe (a soak's pellet
+    stayed in the open fingers and fell 8 cm away, out of the check's sight)."""
     cfg = load_config()
     plate = hole_plate(cfg)
     x, y, top = plate.openings[5]
@@ -75,30 +77,32 @@ def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed
     T = np.asarray(camera_down(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))
     verdicts = {}
     with World(cfg) as world:
-        for case in ("seated", 45, 60):
+        for case in ("seated", 45, 60, "empty"):  # empty: the pellet stayed in the fingers
             world.reset(seed, 0)
             frame = world.render_debug(T)
             if case == "seated":
                 world.add_pellet([x, y, plate.thickness + L / 2 + 0.0005], [0, 0, 0, 1])
-            else:
+            elif case != "empty":
                 quat, centre = _jammed_quat_and_centre([x, y, top], float(case), 1.1 * seed, L)
                 world.add_pellet(centre, quat)
             world.settle(3.0)
-            z = world.pellet_pose(world.pellets[0].body)[0][2]
-            assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
-            seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
-                              (x, y), plate.thickness, plate.outer_diameter / 2 + 0.001, L,
-                              plate.inner_diameter / 2 + 0.002)
+            for pellet in world.pellets:
+                z = world.pellet_pose(pellet.body)[0][2]
+                assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
+            after = world.render(T, frame_index=1)  # its own sensor noise, as in a run
+            seat = seat_check(frame.rgb, after, CameraModel(frame.K, np.zeros(5), T),
+                              seat_place(cfg, "hole", (x, y)))
             verdicts[case] = seat
     assert verdicts["seated"].seated, verdicts
     assert not verdicts[45].seated and not verdicts[60].seated, verdicts
+    assert not verdicts["empty"].seated and verdicts["empty"].dark_mm2 == 0, verdicts
 
 
 @pytest.mark.parametrize("seed", [0, 5, 8])
 def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: int) -> None:
     """The grid tray from above, before and after: a pellet standing in its pocket (beside
     one placed before; both seen from aside, near the tray's corner) is seated; one lying
-    across the ribs next to its pocket is not."""
+    across the ribs next to its pocket is not, nor an empty pocket."""
     cfg = load_config()
     tray = grid_tray(cfg)
     x, y = tray.slot_xy(1)  # near a corner: the view over the tray sees it from aside
@@ -106,7 +110,7 @@ def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: i
     T = np.asarray(camera_down(cfg, *tray.centre, cfg.camera.capture_height))
     verdicts = {}
     with World(cfg) as world:
-        for case in ("seated", "tipped"):
+        for case in ("seated", "tipped", "empty"):
             world.reset(seed, 0)
             world.add_pellet([*tray.slot_xy(0), tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
             world.settle(2.0)
@@ -114,12 +118,13 @@ def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: i
             if case == "seated":  # against the pocket's wall, as a soak's stood 4.5 mm off
                 off = tray.slot_size / 2 - cfg.pellet.diameter / 2 - 0.0002
                 world.add_pellet([x - off, y + off, tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
-            else:  # lying across the ribs on the far side of its pocket
+            elif case == "tipped":  # lying across the ribs on the far side of its pocket
                 quat = [0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)]
                 world.add_pellet([x + 0.02, y, floor + cfg.pellet.diameter / 2 + 0.001], quat)
             world.settle(3.0)
-            seat = seat_check(frame.rgb, world.render(T), CameraModel(frame.K, np.zeros(5), T),
-                              (x, y), floor, tray.slot_size / 2 + 0.001, L,
-                              tray.slot_size / 2 + 0.002, [tray.slot_xy(0)])
+            after = world.render(T, frame_index=1)  # its own sensor noise, as in a run
+            seat = seat_check(frame.rgb, after, CameraModel(frame.K, np.zeros(5), T),
+                              seat_place(cfg, "grid", (x, y)), [tray.slot_xy(0)])
             verdicts[case] = seat
     assert verdicts["seated"].seated and not verdicts["tipped"].seated, verdicts
+    assert not verdicts["empty"].seated and verdicts["empty"].dark_mm2 == 0, verdicts
