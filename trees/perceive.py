@@ -119,7 +119,9 @@ class Seat(BusAction):
     """perception/seat: the last frame against one taken from the same pose before.
 
     Fails `not_seated` when the pellet let go at `at()` (a pipe, a pocket of `station`) did
-    not go in (it lies over the rim or beside), so that the cell never reports it placed.
+    not go in (it lies over the rim or beside, or never left the fingers), so that the cell
+    never reports it placed. That failure is written, not reported: the tree around it
+    (`trees/placement/seat.py`) feels the fingers first, then reports what it found.
     `filled()`: the places already filled (their pellets are no change to look for).
     `chain`: the frame looked at becomes the next check's frame before; after a pellet
     that did not go in, none (it may still roll: the next check must look anew first).
@@ -156,3 +158,7 @@ class Seat(BusAction):
                           f"go in: {found.dark_mm2:.0f} mm² around the {self.station} place "
                           f"turned black, the place kept {found.filled_ratio:.2f} of its light")
         return None
+
+    def reports(self, failure: Failure) -> bool:
+        """`not_seated` is the surrounding tree's to report (after feeling the fingers)."""
+        return failure.code != "not_seated"

@@ -66,6 +66,7 @@ class Tracks:
     tracks: list[Track] = field(default_factory=list)
     current: int | None = None
     held: bool = False  # the current pellet was lifted (a later failure is no failed pick)
+    last_placed: int | None = None  # the pellet let go last over its pipe or pocket
 
     def observe(
         self, pellets: Sequence[Pellet], fresh: bool = True
@@ -139,4 +140,10 @@ class Tracks:
         """The current pellet was placed: it leaves play."""
         if t := self.get(self.current):
             t.in_play = False
-        self.current = None
+        self.current, self.last_placed = None, self.current
+
+    def back_in_hand(self) -> None:
+        """The pellet let go last never left the fingers: it is the current one, held."""
+        if t := self.get(self.last_placed):
+            t.in_play = True
+            self.current, self.held, self.last_placed = t.id, True, None

@@ -30,6 +30,7 @@ from trees import board, placement
 from trees.bus_action import Context
 from trees.motion import Gripper
 from trees.placement.hole import INSERT_SLOW, INSERT_SPEED, plate_pipes
+from trees.tracks import Track, Tracks
 
 CUSTOM = "tests.trees.custom_placement:create"
 
@@ -235,9 +236,11 @@ def test_hole_placement_uses_each_hole_once(
 
 
 def _not_seated(ctx: Context, seat: dict[str, Any], events: list[dict[str, Any]],
-                mode: str) -> py_trees.trees.BehaviourTree:
-    """A placement whose seat check says the pellet did not go in: it fails, nothing placed."""
+                mode: str, driver: FakeDriver) -> py_trees.trees.BehaviourTree:
+    """A placement whose seat check says the pellet did not go in (and the fingers, felt,
+    are empty): it fails, nothing placed."""
     seat["seated"] = False
+    driver.hold_on_close = False
     tree = make_tree(placement.create(with_placement(ctx.cfg, mode=mode)), ctx)
     assert tick_until_done(tree) == Status.FAILURE
     assert last_error("code") == "not_seated"
@@ -248,7 +251,7 @@ def _not_seated(ctx: Context, seat: dict[str, Any], events: list[dict[str, Any]]
 def test_a_pellet_tipped_out_of_its_pocket_is_no_placement(
     driver: FakeDriver, ctx: Context, events: list[dict[str, Any]], seat: dict[str, Any]
 ) -> None:
-    tree = _not_seated(ctx, seat, events, "grid")
+    tree = _not_seated(ctx, seat, events, "grid", driver)
     assert bb_get("/place/filled") == [0]  # its pocket is taken: the next goes to 1
     # the tipped pellet may still roll: the next placement looks at the tray anew first
     captures = driver.captures
@@ -261,8 +264,9 @@ def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
     driver: FakeDriver, holes_worker: list[list[float]], seat: dict[str, Any], ctx: Context,
     events: list[dict[str, Any]],
 ) -> None:
-    _not_seated(ctx, seat, events, "hole")
-    assert driver.grips[-1]["command"] == "open"  # it was let go: nothing to set down
+    _not_seated(ctx, seat, events, "hole", driver)
+    # it was let go, the fingers felt and opened again: nothing to set down
+    assert [g["command"] for g in driver.grips[-3:]] == ["open", "close", "open"]
     chosen = min(holes_worker)
     assert bb_get("/place/holes_used") == [chosen]  # the jammed pipe is not tried again
     # the close look's frame went with the frame after, from the same view
@@ -271,6 +275,31 @@ def test_a_pellet_not_seated_is_no_placement_and_its_pipe_is_taken(
     assert asked["bytes"] == 2 * FRAME_W * FRAME_H * 3
     up = driver.moves[-1]  # straight up out of the pipe, then the close look again
     assert up["linear"] and up["then"][-1]["pose"] == driver.moves[-3]["pose"]
+
+
+@pytest.mark.parametrize("mode", ["grid", "hole"])
+def test_a_pellet_that_never_left_the_fingers_is_in_hand_and_its_place_free(
+    driver: FakeDriver, holes_worker: list[list[float]], seat: dict[str, Any], ctx: Context,
+    events: list[dict[str, Any]], mode: str,
+) -> None:
+    """Seat check failed, and the fingers, closed to feel, close on the pellet (wedged in
+    them when let go): it is the pellet in hand again, for the next cycle to set down, and
+    its pipe or pocket is the next one tried; nothing is reported placed or not seated."""
+    seat["seated"] = False
+    tracks = Tracks([Track(0, (0.01, 0.02))], current=0, held=True)
+    py_trees.blackboard.Blackboard.set(board.TRACKS.path, tracks)
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode=mode)), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "still_holding"
+    assert driver.grips[-1]["command"] == "close" and driver.holding  # held, not dropped
+    assert tracks.current == 0 and tracks.held and tracks.tracks[0].in_play
+    assert bb_get("/place/filled" if mode == "grid" else "/place/holes_used") == []
+    codes = [e.get("code") for e in events if e["kind"] in ("error", "place.done")]
+    assert codes == ["still_holding"], codes
+    seat["seated"] = True  # set down, picked again, and in: the same place
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert bb_get("/place/filled" if mode == "grid" else "/place/holes_used") == (
+        [0] if mode == "grid" else [min(holes_worker)])
 
 
 @pytest.mark.parametrize("holes_worker", [0.05], indirect=True)

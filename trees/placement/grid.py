@@ -35,6 +35,7 @@ from trees.common import (
 )
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Seat, keep_frame
+from trees.placement import seat
 from trees.plan import out_of_play
 
 SLOT: board.Key[int] = board.Key("/place/slot")  # the pocket being filled
@@ -109,6 +110,9 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         FILLED.write(bb, [*FILLED.get(bb, []), SLOT.read(bb)])
         return None
 
+    def unmark(bb: Any) -> None:  # the pellet never left the fingers: the pocket is free
+        FILLED.write(bb, FILLED.get(bb, [])[:-1])
+
 
     return py_trees.composites.Sequence(
         "PlaceInGrid",
@@ -124,10 +128,12 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Compute("OutOfPlay", out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
             Moves("Up", up, reads=(SLOT,)),
             Capture("CaptureSeat", view="seat"),
-            Seat("SeatCheck", "grid", BEFORE, BEFORE_HEADER,
-                 lambda bb: list(tray.slot_xy(SLOT.read(bb))),
-                 lambda bb: [list(tray.slot_xy(i)) for i in FILLED.get(bb, [])[:-1]],
-                 reads=(SLOT, FILLED), chain=True),
+            seat.checked(cfg, Seat("SeatCheck", "grid", BEFORE, BEFORE_HEADER,
+                                   lambda bb: list(tray.slot_xy(SLOT.read(bb))),
+                                   lambda bb: [list(tray.slot_xy(i))
+                                               for i in FILLED.get(bb, [])[:-1]],
+                                   reads=(SLOT, FILLED), chain=True),
+                         unmark, (FILLED,)),
             Emit(
                 "PlacedEvent",
                 "place.done",

@@ -8,7 +8,8 @@ the perspective of the wide view does not bias the insertion. After letting go, 
 goes straight up and back to that close look: the frame then against the frame before
 (perception/seat) tells whether the pellet went in. One that tipped over the rim or fell
 beside the pipe fails the stage `not_seated`: the pipe counts as taken, the pellet is
-reported failed, never placed.
+reported failed, never placed. One that stayed in the fingers is set down and picked
+again (`trees/placement/seat.py`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from trees.common import (
 from trees.loop import RetryOnCode
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Holes, Seat, keep_frame
+from trees.placement import seat
 from trees.plan import out_of_play
 
 INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
@@ -156,6 +158,11 @@ def _remember_close_look(bb: Client) -> str | None:
     return None
 
 
+def _unmark(bb: Client) -> None:
+    """The pipe marked last is free again: the pellet never left the fingers."""
+    HOLES_USED.write(bb, HOLES_USED.get(bb, [])[:-1])
+
+
 def _mark_used(bb: Client) -> str | None:
     HOLES_USED.write(bb, [*HOLES_USED.get(bb, []), HOLE.read(bb)])
     READY.write(bb, False)  # the next insertion locates its pipe anew
@@ -247,9 +254,10 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         Compute("OutOfPlay", out_of_play, reads=(board.TRACKS,), writes=(board.TRACKS,)),
         Moves("Up", t["up"], reads=(HOLE, LOOKED)),
         Capture("CaptureSeat", view="seat"),
-        # else `not_seated`: never reported placed
-        Seat("SeatCheck", "hole", BEFORE, BEFORE_HEADER, HOLE.read,
-             lambda bb: HOLES_USED.get(bb, [])[:-1], reads=(HOLE, HOLES_USED)),
+        # else `not_seated`, never reported placed, or `still_holding`: the pipe is free
+        seat.checked(cfg, Seat("SeatCheck", "hole", BEFORE, BEFORE_HEADER, HOLE.read,
+                               lambda bb: HOLES_USED.get(bb, [])[:-1], reads=(HOLE, HOLES_USED)),
+                     _unmark, (HOLES_USED,)),
         Emit("PlacedEvent", "place.done", lambda bb: {"mode": "hole", "hole": HOLE.read(bb)},
              reads=(HOLE,)),
     ])
