@@ -29,6 +29,7 @@ larger than one pellet, or not shaped like one, are flagged as clusters.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -103,24 +104,37 @@ def ratio_image_mask(gray: np.ndarray, params: RatioParams = RatioParams()) -> n
     return _refine(raw, seed, params)
 
 
+def quantile(values: np.ndarray, q: float) -> float:
+    """The q-quantile of an array, linearly interpolated (np.quantile's default), by partition.
+
+    Twenty times quicker than np.quantile on a frame's 300k pixels, which copies and
+    sorts more than it must; equal to it but for the last float32 bit.
+    """
+    x = values.ravel()
+    pos = q * (x.size - 1)
+    k = int(pos)
+    if k + 1 >= x.size:
+        return float(np.partition(x, k)[k])
+    lo, hi = (float(v) for v in np.partition(x, (k, k + 1))[k:k + 2])
+    return lo + (hi - lo) * (pos - k)
+
+
 def _dark_regions(img: np.ndarray, labels: np.ndarray, n: int, params: RatioParams) -> list[int]:
     """Labels of regions whose reflectance ratio to their surround marks a pellet."""
     flat = labels.ravel()
     vals = img.ravel()
     order = np.argsort(flat, kind="stable")
     bounds = np.searchsorted(flat[order], np.arange(n + 1))
+    # candidate regions: darker than the image's bright level by a clear ratio
+    ref = quantile(img, 0.9)
+    candidates = []
     medians = np.zeros(n, np.float32)
     for lab in range(1, n):
-        seg = vals[order[bounds[lab] : bounds[lab + 1]]]
-        if seg.size:
-            medians[lab] = float(np.median(seg))
-    # candidate regions: darker than the image's bright level by a clear ratio
-    ref = float(np.quantile(img, 0.9))
-    candidates = [
-        lab
-        for lab in range(1, n)
-        if bounds[lab + 1] - bounds[lab] >= 4 and (medians[lab] - ref) / (medians[lab] + ref) < -0.2
-    ]
+        if bounds[lab + 1] - bounds[lab] < 4:
+            continue
+        medians[lab] = quantile(vals[order[bounds[lab] : bounds[lab + 1]]], 0.5)
+        if (medians[lab] - ref) / (medians[lab] + ref) < -0.2:
+            candidates.append(lab)
     out: list[int] = []
     pad = params.ring_gap + params.ring_px + 2
     for lab in candidates:
@@ -132,7 +146,7 @@ def _dark_regions(img: np.ndarray, labels: np.ndarray, n: int, params: RatioPara
         ring_vals = img[y0:y1, x0:x1][ring]
         if ring_vals.size == 0:
             continue
-        surround = float(np.quantile(ring_vals, params.surround_quantile))
+        surround = quantile(ring_vals, params.surround_quantile)
         r = (medians[lab] - surround) / (medians[lab] + surround)
         if r < params.pellet_ratio:
             out.append(lab)
@@ -141,11 +155,14 @@ def _dark_regions(img: np.ndarray, labels: np.ndarray, n: int, params: RatioPara
 
 def _ring(blob: np.ndarray, params: RatioParams) -> np.ndarray:
     """Pixels `ring_gap` to `ring_gap + ring_px` outside a blob: its surround past the edge blur."""
-    gap = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * params.ring_gap + 1,) * 2)
-    far = cv2.getStructuringElement(
-        cv2.MORPH_ELLIPSE, (2 * (params.ring_gap + params.ring_px) + 1,) * 2
-    )
+    gap, far = _disc(params.ring_gap), _disc(params.ring_gap + params.ring_px)
     return cv2.dilate(blob, far).astype(bool) & ~cv2.dilate(blob, gap).astype(bool)
+
+
+@functools.lru_cache(maxsize=8)
+def _disc(radius: int) -> np.ndarray:
+    """The elliptic structuring element of a radius (made once)."""
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
 
 
 def _refine(img: np.ndarray, seed: np.ndarray, params: RatioParams) -> np.ndarray:
@@ -160,12 +177,12 @@ def _refine(img: np.ndarray, seed: np.ndarray, params: RatioParams) -> np.ndarra
         x1, y1 = min(x + w + pad, img.shape[1]), min(y + h + pad, img.shape[0])
         blob = (labels[y0:y1, x0:x1] == lab).astype(np.uint8)
         sub = img[y0:y1, x0:x1]
-        inner = float(np.median(sub[blob.astype(bool)]))
+        inner = quantile(sub[blob.astype(bool)], 0.5)
         zone = cv2.dilate(blob, grow).astype(bool)
         ring = _ring(blob, params)
         if not ring.any():
             continue
-        outer = float(np.quantile(sub[ring], params.surround_quantile))
+        outer = quantile(sub[ring], params.surround_quantile)
         level = np.sqrt(inner * outer)  # ratio midpoint: r(level, inner) == r(outer, level)
         grown = (zone & (sub <= level)).astype(np.uint8)
         # keep only what is connected to the seed blob

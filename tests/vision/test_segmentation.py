@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cell.vision.pipeline import single_area_px
 from cell.vision.pose import PelletSpec
-from cell.vision.segmentation import iou, segment
+from cell.vision.segmentation import iou, quantile, segment
 from tests.vision.conftest import Scene
 
 
@@ -32,3 +33,12 @@ def test_iou_of_masks() -> None:
     b[:, 3:] = 1
     assert abs(iou(a, b) - 2 / 10) < 1e-12
     assert iou(np.zeros((3, 3)), np.zeros((3, 3))) == 1.0
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 10, 601, 307_200])
+def test_quantile_is_numpys_linear_quantile(size: int) -> None:
+    rng = np.random.default_rng(size)
+    values = (rng.random(size) * 255).astype(np.float32)
+    for q in (0.0, 0.1, 0.5, 0.8, 0.9, 1.0):
+        assert quantile(values, q) == pytest.approx(float(np.quantile(values, q)), rel=1e-6)
+    assert quantile(values.reshape(-1, 1), 0.5) == pytest.approx(float(np.median(values)), rel=1e-6)
