@@ -102,6 +102,8 @@ class BusSection(_Model):
     peer_listen: Endpoints = ["tcp/127.0.0.1:0"]
     multicast_scouting: bool = False
     security: BusSecurity = BusSecurity()
+    # mutual TLS and access control by role (`cell certs DIR`); None: the bus is open
+    tls_dir: str | None = None
 
 
 class StateMix(_Model):

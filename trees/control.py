@@ -186,7 +186,7 @@ def main(
     cfg: CellConfig, stop: threading.Event, report: str | None = None, events: str | None = None
 ) -> int:
     """Run the controller until the job is done; exit 0 on success."""
-    with open_session(cfg.bus, listen=False) as session:
+    with open_session(cfg.bus, listen=False, role="control") as session:
         controller = Controller(cfg, session, Path(events) if events else None)
         try:
             status = controller.run(stop)

@@ -9,6 +9,7 @@ ROBOT_STATE = "robot/state"
 ROBOT_MOVE = "robot/move"
 ROBOT_GRIPPER = "robot/gripper"
 ROBOT_ESTOP = "robot/estop"
+ROBOT_ESTOP_RELEASE = "robot/estop/release"  # with TLS, the only release (control's)
 CAMERA_CAPTURE = "camera/capture"
 CAMERA_IMAGE = "camera/image"
 PERCEPTION_SEGMENT = "perception/segment"

@@ -8,28 +8,40 @@ from pathlib import Path
 
 import zenoh
 
+from cell.bus.certs import CertError, check_role
+from cell.bus.security import access_control, secured, tls_link
 from cell.config import BusSection
 
 logger = logging.getLogger(__name__)
 
 
-def zenoh_config(bus: BusSection, *, listen: bool) -> zenoh.Config:
-    """Zenoh config of a peer: the first one listens on `bus.listen`, the others connect."""
+def zenoh_config(bus: BusSection, *, listen: bool, role: str = "monitor") -> zenoh.Config:
+    """Zenoh config of a peer: the first one listens on `bus.listen`, the others connect.
+
+    With `bus.tls_dir`, every endpoint is TLS, the peer shows its `role`'s certificate
+    and applies the cell's access rules (`cell.bus.security`).
+    """
     if bus.security.config_file:
         conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    ends: dict[str, list[str]] = {"listen": bus.listen, "connect": bus.connect,
+                                  "peer_listen": bus.peer_listen}
+    if bus.tls_dir:
+        ends = {name: secured(e) for name, e in ends.items()}
+        conf.insert_json5("transport/link/tls", json.dumps(tls_link(Path(bus.tls_dir), role)))
+        conf.insert_json5("access_control", json.dumps(access_control()))
     if listen and bus.mode == "peer":
-        conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
-        if bus.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
+        conf.insert_json5("listen/endpoints", json.dumps(ends["listen"]))
+        if ends["connect"]:
+            conf.insert_json5("connect/endpoints", json.dumps(ends["connect"]))
     else:
         # peers do not route for each other: each listens too, and gossip meshes them
-        peer_listen = bus.peer_listen if bus.mode == "peer" else []
+        peer_listen = ends["peer_listen"] if bus.mode == "peer" else []
         conf.insert_json5("listen/endpoints", json.dumps(peer_listen))
-        conf.insert_json5("connect/endpoints", json.dumps(bus.connect or bus.listen))
+        conf.insert_json5("connect/endpoints", json.dumps(ends["connect"] or ends["listen"]))
     return conf
 
 
@@ -37,13 +49,20 @@ class BusOpenError(RuntimeError):
     """The session could not be opened (an endpoint in use, not bindable): says which."""
 
 
-def open_session(bus: BusSection, *, listen: bool = False) -> zenoh.Session:
+def open_session(bus: BusSection, *, listen: bool = False, role: str = "monitor") -> zenoh.Session:
     """Open a session; the first peer (listen=True) binds the listen endpoints.
 
-    A session that cannot be opened (a listen port in use, an address not on this host)
-    raises BusOpenError with Zenoh's reason in one line.
+    `role` (sim, perception, control, monitor, dashboard) picks the certificate when
+    `bus.tls_dir` is set. A session that cannot be opened (a listen port in use, an
+    address not on this host, a certificate missing, expired or not of the cell's CA)
+    raises BusOpenError with the reason in one line.
     """
-    conf = zenoh_config(bus, listen=listen)
+    if bus.tls_dir:
+        try:
+            check_role(Path(bus.tls_dir), role)
+        except CertError as exc:
+            raise BusOpenError(str(exc)) from exc
+    conf = zenoh_config(bus, listen=listen, role=role)
     logger.debug("opening zenoh session (listen=%s)", listen)
     try:
         return zenoh.open(conf)

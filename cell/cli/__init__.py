@@ -161,6 +161,30 @@ def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
 
 
+def cmd_certs(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Make the cell's CA and a certificate per role in DIR, or show what DIR holds."""
+    from pathlib import Path
+
+    from cell.bus.certs import ROLES, CertError, make_certs, show_certs
+
+    folder = Path(args.dir)
+    try:
+        if not args.show:
+            made = make_certs(folder, days=args.days, hosts=tuple(args.host) or
+                              ("127.0.0.1", "localhost"))
+            print(f"wrote {len(made)} files to {folder} (roles: {', '.join(ROLES)}); "
+                  f"turn TLS on with --set bus.tls_dir={folder}")
+        for info in show_certs(folder):
+            state = ("EXPIRED" if info.expired else "valid") if info.signed_by_ca else \
+                "NOT SIGNED BY ca.pem"
+            print(f"{info.file:16} role {info.role:18} issuer {info.issuer:18} "
+                  f"until {info.not_after:%Y-%m-%d}  {state}")
+    except (CertError, OSError) as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    return 0
+
+
 Command = Callable[[argparse.Namespace, CellConfig], int]
 
 
@@ -212,6 +236,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="data set seed")
 
     _bench_flags(_command(sub, "bench", cmd_bench, "run a benchmark and print its figures"))
+
+    p = _command(sub, "certs", cmd_certs,
+                 "make the cell's CA and a certificate per role (mutual TLS, bus.tls_dir)")
+    p.add_argument("dir", metavar="DIR", help="folder of ca.pem and ROLE.pem / ROLE.key")
+    p.add_argument("--show", action="store_true",
+                   help="only print each certificate's role, issuer and expiry")
+    p.add_argument("--days", type=int, default=825, help="validity of the role certificates")
+    p.add_argument("--host", action="append", default=[],
+                   help="address or name the peers are reached at (repeatable; "
+                        "default 127.0.0.1 and localhost)")
 
     p = _command(sub, "monitor", cmd_monitor, "live view of the cell from its bus (read-only)")
     p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")

@@ -98,7 +98,7 @@ def run_calibration(
 def main(cfg: CellConfig, out: str | None = None, views: int = 30) -> int:
     """Calibrate the cell's camera over the bus and save the result."""
     path = Path(out) if out else calibration_path(cfg)
-    with open_session(cfg.bus, listen=False) as session:
+    with open_session(cfg.bus, listen=False, role="control") as session:
         if not wait_alive(session, keys.alive(cfg.cell.id, "driver"), timeout=30):
             logger.error("no robot driver on the bus (cell/%s/alive/driver)", cfg.cell.id)
             return 1

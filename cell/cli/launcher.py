@@ -93,7 +93,7 @@ def main(
     # starts from its seed, so an old file goes)
     world = logs / "sim-world.json"
     world.unlink(missing_ok=True)
-    with open_session(cfg.bus, listen=True) as session:
+    with open_session(cfg.bus, listen=True, role="monitor") as session:
         children = {
             "sim": Child(
                 "sim",

@@ -118,7 +118,7 @@ def main(
     console = Console()
     deadline = time.monotonic() + duration if duration > 0 else float("inf")
     prefix = keys.key(cfg.cell.id, f"{keys.ALIVE}/")
-    with open_session(cfg.bus, listen=False) as session:
+    with open_session(cfg.bus, listen=False, role="monitor") as session:
         if raw:
             sub = session.declare_subscriber(keys.key(cfg.cell.id, key))
             while not stop.is_set() and time.monotonic() < deadline:

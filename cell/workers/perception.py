@@ -436,7 +436,7 @@ class PerceptionWorker:
 
 def main(cfg: CellConfig, stop: threading.Event, name: str = "0") -> int:
     """Run one perception worker until stopped."""
-    with open_session(cfg.bus, listen=False) as session:
+    with open_session(cfg.bus, listen=False, role="perception") as session:
         worker = PerceptionWorker(cfg, session, name)
         logger.info("perception worker %s ready", name)
         try:

@@ -110,6 +110,9 @@ class SimPeer:
             )
         }
         self._estop_sub = session.declare_subscriber(self._k(keys.ROBOT_ESTOP))
+        # with TLS on, only the control role may put here (cell.bus.security): the release
+        self._release_sub = session.declare_subscriber(self._k(keys.ROBOT_ESTOP_RELEASE))
+        self._secured = cfg.bus.tls_dir is not None
         self._state_pub = session.declare_publisher(self._k(keys.ROBOT_STATE), encoding=JSON)
         self._image_pub = session.declare_publisher(self._k(keys.CAMERA_IMAGE))
         self._token = session.liveliness().declare_token(keys.alive(cfg.cell.id, "driver"))
@@ -180,6 +183,8 @@ class SimPeer:
     def _poll(self) -> None:
         while (sample := self._estop_sub.try_recv()) is not None:
             self._on_estop(sample.payload.to_bytes())
+        while (sample := self._release_sub.try_recv()) is not None:
+            self._on_estop(sample.payload.to_bytes(), may_release=True)
         for name, queryable in self._queryables.items():
             while (query := queryable.try_recv()) is not None:
                 if self._action is None and not (name in ACTIONS and self._action_pending()):
@@ -362,11 +367,17 @@ class SimPeer:
         self._save_snapshot()
         self._reply(query, {"ok": True, "seed": req.seed, "pellets": len(self.world.pellets)})
 
-    def _on_estop(self, payload: bytes) -> None:
+    def _on_estop(self, payload: bytes, may_release: bool = False) -> None:
+        """Engage or release. With TLS on, a release counts only on robot/estop/release,
+        where only the control role may put: a watcher may stop the arm, not restart it."""
         try:
             msg = parse(EstopMessage, payload)
         except BusError as exc:
             logger.warning("ignored malformed e-stop message: %s", exc.message)
+            return
+        if not msg.engaged and self._secured and not may_release:
+            logger.warning("ignored an e-stop release on %s: with TLS on, a release is put "
+                           "on %s (the control role's)", keys.ROBOT_ESTOP, keys.ROBOT_ESTOP_RELEASE)
             return
         if msg.engaged:
             logger.warning("e-stop engaged%s", f": {msg.reason}" if msg.reason else "")
@@ -434,7 +445,7 @@ def main(cfg: CellConfig, stop: threading.Event | None = None) -> int:
     (exit status 2).
     """
     stop = stop or threading.Event()
-    with open_session(cfg.bus, listen=True) as session:
+    with open_session(cfg.bus, listen=True, role="sim") as session:
         if driver_alive(session, cfg):
             logger.error("a driver for cell %r is already on the bus; not starting a second "
                          "(another cell.id, or stop the other one)", cfg.cell.id)
