@@ -9,7 +9,8 @@ every peer:
   `robot/gripper`, `camera/capture` and `sim/*`, and holds `alive/driver`;
 - `perception` serves `perception/*`, publishes `perception/overlay`, and holds
   `alive/perception/*`;
-- `control` queries the robot, the camera, perception and the sim, engages and releases
+- `control` (`cell control`, `cell run`'s launcher, `cell calibrate`) queries the robot,
+  the camera, perception and the sim, engages and releases
   the e-stop (`robot/estop/release`), publishes `tree/snapshot`, `events` and
   `metrics`, and holds `alive/controller`;
 - `monitor` and `dashboard` engage (not release) the e-stop.

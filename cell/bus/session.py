@@ -31,7 +31,8 @@ def zenoh_config(bus: BusSection, *, listen: bool, role: str = "monitor") -> zen
                                   "peer_listen": bus.peer_listen}
     if bus.tls_dir:
         ends = {name: secured(e) for name, e in ends.items()}
-        conf.insert_json5("transport/link/tls", json.dumps(tls_link(Path(bus.tls_dir), role)))
+        conf.insert_json5("transport/link/tls",
+                          json.dumps(tls_link(Path(bus.tls_dir).expanduser(), role)))
         conf.insert_json5("access_control", json.dumps(access_control()))
     if listen and bus.mode == "peer":
         conf.insert_json5("listen/endpoints", json.dumps(ends["listen"]))
@@ -59,7 +60,7 @@ def open_session(bus: BusSection, *, listen: bool = False, role: str = "monitor"
     """
     if bus.tls_dir:
         try:
-            check_role(Path(bus.tls_dir), role)
+            check_role(Path(bus.tls_dir).expanduser(), role)
         except CertError as exc:
             raise BusOpenError(str(exc)) from exc
     conf = zenoh_config(bus, listen=listen, role=role)

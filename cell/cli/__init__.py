@@ -167,7 +167,7 @@ def cmd_certs(args: argparse.Namespace, cfg: CellConfig) -> int:
 
     from cell.bus.certs import ROLES, CertError, make_certs, show_certs
 
-    folder = Path(args.dir)
+    folder = Path(args.dir).expanduser()
     try:
         if not args.show:
             made = make_certs(folder, days=args.days, hosts=tuple(args.host) or

@@ -93,7 +93,8 @@ def main(
     # starts from its seed, so an old file goes)
     world = logs / "sim-world.json"
     world.unlink(missing_ok=True)
-    with open_session(cfg.bus, listen=True, role="monitor") as session:
+    # the controller's parent, holding the same trust: its role (it may read sim/truth)
+    with open_session(cfg.bus, listen=True, role="control") as session:
         children = {
             "sim": Child(
                 "sim",

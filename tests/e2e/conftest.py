@@ -43,9 +43,15 @@ class Cell:
         return f"cell/{self.cell_id}/{suffix}"
 
 
-def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t") -> Cell:
-    """Start `cell <command>` listening on a free loopback port; wait for the driver token."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t",
+               tls_dir: Path | None = None) -> Cell:
+    """Start `cell <command>` listening on a free loopback port; wait for the driver token.
+
+    With `tls_dir` the bus is mutual TLS (`bus.tls_dir`) and the test's session is `control`.
+    """
+    endpoint = f"{'tls' if tls_dir else 'tcp'}/127.0.0.1:{free_port()}"
+    if tls_dir is not None:
+        sets = (*sets, f"bus.tls_dir={json.dumps(str(tls_dir))}")
     log = tmp / f"{command}.log"
     args = [
         sys.executable,
@@ -62,7 +68,8 @@ def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t") -> Cell:
     proc = subprocess.Popen(
         args, cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env
     )
-    session = open_session(BusSection(listen=[], connect=[endpoint]))
+    tls = str(tls_dir) if tls_dir is not None else None
+    session = open_session(BusSection(listen=[], connect=[endpoint], tls_dir=tls), role="control")
     if not wait_alive(session, f"cell/{cell_id}/alive/driver", timeout=60):
         proc.kill()
         session.close()

@@ -123,3 +123,14 @@ def test_hole(tmp_path: Path, calibration: Path) -> None:
     slots = [p["slot"] for p in pellets]
     assert len(set(slots)) == PELLETS, slots
     check_report(report, "hole", PELLETS)
+
+
+def test_a_cell_on_mutual_tls_clears_its_scene(tmp_path: Path, calibration: Path) -> None:
+    """`bus.tls_dir`: every peer on TLS with its role's certificate and the access rules."""
+    from cell.bus.certs import make_certs
+
+    make_certs(tmp_path / "certs")
+    report, truth = run_cell(tmp_path, calibration, "bin", "sim.pellets=4",
+                             f"bus.tls_dir={json.dumps(str(tmp_path / 'certs'))}")
+    assert [p["location"] for p in truth["pellets"]] == ["bin"] * 4
+    check_report(report, "bin", 4)
