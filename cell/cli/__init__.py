@@ -120,6 +120,12 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
         result = run_perception_bench(cfg, scenes=scenes, seed=args.bench_seed,
                                       dense_scenes=3 if args.quick else 10)
         report = format_report(result)
+    elif args.suite == "tls":
+        from cell.bench.tls import format_report as format_tls
+        from cell.bench.tls import run_tls_bench
+
+        result = run_tls_bench(cfg)
+        report = format_tls(result)
     else:
         from cell.bench.sim import format_report as format_sim
         from cell.bench.sim import run_sim_bench
@@ -256,9 +262,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _bench_flags(p: argparse.ArgumentParser) -> None:
     """The flags of `cell bench`."""
-    p.add_argument("suite", nargs="?", default="cell", choices=["cell", "sim", "perception"],
+    p.add_argument("suite", nargs="?", default="cell",
+                   choices=["cell", "sim", "perception", "tls"],
                    help="what to measure: cell (the whole cell end to end, the default), "
-                        "sim (physics, render) or perception (static frames)")
+                        "sim (physics, render), perception (static frames) or tls (a "
+                        "capture and a bin cycle with mutual TLS off and on)")
     p.add_argument("--scenes", metavar="N", type=int,
                    help="cell: scenes per placement mode; perception: scenes (default 50)")
     p.add_argument("--seed", dest="bench_seed", metavar="S", type=int, default=0,
