@@ -114,9 +114,9 @@ def tls_link(folder: Path, role: str) -> dict[str, Any]:
         "listen_certificate": str(cert), "listen_private_key": str(key),
         "connect_certificate": str(cert), "connect_private_key": str(key),
         "enable_mtls": True,
-        # peers reach each other at addresses a certificate cannot all name (gossip, other
-        # hosts): the CA and the access rules by role decide, not the host name
-        "verify_name_on_connect": False,
+        # the peer connected to must show a certificate naming its address (`cell certs
+        # --host`; 127.0.0.1 and localhost by default)
+        "verify_name_on_connect": True,
     }
 
 
