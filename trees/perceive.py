@@ -156,7 +156,8 @@ class Seat(BusAction):
         if not found.seated:  # a pellet lies around it, or nothing stands in it
             raise Failure("not_seated", f"the pellet let go at {self.at(self.bb)[:2]} did not "
                           f"go in: {found.dark_mm2:.0f} mm² around the {self.station} place "
-                          f"turned black, the place kept {found.filled_ratio:.2f} of its light")
+                          f"turned black ({found.cleared_mm2:.0f} light again), the place "
+                          f"kept {found.filled_ratio:.2f} of its light")
         return None
 
     def reports(self, failure: Failure) -> bool:

@@ -38,6 +38,9 @@ def stage_of(node: py_trees.behaviour.Behaviour | None) -> str | None:
     return None
 
 
+CONFIRMED = 3  # looks that saw a track: a pellet, not a false detection
+
+
 @dataclass
 class PelletRecord:
     """One pellet's line in the report, as the events tell it."""
@@ -172,11 +175,18 @@ class RunReport:
             rec.detail = f"last failed pick: {code}: {event.get('message', '')}"
 
     def _on_clear(self, event: dict[str, Any]) -> None:
-        # the pick area was seen empty: a pellet never acted on and no longer seen was a
-        # false detection (a pellet knocked out of the tray is the bench's to find)
+        # the pick area was seen empty: a pellet never acted on and seen in fewer than
+        # CONFIRMED looks was a false detection; one seen more often was a pellet, and it
+        # left the tray (knocked out by a nudge or a neighbour's pick)
         for rec in self.pellets.values():
-            if rec.result in ("pending", "failed") and not rec.attempts and not rec.pushes:
+            if rec.result not in ("pending", "failed") or rec.attempts or rec.pushes:
+                continue
+            if rec.seen < CONFIRMED:
                 rec.result = "unconfirmed"
+            elif rec.result == "pending":
+                rec.result = "failed"
+                rec.detail = (f"seen in {rec.seen} looks, then not in the pick area when it "
+                              "was seen clear: it left the tray")
 
     def _on_stuck(self, event: dict[str, Any]) -> None:
         given_up = {int(t) for t in event.get("given_up", [])}

@@ -218,6 +218,7 @@ class SeatReply(Message):
     model_config = ConfigDict(extra="allow")
     seated: bool
     dark_mm2: float
+    cleared_mm2: float = 0.0  # surface turned light again: a pellet lying there moved
     filled_ratio: float = 0.0  # the place's own grey after / before (a pellet's top: < 0.88)
     timing_ms: float = 0.0
 

@@ -108,10 +108,12 @@ class Seat:
     dark_mm2: float  # area (outside pipes, pockets) darker than SEAT_DARK_RATIO of before
     filled_ratio: float  # the place's own mean grey, after / before (a pellet's top: < 0.88)
     seated: bool
+    cleared_mm2: float = 0.0  # area as much lighter than before: a pellet lying there moved
 
     def to_json(self) -> dict[str, object]:
         """The perception/seat reply's body."""
         return {"seated": self.seated, "dark_mm2": round(self.dark_mm2, 1),
+                "cleared_mm2": round(self.cleared_mm2, 1),
                 "filled_ratio": round(self.filled_ratio, 3)}
 
 
@@ -145,7 +147,10 @@ def seat_check(before: np.ndarray, after: np.ndarray, cam: CameraModel, place: S
     `height` over the surface, hides from the camera; the same for the `filled` ones. One
     that did not go in tips over the rim or falls beside it and lies on the surface (at
     `floor_z`): where it lies, the surface turned black (the pellet's albedo is a quarter
-    of the dark hole plate's, a twentieth of a pipe's). Measured on rendered hole plates
+    of the dark hole plate's, a twentieth of a pipe's). A pellet that lay there before
+    and was knocked a little further (a soak's, tipped in the pocket next door, fell flat
+    when the fingers came down beside it) turns as much surface black as it uncovers:
+    what counts is the black beyond what turned light again. Measured on rendered hole plates
     (12 lights, 2 pipes each): a seated pellet darkens 0 mm², one leaning over the rim at
     45-60 degrees at least 53, one lying beside the pipe 183.
     """
@@ -174,8 +179,11 @@ def seat_check(before: np.ndarray, after: np.ndarray, cam: CameraModel, place: S
     ratio = float(gray1[face[1], face[0]].mean() / max(gray0[face[1], face[0]].mean(), 1.0))
     u, v = uv[inside, 0], uv[inside, 1]
     g0, g1 = gray0[v, u], gray1[v, u]
-    dark = float(np.count_nonzero(g1 < SEAT_DARK_RATIO * g0 - 2)) * (SEAT_GRID * 1000) ** 2
-    return Seat(dark, ratio, dark <= SEAT_MAX_DARK_MM2 and ratio < SEAT_FILLED_RATIO)
+    mm2 = (SEAT_GRID * 1000) ** 2
+    dark = float(np.count_nonzero(g1 < SEAT_DARK_RATIO * g0 - 2)) * mm2
+    cleared = float(np.count_nonzero(g0 < SEAT_DARK_RATIO * g1 - 2)) * mm2
+    return Seat(dark, ratio, dark - cleared <= SEAT_MAX_DARK_MM2 and ratio < SEAT_FILLED_RATIO,
+                cleared)
 
 
 def _disc(centre: tuple[float, float], radius: float, z: float) -> np.ndarray:

@@ -6,6 +6,7 @@ import math
 from collections.abc import Iterator
 
 import numpy as np
+import pybullet as p
 import pytest
 
 from cell.config import CellConfig, load_config
@@ -128,3 +129,40 @@ def test_the_seat_check_tells_a_pellet_in_its_pocket_from_one_tipped_out(seed: i
             verdicts[case] = seat
     assert verdicts["seated"].seated and not verdicts["tipped"].seated, verdicts
     assert not verdicts["empty"].seated and verdicts["empty"].dark_mm2 == 0, verdicts
+
+
+@pytest.mark.parametrize("seed", [0, 5, 8])
+def test_a_pellet_lying_next_door_knocked_further_is_no_failed_seat(seed: int) -> None:
+    """A soak's pellet lay tipped across the pocket next door (a not_seated before) and
+    fell flat, 1.2 cm over, when the fingers came down beside it: the black it turned is
+    the light it uncovered, and the pellet let go stands in its pocket. One let go that
+    lies beside the pocket as well is still not seated."""
+    cfg = load_config()
+    tray = grid_tray(cfg)
+    x, y = tray.slot_xy(8)
+    nx, ny = tray.slot_xy(4)  # next door, one row over
+    L, floor = cfg.pellet.length, tray.base + tray.pocket_depth
+    T = np.asarray(camera_down(cfg, *tray.centre, cfg.camera.capture_height))
+    lying = [0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)]
+    verdicts = {}
+    with World(cfg) as world:
+        for case in ("seated", "beside too"):
+            world.reset(seed, 0)
+            world.add_pellet([nx, ny + 0.004, floor + cfg.pellet.diameter / 2 + 0.001], lying)
+            world.settle(2.0)
+            frame = world.render_debug(T)
+            moved = world.pellets[0].body
+            pos, quat = world.pellet_pose(moved)
+            p.resetBasePositionAndOrientation(moved, [pos[0] - 0.008, pos[1] - 0.009, pos[2]],
+                                              quat, physicsClientId=world.client)
+            world.add_pellet([x, y, tray.base + L / 2 + 0.0005], [0, 0, 0, 1])
+            if case == "beside too":
+                world.add_pellet([x - 0.03, y, floor + cfg.pellet.diameter / 2 + 0.001],
+                                 [0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4)])
+            world.settle(2.0)
+            after = world.render(T, frame_index=1)
+            verdicts[case] = seat_check(frame.rgb, after, CameraModel(frame.K, np.zeros(5), T),
+                                        seat_place(cfg, "grid", (x, y)), [(nx, ny)])
+    assert verdicts["seated"].dark_mm2 > 25 and verdicts["seated"].cleared_mm2 > 25, verdicts
+    assert verdicts["seated"].seated, verdicts
+    assert not verdicts["beside too"].seated, verdicts
