@@ -33,7 +33,7 @@ from cell.bus import keys
 from cell.bus.client import wait_alive
 from cell.bus.codec import BusError
 from cell.bus.session import open_session
-from cell.config import BusSection
+from cell.config import BusSection, load_config
 
 logger = logging.getLogger(__name__)
 
@@ -56,9 +56,10 @@ class Scene:
 class Probe:
     """Reads events of one run and the truth at the moments the metrics need."""
 
-    def __init__(self, endpoint: str, cell_id: str) -> None:
+    def __init__(self, endpoint: str, cell_id: str, tls_dir: str | None = None) -> None:
         self.cell_id = cell_id
-        self.session = open_session(BusSection(listen=[], connect=[endpoint]))
+        self.session = open_session(BusSection(listen=[], connect=[endpoint], tls_dir=tls_dir),
+                                    role="control")
         self.records: list[dict[str, Any]] = []
         self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
         self._sub = self.session.declare_subscriber(
@@ -137,7 +138,7 @@ def run_scene(scene: Scene, base_sets: list[str], config: str | None, workdir: P
     with (out / "run.log").open("wb") as log:
         proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
                                 stdin=subprocess.DEVNULL)
-    probe = Probe(endpoint, BENCH_ID)
+    probe = Probe(endpoint, BENCH_ID, load_config(config, sets).bus.tls_dir)  # a TLS bench too
     initial = None
     try:
         if wait_alive(probe.session, keys.key(BENCH_ID, "alive/driver"), STARTUP_TIMEOUT_S):
