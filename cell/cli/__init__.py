@@ -147,7 +147,11 @@ def cmd_perception(args: argparse.Namespace, cfg: CellConfig) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace, cfg: CellConfig) -> int:
-    """Calibrate the wrist camera with the robot and the checkerboard."""
+    """Calibrate the wrist camera with the robot and the checkerboard, or from photos."""
+    if args.images:
+        from cell.cli.calibrate import from_photos
+
+        return from_photos(args.images, args.pattern, args.grid, args.spacing, args.out)
     from cell.cli.calibrate import main as calibrate_main
 
     return calibrate_main(cfg, args.out, args.views)
@@ -235,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "calibrate", cmd_calibrate, "calibrate the wrist camera (Zhang + hand-eye)")
     p.add_argument("--out", help="where to write the calibration JSON")
     p.add_argument("--views", type=int, default=30, help="checkerboard views to use")
+    p.add_argument("--images", metavar="DIR",
+                   help="calibrate from the photos in DIR instead (no robot, no bus): "
+                        "writes the intrinsics (default: the state dir's intrinsics.json)")
+    p.add_argument("--pattern", choices=["chessboard", "circles", "acircles"],
+                   default="chessboard", help="with --images: the printed pattern")
+    p.add_argument("--grid", default="9x6",
+                   help="with --images: COLSxROWS (inner corners, or circles)")
+    p.add_argument("--spacing", type=float, default=0.025,
+                   help="with --images: metres between neighbouring corners or circles")
 
     p = _command(sub, "train", cmd_train, "train the PCA+SVR orientation model from sim crops")
     p.add_argument("--out", help="model file (.npz); default: the packaged model")

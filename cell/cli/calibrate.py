@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -31,6 +32,7 @@ logger = logging.getLogger(__name__)
 
 RUN_LIMIT_S = 1800.0  # the whole run, a bound over the stages' own timeouts
 EXIT_INTERRUPTED = 130
+EXIT_BAD_INPUT = 2  # a photo folder or pattern that cannot be used
 
 
 class _Estop:
@@ -110,4 +112,48 @@ def main(cfg: CellConfig, out: str | None = None, views: int = 30) -> int:
         except KeyboardInterrupt:
             logger.warning("calibration interrupted: nothing saved, no further move sent")
             return EXIT_INTERRUPTED
+    return 0
+
+
+def _grid(text: str) -> tuple[int, int]:
+    cols, sep, rows = text.lower().partition("x")
+    if not sep or not cols.isdigit() or not rows.isdigit():
+        raise CalibrationError(f"--grid {text!r}: expected COLSxROWS, e.g. 9x6")
+    return int(cols), int(rows)
+
+
+def from_photos(images: str, pattern: str, grid: str, spacing: float, out: str | None) -> int:
+    """`cell calibrate --images DIR`: Zhang's calibration from photos; prints the report and
+    writes the intrinsics (K, distortion, image size and every figure) as JSON."""
+    from cell.vision.calibration import default_state_dir
+    from cell.vision.photos import calibrate_photos, image_files
+
+    try:
+        cal = calibrate_photos(image_files(Path(images)), pattern, _grid(grid), spacing)
+    except CalibrationError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for v in cal.views:
+        error = f"{v.error_px:.3f} px" if v.error_px is not None else "-"
+        print(f"{v.file:24} {'found' if v.found else 'NOT FOUND, left out':20} "
+              f"error {error:10} sharpness {v.sharpness if v.sharpness is not None else '-'}")
+    fx, fy, cx, cy = (cal.K[i] for i in (0, 4, 2, 5))
+    sx, sy, scx, scy = cal.std_fx_fy_cx_cy
+    print(f"{cal.used} of {len(cal.views)} views, RMS {cal.rms_px:.4f} px, "
+          f"{cal.width}x{cal.height}, {cal.cpu_s:.2f} s CPU")
+    print(f"fx {fx:.2f} ± {sx:.2f}  fy {fy:.2f} ± {sy:.2f}  cx {cx:.2f} ± {scx:.2f}  "
+          f"cy {cy:.2f} ± {scy:.2f}")
+    print("distortion k1 k2 p1 p2 k3: " + " ".join(
+        f"{d:.5f} ± {s:.5f}" for d, s in zip(cal.dist, cal.std_dist, strict=False)))
+    print(f"coverage: the pattern was in {100 * cal.coverage:.0f} % of the image")
+    if not all(cal.corners_covered):
+        print("warning: no view put the pattern in the image's "
+              + ", ".join(n for n, c in zip(("top left", "top right", "bottom left",
+                                             "bottom right"), cal.corners_covered,
+                                            strict=True) if not c)
+              + " corner: the distortion there is extrapolated; add views there")
+    path = Path(out) if out else default_state_dir() / "intrinsics.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(cal.to_json(), indent=2))
+    print(f"wrote {path}")
     return 0
