@@ -151,7 +151,8 @@ def cmd_calibrate(args: argparse.Namespace, cfg: CellConfig) -> int:
     if args.images:
         from cell.cli.calibrate import from_photos
 
-        return from_photos(args.images, args.pattern, args.grid, args.spacing, args.out)
+        return from_photos(args.images, args.pattern, args.grid, args.spacing, args.out,
+                           args.robot_poses, cfg)
     from cell.cli.calibrate import main as calibrate_main
 
     return calibrate_main(cfg, args.out, args.views)
@@ -248,6 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --images: COLSxROWS (inner corners, or circles)")
     p.add_argument("--spacing", type=float, default=0.025,
                    help="with --images: metres between neighbouring corners or circles")
+    p.add_argument("--robot-poses", metavar="FILE",
+                   help="with --images: JSON {photo name: T_world_flange, 16 numbers}: adds "
+                        "the hand-eye mount and writes the perception worker's calibration")
 
     p = _command(sub, "train", cmd_train, "train the PCA+SVR orientation model from sim crops")
     p.add_argument("--out", help="model file (.npz); default: the packaged model")

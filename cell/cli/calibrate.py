@@ -8,6 +8,7 @@ e-stop is engaged, and Ctrl-C, which stops the tree where it is.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
 import sys
@@ -15,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import py_trees
 import zenoh
 from py_trees.common import Status
@@ -23,7 +25,7 @@ from cell.bus import keys
 from cell.bus.client import wait_alive
 from cell.bus.session import open_session
 from cell.config import CellConfig
-from cell.vision.calibration import Calibration, CalibrationError, calibration_path
+from cell.vision.calibration import Calibration, CalibrationError, calibration_path, is_rigid
 from trees import board
 from trees.bus_action import Context
 from trees.calibrate import RESULT, Calibrate
@@ -122,14 +124,46 @@ def _grid(text: str) -> tuple[int, int]:
     return int(cols), int(rows)
 
 
-def from_photos(images: str, pattern: str, grid: str, spacing: float, out: str | None) -> int:
+def _robot_poses(path: str, photos: list[str]) -> dict[str, np.ndarray]:
+    """`--robot-poses FILE`: {"photo file name": [16 numbers, T_world_flange row-major]}, one
+    per photo of the folder."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise CalibrationError(f"--robot-poses {path}: {exc}") from exc
+    if not isinstance(data, dict) or sorted(data) != sorted(photos):
+        n = len(data) if isinstance(data, dict) else 0
+        raise CalibrationError(f"--robot-poses {path}: {n} poses for {len(photos)} photos: "
+                               "give one T_world_flange per photo, by its file name")
+    poses = {}
+    for name, values in data.items():
+        T = np.asarray(values, dtype=float) if isinstance(values, list) else np.zeros(0)
+        if T.size != 16 or not np.isfinite(T).all() or not is_rigid(T.reshape(4, 4)):
+            raise CalibrationError(f"--robot-poses {path}: {name}: expected 16 numbers of a "
+                                   "rigid transform")
+        poses[name] = T.reshape(4, 4)
+    return poses
+
+
+def from_photos(images: str, pattern: str, grid: str, spacing: float, out: str | None,
+                robot_poses: str | None = None, cfg: CellConfig | None = None) -> int:
     """`cell calibrate --images DIR`: Zhang's calibration from photos; prints the report and
-    writes the intrinsics (K, distortion, image size and every figure) as JSON."""
+    writes the intrinsics (K, distortion, image size and every figure) as JSON. With
+    `--robot-poses`, the hand-eye mount too (three methods side by side), and the best one
+    as the calibration file the perception worker loads."""
     from cell.vision.calibration import default_state_dir
-    from cell.vision.photos import calibrate_photos, image_files
+    from cell.vision.photos import calibrate_photos, hand_eye, image_files, pattern_points
 
     try:
-        cal = calibrate_photos(image_files(Path(images)), pattern, _grid(grid), spacing)
+        files = image_files(Path(images))
+        poses = _robot_poses(robot_poses, [f.name for f in files]) if robot_poses else None
+        cal = calibrate_photos(files, pattern, _grid(grid), spacing)
+        mounts = None
+        if poses is not None:
+            used = [v.file for v in cal.views if v.found]
+            mounts = hand_eye([np.asarray(cal.board_in_camera[f]).reshape(4, 4) for f in used],
+                              [poses[f] for f in used],
+                              pattern_points(pattern, _grid(grid), spacing))
     except CalibrationError as exc:
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -152,6 +186,22 @@ def from_photos(images: str, pattern: str, grid: str, spacing: float, out: str |
                                              "bottom right"), cal.corners_covered,
                                             strict=True) if not c)
               + " corner: the distortion there is extrapolated; add views there")
+    if mounts is not None:
+        for m in mounts:
+            xyz = np.asarray(m.T_flange_camera).reshape(4, 4)[:3, 3] * 1000
+            print(f"hand-eye {m.method:11} residual {m.residual_mm:.2f} mm  camera at "
+                  f"[{xyz[0]:.1f}, {xyz[1]:.1f}, {xyz[2]:.1f}] mm on the flange, "
+                  f"table z {m.table_z * 1000:.1f} mm")
+        best = min(mounts, key=lambda m: m.residual_mm)
+        full = Calibration(K=cal.K, dist=cal.dist, width=cal.width, height=cal.height,
+                           T_flange_camera=best.T_flange_camera, table_z=best.table_z,
+                           rms_px=cal.rms_px, views=cal.used,
+                           hand_eye_residual_mm=best.residual_mm,
+                           date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
+        path = Path(out) if out else calibration_path(cfg) if cfg else Path("calibration.json")
+        full.save(path)
+        print(f"wrote {path} (hand-eye by {best.method}): the perception worker's calibration")
+        return 0
     path = Path(out) if out else default_state_dir() / "intrinsics.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(cal.to_json(), indent=2))

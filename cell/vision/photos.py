@@ -109,6 +109,7 @@ class PhotoCalibration:
     grid: list[int] = field(default_factory=list)
     spacing_m: float = 0.0
     cpu_s: float = 0.0
+    board_in_camera: dict[str, list[float]] = field(default_factory=dict)  # per found view
 
     @property
     def used(self) -> int:
@@ -159,7 +160,7 @@ def calibrate_photos(files: Sequence[Path], kind: str, grid: tuple[int, int],
     if size is None or len(found) < 3:
         raise CalibrationError(f"the {kind} {grid[0]}x{grid[1]} was found in {len(found)} of "
                                f"{len(files)} photos: at least 3 are needed")
-    rms, K, dist, _, _, std_intr, _, per_view = cv2.calibrateCameraExtended(
+    rms, K, dist, rvecs, tvecs, std_intr, _, per_view = cv2.calibrateCameraExtended(
         [obj] * len(found), [p.reshape(-1, 1, 2) for p in found], size,
         np.eye(3), np.zeros(5))  # no guess: both are computed (no USE_INTRINSIC_GUESS)
     errors = iter(np.asarray(per_view).ravel().tolist())
@@ -168,12 +169,18 @@ def calibrate_photos(files: Sequence[Path], kind: str, grid: tuple[int, int],
             v.error_px = round(float(next(errors)), 4)
     share, corners = coverage(found, size)
     std = np.asarray(std_intr).ravel()
+    boards = {}
+    for v, r, t in zip([v for v in views if v.found], rvecs, tvecs, strict=True):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(np.asarray(r))[0], np.asarray(t).reshape(3)
+        boards[v.file] = T.ravel().tolist()
     return PhotoCalibration(
         K=np.asarray(K).ravel().tolist(), dist=np.asarray(dist).ravel().tolist(),
         width=size[0], height=size[1], rms_px=float(rms),
         std_fx_fy_cx_cy=std[:4].tolist(), std_dist=std[4:9].tolist(),
         coverage=share, corners_covered=corners, views=views, pattern=kind,
-        grid=list(grid), spacing_m=spacing, cpu_s=time.process_time() - t0)
+        grid=list(grid), spacing_m=spacing, cpu_s=time.process_time() - t0,
+        board_in_camera=boards)
 
 
 def straightness_px(points: np.ndarray, kind: str, grid: tuple[int, int]) -> float:
@@ -196,3 +203,43 @@ def straightness_px(points: np.ndarray, kind: str, grid: tuple[int, int]) -> flo
         normal = np.linalg.svd(centred)[2][-1]
         residuals.extend(np.abs(centred @ normal).tolist())
     return float(np.mean(residuals))
+
+
+HAND_EYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
+                    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+
+
+@dataclass
+class HandEye:
+    """One hand-eye method's camera mount on the flange, and how well it explains the views."""
+
+    method: str
+    T_flange_camera: list[float]
+    residual_mm: float  # spread of the board's origin in the world over the views
+    table_z: float  # the board's plane in the world (median of its points' z)
+
+
+def hand_eye(board_in_camera: Sequence[np.ndarray], world_flange: Sequence[np.ndarray],
+             board: np.ndarray) -> list[HandEye]:
+    """The eye-in-hand mount by Tsai, Park and Daniilidis (cv2.calibrateHandEye), each with
+    its residual: a fixed board must come out at one place in the world from every view."""
+    if len(board_in_camera) != len(world_flange) or len(world_flange) < 3:
+        raise CalibrationError(f"hand-eye needs 3 or more pairs of a flange pose and a view "
+                               f"of the pattern; got {len(world_flange)} poses for "
+                               f"{len(board_in_camera)} views")
+    R_g2b = [np.asarray(T)[:3, :3] for T in world_flange]
+    t_g2b = [np.asarray(T)[:3, 3] for T in world_flange]
+    R_t2c = [np.asarray(T)[:3, :3] for T in board_in_camera]
+    t_t2c = [np.asarray(T)[:3, 3] for T in board_in_camera]
+    out = []
+    for name, method in HAND_EYE_METHODS.items():
+        R, t = cv2.calibrateHandEye(R_g2b, t_g2b, R_t2c, t_t2c, method=method)
+        T_fc = np.eye(4)
+        T_fc[:3, :3], T_fc[:3, 3] = R, np.asarray(t).reshape(3)
+        boards = [np.asarray(Tw) @ T_fc @ np.asarray(Tc)
+                  for Tw, Tc in zip(world_flange, board_in_camera, strict=True)]
+        origins = np.array([B[:3, 3] for B in boards])
+        residual = float(np.linalg.norm(origins - origins.mean(axis=0), axis=1).mean() * 1000)
+        z = np.concatenate([(B[:3, :3] @ board.T).T[:, 2] + B[2, 3] for B in boards])
+        out.append(HandEye(name, T_fc.ravel().tolist(), residual, float(np.median(z))))
+    return out

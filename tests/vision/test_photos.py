@@ -97,3 +97,119 @@ def test_cell_calibrate_from_photos_writes_the_intrinsics(
     bad = ["calibrate", "--images", str(tmp_path), "--out", str(tmp_path / "never.json")]
     assert main(bad) == 2 and not (tmp_path / "never.json").exists()
     assert "no photos" in capsys.readouterr().err
+
+
+def _pose(rng: np.random.Generator, centre: np.ndarray) -> np.ndarray:
+    """A pose 0.45 m from `centre`, up to 25 degrees off the vertical, its z axis looking at
+    `centre` and turned about it at random (a camera orbiting a board)."""
+    tilt = rng.uniform(0.05, 0.45)
+    azimuth, roll = rng.uniform(-np.pi, np.pi, 2)
+    eye = centre + 0.45 * np.array([np.sin(tilt) * np.cos(azimuth),
+                                    np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    z = (centre - eye) / np.linalg.norm(centre - eye)
+    x = np.cross(z, [np.cos(roll), np.sin(roll), 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.c_[x, np.cross(z, x), z]
+    T[:3, 3] = eye
+    return T
+
+
+def test_hand_eye_recovers_the_mount_by_each_method() -> None:
+    """Synthetic eye-in-hand views of a board on the table: Tsai, Park and Daniilidis each
+    give the camera's mount on the flange back within a millimetre and a tenth of a degree."""
+    from cell.vision.photos import hand_eye
+
+    rng = np.random.default_rng(3)
+    T_fc = np.eye(4)
+    T_fc[:3, :3] = cv2.Rodrigues(np.array([0.02, 0.03, 1.57]))[0]
+    T_fc[:3, 3] = [-0.075, 0.0, 0.035]
+    T_wb = np.eye(4)
+    T_wb[:3, 3] = [0.1, -0.05, 0.0]
+    flanges = [_pose(rng, T_wb[:3, 3]) for _ in range(15)]
+    boards = []
+    for T_wf in flanges:
+        T_cb = np.linalg.inv(T_wf @ T_fc) @ T_wb
+        T_cb[:3, 3] += rng.normal(0, 0.0002, 3)  # the board's pose as a camera sees it
+        boards.append(T_cb)
+    results = hand_eye(boards, flanges, pattern_points("chessboard", (9, 6), 0.025))
+    assert [r.method for r in results] == ["tsai", "park", "daniilidis"]
+    for r in results:
+        T = np.asarray(r.T_flange_camera).reshape(4, 4)
+        assert np.linalg.norm(T[:3, 3] - T_fc[:3, 3]) < 0.001, r
+        turn = np.degrees(np.linalg.norm(cv2.Rodrigues(T[:3, :3] @ T_fc[:3, :3].T)[0]))
+        assert turn < 0.1, r
+        assert r.residual_mm < 1.0 and abs(r.table_z) < 0.001, r
+    with pytest.raises(CalibrationError, match="got 2 poses for 3 views"):
+        hand_eye(boards[:3], flanges[:2], pattern_points("chessboard", (9, 6), 0.025))
+
+
+def _chessboard_photos(folder: Path, K: np.ndarray, T_fc: np.ndarray, T_wb: np.ndarray,
+                       n: int) -> dict[str, list[float]]:
+    """Photos of a 9x6 (inner corners) chessboard of 25 mm squares, drawn by the homography
+    of each flange pose with a pinhole camera K mounted at T_fc; returns their poses."""
+    square_px, squares = 40, (10, 7)
+    board = np.zeros((squares[1] * square_px, squares[0] * square_px), np.uint8)
+    for i in range(squares[1]):
+        for j in range(squares[0]):
+            if (i + j) % 2 == 0:
+                board[i * square_px:(i + 1) * square_px, j * square_px:(j + 1) * square_px] = 255
+    board = cv2.copyMakeBorder(board, square_px, square_px, square_px, square_px,
+                               cv2.BORDER_CONSTANT, value=255)
+    # texture pixel (u, v) -> board point in metres, its origin at the first inner corner
+    m_per_px = 0.025 / square_px
+    S = np.array([[m_per_px, 0, -2 * square_px * m_per_px],
+                  [0, m_per_px, -2 * square_px * m_per_px], [0, 0, 1]])
+    rng = np.random.default_rng(7)
+    poses = {}
+    for k in range(n):
+        T_wc = _pose(rng, T_wb[:3, 3] + [0.1125, 0.0625, 0])  # the camera over the board
+        T_wf = T_wc @ np.linalg.inv(T_fc)
+        T_cb = np.linalg.inv(T_wc) @ T_wb
+        H = K @ np.c_[T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]] @ S
+        photo = cv2.warpPerspective(board, H, (640, 480), flags=cv2.INTER_AREA,
+                                    borderValue=200)
+        name = f"view{k:02d}.png"
+        cv2.imwrite(str(folder / name), cv2.GaussianBlur(photo, (3, 3), 0.6))
+        poses[name] = T_wf.ravel().tolist()
+    return poses
+
+
+def test_photos_with_robot_poses_give_the_workers_calibration(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Chessboard photos drawn with a known camera and mount: `--robot-poses` recovers both
+    and writes the calibration file the perception worker loads; a pose file that does not
+    match the photos is a one-line error and writes nothing."""
+    import json
+
+    from cell.cli import main
+    from cell.vision.calibration import Calibration
+
+    K = np.array([[560.0, 0, 322.0], [0, 560.0, 238.0], [0, 0, 1]])
+    T_fc = np.eye(4)
+    T_fc[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.03, 1.5708]))[0]
+    T_fc[:3, 3] = [-0.075, 0.0, 0.035]
+    T_wb = np.eye(4)
+    T_wb[:3, 3] = [0.0, 0.0, 0.002]
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    poses = _chessboard_photos(photos, K, T_fc, T_wb, 14)
+    (tmp_path / "poses.json").write_text(json.dumps(poses))
+    out = tmp_path / "calibration.json"
+    args = ["calibrate", "--images", str(photos), "--pattern", "chessboard", "--grid", "9x6",
+            "--spacing", "0.025", "--robot-poses", str(tmp_path / "poses.json"), "--out",
+            str(out)]
+    assert main(args) == 0, capsys.readouterr().err
+    text = capsys.readouterr().out
+    assert all(f"hand-eye {m}" in text for m in ("tsai", "park", "daniilidis"))
+    cal = Calibration.load(out)
+    assert np.allclose(np.asarray(cal.K).reshape(3, 3), K, atol=2.0), cal.K
+    T = np.asarray(cal.T_flange_camera).reshape(4, 4)
+    assert np.linalg.norm(T[:3, 3] - T_fc[:3, 3]) < 0.002, T
+    assert abs(cal.table_z - 0.002) < 0.001 and cal.hand_eye_residual_mm < 2.0, cal
+    del poses["view03.png"]
+    (tmp_path / "poses.json").write_text(json.dumps(poses))
+    out.unlink()
+    assert main(args) == 2 and not out.exists()
+    assert "13 poses for 14 photos" in capsys.readouterr().err
