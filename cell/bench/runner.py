@@ -102,7 +102,8 @@ class Probe:
         return self.records
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port free on loopback right now."""
     import socket
 
     with socket.socket() as s:
@@ -116,7 +117,7 @@ def run_scene(scene: Scene, base_sets: list[str], config: str | None, workdir: P
     tag = f"{scene.mode}-{scene.seed}"
     out = workdir / tag
     out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     sets = [
         *base_sets,
         f"cell.id={json.dumps(BENCH_ID)}",

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -24,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from cell.bench.runner import free_port
 from cell.bus import keys
 from cell.bus.certs import make_certs
 from cell.bus.client import wait_alive
@@ -34,12 +34,6 @@ logger = logging.getLogger(__name__)
 
 BUSES = ("tcp", "tls")
 RUN_TIMEOUT_S = 900
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _argv(command: str, endpoint: str, certs: Path | None, *sets: str) -> list[str]:
@@ -112,14 +106,14 @@ def run_tls_bench(cfg: CellConfig, captures: int = 40, seeds: tuple[int, ...] = 
                               "cycles": {b: [] for b in BUSES}}
     for rnd in range(2):  # two rounds of captures, interleaved
         for bus in BUSES:
-            endpoint = f"{bus}/127.0.0.1:{_port()}"
+            endpoint = f"{bus}/127.0.0.1:{free_port()}"
             with _sim(endpoint, certs if bus == "tls" else None,
                       work / f"sim-{bus}-{rnd}.log") as session:
                 capture_round_trips(session, 3)  # warm up the links and the renderer
                 result["capture_ms"][bus] += capture_round_trips(session, captures // 2)
     for seed in seeds:
         for bus in BUSES:
-            endpoint = f"{bus}/127.0.0.1:{_port()}"
+            endpoint = f"{bus}/127.0.0.1:{free_port()}"
             out = work / f"run-{bus}-{seed}"
             out.mkdir()
             run = bin_cycle(endpoint, certs if bus == "tls" else None, out, seed, pellets)

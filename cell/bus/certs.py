@@ -125,23 +125,25 @@ def show_certs(folder: Path) -> list[CertInfo]:
     if not ca_pem.is_file():
         raise CertError(f"{ca_pem}: no CA certificate (make one with `cell certs {folder}`)")
     ca = x509.load_pem_x509_certificate(ca_pem.read_bytes())
-    out = []
-    for pem in [ca_pem, *sorted(p for p in folder.glob("*.pem") if p.name != "ca.pem")]:
-        try:
-            cert = x509.load_pem_x509_certificate(pem.read_bytes())
-        except ValueError as exc:
-            raise CertError(f"{pem}: not a PEM certificate ({exc})") from exc
-        try:
-            cert.verify_directly_issued_by(ca)
-            signed = True
-        except (ValueError, TypeError, InvalidSignature):
-            signed = False
-        cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
-        issuer = cert.issuer.get_attributes_for_oid(NameOID.COMMON_NAME)
-        out.append(CertInfo(pem.name, str(cn[0].value) if cn else "?",
-                            str(issuer[0].value) if issuer else "?",
-                            cert.not_valid_after_utc, signed))
-    return out
+    return [_info(pem, ca) for pem in
+            [ca_pem, *sorted(p for p in folder.glob("*.pem") if p.name != "ca.pem")]]
+
+
+def _info(pem: Path, ca: x509.Certificate) -> CertInfo:
+    """One certificate's role, issuer and expiry, and whether `ca` signed it."""
+    try:
+        cert = x509.load_pem_x509_certificate(pem.read_bytes())
+    except ValueError as exc:
+        raise CertError(f"{pem}: not a PEM certificate ({exc})") from exc
+    try:
+        cert.verify_directly_issued_by(ca)
+        signed = True
+    except (ValueError, TypeError, InvalidSignature):
+        signed = False
+    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    issuer = cert.issuer.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return CertInfo(pem.name, str(cn[0].value) if cn else "?",
+                    str(issuer[0].value) if issuer else "?", cert.not_valid_after_utc, signed)
 
 
 def role_files(folder: Path, role: str) -> tuple[Path, Path, Path]:
@@ -156,9 +158,12 @@ def role_files(folder: Path, role: str) -> tuple[Path, Path, Path]:
 
 def check_role(folder: Path, role: str) -> None:
     """A peer's own certificate is there, of the folder's CA, for its role, and in date."""
-    _, pem, _ = role_files(folder, role)
-    infos = {i.file: i for i in show_certs(folder)}
-    mine = infos[pem.name]
+    ca_pem, pem, _ = role_files(folder, role)
+    try:
+        ca = x509.load_pem_x509_certificate(ca_pem.read_bytes())
+    except ValueError as exc:
+        raise CertError(f"{ca_pem}: not a PEM certificate ({exc})") from exc
+    mine = _info(pem, ca)
     if not mine.signed_by_ca:
         raise CertError(f"{pem}: not signed by {folder / 'ca.pem'}")
     if mine.role != role:

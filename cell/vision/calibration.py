@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -203,16 +204,13 @@ def calibrate(
     R_c2g, t_c2g = cv2.calibrateHandEye(R_g2b, t_g2b, R_t2c, t_t2c, method=cv2.CALIB_HAND_EYE_PARK)
     T_fc = np.eye(4)
     T_fc[:3, :3], T_fc[:3, 3] = R_c2g, np.asarray(t_c2g).reshape(3)
-    # the board must come out at one place in the world from every view
-    boards = []
-    for T_wf, R, t in zip(flange_poses, R_t2c, t_t2c, strict=True):
+    board_in_camera = []
+    for R, t in zip(R_t2c, t_t2c, strict=True):
         T_cb = np.eye(4)
         T_cb[:3, :3], T_cb[:3, 3] = R, t
-        boards.append(np.asarray(T_wf) @ T_fc @ T_cb)
-    origins = np.array([B[:3, 3] for B in boards])
-    residual = float(np.linalg.norm(origins - origins.mean(axis=0), axis=1).mean() * 1000)
-    corner_world = np.vstack([(B[:3, :3] @ obj.T).T + B[:3, 3] for B in boards])
-    table_z = float(np.median(corner_world[:, 2]) - board_thickness)
+        board_in_camera.append(T_cb)
+    residual, board_z = board_in_world(T_fc, flange_poses, board_in_camera, obj)
+    table_z = board_z - board_thickness
     return Calibration(
         K=K.reshape(-1).tolist(),
         dist=np.asarray(dist).reshape(-1).tolist(),
@@ -225,6 +223,19 @@ def calibrate(
         hand_eye_residual_mm=residual,
         date=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     )
+
+
+def board_in_world(T_flange_camera: np.ndarray, world_flange: Sequence[np.ndarray],
+                   board_in_camera: Sequence[np.ndarray], board: np.ndarray) -> tuple[float, float]:
+    """How well a camera mount explains views of one fixed board: the spread of the board's
+    origin in the world (mm, mean distance from the mean) and its plane's z (median of its
+    points), from every view's flange pose and board pose in the camera."""
+    boards = [np.asarray(T_wf) @ T_flange_camera @ np.asarray(T_cb)
+              for T_wf, T_cb in zip(world_flange, board_in_camera, strict=True)]
+    origins = np.array([B[:3, 3] for B in boards])
+    residual = float(np.linalg.norm(origins - origins.mean(axis=0), axis=1).mean() * 1000)
+    points = np.vstack([(B[:3, :3] @ board.T).T + B[:3, 3] for B in boards])
+    return residual, float(np.median(points[:, 2]))
 
 
 def view_poses(

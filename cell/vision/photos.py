@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cell.vision.calibration import CalibrationError
+from cell.vision.calibration import CalibrationError, board_in_world
 
 PATTERNS = ("chessboard", "circles", "acircles")
 COVERAGE_CELLS = 8  # the image is cut into this many cells a side to judge coverage
@@ -236,10 +236,6 @@ def hand_eye(board_in_camera: Sequence[np.ndarray], world_flange: Sequence[np.nd
         R, t = cv2.calibrateHandEye(R_g2b, t_g2b, R_t2c, t_t2c, method=method)
         T_fc = np.eye(4)
         T_fc[:3, :3], T_fc[:3, 3] = R, np.asarray(t).reshape(3)
-        boards = [np.asarray(Tw) @ T_fc @ np.asarray(Tc)
-                  for Tw, Tc in zip(world_flange, board_in_camera, strict=True)]
-        origins = np.array([B[:3, 3] for B in boards])
-        residual = float(np.linalg.norm(origins - origins.mean(axis=0), axis=1).mean() * 1000)
-        z = np.concatenate([(B[:3, :3] @ board.T).T[:, 2] + B[2, 3] for B in boards])
-        out.append(HandEye(name, T_fc.ravel().tolist(), residual, float(np.median(z))))
+        residual, table_z = board_in_world(T_fc, world_flange, board_in_camera, board)
+        out.append(HandEye(name, T_fc.ravel().tolist(), residual, table_z))
     return out

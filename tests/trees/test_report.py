@@ -301,14 +301,19 @@ def test_a_detection_seen_once_is_left_out_of_the_report(tracker: Cell) -> None:
     assert report["totals"]["present"] == 1 and report["totals"]["unconfirmed"] == 1
 
 
-def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: Cell) -> None:
-    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
-    tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
+def _clear_after(tracker: Cell, looks: int) -> dict[str, Any]:
+    """Two pellets seen in `looks` looks, the first placed, then the area seen clear."""
+    for _ in range(looks):
+        tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
     tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
     tracker.on_event(event("place.done", mode="bin"))
     tracker.observe([])
     tracker.on_event(event("clear"))
-    report = tracker.report()
+    return tracker.report()
+
+
+def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: Cell) -> None:
+    report = _clear_after(tracker, 2)
     assert [(p["id"], p["result"]) for p in report["pellets"]] == [(0, "placed")]
     assert report["totals"]["failed"] == 0 and report["totals"]["unconfirmed"] == 1
 
@@ -316,13 +321,7 @@ def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: 
 def test_a_pellet_seen_in_many_looks_that_left_the_tray_unacted_is_failed(tracker: Cell) -> None:
     """A soak's standing pellet, nudged off the tray's rim onto the table, was seen in 15
     looks and never picked: it was a pellet, lost, not a false detection."""
-    for _ in range(3):
-        tracker.observe([det(0.0, 0.0), det(0.05, 0.05)])
-    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
-    tracker.on_event(event("place.done", mode="bin"))
-    tracker.observe([])
-    tracker.on_event(event("clear"))
-    report = tracker.report()
+    report = _clear_after(tracker, 3)
     assert [(p["id"], p["result"]) for p in report["pellets"]] == [(0, "placed"), (1, "failed")]
     assert "left the tray" in report["pellets"][1]["detail"]
     assert report["totals"]["present"] == 2 and report["totals"]["unconfirmed"] == 0
