@@ -266,6 +266,37 @@ class CameraSection(_Model):
     max_wait_s: PosFloat = 10.0
 
 
+class CameraDriverSection(_Model):
+    """`cell camera`: what is asked of a real camera, and where a fixed one is mounted.
+
+    Resolution, frame rate, exposure and gain are asked of a device or stream (a video file
+    or a photo folder is served as it is); the driver logs what the backend actually did.
+    """
+
+    width: Annotated[int, Field(ge=16, le=8192)] | None = None  # none: the camera's own
+    height: Annotated[int, Field(ge=16, le=8192)] | None = None
+    fps: PosFloat | None = None
+    exposure: float | None = None  # in the backend's units (V4L2: 100 us); none: auto
+    gain: Annotated[float, Field(ge=0)] | None = None
+    # --fixed-mount: the pose [x, y, z, qx, qy, qz, qw] of the camera's mount in the world,
+    # sent as every frame's T_world_flange (a fixed camera calibrated with T_flange_camera
+    # the identity gives its own pose here)
+    fixed_pose: Vec7 | None = None
+    retry_s: PosFloat = 1.0  # between attempts to open a lost camera again
+    frame_timeout_s: PosFloat = 2.0  # a device or stream silent this long is lost
+
+    @model_validator(mode="after")
+    def _checked(self) -> CameraDriverSection:
+        if (self.width is None) != (self.height is None):
+            raise ValueError("give both width and height, or neither")
+        if self.fixed_pose is not None:
+            norm = math.sqrt(sum(v * v for v in self.fixed_pose[3:]))
+            if abs(norm - 1.0) > 1e-6:
+                raise ValueError(f"fixed_pose: its quaternion must be unit length "
+                                 f"(norm {norm:.6f})")
+        return self
+
+
 class BoardSection(_Model):
     """The calibration checkerboard (inner corners), lying flat at `layout.checkerboard`."""
 
@@ -352,6 +383,7 @@ class CellConfig(_Model):
     layout: LayoutSection = LayoutSection()
     robot: RobotSection = RobotSection()
     camera: CameraSection = CameraSection()
+    camera_driver: CameraDriverSection = CameraDriverSection()
     perception: PerceptionSection = PerceptionSection()
     placement: PlacementSection = PlacementSection()
     planning: PlanningSection = PlanningSection()

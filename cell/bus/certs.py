@@ -21,7 +21,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-ROLES = ("sim", "perception", "control", "monitor", "dashboard")
+ROLES = ("sim", "perception", "control", "monitor", "dashboard", "camera")
 CA_NAME = "monopick cell CA"
 DAYS = 825  # the longest a leaf certificate is commonly trusted for
 

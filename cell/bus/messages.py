@@ -6,9 +6,10 @@ import json
 import math
 from typing import Annotated, Any, Literal, TypeVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cell.bus.codec import BusError, decode_object
+from cell.bus.codec import BusError, decode_object, encode
 from cell.config import finite
 
 Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
@@ -163,6 +164,28 @@ class FrameHeader(Message):
     height: Annotated[int, Field(gt=0)]
     encoding: Literal["rgb8"] = "rgb8"
     T_world_flange: Mat16
+
+
+def frame_message(
+    rgb: np.ndarray, frame_id: int, stamp: float, T_world_flange: np.ndarray
+) -> tuple[bytes, bytes]:
+    """A frame as `camera/capture` and `camera/image` carry it: (rgb8 pixels, FrameHeader JSON).
+
+    Every camera, simulated or real, builds its replies here, so the wire format has one
+    home: the raw H x W x 3 bytes, row-major, and the validated header as attachment.
+    """
+    pixels = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise ValueError(f"an rgb8 frame is H x W x 3, got shape {pixels.shape}")
+    header = FrameHeader(
+        frame_id=frame_id,
+        stamp=stamp,
+        width=pixels.shape[1],
+        height=pixels.shape[0],
+        encoding="rgb8",
+        T_world_flange=np.asarray(T_world_flange, dtype=float).reshape(-1).tolist(),
+    )
+    return pixels.tobytes(), encode(header.model_dump())
 
 
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]

@@ -13,6 +13,8 @@ every peer:
   the camera, perception and the sim, engages and releases
   the e-stop (`robot/estop/release`), publishes `tree/snapshot`, `events` and
   `metrics`, and holds `alive/controller`;
+- `camera` (`cell camera`, a real camera) serves `camera/capture`, publishes
+  `camera/image`, and holds `alive/camera`;
 - `monitor` and `dashboard` engage (not release) the e-stop.
 
 Everyone with a certificate may subscribe to anything under `cell/` and watch who is
@@ -42,16 +44,18 @@ def _k(*suffixes: str) -> list[str]:
 
 SIM_SERVES = _k(keys.ROBOT_MOVE, keys.ROBOT_GRIPPER, keys.CAMERA_CAPTURE, "sim/**")
 PERCEPTION_SERVES = _k("perception/**")
+CAMERA_SERVES = _k(keys.CAMERA_CAPTURE)
 PUBLISHES: dict[str, list[str]] = {
     "sim": _k(keys.ROBOT_STATE, keys.CAMERA_IMAGE),
     "perception": _k(keys.PERCEPTION_OVERLAY),
+    "camera": _k(keys.CAMERA_IMAGE),
     "control": _k(keys.TREE_SNAPSHOT, keys.EVENTS, keys.METRICS, keys.ROBOT_ESTOP,
                   keys.ROBOT_ESTOP_RELEASE),
     "monitor": _k(keys.ROBOT_ESTOP),
     "dashboard": _k(keys.ROBOT_ESTOP),
 }
 TOKENS = {"sim": _k("alive/driver"), "perception": _k("alive/perception/**"),
-          "control": _k("alive/controller")}
+          "control": _k("alive/controller"), "camera": _k("alive/camera")}
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str],
@@ -81,6 +85,8 @@ def access_control() -> dict[str, Any]:
         _rule("perception serves", ["declare_queryable", "reply"], ["ingress"],
               PERCEPTION_SERVES),
         _rule("perception is asked", ["query"], ["egress"], PERCEPTION_SERVES),
+        _rule("camera serves", ["declare_queryable", "reply"], ["ingress"], CAMERA_SERVES),
+        _rule("camera is asked", ["query"], ["egress"], CAMERA_SERVES),
         _rule("control asks", ["query"], ["ingress"], SIM_SERVES + PERCEPTION_SERVES),
         _rule("control is answered", ["reply"], ["egress"], SIM_SERVES + PERCEPTION_SERVES),
     ]
@@ -92,6 +98,8 @@ def access_control() -> dict[str, Any]:
         "sim": everyone + ["sim serves", "sim is asked", "sim publishes", "sim is alive"],
         "perception": everyone + ["perception serves", "perception is asked",
                                   "perception publishes", "perception is alive"],
+        "camera": everyone + ["camera serves", "camera is asked", "camera publishes",
+                              "camera is alive"],
         "control": everyone + ["control asks", "control is answered", "control publishes",
                                "control is alive"],
         **{w: everyone + [f"{w} publishes"] for w in WATCHERS},

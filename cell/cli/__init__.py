@@ -83,6 +83,22 @@ def cmd_sim(args: argparse.Namespace, cfg: CellConfig) -> int:
     return sim_main(cfg, _stop_on_signals())
 
 
+def cmd_camera(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Serve a real camera (device, stream, video file or photo folder) on the bus."""
+    from drivers.camera.peer import main as camera_main
+    from drivers.camera.sources import KINDS, SourceError, SourceSpec
+
+    kind = next(k for k in KINDS if getattr(args, k) is not None)
+    try:
+        return camera_main(cfg, SourceSpec(kind, str(getattr(args, kind))), args.fixed_mount,
+                           _stop_on_signals())
+    except ConfigError as exc:
+        print(f"cell: invalid configuration: {exc}", file=sys.stderr)
+    except SourceError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+    return EXIT_CONFIG
+
+
 def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Run a benchmark and print its figures (optionally also as JSON)."""
     import json
@@ -232,6 +248,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="scene seed (sim.seed)")
     p.add_argument("--pellets", type=int, help="number of pellets (sim.pellets)")
     p.add_argument("--gui", action="store_true", help="open the PyBullet GUI (needs a display)")
+
+    p = _command(sub, "camera", cmd_camera,
+                 "serve a real camera on the bus (camera/capture, camera/image)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--device", type=int, metavar="N", help="OpenCV VideoCapture index")
+    source.add_argument("--url", metavar="URL", help="a stream OpenCV opens (rtsp://, http://)")
+    source.add_argument("--video", metavar="FILE", help="a video file, served in order, looped")
+    source.add_argument("--images", metavar="DIR", help="a folder of images, by name, looped")
+    p.add_argument("--fixed-mount", action="store_true",
+                   help="the camera does not move: every frame's T_world_flange is "
+                        "camera_driver.fixed_pose (default: the flange of robot/state)")
 
     p = _command(sub, "perception", cmd_perception,
                  "run a perception worker (segment, pose, holes)")

@@ -13,12 +13,18 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from cell.bus import keys
 from cell.bus.codec import JSON, BusError, encode, error_reply
-from cell.bus.messages import EstopMessage, GripperRequest, MoveRequest, ResetRequest, parse
+from cell.bus.messages import (
+    EstopMessage,
+    GripperRequest,
+    MoveRequest,
+    ResetRequest,
+    frame_message,
+    parse,
+)
 from cell.bus.session import open_session
 from cell.config import CellConfig
 from drivers.bullet.kinematics import mount_transform
@@ -309,16 +315,9 @@ class SimPeer:
             cam.far,
             self.frame_id,
         )
-        header = {
-            "frame_id": self.frame_id,
-            "stamp": self.world.sim_time,
-            "width": cam.width,
-            "height": cam.height,
-            "encoding": "rgb8",
-            "T_world_flange": self.robot.flange_pose().reshape(-1).tolist(),
-        }
+        data, attachment = frame_message(rgb, self.frame_id, self.world.sim_time,
+                                         self.robot.flange_pose())
         self.frame_id += 1
-        data, attachment = np.ascontiguousarray(rgb, dtype=np.uint8).tobytes(), encode(header)
         if self._action is None and self.cfg.sim.idle_clock == "wall":
             self._expose()
         query.reply(query.key_expr, data, attachment=attachment)
