@@ -108,9 +108,7 @@ class Controller:
     # -- publishing --------------------------------------------------------------------------
     def emit(self, kind: str, **fields: Any) -> None:
         """Publish one event and let the run report see it."""
-        event = {"stamp": time.time(), "sim_time": round(self.report.sim_time, 4), "kind": kind,
-                 **fields}
-        self.report.on_event(event)
+        event = self.report.event(kind, **fields)
         payload = encode(event)
         self._events.put(payload)
         if self._events_file is not None:

@@ -102,6 +102,18 @@ class RunReport:
     def _get(self, track: Any) -> PelletRecord | None:
         return self.pellets.get(int(track)) if track is not None else None
 
+    def event(self, kind: str, **fields: Any) -> dict[str, Any]:
+        """A new event of the run as the controller publishes it, taken in here first.
+
+        It carries the sim time unrounded, and a `place.done` the placed pellet's cycle
+        by stage: the events alone rebuild this report (`trees.recorded`).
+        """
+        event = {"stamp": time.time(), "sim_time": self.sim_time, "kind": kind, **fields}
+        if kind == "place.done":
+            event["breakdown_s"] = self.cycle_breakdown()
+        self.on_event(event)
+        return event
+
     def on_event(self, event: dict[str, Any]) -> None:
         """Update the records from one event."""
         handler = getattr(self, "_on_" + str(event["kind"]).replace(".", "_"), None)
@@ -151,13 +163,23 @@ class RunReport:
         if (rec := self._get(self.current)) is not None:
             rec.changeover = True
 
+    def cycle_breakdown(self) -> dict[str, float]:
+        """The cycle since the last placement by stage, up to now (sim s)."""
+        spent = dict(self.stage_s)
+        if self._stage is not None:
+            spent[self._stage] = spent.get(self._stage, 0.0) + (self.sim_time - self._stage_since)
+        return {k: round(spent.get(k, 0.0), 3) for k in STAGES}
+
     def _on_place_done(self, event: dict[str, Any]) -> None:
+        # the controller's event carries the breakdown (the ticks are not on the bus), so
+        # a report rebuilt from recorded events has it too
+        breakdown = event.get("breakdown_s") or self.cycle_breakdown()
         self.on_tick(self._stage)  # up to this moment
         if (rec := self._get(self.current)) is not None:
             rec.result = "placed"
             if rec.started_sim is not None:
                 rec.cycle_time_s = round(self.sim_time - rec.started_sim, 3)
-            rec.breakdown_s = {k: round(self.stage_s.get(k, 0.0), 3) for k in STAGES}
+            rec.breakdown_s = {k: float(breakdown.get(k, 0.0)) for k in STAGES}
         self.stage_s = {}
         self.current = None
 
