@@ -142,6 +142,12 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
 
         result = run_tls_bench(cfg)
         report = format_tls(result)
+    elif args.suite == "camera":
+        from cell.bench.camera import format_report as format_camera
+        from cell.bench.camera import run_camera_bench
+
+        result = run_camera_bench(cfg, seed=args.bench_seed)
+        report = format_camera(result)
     else:
         from cell.bench.sim import format_report as format_sim
         from cell.bench.sim import run_sim_bench
@@ -307,10 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _bench_flags(p: argparse.ArgumentParser) -> None:
     """The flags of `cell bench`."""
     p.add_argument("suite", nargs="?", default="cell",
-                   choices=["cell", "sim", "perception", "tls"],
+                   choices=["cell", "sim", "perception", "tls", "camera"],
                    help="what to measure: cell (the whole cell end to end, the default), "
                         "sim (physics, render), perception (static frames) or tls (a "
-                        "capture and a bin cycle with mutual TLS off and on)")
+                        "capture and a bin cycle with mutual TLS off and on) or camera "
+                        "(what cell camera serves from a 640x480 video)")
     p.add_argument("--scenes", metavar="N", type=int,
                    help="cell: scenes per placement mode; perception: scenes (default 50)")
     p.add_argument("--seed", dest="bench_seed", metavar="S", type=int, default=0,
