@@ -54,8 +54,11 @@ class _Model(BaseModel):
         return finite(value)
 
 
+CellId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")]
+
+
 class CellSection(_Model):
-    id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "demo"
+    id: CellId = "demo"
 
 
 class PelletSection(_Model):
@@ -314,7 +317,11 @@ class PerceptionSection(_Model):
     cluster: Literal["heuristic", "fit"] = "heuristic"
     model_path: str | None = None
     calibration_path: str | None = None
-    workers: Annotated[int, Field(ge=1, le=8)] = 1
+    workers: Annotated[int, Field(ge=1, le=8)] = 1  # `cell run` starts this many
+    # the cells a `cell perception` worker serves (none: cell.id); a pool serves several
+    cells: list[CellId] = []
+    # a request a worker leaves unanswered this long is sent to another worker
+    request_timeout_s: Annotated[float, Field(gt=0, le=60)] = 5.0
     board: BoardSection = BoardSection()
     overlay_dir: str | None = None  # where overlays asked for with "save_overlay" are written
 

@@ -14,6 +14,7 @@ from py_trees.common import Status
 from cell.bus import keys
 from cell.bus.client import unpack
 from cell.bus.codec import BusError, decode, encode
+from cell.bus.pool import WorkerPool, worker_key
 from cell.config import CellConfig
 from trees import board
 
@@ -55,7 +56,7 @@ class Timing(Protocol):
 
     def on_motion(self, duration: float, min_duration: float) -> None: ...
 
-    def on_perception(self, ms: float) -> None: ...
+    def on_perception(self, ms: float, worker: str | None = None) -> None: ...
 
 
 @dataclass
@@ -66,6 +67,9 @@ class Context:
     cfg: CellConfig
     events: Events | None = None
     timing: Timing | None = None
+    # the perception workers alive (the controller's); None: every request goes to the
+    # shared keys and Zenoh picks the worker
+    pool: WorkerPool | None = None
 
     def key(self, suffix: str) -> str:
         """Full key of a suffix."""
@@ -125,6 +129,9 @@ class BusAction(py_trees.behaviour.Behaviour):
         self._pending: Any = None
         self._deadline = 0.0
         self._request: Request | None = None
+        self._worker: str | None = None  # the pool's worker the request went to
+        self.answered_by: str | None = None  # the pool's worker of the last reply
+        self._tried: list[str] = []  # workers the request was sent to, in turn
         self._outcome: Status = Status.INVALID  # SUCCESS/FAILURE once decided without a reply
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -157,15 +164,27 @@ class BusAction(py_trees.behaviour.Behaviour):
         try:
             reply = self._pending.try_recv()
         except zenoh.ZError:
+            if self._reroute("nobody answered"):
+                return Status.RUNNING
             return self._fail(Failure("no_reply", f"nobody answered {self._request_key()}"))
         if reply is None:
+            gone = self._worker is not None and self.ctx is not None and \
+                self.ctx.pool is not None and not self.ctx.pool.is_alive(self._worker)
+            if (gone or time.monotonic() > self._deadline) and \
+                    self._reroute("its token went" if gone else "it timed out"):
+                return Status.RUNNING
             if time.monotonic() > self._deadline:
                 return self._fail(Failure("timeout", f"{self._request_key()} timed out"))
             return Status.RUNNING
         try:
             raw = unpack(reply, self._request_key())
         except BusError as exc:
+            if exc.code == "timeout" and self._reroute("it timed out"):
+                return Status.RUNNING
             return self._fail(Failure(exc.code, exc.message))
+        if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
+            self.ctx.pool.done(self._worker, answered=True)
+        self.answered_by, self._worker = self._worker, None
         rep = Reply(raw.payload, raw.attachment)
         rep.body = _json_object(rep.payload)
         if rep.body is not None and rep.body.get("ok") is False:
@@ -187,6 +206,9 @@ class BusAction(py_trees.behaviour.Behaviour):
         """Forget a request in flight (a late reply is ignored)."""
         if new_status == Status.INVALID:
             self._pending = None
+            if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
+                self.ctx.pool.done(self._worker, answered=True)  # not its fault
+                self._worker = None
 
     # -- for subclasses --------------------------------------------------------------------
     def first_request(self) -> Request | None:
@@ -205,20 +227,60 @@ class BusAction(py_trees.behaviour.Behaviour):
     def _send(self, req: Request) -> None:
         assert self.ctx is not None, f"{self.name}: setup() was not called"
         self._request = req
-        kwargs: dict[str, Any] = {"timeout": req.timeout}
+        self._tried = []
+        self._dispatch(req)
+
+    def _dispatch(self, req: Request) -> bool:
+        """Send `req`: to the pool's next worker (not yet tried) for perception, if any.
+
+        False when the pool has workers but every one of them was tried.
+        """
+        assert self.ctx is not None
+        key, timeout, pool = self.ctx.key(req.suffix), req.timeout, self.ctx.pool
+        self._worker = None
+        if pool is not None and req.suffix.startswith("perception/") and pool.alive():
+            worker = pool.choose(exclude=self._tried)
+            if worker is None:
+                return False
+            self._worker = worker
+            self._tried.append(worker)
+            key = worker_key(self.ctx.cfg.cell.id, worker, req.suffix)
+            if len(pool.alive()) > 1:  # another worker could answer: do not wait as long
+                timeout = min(timeout, self.ctx.cfg.perception.request_timeout_s)
+        kwargs: dict[str, Any] = {"timeout": timeout}
         if req.payload is not None:
             kwargs["payload"] = req.payload
         if req.attachment is not None:
             kwargs["attachment"] = req.attachment
-        self._pending = self.ctx.session.get(self.ctx.key(req.suffix), **kwargs)
-        self._deadline = time.monotonic() + req.timeout + 1.0
-        self.feedback_message = f"waiting for {req.suffix}"
+        self._pending = self.ctx.session.get(key, **kwargs)
+        self._deadline = time.monotonic() + timeout + 1.0
+        self.feedback_message = f"waiting for {req.suffix}" + (
+            f" (worker {self._worker})" if self._worker else "")
+        return True
+
+    def _reroute(self, why: str) -> bool:
+        """The pool's worker lost the request: send it to another; False if none is left."""
+        lost, pool = self._worker, self.ctx.pool if self.ctx is not None else None
+        if lost is None or pool is None or self._request is None:
+            return False
+        pool.done(lost, answered=False)
+        if not self._dispatch(self._request):
+            return False
+        logger.warning("%s: perception worker %s lost %s (%s): sent to worker %s",
+                       self.name, lost, self._request.suffix, why, self._worker)
+        assert self.ctx is not None
+        self.ctx.emit("perception.retry", stage=self.name, service=self._request.suffix,
+                      worker=lost, reason=why, to=self._worker)
+        return True
 
     def _request_key(self) -> str:
         return self._request.suffix if self._request else "?"
 
     def _fail(self, exc: Failure) -> Status:
         self._pending = None
+        if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
+            self.ctx.pool.done(self._worker, answered=True)  # it answered, with an error
+            self._worker = None
         self._outcome = Status.FAILURE
         self.feedback_message = f"failed: {exc.code}: {exc.message}"
         record_failure(self.errors, self.ctx, self.name, exc.code, exc.message, self.reports(exc))

@@ -16,6 +16,7 @@ from py_trees.common import Status
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.bus.messages import RobotState
+from cell.bus.pool import WorkerPool
 from cell.bus.session import open_session, track_alive
 from cell.config import CellConfig
 from trees import board
@@ -58,7 +59,8 @@ class Controller:
         self._snapshots = session.declare_publisher(k(keys.TREE_SNAPSHOT), encoding=JSON)
         self._metrics = session.declare_publisher(k(keys.METRICS), encoding=JSON)
         self.report = RunReport(cfg)
-        self.ctx = Context(session, cfg, events=self.emit, timing=self.report)
+        self.pool = WorkerPool()
+        self.ctx = Context(session, cfg, events=self.emit, timing=self.report, pool=self.pool)
         self.root = create_root(cfg)
         self.tree = py_trees.trees.BehaviourTree(self.root)
         self.bb = py_trees.blackboard.Client(name="controller")
@@ -102,6 +104,7 @@ class Controller:
             name, present = track_alive(
                 self._alive, sample, keys.key(self.cfg.cell.id, f"{keys.ALIVE}/")
             )
+        self.pool.seen(name, present)
         if not present:
             logger.warning("peer gone: %s", name)
 

@@ -79,7 +79,7 @@ class Detect(BusAction):
         board.DETECTIONS.write(self.bb, found.pellets)
         board.PERCEPTION_MS.write(self.bb, found.timing_ms)
         if self.ctx is not None and self.ctx.timing is not None:
-            self.ctx.timing.on_perception(found.timing_ms)
+            self.ctx.timing.on_perception(found.timing_ms, self.answered_by)
         self.feedback_message = f"{len(found.pellets)} pellets"
         return None
 

@@ -77,6 +77,7 @@ class RunReport:
     sim_start: float | None = None
     wall_start: float = field(default_factory=time.monotonic)
     perception_ms: list[float] = field(default_factory=list)
+    frames_by_worker: dict[str, int] = field(default_factory=dict)  # the pool's spread
     motion_s: float = 0.0
     min_motion_s: float = 0.0
     moves: int = 0
@@ -230,9 +231,11 @@ class RunReport:
                 rec.result = "failed"
                 rec.detail = rec.detail or "not placed when the run ended"
 
-    def on_perception(self, ms: float) -> None:
-        """Count one frame's perception time."""
+    def on_perception(self, ms: float, worker: str | None = None) -> None:
+        """Count one frame's perception time, and the pool's worker that answered it."""
         self.perception_ms.append(ms)
+        if worker is not None:
+            self.frames_by_worker[worker] = self.frames_by_worker.get(worker, 0) + 1
 
     def on_motion(self, duration: float, min_duration: float) -> None:
         """Count one finished arm motion: its time and Ruckig's minimum time for it."""
@@ -250,6 +253,7 @@ class RunReport:
             if self.perception_ms
             else None,
             "frames": len(self.perception_ms),
+            "frames_by_worker": dict(self.frames_by_worker),
         }
 
     def on_state(self, stamp: float) -> None:

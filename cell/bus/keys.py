@@ -18,6 +18,7 @@ PERCEPTION_DETECT = "perception/detect"
 PERCEPTION_HOLES = "perception/holes"
 PERCEPTION_SEAT = "perception/seat"
 PERCEPTION_OVERLAY = "perception/overlay"
+PERCEPTION_WORKER = "perception/worker"  # + /<name>/<service>: one worker's own keys
 TREE_SNAPSHOT = "tree/snapshot"
 EVENTS = "events"
 METRICS = "metrics"

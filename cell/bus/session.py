@@ -46,6 +46,27 @@ def zenoh_config(bus: BusSection, *, listen: bool, role: str = "monitor") -> zen
     return conf
 
 
+def router_config(bus: BusSection, *, admin: bool = False) -> zenoh.Config:
+    """Zenoh config of `cell router`: Zenoh's own router on `bus.listen`, joined to `bus.connect`.
+
+    `admin` serves Zenoh's admin space (`@/<zid>/router/**`) read-only, so stock Zenoh
+    tools can see who is connected and what is routed.
+    """
+    if bus.security.config_file:
+        conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("router"))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
+    conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
+    if admin:
+        conf.insert_json5("adminspace", json.dumps({"enabled": True,
+                                                    "permissions": {"read": True,
+                                                                    "write": False}}))
+    return conf
+
+
 class BusOpenError(RuntimeError):
     """The session could not be opened (an endpoint in use, not bindable): says which."""
 
@@ -63,8 +84,12 @@ def open_session(bus: BusSection, *, listen: bool = False, role: str = "monitor"
             check_role(Path(bus.tls_dir).expanduser(), role)
         except CertError as exc:
             raise BusOpenError(str(exc)) from exc
-    conf = zenoh_config(bus, listen=listen, role=role)
-    logger.debug("opening zenoh session (listen=%s)", listen)
+    return open_config(zenoh_config(bus, listen=listen, role=role))
+
+
+def open_config(conf: zenoh.Config) -> zenoh.Session:
+    """Open a session of a Zenoh config; BusOpenError with the reason in one line."""
+    logger.debug("opening zenoh session")
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:

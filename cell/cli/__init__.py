@@ -9,6 +9,7 @@ other processes start it as `python -m cell.cli`.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -36,6 +37,22 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
 
 
+BUS_COMMANDS = ("run", "sim", "perception", "control", "monitor", "calibrate", "router")
+
+
+def _bus_flags(parser: argparse.ArgumentParser) -> None:
+    """`--connect` / `--listen` / `--mode`: where this process joins the bus (`bus.*`)."""
+    parser.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                        help="join the bus that listens here, e.g. tcp/10.0.0.1:7447 (a "
+                             "router, another host; repeatable). Without --listen this "
+                             "process then binds no well-known endpoint of its own")
+    parser.add_argument("--listen", metavar="ENDPOINT", action="append", default=[],
+                        help="listen here (repeatable; bus.listen)")
+    parser.add_argument("--mode", choices=["peer", "client"],
+                        help="Zenoh mode (bus.mode): a client talks only through the "
+                             "peer or router it connects to")
+
+
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
@@ -53,7 +70,7 @@ def cmd_run(args: argparse.Namespace, cfg: CellConfig) -> int:
     from cell.cli.launcher import main as run_main
 
     return run_main(cfg, _stop_on_signals(), args.config, _sets_from_flags(args), args.report,
-                    args.logs, args.truth)
+                    args.logs, args.truth, record=args.record)
 
 
 def cmd_control(args: argparse.Namespace, cfg: CellConfig) -> int:
@@ -187,11 +204,39 @@ def cmd_train(args: argparse.Namespace, cfg: CellConfig) -> int:
     return train_main(cfg, args.out, args.crops, args.seed)
 
 
+def cmd_record(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Record every sample and token of the cell's bus to an MCAP file."""
+    from cell.cli.record import record_main
+
+    return record_main(cfg, _stop_on_signals(), args.out, args.duration)
+
+
+def cmd_replay(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Republish a recording onto the bus (what a cell publishes to be watched, no command)."""
+    from cell.cli.record import replay_main
+
+    return replay_main(cfg, _stop_on_signals(), args.file, args.speed, args.as_id)
+
+
+def cmd_report(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Rebuild the run report from a recording."""
+    from cell.cli.record import report_main
+
+    return report_main(cfg, args.file, args.out)
+
+
 def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Print every message on the cell's bus (read-only)."""
     from cell.cli.monitor import main as monitor_main
 
     return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
+
+
+def cmd_router(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Run Zenoh's router on bus.listen, for a site with several hosts."""
+    from cell.cli.router import main as router_main
+
+    return router_main(cfg, _stop_on_signals(), admin=args.admin)
 
 
 def cmd_certs(args: argparse.Namespace, cfg: CellConfig) -> int:
@@ -225,6 +270,8 @@ def _command(sub: Any, name: str, func: Command, help: str) -> argparse.Argument
     """One subcommand: its parser with the common flags, run by `func`."""
     p: argparse.ArgumentParser = sub.add_parser(name, help=help)
     _common(p)
+    if name in BUS_COMMANDS:
+        _bus_flags(p)
     p.set_defaults(func=func)
     return p
 
@@ -242,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
     p.add_argument("--logs", metavar="DIR", help="children's logs (default: a temp dir)")
     p.add_argument("--truth", metavar="FILE", help="sim only: save sim/truth at the end")
+    p.add_argument("--record", metavar="FILE",
+                   help="also record the run's bus to this MCAP file (as cell record)")
 
     p = _command(sub, "control", cmd_control, "run the cell controller (behaviour tree) on the bus")
     p.add_argument("--report", metavar="FILE", help="write the run report (JSON) here")
@@ -269,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "perception", cmd_perception,
                  "run a perception worker (segment, pose, holes)")
     p.add_argument("--name", default="0", help="worker name (liveliness: perception/NAME)")
+    p.add_argument("--cell", dest="cells", metavar="ID", action="append", default=[],
+                   help="serve this cell (repeatable; perception.cells; default cell.id)")
 
     p = _command(sub, "calibrate", cmd_calibrate, "calibrate the wrist camera (Zhang + hand-eye)")
     p.add_argument("--out", help="where to write the calibration JSON")
@@ -303,10 +354,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address or name the peers are reached at (repeatable; "
                         "default 127.0.0.1 and localhost)")
 
+    p = _command(sub, "router", cmd_router,
+                 "run a Zenoh router for several hosts (peers join with --connect)")
+    p.add_argument("--admin", action="store_true",
+                   help="serve Zenoh's admin space (@/<zid>/router/**) read-only")
+
     p = _command(sub, "monitor", cmd_monitor, "live view of the cell from its bus (read-only)")
     p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
-    p.add_argument("--raw", action="store_true", help="one line per sample, no live view")
+    p.add_argument("--raw", action="store_true",
+                   help="one whole JSON line per sample, no live view (what a pipe gets)")
+
+    p = _command(sub, "record", cmd_record, "record the cell's bus to an MCAP file")
+    p.add_argument("--out", metavar="FILE", required=True, help="the MCAP file to write")
+    p.add_argument("--duration", type=float, default=0.0,
+                   help="stop after S seconds (0: at Ctrl-C)")
+
+    p = _command(sub, "replay", cmd_replay,
+                 "republish a recording onto the bus (state, frames, tree, events; no command)")
+    p.add_argument("file", metavar="FILE", help="a recording (cell record, cell run --record)")
+    p.add_argument("--speed", type=float, default=1.0, help="times the recorded pace")
+    p.add_argument("--as", dest="as_id", metavar="ID",
+                   help="play it as cell ID (default: the recorded cell's id)")
+
+    p = _command(sub, "report", cmd_report, "rebuild the run report from a recording")
+    p.add_argument("file", metavar="FILE", help="a recording (cell record, cell run --record)")
+    p.add_argument("--out", metavar="FILE", help="write the report (JSON) here, not to stdout")
     return parser
 
 
@@ -337,6 +410,15 @@ def _bench_flags(p: argparse.ArgumentParser) -> None:
 
 def _sets_from_flags(args: argparse.Namespace) -> list[str]:
     sets = list(args.sets)
+    connect, listen = getattr(args, "connect", []), getattr(args, "listen", [])
+    if connect:
+        sets.append(f"bus.connect={json.dumps(connect)}")
+    if listen:
+        sets.append(f"bus.listen={json.dumps(listen)}")
+    if getattr(args, "cells", None):
+        sets.append(f"perception.cells={json.dumps(args.cells)}")
+    if getattr(args, "mode", None):
+        sets.append(f"bus.mode={json.dumps(args.mode)}")
     for flag, key in (("seed", "sim.seed"), ("pellets", "sim.pellets")):
         value = getattr(args, flag, None)
         if value is not None:
@@ -355,6 +437,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"cell: invalid configuration: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    if getattr(args, "connect", None) and not getattr(args, "listen", None):
+        # joining a bus that listens elsewhere: the well-known endpoint is not ours to bind
+        cfg = cfg.model_copy(update={"bus": cfg.bus.model_copy(
+            update={"listen": list(cfg.bus.peer_listen)})})
     if cfg.placement.custom and args.func in (cmd_run, cmd_control, cmd_tree):
         from trees.placement import load_custom
 

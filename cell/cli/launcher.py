@@ -20,6 +20,7 @@ from rich.table import Table
 
 from cell.bus import keys
 from cell.bus.session import open_session
+from cell.cli.record import Recorder
 from cell.config import CellConfig
 
 logger = logging.getLogger(__name__)
@@ -61,9 +62,10 @@ class Child:
 
 
 def child_args(
-    command: str, config: str | None, sets: list[str], endpoint: str, peer_listen: list[str]
+    command: str, config: str | None, sets: list[str], endpoints: list[str],
+    peer_listen: list[str]
 ) -> list[str]:
-    """Arguments of a child: the same config and log level, connected to the launcher's endpoint."""
+    """Arguments of a child: the same config and log level, connected where the launcher is."""
     level = logging.getLevelName(logging.getLogger().getEffectiveLevel())
     args = [sys.executable, "-m", "cell.cli", command, "--log-level", level]
     if config:
@@ -71,7 +73,7 @@ def child_args(
     for s in sets:
         args += ["--set", s]
     peer = json.dumps(list(peer_listen))
-    return args + ["--set", f"bus.listen={peer}", "--set", f"bus.connect=[{json.dumps(endpoint)}]"]
+    return args + ["--set", f"bus.listen={peer}", "--set", f"bus.connect={json.dumps(endpoints)}"]
 
 
 def main(
@@ -82,13 +84,19 @@ def main(
     report: str | None,
     log_dir: str | None = None,
     truth: str | None = None,
+    record: str | None = None,
 ) -> int:
-    """Run the whole cell until the controller finishes; print a summary."""
+    """Run the whole cell until the controller finishes; print a summary.
+
+    With `record`, the run's bus goes to that MCAP file (`cell record`'s recorder on the
+    launcher's own session, listening before any child starts).
+    """
     console = Console(stderr=False)
     logs = Path(log_dir or tempfile.mkdtemp(prefix="monopick-"))
     logs.mkdir(parents=True, exist_ok=True)
     report_path = Path(report) if report else logs / "report.json"
-    endpoint = cfg.bus.listen[0]
+    # the children join the launcher's own endpoint, or the bus it joined (a router)
+    endpoints = list(cfg.bus.connect) or cfg.bus.listen[:1]
     # the sim's world snapshot: a restarted sim comes back to this run's world (a new run
     # starts from its seed, so an old file goes)
     world = logs / "sim-world.json"
@@ -99,17 +107,21 @@ def main(
             "sim": Child(
                 "sim",
                 child_args("sim", config, [*sets, f"sim.state_path={json.dumps(str(world))}"],
-                           endpoint, cfg.bus.peer_listen),
+                           endpoints, cfg.bus.peer_listen),
                 logs / "sim.log",
             ),
-            "perception": Child(
-                "perception",
-                child_args("perception", config, sets, endpoint, cfg.bus.peer_listen),
-                logs / "perception.log",
-            ),
+            **{
+                f"perception-{i}": Child(
+                    f"perception-{i}",
+                    child_args("perception", config, sets, endpoints, cfg.bus.peer_listen)
+                    + ["--name", str(i)],
+                    logs / ("perception.log" if i == 0 else f"perception-{i}.log"),
+                )
+                for i in range(cfg.perception.workers)
+            },
             "control": Child(
                 "control",
-                child_args("control", config, sets, endpoint, cfg.bus.peer_listen)
+                child_args("control", config, sets, endpoints, cfg.bus.peer_listen)
                 + ["--report", str(report_path), "--events", str(logs / "events.jsonl")],
                 logs / "control.log",
             ),
@@ -126,6 +138,11 @@ def main(
                 metrics.update(data)
 
         sub = session.declare_subscriber(keys.key(cfg.cell.id, keys.METRICS), on_metrics)
+        try:
+            recorder = Recorder(session, cfg, Path(record), source="cell run") if record else None
+        except OSError as exc:
+            print(f"cell: {record}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
         for child in children.values():
             child.start()
         code = _supervise(children, stop, metrics, lock, console, cfg)
@@ -141,6 +158,9 @@ def main(
                 child.proc.terminate()
         for child in children.values():
             child.wait()
+        if recorder is not None:
+            recorder.close()
+            console.print(f"recording: {record} ({recorder.count} samples)")
     console.print(f"logs: {logs}")
     if report_path.exists():
         _summary(console, json.loads(report_path.read_text()), report_path)
@@ -175,8 +195,9 @@ def _supervise(
             if rc is not None:
                 code = rc
                 break
-            for name in ("sim", "perception"):
-                child = children[name]
+            for name, child in children.items():
+                if name == "control":
+                    continue
                 assert child.proc is not None
                 crc = child.proc.poll()
                 if crc is not None:

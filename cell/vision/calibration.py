@@ -276,9 +276,16 @@ def default_state_dir() -> Path:
     return Path.cwd() / ".monopick"
 
 
-def calibration_path(cfg: CellConfig) -> Path:
-    """The calibration file of this cell."""
-    return Path(cfg.perception.calibration_path or default_state_dir() / "calibration.json")
+def calibration_path(cfg: CellConfig, cell_id: str | None = None) -> Path:
+    """The calibration file of a cell (`cell.id` by default).
+
+    A `perception.calibration_path` with `{cell}` in it names one file per cell, for a
+    worker that serves several cells with cameras of their own.
+    """
+    path = cfg.perception.calibration_path
+    if not path:
+        return default_state_dir() / "calibration.json"
+    return Path(path.replace("{cell}", cell_id or cfg.cell.id))
 
 
 def nominal_intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:

@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from cell.bus import keys
 from cell.bus.codec import JSON, BusError, decode_object, encode, error_reply
 from cell.bus.messages import FrameHeader
+from cell.bus.pool import worker_key
 from cell.bus.session import open_session
 from cell.config import CellConfig
 from cell.stations import grid_tray, hole_plate
@@ -137,8 +138,10 @@ class Frame:
     """A decoded request frame: pixels, header and the camera to use for it."""
 
     def __init__(
-        self, rgb: np.ndarray, header: FrameHeader, cam: CameraModel, extra: dict[str, Any]
+        self, rgb: np.ndarray, header: FrameHeader, cam: CameraModel, extra: dict[str, Any],
+        cell: str,
     ) -> None:
+        self.cell = cell  # the cell that asked (a worker may serve several)
         self.rgb = rgb
         self.header = header
         self.cam = cam
@@ -149,22 +152,29 @@ class Frame:
 class PerceptionWorker:
     """Serves the perception keys of DESIGN.md from the pure functions of cell.vision."""
 
-    def __init__(self, cfg: CellConfig, session: zenoh.Session, name: str = "0") -> None:
+    def __init__(self, cfg: CellConfig, session: zenoh.Session, name: str = "0",
+                 cells: list[str] | None = None) -> None:
         self.cfg = cfg
         self.session = session
         self.name = name
+        self.cells = list(cells or cfg.perception.cells or [cfg.cell.id])
         self.spec = PelletSpec(cfg.pellet.diameter, cfg.pellet.length)
-        self.calibration: Calibration | None = None
+        # each cell's calibration and the mtime of its file when it was loaded
+        self._calibrations: dict[str, tuple[float, Calibration | None]] = {}
         self._after_reply: list[Callable[[], None]] = []  # work once the reply is out
-        self._calibration_mtime = 0.0
-        self._reload_calibration()
+        for cell in self.cells:
+            self._reload_calibration(cell)
         self.model = load_model(cfg) if cfg.perception.isolated == "pca_svr" else None
-        k = lambda suffix: keys.key(cfg.cell.id, suffix)  # noqa: E731
-        self._queryables = {s: session.declare_queryable(k(s), complete=True) for s in SERVICES}
-        self._overlay = session.declare_publisher(k(keys.PERCEPTION_OVERLAY), encoding="image/png")
-        self._token = session.liveliness().declare_token(
-            keys.alive(cfg.cell.id, f"perception/{name}")
-        )
+        # the shared keys (any worker: plain tools) and this worker's own (the pool's)
+        self._queryables: list[tuple[str, str, zenoh.Queryable]] = [
+            (cell, s, session.declare_queryable(k, complete=True))
+            for cell in self.cells for s in SERVICES
+            for k in (keys.key(cell, s), worker_key(cell, name, s))
+        ]
+        self._overlays = {cell: session.declare_publisher(
+            keys.key(cell, keys.PERCEPTION_OVERLAY), encoding="image/png") for cell in self.cells}
+        self._tokens = [session.liveliness().declare_token(keys.alive(cell, f"perception/{name}"))
+                        for cell in self.cells]
         self._handlers: dict[str, Callable[[Frame], dict[str, Any]]] = {
             keys.PERCEPTION_SEGMENT: self.on_segment,
             keys.PERCEPTION_POSE: self.on_pose,
@@ -173,48 +183,51 @@ class PerceptionWorker:
             keys.PERCEPTION_SEAT: self.on_seat,
         }
 
-    def _reload_calibration(self) -> None:
-        """(Re)load the calibration file when it appears or changes (`cell calibrate`)."""
-        path = calibration_path(self.cfg)
+    def _reload_calibration(self, cell: str) -> Calibration | None:
+        """(Re)load a cell's calibration file when it appears or changes (`cell calibrate`)."""
+        path = calibration_path(self.cfg, cell)
+        mtime0, cal0 = self._calibrations.get(cell, (0.0, None))
         try:
             mtime = path.stat().st_mtime
         except OSError:
-            return
-        if mtime == self._calibration_mtime:
-            return
-        self._calibration_mtime = mtime
+            return cal0
+        if mtime == mtime0:
+            return cal0
         try:
             cal = Calibration.load(path)
             cal.check_fits(self.cfg.camera.width, self.cfg.camera.height)
         except CalibrationError as exc:
-            logger.error("calibration rejected: %s", exc)
-            self.calibration = None
-            return
-        self.calibration = cal
-        logger.info("calibration %s (rms %.3f px)", path, cal.rms_px)
+            logger.error("calibration of cell %s rejected: %s", cell, exc)
+            self._calibrations[cell] = (mtime, None)
+            return None
+        self._calibrations[cell] = (mtime, cal)
+        logger.info("calibration of cell %s: %s (rms %.3f px)", cell, path, cal.rms_px)
+        return cal
 
     def run(self, stop: threading.Event) -> None:
         """Answer requests until `stop` is set."""
         while not stop.is_set():
             busy = False
-            for service, queryable in self._queryables.items():
+            for cell, service, queryable in self._queryables:
                 query = queryable.try_recv()
                 if query is not None:
                     busy = True
-                    self._serve(service, query)
+                    self._serve(cell, service, query)
             if not busy:
                 time.sleep(0.001)
 
     def close(self) -> None:
         """Undeclare the services."""
-        for q in self._queryables.values():
+        for _, _, q in self._queryables:
             q.undeclare()
-        self._token.undeclare()
+        for token in self._tokens:
+            token.undeclare()
 
-    def _serve(self, service: str, query: zenoh.Query) -> None:
+    def _serve(self, cell: str, service: str, query: zenoh.Query) -> None:
         """Answer one query; every query gets exactly one JSON reply, errors included."""
         try:
-            frame = self.decode(query, frames=2 if service == keys.PERCEPTION_SEAT else 1)
+            frame = self.decode(query, frames=2 if service == keys.PERCEPTION_SEAT else 1,
+                                cell=cell)
             body = encode(self._handlers[service](frame))
         except BusError as exc:
             body = encode(exc.reply())
@@ -229,7 +242,7 @@ class PerceptionWorker:
             self._after_reply.pop(0)()
 
     # -- decoding --------------------------------------------------------------------------
-    def decode(self, query: zenoh.Query, frames: int = 1) -> Frame:
+    def decode(self, query: zenoh.Query, frames: int = 1, cell: str | None = None) -> Frame:
         """Pixels + FrameHeader attachment → Frame, or BusError naming what is wrong.
 
         `frames` = 2 (perception/seat): the payload is two frames of the header's size, the
@@ -262,18 +275,19 @@ class PerceptionWorker:
             )
         pixels = np.frombuffer(data, np.uint8).reshape(frames, header.height, header.width, 3)
         rgb = pixels[0]
-        cam = self._camera(header, extra)
+        cell = cell or self.cells[0]
+        cam = self._camera(header, extra, cell)
         plane_z = float(extra.get("plane_z", 0.0))
         if plane_z:  # pellets stand on a surface at plane_z (a pedestal): shift the camera
             T = cam.T_world_camera.copy()
             T[2, 3] -= plane_z
             cam = CameraModel(cam.K, cam.dist, T)
-        out = Frame(rgb, header, cam, extra)
+        out = Frame(rgb, header, cam, extra, cell)
         if frames == 2:
             out.before = pixels[1]
         return out
 
-    def _camera(self, header: FrameHeader, extra: dict[str, Any]) -> CameraModel:
+    def _camera(self, header: FrameHeader, extra: dict[str, Any], cell: str) -> CameraModel:
         override = extra.get("camera")
         if override is not None:
             try:
@@ -296,20 +310,21 @@ class PerceptionWorker:
             if not is_rigid(T):
                 raise BusError("invalid", "camera.T_world_camera is not a rigid transform")
             return CameraModel(K, dist, T)
-        self._reload_calibration()
-        if self.calibration is None:
+        calibration = self._reload_calibration(cell)
+        if calibration is None:
             raise BusError(
                 "no_calibration",
-                "this worker has no calibration: run `cell calibrate` or send camera in the header",
+                f"this worker has no calibration of cell {cell}: run `cell calibrate` or "
+                "send camera in the header",
             )
         try:
-            self.calibration.check_fits(header.width, header.height)
+            calibration.check_fits(header.width, header.height)
         except CalibrationError as exc:
             raise BusError("calibration_mismatch", str(exc)) from exc
         T_world_flange = np.asarray(header.T_world_flange).reshape(4, 4)
         if not is_rigid(T_world_flange):
             raise BusError("invalid", "FrameHeader.T_world_flange is not a rigid transform")
-        return self.calibration.camera(T_world_flange)
+        return calibration.camera(T_world_flange)
 
     # -- services --------------------------------------------------------------------------
     def on_segment(self, frame: Frame) -> dict[str, Any]:
@@ -427,7 +442,7 @@ class PerceptionWorker:
 
     def _put_overlay(self, frame: Frame, bgr: np.ndarray) -> None:
         png = to_png(bgr)
-        self._overlay.put(png, attachment=encode({"frame_id": frame.header.frame_id}))
+        self._overlays[frame.cell].put(png, attachment=encode({"frame_id": frame.header.frame_id}))
         if frame.extra.get("save_overlay"):
             out = Path(self.cfg.perception.overlay_dir or default_state_dir() / "overlays")
             out.mkdir(parents=True, exist_ok=True)

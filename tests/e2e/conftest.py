@@ -77,17 +77,33 @@ def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t",
     return Cell(proc, session, cell_id, endpoint, log)
 
 
-def start_peer(cell: Cell, tmp: Path, command: str, *args: str) -> subprocess.Popen[bytes]:
-    """Start `cell <command>` connected to the cell's bus (a worker or the controller beside it)."""
+def start_peer(cell: Cell, tmp: Path, command: str, *args: str,
+               log: str | None = None) -> subprocess.Popen[bytes]:
+    """Start `cell <command>` connected to the cell's bus (a worker or the controller beside it).
+
+    Its output goes to `tmp/<log or command>.log`.
+    """
     sets = [f"cell.id={json.dumps(cell.cell_id)}", "bus.listen=[]",
             f"bus.connect=[{json.dumps(cell.endpoint)}]"]
     argv = [sys.executable, "-m", "cell.cli", command, *[a for s in sets for a in ("--set", s)],
             *args]
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen(argv, cwd=ROOT, stdout=(tmp / f"{command}.log").open("wb"),
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=(tmp / f"{log or command}.log").open("wb"),
                             stderr=subprocess.STDOUT, env=env)
     cell.helpers.append(proc)
     return proc
+
+
+def truth_calibration(cell: Cell, path: Path) -> Path:
+    """A calibration file of the sim's true camera (a test's shortcut past `cell calibrate`)."""
+    from cell.bench.truth import query_truth
+    from cell.vision.calibration import Calibration
+
+    truth = query_truth(cell.session, cell.cell_id)
+    Calibration(K=truth["camera"]["K"], dist=[0.0] * 5, width=640, height=480,
+                T_flange_camera=truth["mount"]["T_flange_camera"], table_z=0.0, rms_px=0.0,
+                views=0, hand_eye_residual_mm=0.0, date="sim truth").save(path)
+    return path
 
 
 def stop_cell(cell: Cell) -> None:

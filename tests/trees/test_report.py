@@ -213,11 +213,11 @@ def test_failed_picks_count_until_the_pellet_is_held(tracker: Cell) -> None:
 def test_motion_and_perception_timing(tracker: Cell) -> None:
     tracker.on_motion(2.0, 1.5)
     tracker.on_motion(1.0, 0.5)
-    for ms in (30.0, 10.0, 20.0):
-        tracker.on_perception(ms)
+    for ms, worker in ((30.0, "a"), (10.0, None), (20.0, "a")):
+        tracker.on_perception(ms, worker)
     t = tracker.timing()
     assert t == {"moves": 2, "motion_s": 3.0, "min_motion_s": 2.0, "perception_ms": 20.0,
-                 "frames": 3}
+                 "frames": 3, "frames_by_worker": {"a": 2}}
     assert tracker.report()["totals"]["min_motion_s"] == 2.0
 
 
