@@ -37,7 +37,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
 
 
-BUS_COMMANDS = ("run", "sim", "perception", "control", "monitor", "calibrate", "router")
+BUS_COMMANDS = ("run", "sim", "perception", "control", "monitor", "calibrate", "router",
+                "record", "replay")
 
 
 def _bus_flags(parser: argparse.ArgumentParser) -> None:
