@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint schemas bench clean
+.PHONY: run test test-deps lint schemas bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/cell run $(ARGS)
 
-test: lint
+test: lint test-deps
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+# what the tests need beyond pip: iproute2 (`ip netns`, tests/e2e/test_hosts.py)
+test-deps:
+	@command -v ip >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iproute2; }
 
 # ruff, mypy and the import contract of pyproject.toml ([tool.importlinter])
 lint: $(STAMP)

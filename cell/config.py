@@ -317,7 +317,8 @@ class PerceptionSection(_Model):
     cluster: Literal["heuristic", "fit"] = "heuristic"
     model_path: str | None = None
     calibration_path: str | None = None
-    workers: Annotated[int, Field(ge=1, le=8)] = 1  # `cell run` starts this many
+    # `cell run` starts this many (0: the workers run elsewhere, a shared pool)
+    workers: Annotated[int, Field(ge=0, le=8)] = 1
     # the cells a `cell perception` worker serves (none: cell.id); a pool serves several
     cells: list[CellId] = []
     # a request a worker leaves unanswered this long is sent to another worker

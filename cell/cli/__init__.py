@@ -38,7 +38,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 BUS_COMMANDS = ("run", "sim", "perception", "control", "monitor", "calibrate", "router",
-                "record", "replay")
+                "camera", "record", "replay")
 
 
 def _bus_flags(parser: argparse.ArgumentParser) -> None:

@@ -7,14 +7,18 @@ import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 
 from cell.bus.client import wait_alive
+from cell.bus.codec import decode_object
 from cell.bus.session import open_session
 from cell.config import BusSection
 
@@ -41,6 +45,36 @@ class Cell:
 
     def key(self, suffix: str) -> str:
         return f"cell/{self.cell_id}/{suffix}"
+
+
+class States:
+    """The robot/state samples (at `key`) a session receives."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.samples: list[dict[str, Any]] = []
+        self.arrived = threading.Condition()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self.arrived:
+            self.samples.append(decode_object(sample.payload.to_bytes()) or {})
+            self.arrived.notify_all()
+
+    def next(self, timeout: float = 10.0, after: int | None = None) -> dict[str, Any] | None:
+        """The first state after the `after`-th (now, by default), or None by the timeout."""
+        with self.arrived:
+            n = len(self.samples) if after is None else after
+            self.arrived.wait_for(lambda: len(self.samples) > n, timeout)
+            return self.samples[n] if len(self.samples) > n else None
+
+    def until(self, test: Any, timeout: float = 10.0) -> dict[str, Any] | None:
+        """The first state from now on that passes `test`, or None by the timeout."""
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            state = self.next(left)
+            if state is not None and test(state):
+                return state
+        return None
 
 
 def start_cell(tmp: Path, command: str, *sets: str, cell_id: str = "t",
@@ -94,15 +128,19 @@ def start_peer(cell: Cell, tmp: Path, command: str, *args: str,
     return proc
 
 
-def truth_calibration(cell: Cell, path: Path) -> Path:
-    """A calibration file of the sim's true camera (a test's shortcut past `cell calibrate`)."""
-    from cell.bench.truth import query_truth
+def config_calibration(path: Path, *sets: str) -> Path:
+    """A calibration file of the sim's true camera from its config alone (no bus, no world)."""
+    from cell.config import load_config
     from cell.vision.calibration import Calibration
+    from drivers.bullet.kuka_model import mount_transform
+    from sim.render import intrinsics
 
-    truth = query_truth(cell.session, cell.cell_id)
-    Calibration(K=truth["camera"]["K"], dist=[0.0] * 5, width=640, height=480,
-                T_flange_camera=truth["mount"]["T_flange_camera"], table_z=0.0, rms_px=0.0,
-                views=0, hand_eye_residual_mm=0.0, date="sim truth").save(path)
+    cfg = load_config(None, sets)
+    cam = cfg.camera
+    K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
+    Calibration(K=K.reshape(-1).tolist(), dist=[0.0] * 5, width=cam.width, height=cam.height,
+                T_flange_camera=mount_transform(cfg).reshape(-1).tolist(), table_z=0.0,
+                rms_px=0.0, views=0, hand_eye_residual_mm=0.0, date="sim config").save(path)
     return path
 
 

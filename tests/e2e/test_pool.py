@@ -23,7 +23,7 @@ import zenoh
 
 from cell.bench.truth import query_truth
 from cell.bus.client import wait_alive
-from tests.e2e.conftest import Cell, start_cell, start_peer, stop_cell, truth_calibration
+from tests.e2e.conftest import Cell, config_calibration, start_cell, start_peer, stop_cell
 
 pytestmark = pytest.mark.e2e
 
@@ -80,7 +80,7 @@ def cell(tmp_path: Path) -> Iterator[Cell]:
 def test_the_pool_spreads_frames_and_survives_a_stalled_a_dead_and_a_new_worker(
     cell: Cell, tmp_path: Path
 ) -> None:
-    calibration = truth_calibration(cell, tmp_path / "calibration.json")
+    calibration = config_calibration(tmp_path / "calibration.json")
     sets = [f"perception.calibration_path={json.dumps(str(calibration))}",
             f"perception.request_timeout_s={REQUEST_TIMEOUT_S}"]
     flags = [a for s in sets for a in ("--set", s)]

@@ -7,8 +7,6 @@ must happen is seen (a state arrives, a reply comes), never on a bare sleep.
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,7 +19,7 @@ from cell.bus.certs import make_certs
 from cell.bus.codec import decode_object, encode
 from cell.bus.session import open_session
 from cell.config import BusSection
-from tests.e2e.conftest import Cell, start_cell, stop_cell
+from tests.e2e.conftest import Cell, States, start_cell, stop_cell
 
 pytestmark = pytest.mark.e2e
 
@@ -50,36 +48,6 @@ def peer(cell: Cell, certs: Path | None, role: str) -> zenoh.Session:
     return open_session(bus, role=role)
 
 
-class States:
-    """robot/state samples a session receives."""
-
-    def __init__(self, session: zenoh.Session, cell: Cell) -> None:
-        self.samples: list[dict[str, Any]] = []
-        self.arrived = threading.Condition()
-        self._sub = session.declare_subscriber(cell.key(keys.ROBOT_STATE), self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        with self.arrived:
-            self.samples.append(decode_object(sample.payload.to_bytes()) or {})
-            self.arrived.notify_all()
-
-    def next(self, timeout: float = 10.0, after: int | None = None) -> dict[str, Any] | None:
-        """The first state after the `after`-th (now, by default), or None by the timeout."""
-        with self.arrived:
-            n = len(self.samples) if after is None else after
-            self.arrived.wait_for(lambda: len(self.samples) > n, timeout)
-            return self.samples[n] if len(self.samples) > n else None
-
-    def until(self, test: Any, timeout: float = 10.0) -> dict[str, Any] | None:
-        """The first state from now on that passes `test`, or None by the timeout."""
-        deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            state = self.next(left)
-            if state is not None and test(state):
-                return state
-        return None
-
-
 def move(session: zenoh.Session, cell: Cell, joints: list[float]) -> list[dict[str, Any]]:
     """robot/move replies (payloads) to a joint move from this session."""
     replies = session.get(cell.key(keys.ROBOT_MOVE), payload=encode({"joints": joints}),
@@ -101,9 +69,9 @@ def test_a_peer_without_a_certificate_of_the_cell_sees_nothing(
         other = tmp_path / "other"
         make_certs(other)
     stranger = peer(cell, other, "control")
-    watching = States(cell.session, cell)
+    watching = States(cell.session, cell.key(keys.ROBOT_STATE))
     try:
-        seen = States(stranger, cell)
+        seen = States(stranger, cell.key(keys.ROBOT_STATE))
         assert alive(stranger, cell) == []
         # in the same window the cell's own control sees the sim's states go by
         assert watching.next(timeout=WINDOW_S) is not None
@@ -117,10 +85,10 @@ def test_a_monitor_watches_but_cannot_move_release_or_fake_a_state(
     cell: Cell, certs: Path
 ) -> None:
     monitor = peer(cell, certs, "monitor")
-    control = States(cell.session, cell)
+    control = States(cell.session, cell.key(keys.ROBOT_STATE))
     try:
         assert cell.key("alive/driver") in alive(monitor, cell)
-        watched = States(monitor, cell)
+        watched = States(monitor, cell.key(keys.ROBOT_STATE))
         before = watched.next()
         assert before is not None and before["mode"] == "idle"  # it sees the arm
         target = [q + 0.05 for q in before["q"]]
@@ -159,7 +127,7 @@ def test_control_moves_the_arm_and_a_strangers_queryable_gets_none(
         query.reply(query.key_expr, encode({"ok": True, "duration": 0.0}))
 
     queryable = rogue.declare_queryable(cell.key(keys.ROBOT_MOVE), steal, complete=True)
-    states = States(cell.session, cell)
+    states = States(cell.session, cell.key(keys.ROBOT_STATE))
     try:
         start = states.next()
         assert start is not None
