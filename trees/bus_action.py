@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -12,9 +11,8 @@ import zenoh
 from py_trees.common import Status
 
 from cell.bus import keys
-from cell.bus.client import unpack
 from cell.bus.codec import BusError, decode, encode
-from cell.bus.pool import WorkerPool, worker_key
+from cell.bus.pool import PooledGet, WorkerPool
 from cell.config import CellConfig
 from trees import board
 
@@ -126,12 +124,9 @@ class BusAction(py_trees.behaviour.Behaviour):
         self.ctx: Context | None = None
         self.errors = self.attach_blackboard_client(name=f"{name}/errors")
         board.register(self.errors, writes=(board.ERROR,))
-        self._pending: Any = None
-        self._deadline = 0.0
+        self._pending: PooledGet | None = None
         self._request: Request | None = None
-        self._worker: str | None = None  # the pool's worker the request went to
         self.answered_by: str | None = None  # the pool's worker of the last reply
-        self._tried: list[str] = []  # workers the request was sent to, in turn
         self._outcome: Status = Status.INVALID  # SUCCESS/FAILURE once decided without a reply
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -162,29 +157,12 @@ class BusAction(py_trees.behaviour.Behaviour):
         if self._pending is None:
             return self._outcome if self._outcome != Status.INVALID else Status.FAILURE
         try:
-            reply = self._pending.try_recv()
-        except zenoh.ZError:
-            if self._reroute("nobody answered"):
-                return Status.RUNNING
-            return self._fail(Failure("no_reply", f"nobody answered {self._request_key()}"))
-        if reply is None:
-            gone = self._worker is not None and self.ctx is not None and \
-                self.ctx.pool is not None and not self.ctx.pool.is_alive(self._worker)
-            if (gone or time.monotonic() > self._deadline) and \
-                    self._reroute("its token went" if gone else "it timed out"):
-                return Status.RUNNING
-            if time.monotonic() > self._deadline:
-                return self._fail(Failure("timeout", f"{self._request_key()} timed out"))
-            return Status.RUNNING
-        try:
-            raw = unpack(reply, self._request_key())
+            raw = self._pending.poll()
         except BusError as exc:
-            if exc.code == "timeout" and self._reroute("it timed out"):
-                return Status.RUNNING
             return self._fail(Failure(exc.code, exc.message))
-        if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
-            self.ctx.pool.done(self._worker, answered=True)
-        self.answered_by, self._worker = self._worker, None
+        if raw is None:
+            return Status.RUNNING
+        self.answered_by = self._pending.answered_by
         rep = Reply(raw.payload, raw.attachment)
         rep.body = _json_object(rep.payload)
         if rep.body is not None and rep.body.get("ok") is False:
@@ -204,11 +182,9 @@ class BusAction(py_trees.behaviour.Behaviour):
 
     def terminate(self, new_status: Status) -> None:
         """Forget a request in flight (a late reply is ignored)."""
-        if new_status == Status.INVALID:
+        if new_status == Status.INVALID and self._pending is not None:
+            self._pending.cancel()
             self._pending = None
-            if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
-                self.ctx.pool.done(self._worker, answered=True)  # not its fault
-                self._worker = None
 
     # -- for subclasses --------------------------------------------------------------------
     def first_request(self) -> Request | None:
@@ -227,60 +203,33 @@ class BusAction(py_trees.behaviour.Behaviour):
     def _send(self, req: Request) -> None:
         assert self.ctx is not None, f"{self.name}: setup() was not called"
         self._request = req
-        self._tried = []
-        self._dispatch(req)
-
-    def _dispatch(self, req: Request) -> bool:
-        """Send `req`: to the pool's next worker (not yet tried) for perception, if any.
-
-        False when the pool has workers but every one of them was tried.
-        """
-        assert self.ctx is not None
-        key, timeout, pool = self.ctx.key(req.suffix), req.timeout, self.ctx.pool
-        self._worker = None
-        if pool is not None and req.suffix.startswith("perception/") and pool.alive():
-            worker = pool.choose(exclude=self._tried)
-            if worker is None:
-                return False
-            self._worker = worker
-            self._tried.append(worker)
-            key = worker_key(self.ctx.cfg.cell.id, worker, req.suffix)
-            if len(pool.alive()) > 1:  # another worker could answer: do not wait as long
-                timeout = min(timeout, self.ctx.cfg.perception.request_timeout_s)
-        kwargs: dict[str, Any] = {"timeout": timeout}
-        if req.payload is not None:
-            kwargs["payload"] = req.payload
-        if req.attachment is not None:
-            kwargs["attachment"] = req.attachment
-        self._pending = self.ctx.session.get(key, **kwargs)
-        self._deadline = time.monotonic() + timeout + 1.0
+        try:
+            self._pending = PooledGet(
+                self.ctx.session, self.ctx.cfg.cell.id, req.suffix, req.payload, req.attachment,
+                req.timeout, self.ctx.pool, self.ctx.cfg.perception.request_timeout_s,
+                on_lost=self._lost)
+        except BusError as exc:
+            self._fail(Failure(exc.code, exc.message))
+            return
+        worker = self._pending.worker
         self.feedback_message = f"waiting for {req.suffix}" + (
-            f" (worker {self._worker})" if self._worker else "")
-        return True
+            f" (worker {worker})" if worker else "")
 
-    def _reroute(self, why: str) -> bool:
-        """The pool's worker lost the request: send it to another; False if none is left."""
-        lost, pool = self._worker, self.ctx.pool if self.ctx is not None else None
-        if lost is None or pool is None or self._request is None:
-            return False
-        pool.done(lost, answered=False)
-        if not self._dispatch(self._request):
-            return False
+    def _lost(self, worker: str, why: str, to: str) -> None:
+        """A pool's worker lost the request, which went on to worker `to`."""
+        service = self._request_key()
         logger.warning("%s: perception worker %s lost %s (%s): sent to worker %s",
-                       self.name, lost, self._request.suffix, why, self._worker)
-        assert self.ctx is not None
-        self.ctx.emit("perception.retry", stage=self.name, service=self._request.suffix,
-                      worker=lost, reason=why, to=self._worker)
-        return True
+                       self.name, worker, service, why, to)
+        self.feedback_message = f"waiting for {service} (worker {to})"
+        if self.ctx is not None:
+            self.ctx.emit("perception.retry", stage=self.name, service=service, worker=worker,
+                          reason=why, to=to)
 
     def _request_key(self) -> str:
         return self._request.suffix if self._request else "?"
 
     def _fail(self, exc: Failure) -> Status:
         self._pending = None
-        if self._worker is not None and self.ctx is not None and self.ctx.pool is not None:
-            self.ctx.pool.done(self._worker, answered=True)  # it answered, with an error
-            self._worker = None
         self._outcome = Status.FAILURE
         self.feedback_message = f"failed: {exc.code}: {exc.message}"
         record_failure(self.errors, self.ctx, self.name, exc.code, exc.message, self.reports(exc))

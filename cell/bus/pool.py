@@ -16,8 +16,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
 
 from cell.bus import keys
+from cell.bus.client import RawReply, unpack
+from cell.bus.codec import BusError
 
 SUSPECT_S = 30.0  # how long a worker that let a request time out is passed over
 
@@ -98,3 +103,113 @@ class WorkerPool:
 def worker_key(cell_id: str, worker: str, service: str) -> str:
     """The key of one worker's own `service` (`perception/detect` -> `.../worker/<w>/detect`)."""
     return keys.key(cell_id, f"{keys.PERCEPTION_WORKER}/{worker}/{service.split('/', 1)[1]}")
+
+
+LostHook = Callable[[str, str, str], None]  # (worker that lost it, why, worker it went to)
+
+
+class PooledGet:
+    """One query in flight, polled without blocking: the controller's and the bench's.
+
+    A perception query goes to the pool's next worker when a pool with live workers is
+    given, else (any other key, or no worker known) to the shared key where Zenoh picks.
+    A worker that loses it (its token goes, it times out, nobody is there) hands it on
+    to a worker not yet tried, `on_lost` told; when none is left, `poll` raises.
+    """
+
+    def __init__(self, session: zenoh.Session, cell_id: str, suffix: str,
+                 payload: bytes | None = None, attachment: bytes | None = None,
+                 timeout: float = 10.0, pool: WorkerPool | None = None,
+                 worker_timeout: float | None = None, on_lost: LostHook | None = None) -> None:
+        self.session, self.cell_id, self.suffix = session, cell_id, suffix
+        self.payload, self.attachment = payload, attachment
+        self.timeout, self.worker_timeout = timeout, worker_timeout
+        self.pool = pool if suffix.startswith("perception/") else None
+        self.on_lost = on_lost
+        self.tried: list[str] = []
+        self.worker: str | None = None  # the worker it is with now
+        self.answered_by: str | None = None
+        self.deadline = 0.0
+        self._replies: Any = None
+        if not self._send():
+            raise BusError("no_reply", f"{suffix}: no perception worker left to ask")
+
+    def _send(self) -> bool:
+        key, timeout = keys.key(self.cell_id, self.suffix), self.timeout
+        self.worker = None
+        if self.pool is not None and self.pool.alive():
+            worker = self.pool.choose(exclude=self.tried)
+            if worker is None:
+                return False
+            self.worker = worker
+            self.tried.append(worker)
+            key = worker_key(self.cell_id, worker, self.suffix)
+            if self.worker_timeout is not None and len(self.pool.alive()) > 1:
+                timeout = min(timeout, self.worker_timeout)  # another could answer sooner
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if self.payload is not None:
+            kwargs["payload"] = self.payload
+        if self.attachment is not None:
+            kwargs["attachment"] = self.attachment
+        self._replies = self.session.get(key, **kwargs)
+        self.deadline = time.monotonic() + timeout + 1.0
+        return True
+
+    def _reroute(self, why: str) -> bool:
+        lost = self.worker
+        if lost is None or self.pool is None:
+            return False
+        self.pool.done(lost, answered=False)
+        if not self._send():
+            return False
+        if self.on_lost is not None:
+            self.on_lost(lost, why, self.worker or "?")
+        return True
+
+    def _release(self) -> None:
+        if self.worker is not None and self.pool is not None:
+            self.pool.done(self.worker, answered=True)
+        self.answered_by, self.worker = self.worker, None
+
+    def poll(self) -> RawReply | None:
+        """The reply once it is here; None while waiting; BusError when it cannot come.
+
+        The error codes: `no_reply` (nobody serves the key), `timeout`, `reply_error`.
+        """
+        try:
+            reply = self._replies.try_recv()
+        except zenoh.ZError:
+            if self._reroute("nobody answered"):
+                return None
+            self._release()
+            raise BusError("no_reply", f"nobody answered {self.suffix}") from None
+        if reply is None:
+            gone = self.worker is not None and self.pool is not None and \
+                not self.pool.is_alive(self.worker)
+            late = time.monotonic() > self.deadline
+            if (gone or late) and self._reroute("its token went" if gone else "it timed out"):
+                return None
+            if late:
+                self._release()
+                raise BusError("timeout", f"{self.suffix} timed out")
+            return None
+        try:
+            raw = unpack(reply, self.suffix)
+        except BusError as exc:
+            if exc.code == "timeout" and self._reroute("it timed out"):
+                return None
+            self._release()
+            raise
+        self._release()
+        return raw
+
+    def cancel(self) -> None:
+        """Forget it (a late reply is dropped); its worker is not to blame."""
+        self._release()
+        self._replies = None
+
+    def wait(self) -> RawReply:
+        """Block until the reply (for tools and benchmarks); BusError as `poll`."""
+        while (raw := self.poll()) is None:
+            time.sleep(0.0005)
+        return raw

@@ -38,7 +38,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 BUS_COMMANDS = ("run", "sim", "perception", "control", "monitor", "calibrate", "router",
-                "camera", "record", "replay")
+                "camera", "record", "replay", "dashboard")
 
 
 def _bus_flags(parser: argparse.ArgumentParser) -> None:
@@ -230,7 +230,21 @@ def cmd_monitor(args: argparse.Namespace, cfg: CellConfig) -> int:
     """Print every message on the cell's bus (read-only)."""
     from cell.cli.monitor import main as monitor_main
 
-    return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw)
+    return monitor_main(cfg, _stop_on_signals(), key=args.key, duration=args.duration, raw=args.raw,
+                        cell=args.cell)
+
+
+def cmd_dashboard(args: argparse.Namespace, cfg: CellConfig) -> int:
+    """Serve a live web page of the cell (read-only but for the e-stop)."""
+    from cell.cli.dashboard import DashboardError
+    from cell.cli.dashboard import main as dashboard_main
+
+    try:
+        return dashboard_main(cfg, _stop_on_signals(), host=args.host, port=args.port,
+                              cell_id=args.cell, frame_hz=args.frame_hz)
+    except DashboardError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
 
 
 def cmd_router(args: argparse.Namespace, cfg: CellConfig) -> int:
@@ -362,9 +376,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "monitor", cmd_monitor, "live view of the cell from its bus (read-only)")
     p.add_argument("--key", default="**", help="key expression under cell/<id>/ (default **)")
+    p.add_argument("--cell", metavar="ID",
+                   help="watch only this cell (default: every cell on the bus)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after N seconds (0: never)")
     p.add_argument("--raw", action="store_true",
                    help="one whole JSON line per sample, no live view (what a pipe gets)")
+
+    p = _command(sub, "dashboard", cmd_dashboard,
+                 "a live web page of the cell: frame, tree, counts, events, e-stop")
+    p.add_argument("--port", type=int, default=8080, help="HTTP port of the page (8080)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (127.0.0.1; 0.0.0.0 opens the e-stop to the "
+                        "network)")
+    p.add_argument("--cell", metavar="ID",
+                   help="watch only this cell (default: every cell/*/, cell.id first)")
+    p.add_argument("--frame-hz", type=float, default=2.0,
+                   help="frames per second sent to each page at most (2)")
 
     p = _command(sub, "record", cmd_record, "record the cell's bus to an MCAP file")
     p.add_argument("--out", metavar="FILE", required=True, help="the MCAP file to write")

@@ -103,6 +103,14 @@ class View:
         with self.lock:
             track_alive(self.alive, sample, prefix)
 
+    def summary(self) -> str:
+        """The cell in one row: placed of present, the arm's mode, the peers alive."""
+        with self.lock:
+            m = self.metrics
+            return (f"placed {m.get('placed', 0)}/{m.get('present', '?')}  failed "
+                    f"{m.get('failed', 0)}  mode {self.state.get('mode', '?')}  tree "
+                    f"{self.status}  peers {', '.join(sorted(self.alive)) or 'none'}")
+
     def render(self, height: int = 40) -> Group:
         """The screen, in at most `height` rows."""
         with self.lock:
@@ -181,6 +189,51 @@ def print_raw(session: zenoh.Session, key: str, stop: threading.Event, deadline:
     return 0
 
 
+class Cells:
+    """A View per cell seen on the bus (`cell/<id>/...`), made as its first sample comes."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+        self.lock = threading.Lock()
+        self.views: dict[str, View] = {}
+
+    def view(self, key: str) -> tuple[str, View] | None:
+        """The cell id of a key and its view (None for a key outside `cell/<id>/`)."""
+        parts = key.split("/", 2)
+        if len(parts) < 3 or parts[0] != "cell":
+            return None
+        with self.lock:
+            if parts[1] not in self.views:
+                self.views[parts[1]] = View(self.where)
+            return parts[1], self.views[parts[1]]
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Route a sample to its cell's view."""
+        found = self.view(str(sample.key_expr))
+        if found is not None:
+            found[1].on_sample(sample)
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        """Route a liveliness change to its cell's view."""
+        found = self.view(str(sample.key_expr))
+        if found is not None:
+            found[1].on_alive(sample, keys.key(found[0], f"{keys.ALIVE}/"))
+
+    def render(self, height: int = 40) -> Group:
+        """One cell: its whole view. Several: a row each, then the first one's view."""
+        with self.lock:
+            views = sorted(self.views.items())
+        if not views:
+            return View(self.where).render(height)
+        if len(views) == 1:
+            return views[0][1].render(height)
+        rows = [_row(f"cell {cell_id}: " + view.summary()) for cell_id, view in views]
+        first, view = views[0]
+        return Group(Text.from_markup(f"[bold]{len(views)} cells[/] (below: {first}; "
+                                      "--cell ID for another)"), *rows,
+                     view.render(max(height - len(rows) - 1, HEAD_ROWS + 6)))
+
+
 def main(
     cfg: CellConfig,
     stop: threading.Event,
@@ -188,27 +241,30 @@ def main(
     duration: float = 0.0,
     raw: bool = False,
     out: TextIO | None = None,
+    cell: str | None = None,
 ) -> int:
-    """Live view (or, with `raw` or not on a terminal, one JSON line per sample) until stopped."""
+    """Live view (or, with `raw` or not on a terminal, one JSON line per sample) until stopped.
+
+    `cell`: watch that cell only; None: every cell on the bus.
+    """
     stream = out if out is not None else sys.stdout
     console = Console(file=stream)
     deadline = time.monotonic() + duration if duration > 0 else float("inf")
-    prefix = keys.key(cfg.cell.id, f"{keys.ALIVE}/")
     if not raw and not console.is_terminal:
         logger.info("output is not a terminal: one JSON line per sample (as --raw)")
         raw = True
+    watched = cell or "*"
     with open_session(cfg.bus, listen=False, role="monitor") as session:
         if raw:
-            return print_raw(session, keys.key(cfg.cell.id, key), stop, deadline, stream)
+            return print_raw(session, keys.key(watched, key), stop, deadline, stream)
         endpoints = ", ".join(cfg.bus.connect or cfg.bus.listen)
-        view = View(f"as cell {cfg.cell.id!r} on {endpoints}")
-        session.declare_subscriber(keys.key(cfg.cell.id, "**"), view.on_sample)
-        session.liveliness().declare_subscriber(
-            prefix + "**", lambda s: view.on_alive(s, prefix), history=True
-        )
-        with Live(view.render(console.size.height), console=console, refresh_per_second=4,
+        cells = Cells(f"{'as cell ' + repr(cell) if cell else ''} on {endpoints}")
+        session.declare_subscriber(keys.key(watched, "**"), cells.on_sample)
+        session.liveliness().declare_subscriber(keys.key(watched, f"{keys.ALIVE}/**"),
+                                                cells.on_alive, history=True)
+        with Live(cells.render(console.size.height), console=console, refresh_per_second=4,
                   screen=False) as live:
             while not stop.is_set() and time.monotonic() < deadline:
-                live.update(view.render(console.size.height))
+                live.update(cells.render(console.size.height))
                 stop.wait(0.25)
     return 0

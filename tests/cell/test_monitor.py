@@ -15,7 +15,7 @@ from rich.console import Console
 from cell.bus import keys
 from cell.bus.codec import JSON, encode
 from cell.bus.session import open_session
-from cell.cli.monitor import View
+from cell.cli.monitor import Cells, View
 from cell.cli.monitor import main as monitor_main
 from cell.cli.treeview import count, fit_tree, running_branch
 from cell.config import BusSection, CellConfig, load_config
@@ -159,3 +159,29 @@ def test_the_view_shows_the_running_branch_and_the_events_in_40_rows() -> None:
             assert name in text, (name, width, height)
         assert "waiting for robot/move" in text or width < 100
         assert "events (newest first)" in text and f"step{n_events - 1}" in text
+
+
+def test_without_an_id_the_monitor_shows_every_cell_it_sees() -> None:
+    cells, got = Cells("on a test bus"), threading.Condition()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        cells.on_sample(sample)
+        with got:
+            got.notify_all()
+
+    with cell_bus() as (session, cfg), \
+            open_session(BusSection(listen=[], connect=cfg.bus.listen)) as monitor:
+        monitor.declare_subscriber(keys.key("*", "**"), on_sample)
+        pubs = {c: session.declare_publisher(keys.key(c, keys.METRICS), encoding=JSON)
+                for c in ("a", "b")}
+        for pub in pubs.values():
+            matched(pub)
+        pubs["a"].put(encode({"placed": 1, "present": 4}))
+        pubs["b"].put(encode({"placed": 3, "present": 5}))
+        with got:
+            assert got.wait_for(lambda: {"a", "b"} <= set(cells.views), TIMEOUT_S)
+    console = Console(file=io.StringIO(), width=120, height=40, color_system=None)
+    console.print(cells.render(40))
+    text = console.file.getvalue()  # type: ignore[attr-defined]
+    assert "2 cells" in text and "cell a: placed 1/4" in text and "cell b: placed 3/5" in text
+    assert cells.view("robot/state") is None  # not a cell's key
