@@ -147,6 +147,20 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
                                 baselines=not args.no_baselines, modes=modes,
                                 progress=progress)
         report = format_markdown(result) + f"\nresults: {args.out}/ (bench.md, bench.json, plots)"
+    elif args.suite == "perception" and args.workers:
+        from cell.bench.pool import format_report as format_pool
+        from cell.bench.pool import run_pool_bench
+
+        try:
+            sizes = [int(n) for n in args.workers.split(",")]
+        except ValueError:
+            sizes = []
+        if not sizes or any(n < 1 or n > 8 for n in sizes):
+            print(f"cell: --workers: {args.workers!r}: give pool sizes 1-8, comma-separated "
+                  "(e.g. 1,2)", file=sys.stderr)
+            return EXIT_CONFIG
+        result = run_pool_bench(cfg, sizes, seed=args.bench_seed)
+        report = format_pool(result)
     elif args.suite == "perception":
         from cell.bench.perception import format_report, run_perception_bench
 
@@ -433,6 +447,9 @@ def _bench_flags(p: argparse.ArgumentParser) -> None:
                    help="cell: results folder (markdown, JSON, plots, run logs)")
     p.add_argument("--no-baselines", action="store_true",
                    help="cell: skip the perception baselines")
+    p.add_argument("--workers", metavar="N,N",
+                   help="perception: frames per second with pools of N `cell perception` "
+                        "workers on a loopback bus (e.g. 1,2), and the fail-over time")
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
 
 
