@@ -18,9 +18,11 @@ run: $(STAMP)
 test: lint test-deps
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
-# what the tests need beyond pip: iproute2 (`ip netns`, tests/e2e/test_hosts.py)
+# what the tests need beyond pip: iproute2 (`ip netns`, tests/e2e/test_hosts.py), Debian's
+# chromium (tests/e2e/test_dashboard.py drives it with playwright: no browser download)
 test-deps:
 	@command -v ip >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iproute2; }
+	@command -v chromium >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
 
 # ruff, mypy and the import contract of pyproject.toml ([tool.importlinter])
 lint: $(STAMP)
