@@ -38,3 +38,27 @@ def save_truth(session: zenoh.Session, cell_id: str, path: Path) -> None:
         logger.error("no sim/truth at the end of the run: %s", exc)
         return
     path.write_text(json.dumps(truth, indent=1))
+
+
+def main() -> None:
+    """`python -m cell.bench.truth --connect E --cell ID --out FILE`: sim/truth to a file.
+
+    For a bench or test that must ask from inside another host (a network namespace).
+    """
+    import argparse
+
+    from cell.bus.session import open_session
+    from cell.config import BusSection
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--cell", required=True)
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args()
+    bus = BusSection(mode="client", listen=[], connect=[args.connect])
+    with open_session(bus, role="control") as session:
+        Path(args.out).write_text(json.dumps(query_truth(session, args.cell)))
+
+
+if __name__ == "__main__":
+    main()

@@ -168,6 +168,12 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
         result = run_perception_bench(cfg, scenes=scenes, seed=args.bench_seed,
                                       dense_scenes=3 if args.quick else 10)
         report = format_report(result)
+    elif args.suite == "hosts":
+        from cell.bench.hosts import format_report as format_hosts
+        from cell.bench.hosts import run_hosts_bench
+
+        result = run_hosts_bench(seeds=args.scenes or 2)
+        report = format_hosts(result)
     elif args.suite == "tls":
         from cell.bench.tls import format_report as format_tls
         from cell.bench.tls import run_tls_bench
@@ -428,11 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _bench_flags(p: argparse.ArgumentParser) -> None:
     """The flags of `cell bench`."""
     p.add_argument("suite", nargs="?", default="cell",
-                   choices=["cell", "sim", "perception", "tls", "camera"],
+                   choices=["cell", "sim", "perception", "tls", "hosts", "camera"],
                    help="what to measure: cell (the whole cell end to end, the default), "
                         "sim (physics, render), perception (static frames) or tls (a "
-                        "capture and a bin cycle with mutual TLS off and on) or camera "
-                        "(what cell camera serves from a 640x480 video)")
+                        "capture and a bin cycle with mutual TLS off and on), camera "
+                        "(what cell camera serves from a 640x480 video) or hosts (one "
+                        "cell over five network namespaces behind a router, 10 ms links "
+                        "against loopback; root)")
     p.add_argument("--scenes", metavar="N", type=int,
                    help="cell: scenes per placement mode; perception: scenes (default 50)")
     p.add_argument("--seed", dest="bench_seed", metavar="S", type=int, default=0,

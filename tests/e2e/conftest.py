@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 import zenoh
 
+from cell.bench.calibration import config_calibration  # noqa: F401 (the tests' import)
 from cell.bus.client import wait_alive
 from cell.bus.codec import decode_object
 from cell.bus.session import open_session
@@ -126,22 +127,6 @@ def start_peer(cell: Cell, tmp: Path, command: str, *args: str,
                             stderr=subprocess.STDOUT, env=env)
     cell.helpers.append(proc)
     return proc
-
-
-def config_calibration(path: Path, *sets: str) -> Path:
-    """A calibration file of the sim's true camera from its config alone (no bus, no world)."""
-    from cell.config import load_config
-    from cell.vision.calibration import Calibration
-    from drivers.bullet.kuka_model import mount_transform
-    from sim.render import intrinsics
-
-    cfg = load_config(None, sets)
-    cam = cfg.camera
-    K = intrinsics(cam.width, cam.height, cam.fov_deg, cam.supersample)
-    Calibration(K=K.reshape(-1).tolist(), dist=[0.0] * 5, width=cam.width, height=cam.height,
-                T_flange_camera=mount_transform(cfg).reshape(-1).tolist(), table_z=0.0,
-                rms_px=0.0, views=0, hand_eye_residual_mm=0.0, date="sim config").save(path)
-    return path
 
 
 def stop_cell(cell: Cell) -> None:

@@ -1,7 +1,8 @@
 """The cell across hosts: network namespaces, a Zenoh router, delayed links, two cells.
 
-The hosts are Linux network namespaces on one bridge (`tests/e2e/netns.py`), addresses
-10.77.0.x, all traffic between them. `cell router` runs in one; behind it:
+The hosts are Linux network namespaces on one bridge (`cell.bench.netns`), addresses
+10.77.0.x, all traffic between them. `cell router` runs in one (`cell.bench.hosts`);
+behind it:
 
 - one cell spread over four hosts (the sim, two perception workers, the controller),
   every host's link to the router through a relay that delays each way by 10 ± 2 ms;
@@ -27,20 +28,18 @@ from typing import Any
 
 import pytest
 
+from cell.bench.hosts import HOSTS, Fabric
+from cell.bench.netns import make_site, wait_for_line
 from cell.bus import keys
 from cell.bus.client import request_json, wait_alive
 from cell.bus.codec import encode
 from cell.bus.session import open_session
 from cell.config import BusSection
 from tests.e2e.conftest import ROOT, States, config_calibration, free_port
-from tests.e2e.netns import Site, make_site, wait_for_line
 
 pytestmark = pytest.mark.e2e
 logger = logging.getLogger(__name__)
 
-HOSTS = ("router", "sim", "w1", "w2", "ctl", "a", "b", "pool")
-ROUTER = "10.77.0.1"
-RELAYED = {"sim": 7501, "w1": 7502, "w2": 7503, "ctl": 7504}  # host -> its relay's port
 DELAY_S, JITTER_S = 0.010, 0.002
 LINK_DOWN_S = 5.0
 START_TIMEOUT_S = 120.0
@@ -48,25 +47,13 @@ RUN_TIMEOUT_S = 420.0
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
+def fabric(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fabric]:
     """The hosts, the router on 10.77.0.1:7447, and the delaying relays in front of it."""
-    logs = tmp_path_factory.mktemp("site")
-    s = make_site(HOSTS)
+    site = make_site((*HOSTS, "a", "b", "pool"))
     try:
-        router_log = logs / "router.log"
-        router = s.cell("router", router_log, "router", "--listen", "tcp/127.0.0.1:7447",
-                        "--listen", f"tcp/{ROUTER}:7447")
-        relay_log = logs / "relay.log"
-        pairs = [a for p in RELAYED.values() for a in ("--pair", f"{ROUTER}:{p}=127.0.0.1:7447")]
-        relay = s.start("router", [sys.executable, "-m", "tests.e2e.relay", *pairs,
-                                   "--delay", str(DELAY_S), "--jitter", str(JITTER_S)],
-                        relay_log, stdin=subprocess.PIPE)
-        assert wait_for_line(router_log, "listening on", START_TIMEOUT_S, router), \
-            router_log.read_text()
-        assert wait_for_line(relay_log, "ready", START_TIMEOUT_S, relay), relay_log.read_text()
-        yield s
+        yield Fabric(site, tmp_path_factory.mktemp("site"), DELAY_S, JITTER_S)
     finally:
-        s.close()
+        site.close()
 
 
 def client(endpoint: str, cell_id: str) -> list[str]:
@@ -74,73 +61,34 @@ def client(endpoint: str, cell_id: str) -> list[str]:
     return ["--mode", "client", "--connect", endpoint, "--set", f"cell.id={json.dumps(cell_id)}"]
 
 
-def truth_in(site: Site, host: str, endpoint: str, cell_id: str, out: Path) -> dict[str, Any]:
-    """sim/truth, asked from inside `host`."""
-    probe = site.start(host, [sys.executable, "-m", "tests.e2e.probe", "--connect", endpoint,
-                              "--cell", cell_id, "--out", str(out)], out.with_suffix(".log"))
-    assert probe.wait(timeout=60) == 0, out.with_suffix(".log").read_text()
-    data: dict[str, Any] = json.loads(out.read_text())
-    return data
-
-
 def in_bin(truth: dict[str, Any]) -> int:
     return sum(1 for p in truth["pellets"] if p["location"] == "bin")
 
 
 def test_one_cell_over_four_hosts_and_delayed_links_survives_a_worker_link_down(
-    site: Site, tmp_path: Path
+    fabric: Fabric, tmp_path: Path
 ) -> None:
     pellets = 8
+
+    def link_down(fabric: Fabric, events: Path) -> None:
+        """Once a pellet is placed, w2's link goes down for 5 s."""
+        assert wait_for_line(events, '"place.done"', RUN_TIMEOUT_S)
+        fabric.site.link("w2", up=False)
+        time.sleep(LINK_DOWN_S)  # the fault's length, not a wait for anything
+        fabric.site.link("w2", up=True)
+
     calibration = config_calibration(tmp_path / "calibration.json")
-    perception = ["--set", f"perception.calibration_path={json.dumps(str(calibration))}",
-                  "--set", "perception.request_timeout_s=3.0"]
-
-    def relayed(host: str) -> list[str]:
-        return client(f"tcp/{ROUTER}:{RELAYED[host]}", "hosts")
-
-    sim_log = tmp_path / "sim.log"
-    sim = site.cell("sim", sim_log, "sim", *relayed("sim"), "--set", f"sim.pellets={pellets}",
-                    "--set", "sim.seed=5", "--set", 'sim.idle_clock="wall"')
-    workers = {}
-    for name in ("w1", "w2"):
-        log = tmp_path / f"{name}.log"
-        workers[name] = (site.cell(name, log, "perception", "--name", name, *relayed(name),
-                                   *perception), log)
-    assert wait_for_line(sim_log, "sim driver ready", START_TIMEOUT_S, sim), sim_log.read_text()
-    for name, (proc, log) in workers.items():
-        assert wait_for_line(log, f"perception worker {name} ready", START_TIMEOUT_S, proc), \
-            log.read_text()
-    report, events = tmp_path / "report.json", tmp_path / "events.jsonl"
-    started = time.monotonic()
-    control = site.cell("ctl", tmp_path / "control.log", "control", *relayed("ctl"),
-                        *perception, "--report", str(report), "--events", str(events))
-
-    # mid-run: once a pellet is placed, w2's link goes down for 5 s
-    assert wait_for_line(events, '"place.done"', RUN_TIMEOUT_S, control), \
-        (tmp_path / "control.log").read_text()[-3000:]
-    site.link("w2", up=False)
-    time.sleep(LINK_DOWN_S)  # the fault's length, not a wait for anything
-    site.link("w2", up=True)
-
-    assert control.wait(timeout=RUN_TIMEOUT_S) == 0, (tmp_path / "control.log").read_text()[-3000:]
-    wall = time.monotonic() - started
-    truth = truth_in(site, "ctl", f"tcp/{ROUTER}:{RELAYED['ctl']}", "hosts",
-                     tmp_path / "truth.json")
-    result = json.loads(report.read_text())
-    retries = [json.loads(line) for line in events.read_text().splitlines()
-               if '"perception.retry"' in line]
-    totals = result["totals"]
-    logger.warning("four hosts, 10 ms links: %d placed in %.1f s wall, %.2f s sim a pellet, "
-                   "frames by worker %s, %d perception retries (%s)", totals["placed"], wall,
-                   totals["sim_time_s"] / max(1, totals["placed"]),
-                   totals.get("frames_by_worker"), len(retries), [r["reason"] for r in retries])
-    assert in_bin(truth) == pellets, f"truth: {in_bin(truth)} of {pellets} in the bin"
-    assert totals["placed"] == pellets
+    run = fabric.run_cell("hosts", 5, pellets, calibration, tmp_path / "run", fault=link_down)
+    logger.warning("four hosts, 10 ms links: %s", run)
+    assert run["in_bin"] == pellets, f"truth: {run['in_bin']} of {pellets} in the bin"
+    assert run["placed"] == pellets
 
 
-def test_two_cells_share_one_router_and_a_pool_of_two_workers(site: Site, tmp_path: Path) -> None:
+def test_two_cells_share_one_router_and_a_pool_of_two_workers(
+    fabric: Fabric, tmp_path: Path
+) -> None:
     pellets = 4
-    router = f"tcp/{ROUTER}:7447"
+    site, router = fabric.site, fabric.router
     calibration = config_calibration(tmp_path / "calibration.json")
     cal = ["--set", f"perception.calibration_path={json.dumps(str(calibration))}"]
     pool = []

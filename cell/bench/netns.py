@@ -1,9 +1,11 @@
-"""Hosts for tests: Linux network namespaces on one bridge, with 10.77.0.x addresses.
+"""Hosts on one machine: Linux network namespaces on one bridge, with 10.77.0.x addresses.
 
 Each host is a namespace with its loopback and one veth `eth0`; the other end of every
 veth sits on a bridge in a namespace of its own (the switch), so no address is added to
-the machine's own namespace and all traffic stays between namespaces the test made.
-Processes run in a host with `ip netns exec`; a link goes down with `ip link set`.
+the machine's own namespace and all traffic stays between namespaces made here.
+Processes run in a host with `ip netns exec`; a link goes down with `ip link set`. Needs
+root and iproute2 (`make test` installs it). A `local` site runs the same processes on
+this host's loopback instead, for a comparison.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
 SUBNET = "10.77.0"
 
 
@@ -31,6 +32,7 @@ class Site:
     prefix: str
     hosts: dict[str, str] = field(default_factory=dict)  # name -> address
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    local: bool = False  # every host is this one, on loopback
 
     def ns(self, host: str) -> str:
         return f"{self.prefix}-{host}"
@@ -38,10 +40,11 @@ class Site:
     def start(self, host: str, argv: Sequence[str], log: Path,
               stdin: int | None = subprocess.DEVNULL) -> subprocess.Popen[bytes]:
         """Run `argv` in `host`, its output to `log`."""
-        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
-        proc = subprocess.Popen(["ip", "netns", "exec", self.ns(host), *argv], cwd=ROOT,
-                                stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env,
-                                stdin=stdin)
+        path = os.pathsep.join(p for p in (os.getcwd(), os.environ.get("PYTHONPATH")) if p)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=path)
+        prefix = [] if self.local else ["ip", "netns", "exec", self.ns(host)]
+        proc = subprocess.Popen([*prefix, *argv], stdout=log.open("wb"),
+                                stderr=subprocess.STDOUT, env=env, stdin=stdin)
         self.procs.append(proc)
         return proc
 
@@ -65,9 +68,16 @@ class Site:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=5)
+        if self.local:
+            return
         for name in [*self.hosts, "switch"]:
             subprocess.run(["ip", "netns", "del", self.ns(name)], capture_output=True,
                            timeout=30)
+
+
+def local_site(hosts: Sequence[str]) -> Site:
+    """The same hosts, all of them this one (127.0.0.1)."""
+    return Site("local", dict.fromkeys(hosts, "127.0.0.1"), local=True)
 
 
 def make_site(hosts: Sequence[str]) -> Site:

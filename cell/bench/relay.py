@@ -1,4 +1,4 @@
-"""A TCP relay that delays what it forwards: a network link with latency, for tests.
+"""A TCP relay that delays what it forwards: a network link with latency, for tests and benches.
 
 The kernels here have no `tc netem`, so a link's delay is made in user space: every chunk
 read on one side is written on the other `delay` ± `jitter` seconds later, in order (a
@@ -6,7 +6,7 @@ chunk never overtakes the one before it). One process serves several listen → 
 pairs; it prints `ready` once all of them listen, and stops when its stdin closes or
 on SIGTERM.
 
-    python -m tests.e2e.relay --pair 10.0.0.1:7501=127.0.0.1:7447 --delay 0.010 --jitter 0.002
+    python -m cell.bench.relay --pair 10.0.0.1:7501=127.0.0.1:7447 --delay 0.010 --jitter 0.002
 """
 
 from __future__ import annotations
@@ -75,7 +75,12 @@ async def _serve(pairs: list[tuple[tuple[str, int], tuple[str, int]]], delay: fl
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     loop.add_signal_handler(signal.SIGTERM, stop.set)
-    loop.add_reader(sys.stdin.fileno(), lambda: sys.stdin.read(1) or stop.set())
+
+    def on_stdin() -> None:
+        if not sys.stdin.read(1):  # closed: whoever started us is gone
+            stop.set()
+
+    loop.add_reader(sys.stdin.fileno(), on_stdin)
     await stop.wait()
     for server in servers:
         server.close()
