@@ -95,11 +95,9 @@ class _ClusterView:
         f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
         self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
         self.single = single_area_px(cam, spec)
-        full = np.zeros(gray.shape, np.uint8)
-        full[y : y + h, x : x + w] = region.mask
         centroid = blob_axis(region.mask)[0] + [x, y]
         self.r_top = top_radius_px(cam, spec, centroid)
-        found = hough_circles(gray, full, self.r_top)
+        found = hough_circles(gray, region.mask, self.r_top, (x, y))
         self.circles = [(u - self.off[0], v - self.off[1], rr) for u, v, rr in found]
         contours, _ = cv2.findContours(
             self.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE

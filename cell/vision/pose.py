@@ -97,16 +97,23 @@ def top_radius_px(cam: CameraModel, spec: PelletSpec, pixel: np.ndarray) -> floa
 
 
 def hough_circles(
-    gray: np.ndarray, mask: np.ndarray, radius_px: float
+    gray: np.ndarray, mask: np.ndarray, radius_px: float, origin: tuple[int, int] = (0, 0)
 ) -> list[tuple[float, float, float]]:
-    """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient)."""
+    """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient).
+
+    `mask` is a crop of `gray`'s frame whose top-left pixel is `origin` (the whole frame
+    by default); circles are in `gray`'s pixels.
+    """
     bx, by, bw, bh = cv2.boundingRect((mask > 0).astype(np.uint8))
     if bw == 0 or bh == 0:
         return []
+    bx, by = bx + origin[0], by + origin[1]
     m = int(math.ceil(2 * radius_px)) + 8  # the crop keeps every edge the blur can reach
     x0, y0 = max(bx - m, 0), max(by - m, 0)
-    x1, y1 = min(bx + bw + m, mask.shape[1]), min(by + bh + m, mask.shape[0])
-    sub_mask, sub_gray = mask[y0:y1, x0:x1], gray[y0:y1, x0:x1]
+    x1, y1 = min(bx + bw + m, gray.shape[1]), min(by + bh + m, gray.shape[0])
+    sub_mask = np.zeros((y1 - y0, x1 - x0), mask.dtype)
+    _paste(sub_mask, (x0, y0), mask, origin)
+    sub_gray = gray[y0:y1, x0:x1]
     img = cv2.GaussianBlur(np.where(sub_mask > 0, sub_gray, 255).astype(np.uint8), (5, 5), 1.2)
     found = cv2.HoughCircles(
         img,
@@ -128,11 +135,44 @@ def hough_circles(
     return out
 
 
-def silhouette_iou(mask: np.ndarray, poly: np.ndarray) -> float:
-    """IoU of a binary mask with a filled polygon drawn at the same scale."""
-    pred = np.zeros(mask.shape, np.uint8)
-    cv2.fillPoly(pred, [np.round(poly).astype(np.int32)], 255)
-    a, b = mask > 0, pred > 0
+def _paste(dst: np.ndarray, dst_origin: tuple[int, int], src: np.ndarray,
+           src_origin: tuple[int, int]) -> None:
+    """Copy the part of `src` (a crop at `src_origin`) that falls in `dst` (at `dst_origin`)."""
+    dx, dy = src_origin[0] - dst_origin[0], src_origin[1] - dst_origin[1]
+    x0, y0 = max(dx, 0), max(dy, 0)
+    x1, y1 = min(dx + src.shape[1], dst.shape[1]), min(dy + src.shape[0], dst.shape[0])
+    if x1 > x0 and y1 > y0:
+        dst[y0:y1, x0:x1] = src[y0 - dy : y1 - dy, x0 - dx : x1 - dx]
+
+
+def silhouette_iou(
+    mask: np.ndarray,
+    poly: np.ndarray,
+    origin: tuple[int, int] = (0, 0),
+    frame: tuple[int, int] | None = None,
+) -> float:
+    """IoU of a binary mask with a filled polygon drawn at the same scale.
+
+    `mask` may be a crop whose top-left pixel is `origin` in a frame of shape `frame`
+    (height, width); the polygon is then drawn, clipped to that frame, in the smallest
+    window that holds both, which gives the whole frame's IoU.
+    """
+    pts = np.round(poly).astype(np.int32)
+    if frame is None and origin == (0, 0):
+        frame = (mask.shape[0], mask.shape[1])
+    assert frame is not None
+    lo, hi = pts.min(axis=0), pts.max(axis=0) + 1
+    x0 = max(min(int(lo[0]), origin[0]), 0)
+    y0 = max(min(int(lo[1]), origin[1]), 0)
+    x1 = min(max(int(hi[0]), origin[0] + mask.shape[1]), frame[1])
+    y1 = min(max(int(hi[1]), origin[1] + mask.shape[0]), frame[0])
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    a = np.zeros((y1 - y0, x1 - x0), bool)
+    _paste(a, (x0, y0), mask > 0, origin)
+    pred = np.zeros(a.shape, np.uint8)
+    cv2.fillPoly(pred, [pts - [x0, y0]], 255)
+    b = pred > 0
     union = np.count_nonzero(a | b)
     return float(np.count_nonzero(a & b) / union) if union else 0.0
 
@@ -169,17 +209,17 @@ def isolated_pose(
 ) -> Detection:
     """Pose of a single-pellet region: standing (Hough) or sleeping (SVD or a given yaw)."""
     x, y, w, h = region.bbox
-    mask = np.zeros(gray.shape, np.uint8)
-    mask[y : y + h, x : x + w] = region.mask
+    mask, at, frame = region.mask, (x, y), (gray.shape[0], gray.shape[1])
     centroid, angle, _, _ = blob_axis(region.mask)
     centroid = centroid + [x, y]
     best: Detection | None = None
     r_px = top_radius_px(cam, spec, centroid)
-    for u, v, _r in hough_circles(gray, mask, r_px):
+    for u, v, _r in hough_circles(gray, mask, r_px, at):
         top = cam.pixel_to_plane(np.array([[u, v]]), spec.length)[0]
         c = np.array([top[0], top[1], spec.length / 2])
         score = silhouette_iou(
-            mask, silhouette(cam, c, np.array([0, 0, 1.0]), spec.diameter, spec.length)
+            mask, silhouette(cam, c, np.array([0, 0, 1.0]), spec.diameter, spec.length), at,
+            frame,
         )
         if best is None or score > best.score:
             best = Detection("standing", (u, v), tuple(c), None, math.pi / 2, False, "hough", score)
@@ -188,7 +228,7 @@ def isolated_pose(
     ground = cam.pixel_to_plane(np.atleast_2d(centroid), z)[0]
     axis = axis_vector(yaw, 0.0)
     c = _refine_centroid(cam, spec, centroid, ground, axis)
-    score = silhouette_iou(mask, silhouette(cam, c, axis, spec.diameter, spec.length))
+    score = silhouette_iou(mask, silhouette(cam, c, axis, spec.diameter, spec.length), at, frame)
     if best is None or score > best.score:
         px = cam.project(c[None])[0]
         best = Detection(

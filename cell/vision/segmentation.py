@@ -82,26 +82,38 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
 
 def ratio_image_mask(gray: np.ndarray, params: RatioParams = RatioParams()) -> np.ndarray:
     """Binary pellet mask (uint8 0/255) from reflectance ratios of a grey image."""
-    raw = np.maximum(gray.astype(np.float32) - params.black_level, 1.0)
+    raw = gray.astype(np.float32) - np.float32(params.black_level)
+    np.maximum(raw, 1.0, out=raw)
     img = cv2.GaussianBlur(raw, (0, 0), params.blur_sigma) if params.blur_sigma > 0 else raw
     # 1. connectivity by neighbour reflectance ratios
-    eps = 2.0 * params.noise_floor  # keeps sensor noise on black pixels from cutting regions
-    rx = (img[:, 1:] - img[:, :-1]) / (img[:, 1:] + img[:, :-1] + eps)
-    ry = (img[1:, :] - img[:-1, :]) / (img[1:, :] + img[:-1, :] + eps)
-    edge = np.zeros(img.shape, bool)
-    bx = np.abs(rx) >= params.connect
-    by = np.abs(ry) >= params.connect
-    edge[:, 1:] |= bx
-    edge[:, :-1] |= bx
-    edge[1:, :] |= by
-    edge[:-1, :] |= by
-    n, labels = cv2.connectedComponents((~edge).astype(np.uint8), connectivity=4)
+    edge = _ratio_edges(img, params)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(
+        cv2.bitwise_not(edge), connectivity=4, ltype=cv2.CV_32S
+    )
     # 2. each region's ratio against its surround
-    dark = _dark_regions(img, labels, n, params)
-    seed = np.isin(labels, dark).astype(np.uint8)
-    if not seed.any():
+    dark = _dark_regions(img, labels, stats, params)
+    if not dark:
         return np.zeros(img.shape, np.uint8)
-    return _refine(raw, seed, params)
+    return _refine(raw, labels, stats, dark, params)
+
+
+def _ratio_edges(img: np.ndarray, params: RatioParams) -> np.ndarray:
+    """Boundary pixels (uint8 0/255): a 4-neighbour with |r| ≥ `connect` on either side.
+
+    |I_a − I_b| / (I_a + I_b + ε) ≥ c is tested as |I_a − I_b| ≥ c·(I_a + I_b + ε)
+    (no division; I ≥ 1 after the black level, so the denominator is positive).
+    """
+    eps = 2.0 * params.noise_floor  # keeps sensor noise on black pixels from cutting regions
+    c = params.connect
+    edge = np.zeros(img.shape, np.uint8)
+    for a, b, ea, eb in (
+        (img[:, 1:], img[:, :-1], edge[:, 1:], edge[:, :-1]),
+        (img[1:, :], img[:-1, :], edge[1:, :], edge[:-1, :]),
+    ):
+        cut = cv2.compare(cv2.absdiff(a, b), cv2.addWeighted(a, c, b, c, c * eps), cv2.CMP_GE)
+        np.bitwise_or(ea, cut, out=ea)
+        np.bitwise_or(eb, cut, out=eb)
+    return edge
 
 
 def quantile(values: np.ndarray, q: float) -> float:
@@ -119,38 +131,86 @@ def quantile(values: np.ndarray, q: float) -> float:
     return lo + (hi - lo) * (pos - k)
 
 
-def _dark_regions(img: np.ndarray, labels: np.ndarray, n: int, params: RatioParams) -> list[int]:
-    """Labels of regions whose reflectance ratio to their surround marks a pellet."""
-    flat = labels.ravel()
-    vals = img.ravel()
-    order = np.argsort(flat, kind="stable")
-    bounds = np.searchsorted(flat[order], np.arange(n + 1))
-    # candidate regions: darker than the image's bright level by a clear ratio
-    ref = quantile(img, 0.9)
-    candidates = []
-    medians = np.zeros(n, np.float32)
-    for lab in range(1, n):
-        if bounds[lab + 1] - bounds[lab] < 4:
+CANDIDATE_RATIO = -0.2  # a region's median against the frame's bright level, to be looked at
+
+
+def _dark_regions(
+    img: np.ndarray, labels: np.ndarray, stats: np.ndarray, params: RatioParams
+) -> dict[int, np.ndarray]:
+    """Regions whose reflectance ratio to their surround marks a pellet: label -> its ring.
+
+    The ring (`_ring`, in the region's bounding box padded by `_pad`) is reused by `_refine`.
+
+    Candidates are regions darker than the image's bright level (its 0.9-quantile, taken
+    on every other pixel of every other row) by a clear ratio: median m with
+    (m − ref)/(m + ref) < −0.2, i.e. m < ref·2/3. A region's median is below a level only
+    if at least half its pixels are, so one count of the pixels below that level per label
+    (`np.bincount`) leaves the few regions whose median is worth computing, each on its
+    own bounding box (no sort of the frame's labels).
+    """
+    ref = quantile(img[::2, ::2], 0.9)
+    level = ref * (1 + CANDIDATE_RATIO) / (1 - CANDIDATE_RATIO)
+    below = np.bincount(labels[img < level * 1.01], minlength=len(stats))
+    area = stats[:, cv2.CC_STAT_AREA]
+    maybe = np.flatnonzero((area >= 4) & (2 * below >= area))
+    out: dict[int, np.ndarray] = {}
+    for lab in maybe[maybe > 0]:
+        x, y, w, h = stats[lab, :4]
+        sel = labels[y : y + h, x : x + w] == lab
+        median = quantile(img[y : y + h, x : x + w][sel], 0.5)
+        if (median - ref) / (median + ref) >= CANDIDATE_RATIO:
             continue
-        medians[lab] = quantile(vals[order[bounds[lab] : bounds[lab + 1]]], 0.5)
-        if (medians[lab] - ref) / (medians[lab] + ref) < -0.2:
-            candidates.append(lab)
-    out: list[int] = []
-    pad = params.ring_gap + params.ring_px + 2
-    for lab in candidates:
-        ys, xs = np.unravel_index(order[bounds[lab] : bounds[lab + 1]], labels.shape)
-        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, img.shape[0])
-        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, img.shape[1])
-        sub = (labels[y0:y1, x0:x1] == lab).astype(np.uint8)
-        ring = _ring(sub, params)
+        x0, y0, x1, y1 = _pad((x, y, x + w, y + h), img.shape, params)
+        ring = _ring((labels[y0:y1, x0:x1] == lab).astype(np.uint8), params)
         ring_vals = img[y0:y1, x0:x1][ring]
         if ring_vals.size == 0:
             continue
         surround = quantile(ring_vals, params.surround_quantile)
-        r = (medians[lab] - surround) / (medians[lab] + surround)
+        r = (median - surround) / (median + surround)
         if r < params.pellet_ratio:
-            out.append(lab)
+            out[int(lab)] = ring
     return out
+
+
+def _pad(
+    box: tuple[int, int, int, int], shape: tuple[int, ...], params: RatioParams
+) -> tuple[int, int, int, int]:
+    """A box (x0, y0, x1, y1) grown by the ring's reach (and 2 px), clipped to the image."""
+    pad = params.ring_gap + params.ring_px + 2
+    return (max(box[0] - pad, 0), max(box[1] - pad, 0), min(box[2] + pad, shape[1]),
+            min(box[3] + pad, shape[0]))
+
+
+def _touching(labels: np.ndarray, stats: np.ndarray, dark: list[int]) -> list[list[int]]:
+    """The dark regions grouped into 8-connected blobs (union-find over touching pairs).
+
+    Regions are 4-connected components, so two of them may still touch diagonally; only
+    pairs whose bounding boxes (grown by a pixel) meet are looked at.
+    """
+    parent = {lab: lab for lab in dark}
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    box = {lab: stats[lab, :4] for lab in dark}
+    for i, a in enumerate(dark):
+        xa, ya, wa, ha = box[a]
+        for b in dark[i + 1:]:
+            xb, yb, wb, hb = box[b]
+            x0, y0 = max(min(xa, xb) - 1, 0), max(min(ya, yb) - 1, 0)
+            if xb > xa + wa or xa > xb + wb or yb > ya + ha or ya > yb + hb:
+                continue
+            x1, y1 = max(xa + wa, xb + wb) + 1, max(ya + ha, yb + hb) + 1
+            sub = labels[y0:y1, x0:x1]
+            near = cv2.dilate((sub == a).astype(np.uint8), np.ones((3, 3), np.uint8))
+            if np.any(near.astype(bool) & (sub == b)):
+                parent[root(b)] = root(a)
+    groups: dict[int, list[int]] = {}
+    for lab in dark:
+        groups.setdefault(root(lab), []).append(lab)
+    return list(groups.values())
 
 
 def _ring(blob: np.ndarray, params: RatioParams) -> np.ndarray:
@@ -165,21 +225,31 @@ def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
 
 
-def _refine(img: np.ndarray, seed: np.ndarray, params: RatioParams) -> np.ndarray:
-    """Grow seed blobs over boundary pixels up to the half-ratio brightness of each blob."""
+def _refine(
+    img: np.ndarray,
+    labels: np.ndarray,
+    stats: np.ndarray,
+    dark: dict[int, np.ndarray],
+    params: RatioParams,
+) -> np.ndarray:
+    """Grow seed blobs over boundary pixels up to the half-ratio brightness of each blob.
+
+    A seed blob is an 8-connected group of dark regions (`_touching`); a blob of one
+    region reuses the ring `_dark_regions` drew for it.
+    """
     mask = np.zeros(img.shape, np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(seed, connectivity=8)
-    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
-    for lab in range(1, n):
-        x, y, w, h, _area = stats[lab]
-        pad = params.ring_gap + params.ring_px + 2
-        x0, y0 = max(x - pad, 0), max(y - pad, 0)
-        x1, y1 = min(x + w + pad, img.shape[1]), min(y + h + pad, img.shape[0])
-        blob = (labels[y0:y1, x0:x1] == lab).astype(np.uint8)
+    grow = _disc(3)
+    for group in _touching(labels, stats, list(dark)):
+        x0, y0 = (int(min(stats[g, k] for g in group)) for k in (0, 1))
+        x1, y1 = (int(max(stats[g, k] + stats[g, k + 2] for g in group)) for k in (0, 1))
+        x0, y0, x1, y1 = _pad((x0, y0, x1, y1), img.shape, params)
+        sub_labels = labels[y0:y1, x0:x1]
+        inside = sub_labels == group[0] if len(group) == 1 else np.isin(sub_labels, group)
+        blob = inside.astype(np.uint8)
         sub = img[y0:y1, x0:x1]
-        inner = quantile(sub[blob.astype(bool)], 0.5)
+        inner = quantile(sub[inside], 0.5)
         zone = cv2.dilate(blob, grow).astype(bool)
-        ring = _ring(blob, params)
+        ring = dark[group[0]] if len(group) == 1 else _ring(blob, params)
         if not ring.any():
             continue
         outer = quantile(sub[ring], params.surround_quantile)
@@ -187,9 +257,10 @@ def _refine(img: np.ndarray, seed: np.ndarray, params: RatioParams) -> np.ndarra
         grown = (zone & (sub <= level)).astype(np.uint8)
         # keep only what is connected to the seed blob
         m, glabels = cv2.connectedComponents(grown, connectivity=8)
-        keep = np.unique(glabels[blob.astype(bool) & (glabels > 0)])
-        part = np.isin(glabels, keep[keep > 0])
-        mask[y0:y1, x0:x1][part] = 255
+        keep = np.zeros(m, bool)
+        keep[glabels[inside]] = True
+        keep[0] = False
+        mask[y0:y1, x0:x1][keep[glabels]] = 255
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     return _fill_holes(closed)
 

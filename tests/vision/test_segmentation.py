@@ -42,3 +42,35 @@ def test_quantile_is_numpys_linear_quantile(size: int) -> None:
     for q in (0.0, 0.1, 0.5, 0.8, 0.9, 1.0):
         assert quantile(values, q) == pytest.approx(float(np.quantile(values, q)), rel=1e-6)
     assert quantile(values.reshape(-1, 1), 0.5) == pytest.approx(float(np.median(values)), rel=1e-6)
+
+
+def test_ratio_edges_are_the_neighbour_ratio_test() -> None:
+    from cell.vision.segmentation import RatioParams, _ratio_edges
+
+    params = RatioParams()
+    img = (np.random.default_rng(3).random((40, 50)) * 200 + 1).astype(np.float32)
+    eps = 2.0 * params.noise_floor
+    rx = np.abs(img[:, 1:] - img[:, :-1]) / (img[:, 1:] + img[:, :-1] + eps) >= params.connect
+    ry = np.abs(img[1:, :] - img[:-1, :]) / (img[1:, :] + img[:-1, :] + eps) >= params.connect
+    want = np.zeros(img.shape, bool)
+    want[:, 1:] |= rx
+    want[:, :-1] |= rx
+    want[1:, :] |= ry
+    want[:-1, :] |= ry
+    assert np.array_equal(_ratio_edges(img, params) > 0, want)
+
+
+def test_touching_groups_diagonal_regions_only() -> None:
+    import cv2
+
+    from cell.vision.segmentation import _touching
+
+    img = np.zeros((12, 12), np.uint8)
+    img[1:4, 1:4] = 1  # a
+    img[4:6, 4:6] = 1  # b: touches a at a corner only (4-connected: apart)
+    img[8:11, 8:11] = 1  # c: apart from both
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(img, connectivity=4)
+    assert n == 4
+    groups = sorted(sorted(g) for g in _touching(labels, stats, [1, 2, 3]))
+    a, b, c = (int(labels[p]) for p in ((2, 2), (5, 5), (9, 9)))
+    assert groups == sorted([sorted([a, b]), [c]])
