@@ -39,6 +39,7 @@ class Fabric:
     def __init__(self, site: Site, logs: Path, delay_s: float = 0.0,
                  jitter_s: float = 0.0) -> None:
         self.site, self.logs = site, logs
+        logs.mkdir(parents=True, exist_ok=True)
         router = site.hosts["router"]
         self.port = free_port() if site.local else 7447
         self.router = f"tcp/{router}:{self.port}"

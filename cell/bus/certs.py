@@ -170,3 +170,71 @@ def check_role(folder: Path, role: str) -> None:
         raise CertError(f"{pem}: its common name is {mine.role!r}, not the role {role!r}")
     if mine.expired:
         raise CertError(f"{pem}: expired on {mine.not_after:%Y-%m-%d}")
+
+
+def check_peer(endpoint: str, folder: Path, role: str, timeout: float = 3.0) -> str | None:
+    """Shake hands with the TLS peer at `endpoint` as `role`; why it is refused, or None.
+
+    Zenoh refuses a peer whose certificate is expired or of another CA without saying
+    which peer or why, and keeps trying. This one handshake, before the session opens,
+    names both: the endpoint and the common name the peer shows, and the reason (expired
+    on what day, signed by another CA and which, not naming the address it was reached
+    at), or that the peer refused this side's certificate. None: the peer is accepted,
+    or nobody listens there yet (Zenoh keeps trying, as without TLS).
+    """
+    import socket
+    import ssl
+
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#", 1)[0].rpartition(":")
+    if proto != "tls" or not port.isdigit():
+        return None
+    ca_pem, pem, key = role_files(folder, role)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.load_verify_locations(str(ca_pem))
+    ctx.load_cert_chain(str(pem), str(key))
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout) as raw, \
+                ctx.wrap_socket(raw, server_hostname=host.strip("[]")):
+            return None
+    except ssl.SSLCertVerificationError as exc:
+        return _refusal(endpoint, host.strip("[]"), int(port), timeout, ca_pem, exc)
+    except ssl.SSLError as exc:
+        return f"the peer at {endpoint} refused the {role} certificate ({exc.reason})"
+    except OSError:
+        return None
+
+
+def _refusal(endpoint: str, host: str, port: int, timeout: float, ca_pem: Path,
+             exc: Exception) -> str:
+    """Why the certificate the peer at `endpoint` shows is refused, naming the peer."""
+    import socket
+    import ssl
+
+    look = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    look.check_hostname, look.verify_mode = False, ssl.CERT_NONE
+    try:  # look at what it shows, trusting nothing
+        with socket.create_connection((host, port), timeout=timeout) as raw, \
+                look.wrap_socket(raw, server_hostname=host) as tls:
+            der = tls.getpeercert(binary_form=True)
+    except (OSError, ssl.SSLError):
+        der = None
+    if der is None:
+        return f"refused the peer at {endpoint}: {exc}"
+    cert = x509.load_der_x509_certificate(der)
+    ca = x509.load_pem_x509_certificate(ca_pem.read_bytes())
+    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    who = f"the peer at {endpoint} ({_text(cn[0].value) if cn else 'no common name'})"
+    try:
+        cert.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature):
+        issuer = cert.issuer.get_attributes_for_oid(NameOID.COMMON_NAME)
+        return (f"refused {who}: its certificate is not signed by {ca_pem} (issuer "
+                f"{_text(issuer[0].value) if issuer else '?'})")
+    if cert.not_valid_after_utc <= dt.datetime.now(dt.UTC):
+        return f"refused {who}: its certificate expired on {cert.not_valid_after_utc:%Y-%m-%d}"
+    return f"refused {who}: {getattr(exc, 'verify_message', exc)}"
+
+
+def _text(value: str | bytes) -> str:
+    return value.decode(errors="replace") if isinstance(value, bytes) else value

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import zenoh
 
-from cell.bus.certs import CertError, check_role
+from cell.bus.certs import CertError, check_peer, check_role
 from cell.bus.security import access_control, secured, tls_link
 from cell.config import BusSection
 
@@ -80,10 +80,17 @@ def open_session(bus: BusSection, *, listen: bool = False, role: str = "monitor"
     raises BusOpenError with the reason in one line.
     """
     if bus.tls_dir:
+        folder = Path(bus.tls_dir).expanduser()
         try:
-            check_role(Path(bus.tls_dir).expanduser(), role)
+            check_role(folder, role)
         except CertError as exc:
             raise BusOpenError(str(exc)) from exc
+        connect = bus.connect if listen and bus.mode == "peer" else bus.connect or bus.listen
+        for endpoint in secured(connect):
+            refused = check_peer(endpoint, folder, role)
+            if refused is not None:
+                logger.error("%s", refused)
+                raise BusOpenError(refused)
     return open_config(zenoh_config(bus, listen=listen, role=role))
 
 

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from cell.bus.certs import ROLES, CertError, check_role, make_certs, show_certs
 from cell.bus.security import access_control, secured
 from cell.bus.session import BusOpenError, open_session, zenoh_config
 from cell.cli import main
 from cell.config import BusSection
+from tests.e2e.conftest import free_port
 
 
 def test_a_certificate_per_role_signed_by_the_ca(tmp_path: Path) -> None:
@@ -86,3 +89,39 @@ def test_cell_certs_makes_and_shows(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "control.pem" in out and "valid" in out
     assert main(["certs", "--show", str(tmp_path / "none")]) == 2
     assert "no CA certificate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("wrong", ["another CA", "expired", "none"])
+def test_a_listening_peer_with_a_bad_certificate_is_refused_by_name_and_reason(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, wrong: str
+) -> None:
+    cell = tmp_path / "cell"
+    make_certs(cell)
+    theirs = tmp_path / "theirs"  # the certificates the peer listening there shows
+    if wrong == "another CA":
+        make_certs(theirs, roles=("sim",))
+    elif wrong == "expired":  # the cell's own CA, but out of date
+        theirs.mkdir()
+        for name in ("ca.pem", "ca.key"):
+            (theirs / name).write_bytes((cell / name).read_bytes())
+        make_certs(theirs, roles=("sim",), days=0)
+    else:
+        theirs = cell
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # started as a stranger would, past the start-up check of its own certificate
+    listener = zenoh.open(zenoh_config(BusSection(listen=[endpoint], tls_dir=str(theirs)),
+                                       listen=True, role="sim"))
+    try:
+        bus = BusSection(listen=[], connect=[endpoint], tls_dir=str(cell))
+        if wrong == "none":
+            open_session(bus, role="control").close()
+            return
+        with caplog.at_level(logging.ERROR, logger="cell.bus.session"), \
+                pytest.raises(BusOpenError) as refused:
+            open_session(bus, role="control")
+        reason = "not signed by" if wrong == "another CA" else "expired on"
+        line = f"refused the peer at tls/{endpoint[4:]} (sim): its certificate"
+        assert line in str(refused.value) and reason in str(refused.value)
+        assert any(line in r.getMessage() and reason in r.getMessage() for r in caplog.records)
+    finally:
+        listener.close()

@@ -17,7 +17,7 @@ import zenoh
 from cell.bus import keys
 from cell.bus.certs import make_certs
 from cell.bus.codec import decode_object, encode
-from cell.bus.session import open_session
+from cell.bus.session import BusOpenError, open_session, zenoh_config
 from cell.config import BusSection
 from tests.e2e.conftest import Cell, States, start_cell, stop_cell
 
@@ -42,10 +42,16 @@ def cell(tmp_path_factory: pytest.TempPathFactory, certs: Path) -> Iterator[Cell
     stop_cell(c)
 
 
-def peer(cell: Cell, certs: Path | None, role: str) -> zenoh.Session:
-    """Another process's session on the cell's TLS endpoint, as `role` (no certificate: None)."""
+def peer(cell: Cell, certs: Path | None, role: str, checked: bool = True) -> zenoh.Session:
+    """Another process's session on the cell's TLS endpoint, as `role` (no certificate: None).
+
+    `checked=False` opens it as a stranger's own Zenoh would, without the checks a cell
+    peer makes first (which refuse a cell of another CA before anything is sent).
+    """
     bus = BusSection(listen=[], connect=[cell.endpoint], tls_dir=str(certs) if certs else None)
-    return open_session(bus, role=role)
+    if checked:
+        return open_session(bus, role=role)
+    return zenoh.open(zenoh_config(bus, listen=False, role=role))
 
 
 def move(session: zenoh.Session, cell: Cell, joints: list[float]) -> list[dict[str, Any]]:
@@ -68,7 +74,11 @@ def test_a_peer_without_a_certificate_of_the_cell_sees_nothing(
     if who == "another CA":
         other = tmp_path / "other"
         make_certs(other)
-    stranger = peer(cell, other, "control")
+        # a peer of the other CA's cell is told at once whom it met and why not
+        with pytest.raises(BusOpenError, match=r"refused the peer at tls/.* \(sim\): its "
+                           r"certificate is not signed by"):
+            peer(cell, other, "control")
+    stranger = peer(cell, other, "control", checked=False)
     watching = States(cell.session, cell.key(keys.ROBOT_STATE))
     try:
         seen = States(stranger, cell.key(keys.ROBOT_STATE))
