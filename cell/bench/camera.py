@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from cell.bench.runner import free_port
+from cell.bench.runner import free_port, stop_processes
 from cell.bus import keys
 from cell.bus.client import request, wait_alive
 from cell.bus.session import open_session
@@ -107,11 +107,7 @@ def _camera(video: Path, pose: list[float], log: Path) -> Iterator[zenoh.Session
         yield session
     finally:
         session.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_processes([proc])
 
 
 def serve(session: zenoh.Session, captures: int) -> dict[str, Any]:

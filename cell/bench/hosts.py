@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.bench.netns import Site, local_site, make_site, wait_for_line
-from cell.bench.runner import free_port
+from cell.bench.runner import free_port, stop_processes
 
 HOSTS = ("router", "sim", "w1", "w2", "ctl")
 WORKERS = ("w1", "w2")
@@ -110,14 +110,7 @@ class Fabric:
             if probe.wait(timeout=60) != 0:
                 raise RuntimeError((out / "truth.log").read_text()[-2000:])
         finally:
-            for proc in (sim, *(p for p, _ in workers)):
-                if proc.poll() is None:
-                    proc.terminate()
-            for proc in (sim, *(p for p, _ in workers)):
-                try:
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_processes([sim, *(p for p, _ in workers)])
         totals = json.loads(report.read_text())["totals"]
         pellets_truth = json.loads(truth.read_text())["pellets"]
         lines = [json.loads(line) for line in events.read_text().splitlines() if line.strip()]

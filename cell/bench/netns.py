@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cell.bench.runner import stop_processes
+
 SUBNET = "10.77.0"
 
 
@@ -58,16 +60,7 @@ class Site:
 
     def close(self) -> None:
         """Stop every process (SIGTERM, then kill) and delete the namespaces."""
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.terminate()
-        deadline = time.monotonic() + 15
-        for proc in self.procs:
-            try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        stop_processes(self.procs)
         if self.local:
             return
         for name in [*self.hosts, "switch"]:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from cell.bench.runner import free_port
+from cell.bench.runner import free_port, stop_processes
 from cell.bus import keys
 from cell.bus.codec import decode, encode
 from cell.bus.messages import frame_message
@@ -113,13 +113,7 @@ class _Pool:
 
     def close(self) -> None:
         """Stop every worker."""
-        for proc in self.procs.values():
-            proc.terminate()
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_processes(self.procs.values())
         self._sub.undeclare()
 
 

@@ -22,6 +22,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -100,6 +101,21 @@ class Probe:
         self._worker.join(timeout=30.0)
         self.session.close()
         return self.records
+
+
+def stop_processes(procs: Iterable[subprocess.Popen[bytes]], grace_s: float = 15.0) -> None:
+    """SIGTERM every process still running, then wait; kill those past `grace_s`."""
+    procs = list(procs)
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
 
 
 def free_port() -> int:

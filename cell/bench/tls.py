@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from cell.bench.runner import free_port
+from cell.bench.runner import free_port, stop_processes
 from cell.bus import keys
 from cell.bus.certs import make_certs
 from cell.bus.client import wait_alive
@@ -58,11 +58,7 @@ def _sim(endpoint: str, certs: Path | None, log: Path) -> Iterator[zenoh.Session
         yield session
     finally:
         session.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_processes([proc])
 
 
 def capture_round_trips(session: zenoh.Session, n: int) -> list[float]:

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from cell.bench.calibration import config_calibration  # noqa: F401 (the tests' import)
+from cell.bench.runner import stop_processes
 from cell.bus.client import wait_alive
 from cell.bus.codec import decode_object
 from cell.bus.session import open_session
@@ -132,15 +133,7 @@ def start_peer(cell: Cell, tmp: Path, command: str, *args: str,
 def stop_cell(cell: Cell) -> None:
     """Stop the process and its helpers (SIGTERM, then kill) and close the session."""
     cell.session.close()
-    for proc in (*cell.helpers, cell.proc):
-        if proc.poll() is None:
-            proc.terminate()
-    for proc in (*cell.helpers, cell.proc):
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+    stop_processes([*cell.helpers, cell.proc])
 
 
 @pytest.fixture(scope="module")

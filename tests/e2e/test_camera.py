@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from cell.bench.runner import stop_processes
 from cell.bus import keys
 from cell.bus.client import request, wait_alive
 from cell.bus.codec import decode_object, encode
@@ -123,14 +124,7 @@ def bus(scenes: Scenes, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ze
         yield session
     finally:
         session.close()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
+        stop_processes(procs)
 
 
 def detect(session: zenoh.Session, pixels: bytes, header: dict[str, Any]) -> dict[str, Any]:

@@ -30,6 +30,7 @@ import pytest
 
 from cell.bench.hosts import HOSTS, Fabric
 from cell.bench.netns import make_site, wait_for_line
+from cell.bench.runner import stop_processes
 from cell.bus import keys
 from cell.bus.client import request_json, wait_alive
 from cell.bus.codec import encode
@@ -162,10 +163,4 @@ def test_cells_on_one_router_never_act_on_each_others_messages(tmp_path: Path) -
                 assert state is not None and state["mode"] == "idle", state
                 assert state["q"] == pytest.approx(b_before["q"], abs=1e-4)
     finally:
-        for proc in procs:
-            proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_processes(procs)
