@@ -9,7 +9,8 @@ the baseline.
 
 `cell bench hosts` (root, iproute2) runs seeded scenes both ways, side by side: the
 cycle per placed pellet on the sim clock, which keeps wall time while the software
-thinks and waits, so the links' delay counts in it as on a real site.
+thinks and waits, so the links' delay counts in it as on a real site. The cycle is the
+run report's: a placed pellet's, from its first push or pick to its placement, by stage.
 """
 
 from __future__ import annotations
@@ -111,14 +112,18 @@ class Fabric:
                 raise RuntimeError((out / "truth.log").read_text()[-2000:])
         finally:
             stop_processes([sim, *(p for p, _ in workers)])
-        totals = json.loads(report.read_text())["totals"]
+        result = json.loads(report.read_text())
+        totals = result["totals"]
+        cycles = [p["cycle_time_s"] for p in result["pellets"]
+                  if p["result"] == "placed" and p.get("cycle_time_s") is not None]
         pellets_truth = json.loads(truth.read_text())["pellets"]
         lines = [json.loads(line) for line in events.read_text().splitlines() if line.strip()]
         return {
             "seed": seed, "pellets": pellets, "wall_s": round(wall, 2),
             "in_bin": sum(1 for p in pellets_truth if p["location"] == "bin"),
             "placed": totals["placed"], "sim_time_s": totals["sim_time_s"],
-            "cycle_s": round(totals["sim_time_s"] / max(1, totals["placed"]), 3),
+            "cycle_s": round(statistics.mean(cycles), 3) if cycles else None,
+            "breakdown_s": totals.get("cycle_breakdown_s"),
             "frames_by_worker": totals.get("frames_by_worker"),
             "retries": [e["reason"] for e in lines if e.get("kind") == "perception.retry"],
         }
@@ -152,12 +157,18 @@ def format_report(result: dict[str, Any]) -> str:
     lines = [f"one cell over five hosts (router, sim, two workers, controller), "
              f"{result['pellets']} pellets a scene; links {result['delay_s'] * 1000:.0f} ± "
              f"{result['jitter_s'] * 1000:.0f} ms each way", "",
-             "| links | seeds | placed (truth) | cycle per pellet, sim s (median, range) | "
-             "wall s per scene |", "|---|---|---|---|---|"]
+             "| links | seeds | placed (truth) | cycle per pellet, sim s (median of the seeds', "
+             "range) | capture | perception | gripper | push | wall s per scene |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, runs in result["runs"].items():
-        cycles = [r["cycle_s"] for r in runs]
+        cycles = [r["cycle_s"] for r in runs if r["cycle_s"] is not None] or [float("nan")]
+
+        def stage(key: str, runs: list[dict[str, Any]] = runs) -> str:
+            return f"{statistics.median((r['breakdown_s'] or {}).get(key, 0) for r in runs):.2f}"
+
         lines.append(f"| {name} | {len(runs)} | {sum(r['in_bin'] for r in runs)}/"
                      f"{sum(r['pellets'] for r in runs)} | {statistics.median(cycles):.2f} "
-                     f"({min(cycles):.2f}–{max(cycles):.2f}) | "
+                     f"({min(cycles):.2f}–{max(cycles):.2f}) | {stage('capture')} | "
+                     f"{stage('perception')} | {stage('gripper')} | {stage('push')} | "
                      f"{statistics.median(r['wall_s'] for r in runs):.1f} |")
     return "\n".join(lines)
