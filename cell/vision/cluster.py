@@ -33,6 +33,7 @@ class EdgeEnd:
     blob: np.ndarray  # the end region's blob pixels, a sub-image of the crop at `origin`
     origin: tuple[int, int]
     pixels: int
+    key: tuple[object, ...] = ()  # the rounded tip, d and n: equal ends share registrations
 
 
 @dataclass
@@ -202,6 +203,8 @@ def register_to_edge(
         perp *= sign
         axis = np.concatenate([w * np.cos(th)[:, None], rise[:, None]], axis=1)
         center = A + perp * r + axis * L / 2
+        if it == iterations - 1:
+            break  # the slide below would only feed another iteration
         rims = rim_points(center, axis, spec)
         px = cam.project(np.vstack([rims.reshape(-1, 3), A, A + axis * L]))
         k = rims.shape[1]

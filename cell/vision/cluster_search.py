@@ -38,6 +38,7 @@ the support's axis, which fixes its inclination far better than its silhouette d
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 
 import cv2
@@ -107,6 +108,8 @@ class _ClusterView:
         self._xx: np.ndarray = grid[1]
         self._yy: np.ndarray = grid[0]
         self._label = self.mask.astype(np.uint8)
+        self._ends: dict[tuple[object, ...], EdgeEnd] = {}
+        self._contacts: dict[tuple[object, ...], float | None] = {}
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
 
@@ -121,45 +124,64 @@ class _ClusterView:
         """
         if poly is None:
             poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
-        poly = poly - self.off
-        x0, y0 = np.floor(poly.min(axis=0)).astype(int)
-        x1, y1 = np.ceil(poly.max(axis=0)).astype(int) + 1
+        return self.score_many([hyp], [poly])[0]
+
+    def score_many(
+        self, hyps: list[PoseHypothesis], polys: list[np.ndarray]
+    ) -> list[PoseHypothesis]:
+        """`score` of many hypotheses, their silhouettes laid on the crop all at once."""
         h, w = self.mask.shape
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-        area = float(cv2.contourArea(poly.astype(np.float32)))
-        if x1 <= x0 or y1 <= y0 or area <= 0:
-            hyp.gain, hyp.inside = -math.inf, 0.0
-            return hyp
-        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        pts = np.round((poly - [x0, y0]) * 4).astype(np.int32)
-        cv2.fillPoly(sub, [pts], 1, shift=2)
-        s = sub > 0
-        # 0: outside the blob, 1: unexplained blob, 2: explained by an earlier pellet, 3: blob
-        # pixels the last removal's opening dropped (neither)
-        out_px, new, again, _ = np.bincount(self._label[y0:y1, x0:x1][s], minlength=4)
-        drawn = int(np.count_nonzero(s))
-        outside = int(out_px) + max(area - drawn, 0.0)
-        missed = 0
-        if hyp.end is not None:
+        sizes = [len(p) for p in polys]
+        cat = np.concatenate(polys).astype(np.float64) - self.off
+        starts = np.cumsum([0, *sizes[:-1]])
+        lo = np.floor(np.minimum.reduceat(cat, starts, axis=0)).astype(np.int64)
+        hi = np.ceil(np.maximum.reduceat(cat, starts, axis=0)).astype(np.int64) + 1
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, [w, h])
+        # polygon areas by the shoelace formula (cv2.contourArea's, of the float32 points)
+        xy = cat.astype(np.float32).astype(np.float64)
+        nxt = np.arange(1, len(xy) + 1)
+        nxt[starts + np.array(sizes) - 1] = starts
+        cross = xy[:, 0] * xy[nxt, 1] - xy[nxt, 0] * xy[:, 1]
+        areas = (np.abs(np.add.reduceat(cross, starts)) / 2).tolist()
+        quarter = np.round((cat - np.repeat(lo, sizes, axis=0)) * 4).astype(np.int32)
+        label = self._label
+        for k, hyp in enumerate(hyps):
+            x0, y0 = int(lo[k, 0]), int(lo[k, 1])
+            x1, y1 = int(hi[k, 0]), int(hi[k, 1])
+            area = areas[k]
+            if x1 <= x0 or y1 <= y0 or area <= 0:
+                hyp.gain, hyp.inside = -math.inf, 0.0
+                continue
+            sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            cv2.fillPoly(sub, [quarter[starts[k] : starts[k] + sizes[k]]], 1, shift=2)
+            # 0: outside the blob, 1: unexplained blob, 2: explained by an earlier pellet,
+            # 3: blob pixels the last removal's opening dropped (neither)
+            hist = cv2.calcHist([label[y0:y1, x0:x1]], [0], sub, [4], [0, 4]).ravel()
+            outside = float(hist[0]) + max(area - float(hist.sum()), 0.0)
+            missed = 0
             e = hyp.end
-            ex0, ey0 = e.origin
-            ex1, ey1 = ex0 + e.blob.shape[1], ey0 + e.blob.shape[0]
-            ix0, iy0, ix1, iy1 = max(x0, ex0), max(y0, ey0), min(x1, ex1), min(y1, ey1)
-            covered = 0
-            if ix1 > ix0 and iy1 > iy0:
-                covered = int(
-                    np.count_nonzero(
-                        s[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+            if e is not None:
+                ex0, ey0 = e.origin
+                ex1, ey1 = ex0 + e.blob.shape[1], ey0 + e.blob.shape[0]
+                ix0, iy0, ix1, iy1 = max(x0, ex0), max(y0, ey0), min(x1, ex1), min(y1, ey1)
+                covered = 0
+                if ix1 > ix0 and iy1 > iy0:
+                    covered = cv2.countNonZero(
+                        sub[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
                         & e.blob[iy0 - ey0 : iy1 - ey0, ix0 - ex0 : ix1 - ex0]
                     )
-                )
-            missed = e.pixels - covered
-        hyp.gain = new - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * again - END_WEIGHT * missed
-        hyp.inside = 1.0 - outside / max(area, 1.0)
-        return hyp
+                missed = e.pixels - covered
+            hyp.gain = (float(hist[1]) - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * float(hist[2])
+                        - END_WEIGHT * missed)
+            hyp.inside = 1.0 - outside / max(area, 1.0)
+        return hyps
 
     def edge_end(self, tip: np.ndarray, d: np.ndarray, n: np.ndarray) -> EdgeEnd:
-        """An edge's end, with the blob pixels a pellet ending there must cover."""
+        """An edge's end, with the blob pixels a pellet ending there must cover (made once)."""
+        key = (*np.round(tip, 3).tolist(), *np.round(d, 5).tolist(), *np.round(n, 5).tolist())
+        if key in self._ends:
+            return self._ends[key]
         r = self.radius_px
         along = (END_BOX[0], END_BOX[1] * r)
         corners = np.array([tip + d * t + n * s for t in along for s in (-1.0, 2 * r + 1)])
@@ -169,8 +191,10 @@ class _ClusterView:
         xx, yy = self._xx[y0:y1, x0:x1] - tip[0], self._yy[y0:y1, x0:x1] - tip[1]
         t, a = xx * d[0] + yy * d[1], xx * n[0] + yy * n[1]
         box = (t >= along[0]) & (t <= along[1]) & (a >= -1.0) & (a <= 2 * r + 1)
-        blob = box & self.mask[y0:y1, x0:x1]
-        return EdgeEnd(tip, d, n, blob, (x0, y0), int(np.count_nonzero(blob)))
+        blob = (box & self.mask[y0:y1, x0:x1]).view(np.uint8)
+        end = EdgeEnd(tip, d, n, blob, (x0, y0), int(np.count_nonzero(blob)), tuple(key))
+        self._ends[key] = end
+        return end
 
     def remove(self, hyp: PoseHypothesis) -> None:
         """Mark a found pellet's silhouette (a little enlarged) as explained."""
@@ -182,21 +206,26 @@ class _ClusterView:
         self.explained |= (drawn > 0) & self.mask
         left = (self.remaining & (drawn == 0)).astype(np.uint8)
         self.remaining = cv2.morphologyEx(left, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
-        self._label = np.where(self.remaining, 1, np.where(self.explained, 2, 3)).astype(np.uint8)
-        self._label[~self.mask] = 0
+        label = np.where(self.remaining, 1, np.where(self.explained, 2, 3)).astype(np.uint8)
+        label[~self.mask] = 0
+        self._label = label
 
     # -- hypotheses ------------------------------------------------------------------------
-    def edges(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    def edges(
+        self, contours: Sequence[np.ndarray] | None = None
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """The longest edges of the unexplained blob's polygon(s), as (a, b, p0, u, n) lines.
 
         Each Douglas–Peucker edge a→b is refined by a line fit (p0, unit u) to the contour
         points along its middle; n is its normal into the polygon. Pieces of the blob that
         a pellet lying across another left apart are also joined by their convex hull, so
-        the pellet underneath still shows its long edges.
+        the pellet underneath still shows its long edges. `contours` are the unexplained
+        blob's outer contours when the caller has them already.
         """
-        contours, _ = cv2.findContours(
-            self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
-        )
+        if contours is None:
+            contours, _ = cv2.findContours(
+                self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+            )
         pieces = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= 0.08 * self.single]
         shapes = [c for c in pieces if cv2.contourArea(c) >= 0.2 * self.single]
         for i in range(len(pieces)):
@@ -247,10 +276,7 @@ class _ClusterView:
         """
         if not wanted:
             return []
-        keys = [
-            (*np.round(e.tip, 3), *np.round(e.d, 5), *np.round(e.n, 5), round(th, 5), aw)
-            for e, th, aw in wanted
-        ]
+        keys = [(*e.key, round(th, 5), aw) for e, th, aw in wanted]
         todo = [i for i, key in enumerate(keys) if key not in self._registered]
         if todo:  # registration depends on the edge end only: edges a removal left alone recur
             e = [wanted[i][0] for i in todo]
@@ -262,15 +288,15 @@ class _ClusterView:
             polys = silhouettes(self.cam, centers, axes, self.spec.diameter, self.spec.length)
             for i, c, a, poly in zip(todo, centers, axes, polys, strict=True):
                 self._registered[keys[i]] = (c, a, poly)
-        out = []
+        out, polys = [], []
         for key, (end, th, aw) in zip(keys, wanted, strict=True):
             c, a, poly = self._registered[key]
             rise = None
             if th > 0:
                 rise = math.atan2(a[1], a[0]) if aw else math.atan2(-a[1], -a[0])
-            hyp = PoseHypothesis("lying", c, a, th, rise, away=aw, end=end)
-            out.append(self.score(hyp, poly))
-        return out
+            out.append(PoseHypothesis("lying", c, a, th, rise, away=aw, end=end))
+            polys.append(poly)
+        return self.score_many(out, polys)
 
     def standing(self) -> list[PoseHypothesis]:
         """Standing pellets at the Hough circles in the unexplained blob (the paper's step 3).
@@ -323,10 +349,10 @@ class _ClusterView:
         inclination search. Hough circles propose standing pellets. A slant must lean on
         another pellet and explain clearly more than the best flat hypothesis.
         """
-        edges = self.edges()
         contours, _ = cv2.findContours(
             self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
         )
+        edges = self.edges(contours)
         if not contours:
             return None
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
@@ -412,6 +438,16 @@ class _ClusterView:
         (the two cylinders touch); the inclination is the smallest at which that happens
         with the contact well away from the slant's lower end (beyond 30 % of its length).
         """
+        key = (*end.key, away, *support.center.round(7).tolist(), *support.axis.round(6).tolist())
+        if key not in self._contacts:  # settle's passes ask again for what did not move
+            self._contacts[key] = self._contact_inclination(end, away, support)
+        th = self._contacts[key]
+        return None if th is None else self.lying([(end, th, away)])[0]
+
+    def _contact_inclination(
+        self, end: EdgeEnd, away: bool, support: PoseHypothesis
+    ) -> float | None:
+        """The inclination of `contact` (None when the slant never meets the support)."""
         half = self.spec.length / 2
         s0, s1 = support.center - support.axis * half, support.center + support.axis * half
 
@@ -436,8 +472,7 @@ class _ClusterView:
                     lo, glo = th, gm
                 elif gm < math.inf:
                     hi, ghi = th, gm
-                th = lo + glo / (glo - ghi) * (hi - lo)
-                return self.lying([(end, float(th), away)])[0]
+                return float(lo + glo / (glo - ghi) * (hi - lo))
         return None
 
     def settle(self, hyps: list[PoseHypothesis]) -> list[PoseHypothesis]:
@@ -494,8 +529,9 @@ class _ClusterView:
                 others |= mk
         self.remaining = self.mask & ~others
         self.explained = self.mask & others
-        self._label = np.where(others, 2, 1).astype(np.uint8)
-        self._label[~self.mask] = 0
+        label = np.where(others, 2, 1).astype(np.uint8)
+        label[~self.mask] = 0
+        self._label = label
         options = self._offers(h, k, hyps, masks)
         if not any(o.inclination >= SLANT_MIN for o in options):
             # no support for it: find it again with the others fixed (a standing pellet the

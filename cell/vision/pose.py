@@ -81,13 +81,18 @@ class Detection:
 
 # -- shared pieces -------------------------------------------------------------------------
 def blob_axis(mask: np.ndarray) -> tuple[np.ndarray, float, float, float]:
-    """Centroid (u, v), principal angle (rad), and major/minor std devs of a blob (SVD)."""
-    ys, xs = np.nonzero(mask)
-    pts = np.c_[xs, ys].astype(np.float64)
-    mean = pts.mean(axis=0)
-    _, s, vt = np.linalg.svd((pts - mean) / math.sqrt(len(pts)), full_matrices=False)
-    angle = math.atan2(vt[0, 1], vt[0, 0])
-    return mean, angle, float(s[0]), float(s[1]) if len(s) > 1 else 0.0
+    """Centroid (u, v), principal angle (rad), and major/minor std devs of a blob.
+
+    The SVD of the blob's centred pixel coordinates, done on their 2×2 covariance from the
+    image moments (the same axis and spreads without touching every pixel twice).
+    """
+    m = cv2.moments((mask > 0).astype(np.uint8), binaryImage=True)
+    n = m["m00"]
+    mean = np.array([m["m10"] / n, m["m01"] / n])
+    a, b, c = m["mu20"] / n, m["mu11"] / n, m["mu02"] / n
+    half, gap = (a + c) / 2, math.hypot((a - c) / 2, b)
+    angle = 0.5 * math.atan2(2 * b, a - c)
+    return mean, angle, math.sqrt(half + gap), math.sqrt(max(half - gap, 0.0))
 
 
 def top_radius_px(cam: CameraModel, spec: PelletSpec, pixel: np.ndarray) -> float:

@@ -85,16 +85,66 @@ def ratio_image_mask(gray: np.ndarray, params: RatioParams = RatioParams()) -> n
     raw = gray.astype(np.float32) - np.float32(params.black_level)
     np.maximum(raw, 1.0, out=raw)
     img = cv2.GaussianBlur(raw, (0, 0), params.blur_sigma) if params.blur_sigma > 0 else raw
-    # 1. connectivity by neighbour reflectance ratios
-    edge = _ratio_edges(img, params)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(
-        cv2.bitwise_not(edge), connectivity=4, ltype=cv2.CV_32S
-    )
-    # 2. each region's ratio against its surround
-    dark = _dark_regions(img, labels, stats, params)
-    if not dark:
-        return np.zeros(img.shape, np.uint8)
-    return _refine(raw, labels, stats, dark, params)
+    out = np.zeros(img.shape, np.uint8)
+    ref = quantile(img[::2, ::2], 0.9)  # the frame's bright level
+    level = ref * (1 + CANDIDATE_RATIO) / (1 - CANDIDATE_RATIO)
+    # a pellet region's median m has (m − S)/(m + S) < pellet_ratio against a surround S
+    # no brighter than the frame's brightest pixel: at least half its pixels are below
+    black = (1 + params.pellet_ratio) / (1 - params.pellet_ratio) * float(img.max())
+    for x0, y0, x1, y1 in dark_windows(img, min(level, black) * 1.01, ROI_MARGIN):
+        sub, sub_raw = img[y0:y1, x0:x1], raw[y0:y1, x0:x1]
+        # 1. connectivity by neighbour reflectance ratios
+        edge = _ratio_edges(sub, params)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(
+            cv2.bitwise_not(edge), connectivity=4, ltype=cv2.CV_32S
+        )
+        # 2. each region's ratio against its surround
+        dark = _dark_regions(sub, labels, stats, ref, params)
+        if dark:
+            out[y0:y1, x0:x1] = _refine(sub_raw, labels, stats, dark, params)
+    return out
+
+
+ROI_MARGIN = 24  # px around the frame's dark pixels: a pellet region and its ring fit in it
+_BLOCK = 4
+
+
+def dark_windows(img: np.ndarray, level: float, margin: int) -> list[tuple[int, int, int, int]]:
+    """Disjoint boxes (x0, y0, x1, y1) that hold every pixel darker than `level`, `margin` around.
+
+    Found on the minima of 4×4 blocks (every dark pixel is in a dark block): the dark
+    blocks, grown by the margin, are grouped into connected patches, and the boxes of
+    patches that overlap are merged. Regions outside the boxes are lit table and shadows,
+    never pellets (half a pellet region's pixels are below `level`, and the margin holds
+    the rest), so the segmentation only looks inside them.
+    """
+    h, w = img.shape
+    hb, wb = -(-h // _BLOCK), -(-w // _BLOCK)
+    padded = img
+    if hb * _BLOCK != h or wb * _BLOCK != w:
+        padded = cv2.copyMakeBorder(img, 0, hb * _BLOCK - h, 0, wb * _BLOCK - w,
+                                    cv2.BORDER_REPLICATE)
+    blocks = (padded.reshape(hb, _BLOCK, wb, _BLOCK).min(axis=(1, 3)) < level).astype(np.uint8)
+    grow = 2 * (-(-margin // _BLOCK)) + 1
+    blocks = cv2.dilate(blocks, np.ones((grow, grow), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(blocks, connectivity=8)
+    boxes = [(int(x), int(y), int(x + bw), int(y + bh)) for x, y, bw, bh, _ in stats[1:n]]
+    merged = True
+    while merged:  # overlapping boxes become their union, until none overlap
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    boxes[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]),
+                                max(a[3], b[3]))
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [(x0 * _BLOCK, y0 * _BLOCK, min(x1 * _BLOCK, w), min(y1 * _BLOCK, h))
+            for x0, y0, x1, y1 in boxes]
 
 
 def _ratio_edges(img: np.ndarray, params: RatioParams) -> np.ndarray:
@@ -135,20 +185,19 @@ CANDIDATE_RATIO = -0.2  # a region's median against the frame's bright level, to
 
 
 def _dark_regions(
-    img: np.ndarray, labels: np.ndarray, stats: np.ndarray, params: RatioParams
+    img: np.ndarray, labels: np.ndarray, stats: np.ndarray, ref: float, params: RatioParams
 ) -> dict[int, np.ndarray]:
     """Regions whose reflectance ratio to their surround marks a pellet: label -> its ring.
 
     The ring (`_ring`, in the region's bounding box padded by `_pad`) is reused by `_refine`.
 
-    Candidates are regions darker than the image's bright level (its 0.9-quantile, taken
-    on every other pixel of every other row) by a clear ratio: median m with
+    Candidates are regions darker than the frame's bright level `ref` (its 0.9-quantile,
+    taken on every other pixel of every other row) by a clear ratio: median m with
     (m − ref)/(m + ref) < −0.2, i.e. m < ref·2/3. A region's median is below a level only
     if at least half its pixels are, so one count of the pixels below that level per label
     (`np.bincount`) leaves the few regions whose median is worth computing, each on its
     own bounding box (no sort of the frame's labels).
     """
-    ref = quantile(img[::2, ::2], 0.9)
     level = ref * (1 + CANDIDATE_RATIO) / (1 - CANDIDATE_RATIO)
     below = np.bincount(labels[img < level * 1.01], minlength=len(stats))
     area = stats[:, cv2.CC_STAT_AREA]

@@ -262,3 +262,30 @@ def test_pipeline_sends_a_blob_one_pellet_does_not_explain_to_the_heuristic() ->
     assert [d.state for d in dets] == ["standing", "standing"]
     for c, _ in truth:
         assert _nearest(dets, c)[1] < 1.0
+
+
+def test_blob_axis_is_the_svd_of_the_pixels() -> None:
+    from cell.vision.pose import blob_axis
+
+    mask = np.zeros((80, 90), np.uint8)
+    cv2.ellipse(mask, (41, 37), (30, 9), 28.0, 0, 360, 255, -1)
+    ys, xs = np.nonzero(mask)
+    pts = np.c_[xs, ys].astype(np.float64)
+    mean = pts.mean(axis=0)
+    _, s, vt = np.linalg.svd((pts - mean) / math.sqrt(len(pts)), full_matrices=False)
+    centroid, angle, major, minor = blob_axis(mask)
+    assert np.allclose(centroid, mean, atol=1e-9)
+    assert axis_error(angle, math.atan2(vt[0, 1], vt[0, 0])) < 1e-9
+    assert major == pytest.approx(s[0], rel=1e-9) and minor == pytest.approx(s[1], rel=1e-9)
+
+
+def test_silhouette_iou_on_a_crop_is_the_frames() -> None:
+    from cell.vision.pose import silhouette_iou
+
+    frame = np.zeros((60, 80), np.uint8)
+    frame[20:40, 5:30] = 255
+    poly = np.array([[-6.0, 18.0], [33.4, 21.0], [31.0, 44.6], [-3.0, 41.0]])  # off the frame
+    crop = frame[20:40, 5:30]
+    whole = silhouette_iou(frame, poly)
+    assert 0.5 < whole < 1.0
+    assert silhouette_iou(crop, poly, (5, 20), frame.shape[:2]) == pytest.approx(whole, abs=1e-12)

@@ -74,3 +74,24 @@ def test_touching_groups_diagonal_regions_only() -> None:
     groups = sorted(sorted(g) for g in _touching(labels, stats, [1, 2, 3]))
     a, b, c = (int(labels[p]) for p in ((2, 2), (5, 5), (9, 9)))
     assert groups == sorted([sorted([a, b]), [c]])
+
+
+def test_dark_windows_hold_every_dark_pixel_with_its_margin() -> None:
+    from cell.vision.segmentation import dark_windows
+
+    img = np.full((101, 143), 200.0, np.float32)
+    img[10:20, 10:30] = 20.0
+    img[70:90, 100:110] = 20.0
+    img[95, 141] = 20.0  # a lone dark pixel in the last, partial block
+    boxes = dark_windows(img, 100.0, 8)
+    assert len(boxes) >= 1
+    for a in boxes:  # disjoint
+        for b in boxes:
+            if a is not b:
+                assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3])
+    for y, x in zip(*np.nonzero(img < 100.0), strict=True):
+        assert any(x0 <= x < x1 and y0 <= y < y1 and
+                   (x - x0 >= 8 or x0 == 0) and (y - y0 >= 8 or y0 == 0) and
+                   (x1 - x > 8 or x1 == 143) and (y1 - y > 8 or y1 == 101)
+                   for x0, y0, x1, y1 in boxes)
+    assert dark_windows(np.full((40, 40), 200.0, np.float32), 100.0, 8) == []
