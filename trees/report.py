@@ -194,6 +194,8 @@ class RunReport:
         if rec is not None and code == "not_seated":  # let go, but jammed: out of play
             rec.result, rec.detail = "failed", f"not seated: {event.get('message', '')}"
             self.current, self.held = None, False
+        elif rec is not None and code == "jammed":  # taken out of its pipe, still in hand
+            rec.detail = f"jammed, taken out: {event.get('message', '')}"
         elif rec is not None and not self.held and code != "estop":
             rec.detail = f"last failed pick: {code}: {event.get('message', '')}"
 

@@ -12,6 +12,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from cell.bus.codec import BusError, decode_object, encode
 from cell.config import finite
 
+Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
 Vec7 = Annotated[list[float], Field(min_length=7, max_length=7)]
 Mat16 = Annotated[list[float], Field(min_length=16, max_length=16)]
 
@@ -92,6 +96,9 @@ class MoveRequest(MoveStep):
         default_factory=list,
         description="further targets of the same motion, blended: no stop in between",
     )
+    stop_force: Annotated[float, Field(gt=0, le=200)] | None = Field(
+        None, description="a guarded motion: stop where the force on the tool (N) exceeds this",
+    )
 
 
 class GripperRequest(Message):
@@ -138,6 +145,17 @@ class RobotState(Message):
     tcp: Vec7
     gripper: GripperState
     mode: Literal["idle", "moving", "estop", "fault"]
+    tcp_wrench: Vec6 | None = Field(
+        None, description="external wrench on the tool from the joint torques: force (N) and "
+                          "moment (N m) at the TCP, world frame",
+    )
+
+
+class Contact(Message):
+    """Where a guarded motion (`stop_force`) stopped: the wrench that tripped it, the TCP."""
+
+    wrench: Vec6
+    tcp: Vec7
 
 
 class MoveReply(Message):
@@ -146,6 +164,7 @@ class MoveReply(Message):
     min_duration: float | None = None  # s: the same motion at full speed (Ruckig minimum time)
     state: RobotState
     trajectory: dict[str, list[Any]] | None = None
+    contact: Contact | None = None  # a guarded motion that stopped on contact
 
 
 class GripperReply(Message):
@@ -188,9 +207,6 @@ def frame_message(
     return pixels.tobytes(), encode(header.model_dump())
 
 
-Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
 PelletState = Literal["standing", "sleeping", "slant"]
 
 

@@ -58,6 +58,7 @@ class _Action:
     record: bool = False
     started_sim: float = 0.0
     plan: Future[tuple[Samples, float]] | None = None
+    stop_force: float | None = None  # N: a guarded motion
 
 
 class SimPeer:
@@ -262,6 +263,8 @@ class SimPeer:
             }
             if action.record:
                 reply["trajectory"] = self.robot.last_trajectory_dict()
+            if self.robot.contact is not None:
+                reply["contact"] = self.robot.contact
             self._reply(action.query, reply)
         else:
             g = state["gripper"]
@@ -272,7 +275,8 @@ class SimPeer:
         req = parse(MoveRequest, _payload(query))
         q0, width = self.robot.plan_start()  # refused here when moving or e-stopped
         plan = self._planner.submit(self.robot.plan_path, [req, *req.then], q0, width)
-        self._action = _Action("plan", query, req.record, plan=plan)  # one target: a path of one
+        self._action = _Action("plan", query, req.record, plan=plan,  # one target: a path of one
+                               stop_force=req.stop_force)
 
     def _start_planned(self, action: _Action) -> None:
         """A motion whose planning has finished starts (or its refusal is the reply)."""
@@ -281,7 +285,7 @@ class SimPeer:
             return
         self._action = None
         try:
-            self.robot.start_plan(action.plan.result())
+            self.robot.start_plan(action.plan.result(), action.stop_force)
         except MotionError as exc:
             self._reply(action.query, error_reply(exc.code, exc.message))
             return

@@ -71,6 +71,8 @@ BLOCKED_AFTER = 0.15  # s at rest short of the target after the end: blocked, do
 REST_SPEED = 1e-3  # rad/s: every joint slower than this is at rest
 COLLISION_CHECK_EVERY = 4  # control samples between self-collision checks along a path
 BLEND_DIP = 0.002  # m: a blend's connection may take the TCP this far below both its ends
+MAX_STOP_FORCE = 200.0  # N: the largest force a guarded motion may be asked to stop at
+CONTACT_HOLD_S = 0.1  # s held still after a guarded stop: the reply's wrench is the static push
 
 
 class SimKuka(Robot):
@@ -94,6 +96,10 @@ class SimKuka(Robot):
         self.min_duration = 0.0  # s: the last motion at full speed (Ruckig's minimum time)
         self.gripper: SimGripper | None = None
         self._plan_width: float | None = None  # the finger opening a plan off-thread checks
+        self._stop_force: float | None = None  # N: the guard of the motion in flight
+        self.contact: dict[str, list[float]] | None = None  # where the last guard tripped
+        self._movable: list[int] = []  # the body's non-fixed joints (inverse dynamics)
+        self._arm_cols: list[int] = []  # the arm joints' places among them
 
     # -- connection ----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -121,6 +127,10 @@ class SimKuka(Robot):
             raise MotionError("not_connected", "the world has no robot (reset it with load_kuka)")
         self.body = self.world.robot.body
         self.links = robot_links(self.world.client, self.body)
+        c = self.world.client
+        self._movable = [j for j in range(p.getNumJoints(self.body, physicsClientId=c))
+                         if p.getJointInfo(self.body, j, physicsClientId=c)[2] != p.JOINT_FIXED]
+        self._arm_cols = [self._movable.index(j) for j in self.links.arm]
         self.gripper = SimGripper(
             self.world.client, self.body, self.links.fingers, self.cfg.robot, self.world.dt
         )
@@ -128,6 +138,7 @@ class SimKuka(Robot):
         self._cmd = (q, np.zeros(7), np.zeros(7))
         self._setpoints, self._index, self._log = None, 0, []
         self.estop, self.fault, self.motion_error = False, False, None
+        self._stop_force, self.contact = None, None
 
     def snapshot(self) -> dict[str, Any]:
         """Joints, fingers and the gripper's command (for `sim.snapshot`)."""
@@ -203,7 +214,37 @@ class SimKuka(Robot):
             "tcp": matrix_to_pose(kin.fk(q)).tolist(),
             "gripper": {"width": self.gripper.width, "holding": self.gripper.holding},
             "mode": self.mode,
+            "tcp_wrench": [round(float(v), 3) for v in self.tcp_wrench()],
         }
+
+    def tcp_wrench(self) -> np.ndarray:
+        """The external wrench on the tool the joint torques tell of: [f (N), m (N m)] at the
+        TCP, world frame.
+
+        What a torque-sensing arm (the iiwa senses every joint's torque) reports: the
+        motors' measured torques less what the arm itself needs for its measured motion
+        (inverse dynamics of the model at the measured joints and speeds and the commanded
+        acceleration: gravity, Coriolis, inertia), mapped to a wrench at the TCP through
+        the Jacobian. At rest it is the push of what the tool or the part in it touches
+        (a pellet's own weight is 0.15 N); moving, unmodelled dynamics add a few newtons.
+        """
+        c = self.world.client
+        st = p.getJointStates(self.body, self._movable, physicsClientId=c)
+        q = [s[0] for s in st]
+        qd = [s[1] for s in st]
+        qdd = [0.0] * len(q)
+        if self._setpoints is not None:
+            for k, col in enumerate(self._arm_cols):
+                qdd[col] = float(self._cmd[2][k])
+        model = p.calculateInverseDynamics(self.body, q, qd, qdd, physicsClientId=c)
+        cols = self._arm_cols
+        residual = (np.array([s[3] for s in st]) - np.asarray(model))[cols]
+        zeros = [0.0] * len(q)
+        lin, ang = p.calculateJacobian(self.body, self.links.tcp, [0.0, 0.0, 0.0], q, zeros,
+                                       zeros, physicsClientId=c)
+        jac = np.vstack([np.asarray(lin)[:, cols], np.asarray(ang)[:, cols]])
+        # the motors push against the outside: tau_motor = model - J^T f_ext
+        return np.asarray(np.linalg.lstsq(jac.T, -residual, rcond=None)[0], dtype=float)
 
     def flange_pose(self) -> np.ndarray:
         """World pose (4x4) of the flange by FK of the measured joints."""
@@ -279,8 +320,13 @@ class SimKuka(Robot):
         for i in [*range(COLLISION_CHECK_EVERY, len(qs), COLLISION_CHECK_EVERY), len(qs) - 1]:
             self._check_collision(kin, qs[i], f"trajectory sample {i}")
 
-    def _start(self, samples: Samples, min_duration: float) -> float:
+    def _start(self, samples: Samples, min_duration: float,
+               stop_force: float | None = None) -> float:
+        if stop_force is not None and not (0.0 < stop_force <= MAX_STOP_FORCE):
+            raise MotionError("out_of_range", f"stop_force: {stop_force} N is not in (0, "
+                                              f"{MAX_STOP_FORCE:g}]")
         self._setpoints, self._index, self._after_end = samples, 0, 0.0
+        self._stop_force, self.contact = stop_force, None
         self.min_duration = min_duration
         self._log, self.motion_error, self.fault = [], None, False
         self.max_tracking_error = 0.0
@@ -306,14 +352,16 @@ class SimKuka(Robot):
         self._ready()
         return self._start(*self._plan_pose(self._cmd[0], pose, linear, speed, free_yaw))
 
-    def begin_move_path(self, steps: Sequence[MoveStep]) -> float:
+    def begin_move_path(self, steps: Sequence[MoveStep],
+                        stop_force: float | None = None) -> float:
         """Validate and start one motion through several targets, blended (no stop between).
 
         Each segment is planned from where the one before ends, as a move of its own would
         be; then each next one starts while the one before slows down (`blend`). Only the
         overlaps are new samples: they are checked like any path. Returns the duration.
+        `stop_force` guards it (`start_plan`).
         """
-        return self.start_plan(self.plan_path(steps, *self.plan_start()))
+        return self.start_plan(self.plan_path(steps, *self.plan_start()), stop_force)
 
     def plan_start(self) -> tuple[np.ndarray, float]:
         """Where a motion planned now starts (the commanded joints) and the finger opening.
@@ -351,10 +399,39 @@ class SimKuka(Robot):
         finally:
             self._plan_width = None
 
-    def start_plan(self, plan: tuple[Samples, float]) -> float:
-        """Start a planned motion (on the sim's thread); refused if one runs or the e-stop is on."""
+    def start_plan(self, plan: tuple[Samples, float], stop_force: float | None = None) -> float:
+        """Start a planned motion (on the sim's thread); refused if one runs or the e-stop is on.
+
+        With `stop_force` (N) the motion is guarded: it stops where the force on the tool
+        (the force of `tcp_wrench`) first exceeds it, and `contact` says where.
+        """
         self._ready()
-        return self._start(*plan)
+        return self._start(*plan, stop_force=stop_force)
+
+    def _guard(self) -> None:
+        """A guarded motion touching something harder than its stop force stops there."""
+        if self._stop_force is None or self.contact is not None or self._setpoints is None:
+            return
+        if self._index >= len(self._setpoints[0]):
+            return  # its trajectory is done: what it touches now is where it was sent
+        wrench = self.tcp_wrench()
+        force = wrench[:3]
+        if float(np.linalg.norm(force)) <= self._stop_force:
+            return
+        q, _ = self._measured()
+        kin = self._require()
+        self.contact = {"wrench": [round(float(v), 3) for v in wrench],
+                        "tcp": matrix_to_pose(kin.fk(q)).tolist()}
+        t0 = self._log[-1][0] if self._log else 0.0
+        n = max(1, round(CONTACT_HOLD_S / self.world.dt))
+        zero = np.zeros((n, 7))
+        # a stop on contact, as a torque-sensing arm makes it: hold where it is now, long
+        # enough for the stop's jolt to die out of the joint torques
+        self._setpoints = (t0 + self.world.dt * np.arange(1, n + 1), np.repeat(q[None, :], n, 0),
+                           zero, zero)
+        self._index, self._after_end = 0, 0.0
+        logger.info("guarded motion stopped on contact: %.1f N at TCP z %.4f m",
+                    float(np.linalg.norm(force)), self.contact["tcp"][2])
 
     def _blended(self, kin: Kinematics, a: Samples, b: Samples) -> Samples:
         """a into b without a stop where the connection is clear, else b after a's stop.
@@ -553,6 +630,7 @@ class SimKuka(Robot):
         self.gripper.apply()
         self.world.step(1)
         self.gripper.update()
+        self._guard()
         if self._setpoints is not None:
             # The motor drives toward the next sample by the end of the step: compare with it.
             q_next = self._setpoints[1][min(self._index, len(self._setpoints[0]) - 1)]

@@ -323,3 +323,37 @@ def test_a_held_upright_pellet_does_not_creep_over_when_the_tool_turns(
         robot.begin_move_joints(q)
         assert robot.run_until_idle(10.0)
     assert tilt() - before < 0.5, (before, tilt())
+
+
+def test_the_force_on_the_tool_is_told_by_the_joint_torques_and_guards_a_motion(
+    robot: SimKuka, cfg: CellConfig
+) -> None:
+    """At rest in free air the estimate is near zero; a guarded descent onto an upright
+    pellet stops where the closed fingers meet its top (not at the target below it), held
+    still, and the static push is the pellet's reaction, up."""
+    L = cfg.pellet.length
+    robot.world.add_pellet([0.05, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0])
+    robot.world.settle()
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    _go(robot, tool_down(0.05, 0.0, L + 0.03, 0.0), linear=False)
+    free = robot.tcp_wrench()
+    assert np.linalg.norm(free[:3]) < 1.0, free
+    assert robot.state()["tcp_wrench"] == pytest.approx(free.tolist(), abs=1e-3)
+    target = L - 0.012  # 12 mm into the pellet: the fingers' tips meet its top first
+    robot.begin_move_path([MoveStep(pose=tool_down(0.05, 0.0, target, 0.0), linear=True,
+                                    speed=0.5)], stop_force=10.0)
+    assert robot.run_until_idle(10.0)
+    assert robot.contact is not None and robot.motion_error is None
+    stopped = robot.tcp_pose()[2, 3]
+    assert stopped > target + 0.004, stopped
+    assert robot.contact["tcp"][2] == pytest.approx(stopped, abs=1e-3)
+    assert np.linalg.norm(robot.contact["wrench"][:3]) > 10.0
+    push = robot.tcp_wrench()
+    assert push[2] > 2.0 and abs(push[2]) > np.linalg.norm(push[:2]), push
+    # the next motion is unguarded unless asked: the contact is forgotten
+    _go(robot, tool_down(0.05, 0.0, L + 0.05, 0.0), linear=True)
+    assert robot.contact is None
+    with pytest.raises(MotionError) as exc:
+        robot.begin_move_path([MoveStep(pose=tool_down(0.05, 0.0, L, 0.0))], stop_force=500.0)
+    assert exc.value.code == "out_of_range"

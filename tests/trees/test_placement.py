@@ -29,7 +29,8 @@ from tests.trees.conftest import (
 from trees import board, placement
 from trees.bus_action import Context
 from trees.motion import Gripper
-from trees.placement.hole import INSERT_SLOW, INSERT_SPEED, plate_pipes
+from trees.placement.hole import plate_pipes
+from trees.placement.insert import INSERT_SLOW, INSERT_SPEED, STOP_FORCE
 from trees.tracks import Track, Tracks
 
 CUSTOM = "tests.trees.custom_placement:create"
@@ -220,6 +221,7 @@ def test_hole_placement_uses_each_hole_once(
     for m in inserts:
         fast, slow = m["then"]
         assert fast["linear"] and "speed" not in fast and slow["speed"] == INSERT_SPEED
+        assert m["stop_force"] == STOP_FORCE  # guarded: it stops on the rim
         assert fast["pose"][2] - slow["pose"][2] == pytest.approx(INSERT_SLOW)
         assert m["pose"][:2] == fast["pose"][:2] == slow["pose"][:2]
     used = sorted(holes_worker)  # the lowest (x, y) first

@@ -4,7 +4,10 @@ Openings found outside the plate's footprint (the station layout) are ignored. T
 does not move, so its wide view is taken once, at the first insertion, and remembered.
 Before each insertion the camera looks straight down at the chosen pipe from closer:
 the opening found there (the nearest within REFINE_GATE) is where the pellet goes, so
-the perspective of the wide view does not bias the insertion. After letting go, the arm
+the perspective of the wide view does not bias the insertion. The descent into the pipe
+is guarded: a pellet that lands on the rim is re-centred and lowered again, and one that
+still does not go in is lifted out `jammed`, never let go (`trees/placement/insert.py`).
+After letting go, the arm
 goes straight up and back to that close look: the frame then against the frame before
 (perception/seat) tells whether the pellet went in. One that tipped over the rim or fell
 beside the pipe fails the stage `not_seated`: the pipe counts as taken, the pellet is
@@ -27,9 +30,7 @@ from cell.geometry import view_tcp
 from cell.stations import hole_plate
 from trees import board
 from trees.common import (
-    APPROACH_DZ,
     SAFE_Z,
-    STANDING_GRIP_DOWN,
     Compute,
     Condition,
     Emit,
@@ -45,11 +46,9 @@ from trees.loop import RetryOnCode
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Holes, Seat, keep_frame
 from trees.placement import seat
+from trees.placement.insert import guarded_insertion
 from trees.plan import out_of_play
 
-INSERT_DEPTH = 0.012  # m of the pellet inside the pipe when it is let go
-INSERT_SPEED = 0.5  # the last 2 cm: slow at the pipe (jerk-limited: about 0.05 m/s at most)
-INSERT_SLOW = 0.02  # m of the way down at INSERT_SPEED: from 8 mm over the pipe into it
 USED_GAP = 0.01  # m: a detected hole this close to a filled one is that one
 REFINE_DROP = 0.12  # m: the close look is this much lower than the plate view
 REFINE_GATE = 0.008  # m: the close look's opening must be this near the chosen one
@@ -76,6 +75,7 @@ LOOKED: board.Key[list[float]] = board.Key("/place/hole_looked")  # the close lo
 BEFORE: board.Key[bytes] = board.Key("/place/hole_before")  # the close look's frame
 BEFORE_HEADER: board.Key[dict[str, Any]] = board.Key("/place/hole_before_header")  # its header
 READY: board.Key[bool] = board.Key("/place/hole_ready")  # HOLE located, its close look taken
+JAMMED: board.Key[list[list[float]]] = board.Key("/place/holes_jammed")  # a pellet jammed there
 
 
 def _unused(points: list[list[float]], used: list[list[float]]) -> list[list[float]]:
@@ -87,10 +87,11 @@ class ChooseHole(Stage):
     """The free opening to fill next (lowest x, then y); `holes_full` when none is left.
 
     The wide view can miss an opening at the plate's far edge: then the layout's next
-    unfilled pipe is chosen, and the close look must confirm it.
+    unfilled pipe is chosen, and the close look must confirm it. A pipe a pellet jammed
+    in is chosen only when no other is free.
     """
 
-    reads = (PLATE, HOLES_USED)
+    reads = (PLATE, HOLES_USED, JAMMED)
     writes = (HOLE, HOLE_GUESSED)
 
     def run(self) -> Status:
@@ -101,7 +102,8 @@ class ChooseHole(Stage):
             free = _unused(plate_pipes(self.cfg), used)
         if not free:
             return self.fail("holes_full", "no free hole left on the plate")
-        HOLE.write(self.bb, min(free, key=lambda p: (p[0], p[1])))
+        jammed = JAMMED.get(self.bb, [])
+        HOLE.write(self.bb, min(free, key=lambda p: (not _unused([p], jammed), p[0], p[1])))
         HOLE_GUESSED.write(self.bb, guess)
         return Status.SUCCESS
 
@@ -163,6 +165,12 @@ def _unmark(bb: Client) -> None:
     HOLES_USED.write(bb, HOLES_USED.get(bb, [])[:-1])
 
 
+def _jammed_here(bb: Client) -> None:
+    """The pipe a pellet jammed in is tried last; the next insertion locates its pipe anew."""
+    JAMMED.write(bb, [*JAMMED.get(bb, []), HOLE.read(bb)])
+    READY.write(bb, False)
+
+
 def _mark_used(bb: Client) -> str | None:
     HOLES_USED.write(bb, [*HOLES_USED.get(bb, []), HOLE.read(bb)])
     READY.write(bb, False)  # the next insertion locates its pipe anew
@@ -170,20 +178,8 @@ def _mark_used(bb: Client) -> str | None:
 
 
 def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any]]]]:
-    """The move targets of the insertion: views of the plate and the pipe, in, and up."""
+    """The move targets of the hole placement: views of the plate and the pipe, and up."""
     hx, hy = hole_plate(cfg).centre
-    grip_to_foot = cfg.pellet.length - STANDING_GRIP_DOWN
-
-    def insert(bb: Client) -> list[dict[str, Any]]:
-        x, y, top = HOLE.read(bb)
-        yaw = base_yaw(cfg, x, y)
-        z = top - INSERT_DEPTH + grip_to_foot
-        # fast down to just over the pipe, then slowly in: one motion, no stop
-        return blended(
-            down(x, y, z + APPROACH_DZ, yaw, free_yaw=True),
-            down(x, y, z + INSERT_SLOW, yaw, linear=True, free_yaw=True),
-            down(x, y, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
-        )
 
     def close_look(bb: Client) -> list[dict[str, Any]]:
         x, y, _ = HOLE.read(bb)
@@ -197,7 +193,7 @@ def _targets(cfg: CellConfig) -> dict[str, Callable[[Client], list[dict[str, Any
                        view(view_tcp(cfg, lx, ly, cfg.camera.capture_height - REFINE_DROP)))
 
     return {"look": lambda bb: [view(view_tcp(cfg, hx, hy))], "close_look": close_look,
-            "insert": insert, "up": up}
+            "up": up}
 
 
 def know_the_hole(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -246,7 +242,9 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     t = _targets(cfg)
     return py_trees.composites.Sequence("InsertInHole", memory=True, children=[
         know_the_hole(cfg),  # done before the pick (placement.ready), but after a restart
-        Moves("Insert", t["insert"], reads=(HOLE,)),
+        # guarded: re-centred on contact, or lifted out `jammed`, never let go half in
+        guarded_insertion(cfg, HOLE.read, _jammed_here, reads=(HOLE, JAMMED),
+                          jam_writes=(JAMMED, READY)),
         StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
         Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
         # the pipe is taken and the pellet out of play, whether it went in or jammed

@@ -1,0 +1,227 @@
+"""The guarded insertion against the real sim driver: a PyBullet world served on loopback.
+
+Each test builds one world with the arm holding a pellet the way an insertion can go
+wrong (off-centre in the fingers: its foot lands on the pipe's rim; or too wide for the
+bore), serves it with the real driver peer (`drivers.bullet.peer.SimPeer`) on a thread,
+and ticks the real `guarded_insertion` subtree at a pipe of the layout. What happened
+is read from the simulator's bodies afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pybullet as p
+import pytest
+from py_trees.common import Status
+from scipy.spatial.transform import Rotation
+
+from cell.bus import keys
+from cell.bus.client import wait_alive
+from cell.bus.messages import Grasp, MoveStep
+from cell.config import CellConfig
+from cell.stations import hole_plate
+from drivers.bullet.peer import SimPeer
+from tests.trees.conftest import Bus, bb_get, last_error, make_tree, tick_until_done
+from trees.bus_action import Context
+from trees.common import STANDING_GRIP_DOWN, release_width
+from trees.motion import Gripper
+from trees.placement.hole import HOLE
+from trees.placement.insert import (
+    ATTEMPTS,
+    CONTACTS,
+    INSERT_DEPTH,
+    contact_point,
+    grip_to_foot,
+    guarded_insertion,
+    next_offset,
+)
+
+
+@pytest.fixture()
+def cfg(cfg: CellConfig) -> CellConfig:
+    """No pellets of a scene (the test adds its own); the idle clock stands still."""
+    data = cfg.model_dump()
+    data["sim"].update(pellets=0, idle_clock="frozen", state_path=None)
+    return CellConfig.model_validate(data)
+
+
+class Served:
+    """The sim driver peer of one test world, its serving thread started and stopped."""
+
+    def __init__(self, bus: Bus, cfg: CellConfig) -> None:
+        self.peer = SimPeer(cfg, bus.driver)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.peer.run, args=(self.stop,), daemon=True)
+
+    def start(self, bus: Bus, cfg: CellConfig) -> None:
+        self.thread.start()
+        assert wait_alive(bus.control, keys.alive(cfg.cell.id, "driver"), timeout=10.0)
+
+    def halt(self) -> None:
+        """Stop serving: the world is the test's to read (and step) again."""
+        if self.thread.is_alive():
+            self.stop.set()
+            self.thread.join(timeout=10.0)
+            assert not self.thread.is_alive(), "the driver's thread did not stop"
+
+    def close(self) -> None:
+        self.halt()
+        self.peer.close()
+
+
+@pytest.fixture()
+def served(bus: Bus, cfg: CellConfig) -> Iterator[Served]:
+    s = Served(bus, cfg)
+    yield s
+    s.close()
+
+
+def hold_upright(s: Served, cfg: CellConfig, off_x: float = 0.0,
+                 diameter: float | None = None) -> int:
+    """Pick a pellet standing on the tray and hold it upright over the cell, `off_x` (m)
+    off the fingers' centre along the pads (the TCP's x axis); returns its body."""
+    world, robot = s.peer.world, s.peer.robot
+    L = cfg.pellet.length
+    body = world.add_pellet([0.0, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0], diameter=diameter)
+    world.settle()
+    grasp = Grasp.down(0.0, 0.0, L - STANDING_GRIP_DOWN, 0.0)
+    robot.begin_gripper("open", width=0.034)
+    assert robot.run_until_idle(3.0)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=L + 0.06)),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(10.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0) and robot.gripper is not None and robot.gripper.holding
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
+    assert robot.run_until_idle(10.0)
+    if off_x:  # slide it along the pads, as a grasp off the pellet's centre leaves it
+        pos, quat = world.pellet_pose(body)
+        shifted = pos + robot.tcp_pose()[:3, 0] * off_x
+        p.resetBasePositionAndOrientation(body, shifted.tolist(), quat.tolist(),
+                                          physicsClientId=world.client)
+        for _ in range(60):
+            robot.step()
+        assert robot.gripper.holding
+    return body
+
+
+def pipe(cfg: CellConfig) -> list[float]:
+    return list(hole_plate(cfg).openings[0])
+
+
+def insertion(ctx: Context, cfg: CellConfig, jams: list[int]) -> Any:
+    """The subtree under test, then letting go as the hole placement does."""
+    import py_trees
+
+    from trees.common import Compute
+
+    def on_jam(bb: Any) -> None:
+        jams.append(1)
+
+    def aim(bb: Any) -> str | None:
+        HOLE.write(bb, pipe(cfg))
+        return None
+
+    root = py_trees.composites.Sequence("Test", memory=True, children=[
+        Compute("Aim", aim, writes=(HOLE,)),
+        guarded_insertion(cfg, HOLE.read, on_jam, reads=(HOLE,)),
+        Gripper("Release", "open", expect_holding=False, width=release_width(cfg)),
+    ])
+    return make_tree(root, ctx)
+
+
+def settled_in_pipe(s: Served, cfg: CellConfig, body: int, hole: list[float]) -> bool:
+    """The pellet rests upright on the pipe's bottom (the bench's test of a seat)."""
+    for _ in range(480):
+        s.peer.world.step()
+    pos, quat = s.peer.world.pellet_pose(body)
+    axis = Rotation.from_quat(quat).as_matrix()[:, 2]
+    plate = hole_plate(cfg)
+    tilt = math.degrees(math.acos(min(1.0, abs(float(axis[2])))))
+    return (math.hypot(pos[0] - hole[0], pos[1] - hole[1]) < plate.inner_diameter / 2
+            and abs(pos[2] - (plate.thickness + cfg.pellet.length / 2)) < 0.004 and tilt < 5.0)
+
+
+def test_a_pellet_in_hand_goes_straight_in_untouched(
+    bus: Bus, cfg: CellConfig, served: Served, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    body = hold_upright(served, cfg)
+    served.start(bus, cfg)
+    jams: list[int] = []
+    tree = insertion(ctx, cfg, jams)
+    assert tick_until_done(tree, timeout=60.0) == Status.SUCCESS
+    assert not [e for e in events if e["kind"] in ("insert.contact", "error")]
+    served.halt()
+    assert settled_in_pipe(served, cfg, body, pipe(cfg))
+
+
+def test_a_pellet_landing_on_the_rim_is_recentred_and_goes_in(
+    bus: Bus, cfg: CellConfig, served: Served, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    """Held 4 mm off the fingers' centre, the pellet's foot lands on the rim (the bore is
+    1 mm wider a side): without the guard it turns 17 degrees in the fingers and lies
+    over the rim when let go. The guard stops it there, the wrench says which way the
+    pipe is, and it goes in at the next descents."""
+    body = hold_upright(served, cfg, off_x=0.004)
+    served.start(bus, cfg)
+    jams: list[int] = []
+    tree = insertion(ctx, cfg, jams)
+    assert tick_until_done(tree, timeout=90.0) == Status.SUCCESS
+    contacts = [e for e in events if e["kind"] == "insert.contact"]
+    assert 1 <= len(contacts) < ATTEMPTS and not jams, contacts
+    # it stopped with the foot on the rim, before the pellet turned in the fingers
+    assert abs(contacts[0]["foot_over_rim"]) < 0.002
+    assert not [e for e in events if e["kind"] == "error"]
+    served.halt()
+    assert settled_in_pipe(served, cfg, body, pipe(cfg))
+
+
+def test_a_pellet_that_cannot_go_in_is_taken_out_still_held(
+    bus: Bus, cfg: CellConfig, served: Served, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    """Too wide for the bore (23 mm in 22): every descent meets the rim; after ATTEMPTS
+    the pellet is lifted out in the fingers, the insertion fails `jammed` (an error
+    event) and nothing is let go."""
+    body = hold_upright(served, cfg, diameter=hole_plate(cfg).inner_diameter + 0.001)
+    served.start(bus, cfg)
+    jams: list[int] = []
+    tree = insertion(ctx, cfg, jams)
+    assert tick_until_done(tree, timeout=120.0) == Status.FAILURE
+    assert last_error("code") == "jammed" and jams == [1]
+    assert len(bb_get(CONTACTS.path)) == ATTEMPTS
+    errors = [e for e in events if e["kind"] == "error"]
+    assert [(e["stage"], e["code"]) for e in errors] == [("InsertJammed", "jammed")]
+    assert len([e for e in events if e["kind"] == "insert.contact"]) == ATTEMPTS
+    served.halt()
+    robot, world = served.peer.robot, served.peer.world
+    assert robot.gripper is not None and robot.gripper.holding  # never let go
+    pos, _ = world.pellet_pose(body)
+    top = pipe(cfg)[2]
+    assert pos[2] - cfg.pellet.length / 2 > top + 0.05  # its foot well clear of the pipe
+    assert robot.tcp_pose()[2, 3] > 0.15
+
+
+def test_the_contact_point_is_read_from_the_push_and_its_moment() -> None:
+    lever = 0.027
+    # a push of 10 N up at 8 mm +x of the axis, `lever` below the TCP, and 1 N along +x
+    r, f = np.array([0.008, 0.0, -lever]), np.array([1.0, 0.0, 10.0])
+    wrench = [*f, *np.cross(r, f)]
+    point = contact_point(wrench, lever)
+    assert point is not None and point == pytest.approx((0.008, 0.0), abs=1e-9)
+    # the next aim steps away from it: towards -x
+    aim = next_offset([0.0, 0.0], wrench, lever, 1)
+    assert aim[0] < 0 and abs(aim[1]) < 1e-9
+    # a pull, or no push: a spiral step instead, never twice the same way
+    assert contact_point([0, 0, -5.0, 0, 0, 0], lever) is None
+    a, b = next_offset([0, 0], None, lever, 1), next_offset([0, 0], None, lever, 2)
+    assert math.hypot(*a) == pytest.approx(math.hypot(*b)) and a != b
+
+
+def test_the_insertion_depth_leaves_the_foot_inside_the_pipe(cfg: CellConfig) -> None:
+    assert 0 < INSERT_DEPTH < hole_plate(cfg).pipe_height
+    assert grip_to_foot(cfg) == pytest.approx(cfg.pellet.length - STANDING_GRIP_DOWN)
