@@ -17,6 +17,12 @@ Definitions (ground truth = the simulator's `sim/truth`):
   arm-motion seconds / simulated seconds; limit ratio: simulated seconds / the sum of
   Ruckig's minimum-time durations of the motions commanded (1 = the arm at its limits
   all the time, nothing else).
+- change-over first try: of the pellets picked lying (sleeping, slant) whose placement
+  stood them up, those whose first set-down on the pedestal was re-grasped upright (a
+  `changeover` event before any error after the pick); set-downs that lay down
+  (`changeover_lying`) are counted beside.
+- insertion contacts and jams: the guarded descents into a pipe that stopped on contact
+  (`insert.contact`, each one re-centred) and the pellets taken out `jammed`.
 - every pellet not at its target and every failed pick attempt gets one cause.
 """
 
@@ -97,6 +103,30 @@ def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None)
     if code == "estop":
         return "e-stop"
     return f"pick failed ({code})"
+
+
+def changeover_first_tries(records: Sequence[dict[str, Any]]) -> list[bool]:
+    """Per pellet picked lying and then changed over: whether its first set-down stood."""
+    first: dict[Any, bool] = {}
+    state: str | None = None
+    track: Any = None
+    pending: Any = None  # the lying pellet in hand, its change-over not decided yet
+    for rec in records:
+        ev = rec["event"]
+        kind = ev.get("kind")
+        if kind == "pick.started":
+            track, state, pending = ev.get("track"), ev.get("state"), None
+        elif kind == "pick.done":
+            pending = track if state in ("sleeping", "slant") else None
+        elif pending is not None and kind == "changeover":
+            first.setdefault(pending, True)
+            pending = None
+        elif pending is not None and kind == "error" and ev.get("code") != "estop":
+            first.setdefault(pending, False)
+            pending = None
+        elif kind == "place.done":  # placed as it was held: no change-over (the bin)
+            pending = None
+    return list(first.values())
 
 
 def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
@@ -229,6 +259,16 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
         "report_placed": int(totals.get("placed") or 0),
         "accounting": account(run, length),
         "failures": dict(failures),
+        "changeover_first": changeover_first_tries(records),
+        "set_downs": sum(r["event"].get("kind") == "changeover" or (
+            r["event"].get("kind") == "error" and r["event"].get("code") == "changeover_lying")
+            for r in records),
+        "set_downs_lying": sum(r["event"].get("kind") == "error"
+                               and r["event"].get("code") == "changeover_lying"
+                               for r in records),
+        "insert_contacts": sum(r["event"].get("kind") == "insert.contact" for r in records),
+        "jams": sum(r["event"].get("kind") == "error" and r["event"].get("code") == "jammed"
+                    for r in records),
         # every placed pellet's cycle by stage, in placing order (the report's view)
         "breakdowns": [pel["breakdown_s"] for pel in report.get("pellets", [])
                        if pel.get("breakdown_s")],
@@ -284,6 +324,13 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "hole_insertion_efficiency": ratio(sum(sum(r["insertions"]) for r in hole_runs),
                                            sum(len(r["insertions"]) for r in hole_runs)),
         "insertion_attempts": sum(len(r["insertions"]) for r in hole_runs),
+        "insert_contacts": sum(r.get("insert_contacts", 0) for r in runs),
+        "jams": sum(r.get("jams", 0) for r in runs),
+        "changeover_first_try": ratio(sum(sum(r.get("changeover_first", [])) for r in runs),
+                                      sum(len(r.get("changeover_first", [])) for r in runs)),
+        "changeover_pellets": sum(len(r.get("changeover_first", [])) for r in runs),
+        "set_downs": sum(r.get("set_downs", 0) for r in runs),
+        "set_downs_lying": sum(r.get("set_downs_lying", 0) for r in runs),
         "orientation_error_deg": {**stats(yaw), "by_state": by_state},
         "position_error_mm": stats([p["position_mm"] for p in pairs]),
         "classification_accuracy": ratio(sum(p["state"] == p["true_state"] for p in pairs),

@@ -40,6 +40,12 @@ def format_markdown(result: dict[str, Any]) -> str:
         f"| hole insertion (seated in a pipe / attempts) | "
         f"{_pct(r['hole_insertion_efficiency'])} ({r['insertion_attempts']} attempts) "
         f"| 94.6 % | ≥ 99 % |",
+        f"| change-over: pellets stood up at the first set-down | "
+        f"{_pct(r.get('changeover_first_try'))} ({r.get('changeover_pellets', 0)} pellets; "
+        f"{r.get('set_downs_lying', 0)} of {r.get('set_downs', 0)} set-downs lay down) "
+        f"| – | ≥ 95 % |",
+        f"| insertion: guarded descents stopped on contact / pellets taken out jammed | "
+        f"{r.get('insert_contacts', 0)} / {r.get('jams', 0)} | – | – |",
         f"| orientation error, sleeping + slant (mean / p95) | {_num(o['mean'])}° / "
         f"{_num(o['p95'])}° (n {o['n']}) | 1.67° | ≤ 0.5° |",
         f"| position error (mean / p95) | {_num(p['mean'])} mm / {_num(p['p95'])} mm "

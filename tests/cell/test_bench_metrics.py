@@ -121,3 +121,28 @@ def test_aggregate_over_runs() -> None:
     assert out["orientation_error_deg"]["n"] == 6
     assert out["classification_accuracy"] == 1.0
     assert out["failures"]["pick: grasp missed"] == 2
+
+
+def test_the_change_over_first_try_and_the_insertion_contacts_are_counted() -> None:
+    records = [
+        # track 1, lying: the first set-down lay down, the second stood
+        rec("pick.started", track=1, state="sleeping"), rec("pick.done"),
+        rec("error", stage="HeldUpright", code="changeover_lying", message=""),
+        rec("changeover", upright=True),
+        rec("insert.contact", attempt=1), rec("place.done", mode="hole"),
+        # track 2, lying: stood at once; track 3 standing: no change-over
+        rec("pick.started", track=2, state="slant"), rec("pick.done"),
+        rec("changeover", upright=True), rec("place.done", mode="hole"),
+        rec("pick.started", track=3, state="standing"), rec("pick.done"),
+        rec("insert.contact", attempt=1), rec("insert.contact", attempt=2),
+        rec("error", stage="InsertJammed", code="jammed", message=""),
+    ]
+    run = {**_run(), "mode": "hole", "records": records}
+    m = run_metrics(run)
+    assert m["changeover_first"] == [False, True]
+    assert (m["set_downs"], m["set_downs_lying"]) == (3, 1)
+    assert (m["insert_contacts"], m["jams"]) == (3, 1)
+    assert m["insertions"][-1] == 0  # the jam is a failed insertion
+    out = aggregate([m, m])
+    assert out["changeover_first_try"] == pytest.approx(0.5) and out["changeover_pellets"] == 4
+    assert (out["insert_contacts"], out["jams"]) == (6, 2)
