@@ -191,8 +191,10 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
             open_attempt = None
         if mode == "hole" and kind == "place.done":
             insertions.append(int(seated(held_ids[-1] if held_ids else None)))
-        elif mode == "hole" and kind == "error" and ev.get("stage") == "SeatCheck":
-            # let go and judged not seated: the truth says whether it went in
+        elif mode == "hole" and kind == "error" and ev.get("code") == "not_seated":
+            # let go and judged not seated (the event comes from the stage that felt the
+            # fingers, NotSeatedError, once the seat check failed): the truth says whether
+            # it went in
             insertions.append(int(seated(held_ids[-1] if held_ids else None)))
         elif mode == "hole" and kind == "error" and str(ev.get("stage", "")).startswith(
                 ("Insert", "Release")):

@@ -146,3 +146,16 @@ def test_the_change_over_first_try_and_the_insertion_contacts_are_counted() -> N
     out = aggregate([m, m])
     assert out["changeover_first_try"] == pytest.approx(0.5) and out["changeover_pellets"] == 4
     assert (out["insert_contacts"], out["jams"]) == (6, 2)
+
+
+def test_an_insertion_judged_not_seated_is_an_attempt_the_truth_decides() -> None:
+    up = pellet(0, 0.0, 0.0, loc="gripper", state="standing", z=0.03)
+    records = [
+        rec("pick.started", [up], track=0, state="standing", position=[0, 0, 0.03]),
+        rec("pick.done", [up]),
+        rec("error", None, stage="NotSeatedError", code="not_seated", message="over the rim"),
+    ]
+    final = [{**up, "location": "table", "position": [0.1, 0.0, 0.02]}]
+    run = {**_run(), "mode": "hole", "records": records, "initial": {"pellets": [up]},
+           "final": {"pellets": final, "layout": LAYOUT}}
+    assert run_metrics(run)["insertions"] == [0]
