@@ -139,6 +139,17 @@ def test_a_page_gets_only_what_changed_and_frames_when_it_asks_for_them() -> Non
     watch.on_sample(keys.METRICS, encode({"placed": 2}), None)
     watch.on_sample(keys.EVENTS, b"not json", None)  # dropped, nothing breaks
     assert watch.since(cursor, images=True) == {"metrics": {"placed": 2}}
+    # robot/state comes at 20-100 Hz: the page hears of its mode and gripper when they change
+    for q in (0.1, 0.2):
+        state = {"stamp": q, "q": [q] * 7, "mode": "moving",
+                 "gripper": {"width": 0.0501 + q / 1e4, "holding": False}}
+        watch.on_sample(keys.ROBOT_STATE, encode(state), None)
+        sent = watch.since(cursor, images=True)
+        assert sent == ({"robot": {"mode": "moving", "gripper": {"width": 0.05,
+                                                                  "holding": False}}}
+                        if q == 0.1 else {})
+    watch.on_sample(keys.ROBOT_STATE, encode({**state, "mode": "estop"}), None)
+    assert watch.since(cursor, images=True)["robot"]["mode"] == "estop"
 
 
 def test_a_frame_of_the_wrong_size_or_a_broken_png_is_refused() -> None:

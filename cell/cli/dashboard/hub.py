@@ -30,6 +30,7 @@ logger = logging.getLogger(__name__)
 EVENTS_KEPT = 300  # per cell; a page shows the newest of these
 JPEG_QUALITY = 80
 JSON_KEYS = (keys.ROBOT_STATE, keys.METRICS, keys.TREE_SNAPSHOT)
+SENT_WHOLE = (keys.METRICS, keys.TREE_SNAPSHOT)  # robot/state: only what the page shows
 IMAGE_KINDS = {keys.CAMERA_IMAGE: "camera", keys.PERCEPTION_OVERLAY: "overlay"}
 ERROR_KINDS = frozenset({"error", "retry", "lost", "stuck"})
 
@@ -78,6 +79,16 @@ def _json(data: bytes) -> Any:
         return None
 
 
+def _robot(state: dict[str, Any]) -> dict[str, Any]:
+    """What the page shows of a robot/state: its mode, the gripper to the millimetre."""
+    raw = state.get("gripper")
+    gripper: dict[str, Any] = raw if isinstance(raw, dict) else {}
+    width = gripper.get("width")
+    return {"mode": state.get("mode"), "gripper": {
+        "width": round(width, 3) if isinstance(width, float | int) else None,
+        "holding": bool(gripper.get("holding"))}}
+
+
 def cycle_of(event: dict[str, Any], n: int) -> dict[str, Any]:
     """One bar of the cycle chart from a `place.done`: the pellet's cycle by stage (sim s)."""
     raw = event.get("breakdown_s")
@@ -91,6 +102,7 @@ class Cursor:
     """What one page has been sent of one cell: versions, last event, cycles."""
 
     versions: dict[str, int] = field(default_factory=dict)
+    robot: dict[str, Any] | None = None  # the robot's mode and gripper last sent
     event_seq: int = 0
     cycles: int = 0
     alive_version: int = -1
@@ -165,10 +177,15 @@ class CellWatch:
                 cursor.alive_version = self.alive_version
                 out["alive"] = dict(sorted(self.alive.items()))
                 out["gone_at"] = self.gone_at
-            for key in JSON_KEYS:
+            for key in SENT_WHOLE:
                 if key in self.latest and cursor.versions.get(key) != self.latest[key][0]:
                     cursor.versions[key] = self.latest[key][0]
                     out[key] = self._value(key)
+            if keys.ROBOT_STATE in self.latest:  # 20-100 Hz; the page shows mode and gripper
+                state = self._value(keys.ROBOT_STATE)
+                robot = _robot(state) if isinstance(state, dict) else None
+                if robot != cursor.robot:
+                    cursor.robot = out["robot"] = robot
             if images:
                 for kind, image in self.images.items():
                     if cursor.versions.get(kind) != image.version:
@@ -183,6 +200,11 @@ class CellWatch:
                 out["cycles"] = self.cycles[cursor.cycles:]
                 cursor.cycles = len(self.cycles)
         return out
+
+    def images_pending(self, cursor: Cursor) -> bool:
+        """A frame newer than the page has been told of is there."""
+        with self.lock:
+            return any(cursor.versions.get(k) != i.version for k, i in self.images.items())
 
     def image(self, kind: str) -> Image | None:
         """The newest frame of a kind (`camera`, `overlay`), if any came."""

@@ -129,7 +129,7 @@ class Dashboard:
         cell: str | None = chosen
         cursor = Cursor()
         cells: list[dict[str, Any]] | None = None
-        last_frame = -1e9
+        last_frame = last_write = -1e9
         try:
             while not self.closing:
                 changed = self.waker.event  # taken first: a change while building wakes us
@@ -144,18 +144,24 @@ class Dashboard:
                         cell, cursor = auto, Cursor()
                         msg["reset"] = True
                 watch = self.hub.cells.get(cell) if cell is not None else None
+                wait_s = HEARTBEAT_S
                 if watch is not None:
-                    frames_due = now - last_frame >= 1.0 / s.frame_hz
-                    delta = watch.since(cursor, images=frames_due)
+                    next_frame = last_frame + 1.0 / s.frame_hz
+                    delta = watch.since(cursor, images=now >= next_frame)
                     if "images" in delta:
                         last_frame = now
+                    elif watch.images_pending(cursor):  # held back: wake when it is due
+                        wait_s = max(next_frame - now, 0.0)
                     msg.update(delta)
                 if msg:
                     msg["cell"] = cell
                     await resp.write(f"data: {json.dumps(msg)}\n\n".encode())
+                    last_write = now
                 await asyncio.sleep(1.0 / PUSH_HZ)
-                if not await _wait(changed, min(HEARTBEAT_S, 1.0 / s.frame_hz)):
+                if (not await _wait(changed, wait_s)
+                        and loop.time() - last_write >= HEARTBEAT_S):
                     await resp.write(b": ping\n\n")
+                    last_write = loop.time()
         except (ConnectionResetError, ConnectionError):
             logger.debug("a page went away")
         return resp

@@ -44,7 +44,7 @@ function apply(msg) {
   }
   if (msg.cells) drawCells(msg.cells);
   if (msg.alive) { s.alive = msg.alive; s.goneAt = msg.gone_at; drawPeers(); }
-  if (msg["robot/state"]) { s.state = msg["robot/state"]; drawRobot(); }
+  if (msg.robot) { s.state = msg.robot; drawRobot(); }
   if (msg.metrics) { s.metrics = msg.metrics; drawCounts(); }
   if (msg["tree/snapshot"]) { s.snapshot = msg["tree/snapshot"]; drawTree(); drawRobot(); }
   if (msg.events) addEvents(msg.events);
@@ -238,13 +238,16 @@ function node(n, path) {
 
 // -- events ---------------------------------------------------------------------------------
 
+const short = (_k, v) => (typeof v === "number" && !Number.isInteger(v) ? +v.toFixed(3) : v);
+
 function summary(e) {
   const skip = new Set(["stamp", "sim_time", "kind", "plan", "pellets", "tracks", "breakdown_s"]);
   if (e.kind === "error") return `${e.stage || ""}: ${e.code || ""} ${e.message || ""}`;
   if (e.kind === "retry") return `${e.attempt}/${e.of} after ${e.stage}: ${e.code} ${e.message || ""}`;
   if (e.kind === "perceived") return `${(e.pellets || []).length} pellets${e.kept ? " (kept look)" : ""}`;
   const rest = Object.entries(e).filter(([k]) => !skip.has(k))
-    .map(([k, v]) => `${k}=${typeof v === "object" ? JSON.stringify(v) : v}`).join(" ");
+    .map(([k, v]) => `${k}=${typeof v === "object" ? JSON.stringify(v, short) : short(k, v)}`)
+    .join(" ");
   return rest.length > 160 ? rest.slice(0, 157) + "…" : rest;
 }
 
