@@ -145,6 +145,7 @@ def _record(tally: _Tally, seed: int, dets: list[Detection], truth: list[dict[st
             "group": "clustered" if m.truly_clustered else "isolated",
             "position_mm": m.position_error_mm, "axis_deg": m.yaw_error_deg,
             "inclination_deg": math.degrees(float(t["inclination"])),
+            "inclination_error_deg": m.inclination_error_deg,
             "touching": len(t.get("touching") or []),
         })
     lost = set(missed)
@@ -200,6 +201,9 @@ def _group_stats(matches: list[dict[str, Any]], truth: list[dict[str, Any]]) -> 
             for s in ("sleeping", "slant")}
     position = {s: summary([m["position_mm"] for m in matches if m["true_state"] == s])
                 for s in STATES}
+    # a slant's inclination as detected (0 if taken for sleeping, 90° for standing)
+    inclination = {"slant": summary([m["inclination_error_deg"] for m in matches
+                                     if m["true_state"] == "slant"])}
     position["all"] = summary([m["position_mm"] for m in matches])
     confusion = {s: {d: 0 for d in (*STATES, "missed")} for s in STATES}
     for m in matches:
@@ -211,7 +215,8 @@ def _group_stats(matches: list[dict[str, Any]], truth: list[dict[str, Any]]) -> 
     return {"true": len(truth), "matched": len(matches),
             "recall": len(matches) / len(truth) if truth else None,
             "state_accuracy": correct / len(matches) if matches else None,
-            "axis_deg": axis, "position_mm": position, "confusion": confusion}
+            "axis_deg": axis, "inclination_deg": inclination, "position_mm": position,
+            "confusion": confusion}
 
 
 def _config_stats(tally: _Tally) -> dict[str, Any]:

@@ -53,14 +53,23 @@ def _accuracy(run: dict[str, Any]) -> list[str]:
         for g in GROUPS:
             s = st[g]
             a, sl = s["axis_deg"]["sleeping"], s["axis_deg"]["slant"]
+            inc = _inclination(s)
             p = s["position_mm"]["all"]
             rows.append([name, g, str(s["true"]), _pct(s["recall"]), _pct(s["state_accuracy"]),
                          f"{_f(a['mean'])} / {_f(a['median'])} / {_f(a['p95'])} ({a['n']})",
                          f"{_f(sl['mean'])} / {_f(sl['median'])} / {_f(sl['p95'])} ({sl['n']})",
+                         f"{_f(inc['mean'])} / {_f(inc['median'])} / {_f(inc['p95'])} ({inc['n']})",
                          f"{_f(p['mean'])} / {_f(p['p95'])}"])
     return _table(["config", "true pellets", "n", "recall", "state acc",
                    "sleeping axis ° mean / median / p95 (n)",
-                   "slant axis ° mean / median / p95 (n)", "position mm mean / p95"], rows)
+                   "slant axis ° mean / median / p95 (n)",
+                   "slant inclination ° mean / median / p95 (n)", "position mm mean / p95"], rows)
+
+
+def _inclination(group: dict[str, Any]) -> dict[str, Any]:
+    """The slant inclination error summary of a group (empty for results without it)."""
+    empty = {"n": 0, "mean": None, "median": None, "p95": None}
+    return dict(group.get("inclination_deg", {}).get("slant", empty))
 
 
 def _position(run: dict[str, Any]) -> list[str]:
@@ -124,10 +133,10 @@ def _dense(run: dict[str, Any]) -> list[str]:
         for g in GROUPS:
             s = st[g]
             rows.append([name, g, str(s["true"]), _pct(s["recall"]), _pct(s["state_accuracy"]),
-                         _f(s["axis_deg"]["sleeping"]["mean"]),
-                         _f(s["position_mm"]["all"]["mean"])])
+                         _f(s["axis_deg"]["sleeping"]["mean"]), _f(s["axis_deg"]["slant"]["mean"]),
+                         _f(_inclination(s)["mean"]), _f(s["position_mm"]["all"]["mean"])])
     return _table(["config", "true pellets", "n", "recall", "state acc", "sleeping axis ° mean",
-                   "position mm mean"], rows)
+                   "slant axis ° mean", "slant inclination ° mean", "position mm mean"], rows)
 
 
 def _worst(run: dict[str, Any], config: str) -> list[str]:

@@ -59,7 +59,7 @@ class CameraModel:
             h = np.empty((len(pts), 3))
             h[:, :2] = pts
             h[:, 2] = 1.0
-            h = h @ self._K_inv_T
+            h = _mul(h, self._K_inv_T)
             np.divide(h[:, :2], h[:, 2:3], out=out[:, :2])
         else:
             xy = cv2.undistortPoints(pts.reshape(-1, 1, 2), self.K, self.dist)
@@ -72,7 +72,7 @@ class CameraModel:
 
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions in the world (N, 3) through pixels (N, 2)."""
-        d = self._normalised(pixels) @ self._R_wc_T
+        d = _mul(self._normalised(pixels), self._R_wc_T)
         return d / np.sqrt(np.add.reduce(d * d, axis=1, keepdims=True))
 
     def pixel_to_plane(self, pixels: np.ndarray, z: float | np.ndarray) -> np.ndarray:
@@ -87,9 +87,9 @@ class CameraModel:
         pts = np.atleast_2d(np.asarray(points, np.float64))
         if not self._distorted:
             R_cw_T, t_cw, f_T, c = self._projection
-            pc = pts @ R_cw_T + t_cw
+            pc = _mul(pts, R_cw_T) + t_cw
             uv = pc[:, :2] / pc[:, 2:3]
-            return uv @ f_T + c
+            return _mul(uv, f_T) + c
         T_cw = self.T_camera_world
         rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
         px, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T_cw[:3, 3], self.K, self.dist)
@@ -103,6 +103,16 @@ class CameraModel:
     def focal(self) -> float:
         """Mean focal length in pixels."""
         return float((self.K[0, 0] + self.K[1, 1]) / 2)
+
+
+def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for points (N, k) times a small matrix: np.dot beyond a few dozen rows.
+
+    numpy's matmul of a tall (N, 3) by a 3×3 runs its own loop, three times slower than
+    np.dot's BLAS call at a silhouette's hundreds of rim points; for a handful of rows
+    matmul's smaller overhead wins.
+    """
+    return np.dot(a, b) if len(a) > 32 else a @ b
 
 
 def camera_from_flange(

@@ -3,7 +3,8 @@
 Hypothesise and verify, one pellet at a time:
 
 1. Polygon. The unexplained part of the cluster's mask is traced and approximated by a
-   polygon (Douglas–Peucker); its longest edges (`EDGES_TRIED`), each refined by a line
+   polygon (Douglas–Peucker); its longest edges (`EDGES_TRIED`, more in blobs of many
+   pellets: `_ClusterView.tried`), each refined by a line
    fit to the contour points along it, are taken in turn as the long side of a pellet.
    Pieces of the mask that a pellet lying across another cut apart are joined by their
    convex hull, so the pellet underneath still shows its sides.
@@ -67,8 +68,11 @@ from cell.vision.pose import (
 from cell.vision.segmentation import Region
 
 _UP = np.array([0.0, 0.0, 1.0])
-EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step
-PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried
+EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step (small blobs)
+PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried (small blobs)
+SMALL_BLOB = 3.0  # pellet areas: a blob this small or smaller tries only the above
+EDGES_PER_PELLET = 2.0  # more edges tried per pellet area beyond SMALL_BLOB (dense trays)
+PAIRS_PER_PELLET = 0.5  # more edge ends refined per pellet area beyond SMALL_BLOB
 SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
 OUTSIDE_WEIGHT = 2.0  # a predicted pixel outside the blob costs two explained ones
 OVERLAP_WEIGHT = 0.1  # re-covering a pixel an earlier pellet explained costs a little
@@ -250,10 +254,20 @@ class _ClusterView:
                     found.append((float(np.hypot(*(b - a))), a, b, pts, sign))
         found.sort(key=lambda e: -e[0])
         out = []
-        for _, a, b, pts, sign in found[:EDGES_TRIED]:
+        for _, a, b, pts, sign in found[: self.tried(EDGES_TRIED, EDGES_PER_PELLET)]:
             p0, u = _fit_edge(pts, a, b)
             out.append((a, b, p0, u, sign * np.array([-u[1], u[0]])))
         return out
+
+    def tried(self, base: int, per_pellet: float) -> int:
+        """How many edges (or ends) a step tries: `base`, more in a blob of many pellets.
+
+        A blob of many pellets has many long edges, and the pellets the longest ones
+        belong to are not always those that explain the blob best (a slant's foreshortened
+        side is short): beyond `SMALL_BLOB` pellet areas, `per_pellet` more per area.
+        """
+        pellets = np.count_nonzero(self.remaining) / self.single
+        return base + math.ceil(per_pellet * max(pellets - SMALL_BLOB, 0.0))
 
     def tip(
         self, pts: np.ndarray, p0: np.ndarray, d: np.ndarray, n: np.ndarray, vertex: np.ndarray
@@ -369,7 +383,7 @@ class _ClusterView:
                 ranked.append(k // 2)
         wanted = [
             (ends[i], th, away)
-            for i in ranked[:PAIRS_REFINED]
+            for i in ranked[: self.tried(PAIRS_REFINED, PAIRS_PER_PELLET)]
             for th in (*SLANT_GRID, self.foreshortened(edges[i // 2]))
             for away in (True, False)
             if (th != mid or not away) and th >= SLANT_MIN
@@ -598,6 +612,7 @@ def cluster_poses(
     see the module docstring for the formulation. At most `max_pellets` are found.
     """
     view = _ClusterView(gray, region, cam, spec)
+    max_pellets = max(max_pellets, math.ceil(2 * np.count_nonzero(view.mask) / view.single))
     found: list[PoseHypothesis] = []
     for _ in range(max_pellets):
         if np.count_nonzero(view.remaining) < 0.35 * view.single:

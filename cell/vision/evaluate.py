@@ -30,6 +30,7 @@ class Match:
     truly_clustered: bool
     position_error_mm: float
     yaw_error_deg: float | None
+    inclination_error_deg: float = 0.0  # |detected − true| axis angle above the table
 
 
 def true_yaw(quat: Sequence[float]) -> float:
@@ -67,6 +68,7 @@ def match(
         yaw_err = None
         if d.yaw is not None and t["state"] != "standing":
             yaw_err = axis_diff_deg(d.yaw, true_yaw(t["quat"]))
+        incl_err = abs(math.degrees(float(d.inclination) - float(t.get("inclination", 0.0))))
         out.append(
             Match(
                 int(t["id"]),
@@ -77,6 +79,7 @@ def match(
                 bool(t.get("touching")),
                 err,
                 yaw_err,
+                incl_err,
             )
         )
     missed = [int(truth[i]["id"]) for i in range(len(truth)) if i not in used_t]

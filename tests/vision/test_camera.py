@@ -79,7 +79,7 @@ def test_cached_matrices_give_the_plain_formulas_results(distorted: bool) -> Non
                     [*rng.uniform(-0.05, 0.05, 2), 0.0])
         dist = rng.normal(0, [0.1, 0.05, 1e-3, 1e-3, 0.0]) if distorted else np.zeros(5)
         cam = CameraModel(K, dist, T)
-        n = int(rng.integers(1, 40))
+        n = int(rng.integers(1, 120))  # beyond 32 rows project and rays use np.dot
         px = np.c_[rng.uniform(0, 640, n), rng.uniform(0, 480, n)]
         z = rng.uniform(0, 0.05, n) if n % 2 else float(rng.uniform(0, 0.05))
         pts = np.c_[rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(0, 0.05, n)]

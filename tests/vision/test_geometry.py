@@ -29,3 +29,18 @@ def test_wrap_pi_range() -> None:
         w = wrap_pi(float(a))
         assert 0.0 <= w < math.pi
         assert math.isclose(math.cos(2 * w), math.cos(2 * a), abs_tol=1e-9)
+
+
+def test_match_reports_the_inclination_error() -> None:
+    from cell.vision.evaluate import match
+    from cell.vision.pose import Detection
+
+    truth = [{"id": 1, "state": "slant", "position": [0.0, 0.0, 0.02], "inclination": 0.7,
+              "quat": [0.0, 0.0, 0.0, 1.0], "touching": [2]}]
+    slant = Detection("slant", (0.0, 0.0), (0.001, 0.0, 0.02), 0.0, 0.65, True, "heuristic", 1.0)
+    flat = Detection("sleeping", (0.0, 0.0), (0.001, 0.0, 0.01), 0.0, 0.0, True, "heuristic", 1.0)
+    (m,), missed, false = match([slant], truth)
+    assert not missed and false == 0
+    assert math.isclose(m.inclination_error_deg, math.degrees(0.05), abs_tol=1e-9)
+    (m,), _, _ = match([flat], truth)
+    assert math.isclose(m.inclination_error_deg, math.degrees(0.7), abs_tol=1e-9)

@@ -289,3 +289,33 @@ def test_silhouette_iou_on_a_crop_is_the_frames() -> None:
     whole = silhouette_iou(frame, poly)
     assert 0.5 < whole < 1.0
     assert silhouette_iou(crop, poly, (5, 20), frame.shape[:2]) == pytest.approx(whole, abs=1e-12)
+
+
+def test_a_dense_blob_tries_more_edges_than_a_small_one() -> None:
+    from cell.vision.cluster_search import (
+        EDGES_PER_PELLET,
+        EDGES_TRIED,
+        SMALL_BLOB,
+        _ClusterView,
+    )
+    from cell.vision.segmentation import Region
+
+    K = intrinsics(640, 480, 50.0)
+    cam = CameraModel(K, np.zeros(5), look_at([0.0, 0.0, 0.40], [0.0, 0.0, 0.0]))
+    spec = PelletSpec(0.020, 0.040)
+    single = single_area_px(cam, spec)
+    gray = np.full((480, 640), 200.0, np.float32)
+    for pellets in (1.5, SMALL_BLOB, 8.0):
+        side = int(math.sqrt(pellets * single))
+        mask = np.full((side, side), 255, np.uint8)
+        contour = np.array([[100, 100], [100 + side - 1, 100], [100 + side - 1, 100 + side - 1],
+                            [100, 100 + side - 1]], np.int32)
+        region = Region(contour, float(side * side), True, 0.0, (100, 100, side, side), mask)
+        view = _ClusterView(gray, region, cam, spec)
+        got = view.tried(EDGES_TRIED, EDGES_PER_PELLET)
+        area = np.count_nonzero(view.remaining) / single
+        if area <= SMALL_BLOB:
+            assert got == EDGES_TRIED
+        else:
+            assert got == EDGES_TRIED + math.ceil(EDGES_PER_PELLET * (area - SMALL_BLOB))
+            assert got > EDGES_TRIED
