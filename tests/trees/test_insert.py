@@ -32,6 +32,7 @@ from trees.common import STANDING_GRIP_DOWN, release_width
 from trees.motion import Gripper
 from trees.placement.hole import HOLE
 from trees.placement.insert import (
+    AIMS,
     ATTEMPTS,
     CONTACTS,
     INSERT_DEPTH,
@@ -39,6 +40,7 @@ from trees.placement.insert import (
     grip_to_foot,
     guarded_insertion,
     next_offset,
+    start_aim,
 )
 
 
@@ -177,6 +179,9 @@ def test_a_pellet_landing_on_the_rim_is_recentred_and_goes_in(
     # it stopped with the foot on the rim, before the pellet turned in the fingers
     assert abs(contacts[0]["foot_over_rim"]) < 0.002
     assert not [e for e in events if e["kind"] == "error"]
+    # the aim that went in is where the next insertion starts
+    (aim,) = bb_get(AIMS.path)
+    assert aim == pytest.approx(contacts[-1]["next_offset"], abs=1e-5) and math.hypot(*aim) > 0.001
     served.halt()
     assert settled_in_pipe(served, cfg, body, pipe(cfg))
 
@@ -194,6 +199,7 @@ def test_a_pellet_that_cannot_go_in_is_taken_out_still_held(
     assert tick_until_done(tree, timeout=120.0) == Status.FAILURE
     assert last_error("code") == "jammed" and jams == [1]
     assert len(bb_get(CONTACTS.path)) == ATTEMPTS
+    assert bb_get(AIMS.path) is None  # no aim went in
     errors = [e for e in events if e["kind"] == "error"]
     assert [(e["stage"], e["code"]) for e in errors] == [("InsertJammed", "jammed")]
     assert len([e for e in events if e["kind"] == "insert.contact"]) == ATTEMPTS
@@ -225,3 +231,8 @@ def test_the_contact_point_is_read_from_the_push_and_its_moment() -> None:
 def test_the_insertion_depth_leaves_the_foot_inside_the_pipe(cfg: CellConfig) -> None:
     assert 0 < INSERT_DEPTH < hole_plate(cfg).pipe_height
     assert grip_to_foot(cfg) == pytest.approx(cfg.pellet.length - STANDING_GRIP_DOWN)
+
+
+def test_an_insertion_starts_from_the_mean_of_the_aims_that_went_in() -> None:
+    assert start_aim([]) == [0.0, 0.0]
+    assert start_aim([[-0.0015, 0.0], [-0.0005, -0.001]]) == pytest.approx([-0.001, -0.0005])

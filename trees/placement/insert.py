@@ -12,7 +12,11 @@ and the moment about the TCP is that push times its arm, so the contact point si
 `lever` below the TCP at (-(m_y + lever f_x) / f_z, (m_x - lever f_y) / f_z). The
 pipe's centre lies the other way. Peg-in-hole practice, then: back off the rim, move
 RECENTRE_STEP away from the contact (where the push is too weak to tell, along a
-spiral), and go down again, guarded, at most ATTEMPTS times in all. A pellet that
+spiral), and go down again, guarded, at most ATTEMPTS times in all. The aim that
+went in is kept: the cell's aim errs the same way from one pipe to the next (the
+hand-eye calibration's millimetre; on the bench the first contacts pushed the same
+way, insertion after insertion), so each insertion starts from the mean of the aims
+that went in before (`AIMS`), and most go in at the first descent. A pellet that
 still does not go in is never let go half in: it is lifted out still held, the
 insertion fails `jammed` (an error event, and the report says so), the pipe is the
 last to be tried again, and the next cycle sets the pellet down in the pick area to
@@ -64,6 +68,7 @@ HoleFn = Callable[[Client], list[float]]  # the opening [x, y, z] aimed at
 
 OFFSET: board.Key[list[float]] = board.Key("/place/insert_offset")  # [dx, dy] from the opening
 CONTACTS: board.Key[list[dict[str, Any]]] = board.Key("/place/insert_contacts")  # this pipe's
+AIMS: board.Key[list[list[float]]] = board.Key("/place/insert_aims")  # offsets that went in
 
 
 def grip_to_foot(cfg: CellConfig) -> float:
@@ -100,6 +105,14 @@ def next_offset(offset: Sequence[float], wrench: Sequence[float] | None, lever: 
     return [dx, dy]
 
 
+def start_aim(aims: Sequence[Sequence[float]]) -> list[float]:
+    """Where an insertion aims first, off the opening seen: the mean of the aims that went
+    in (none yet: the opening itself)."""
+    if not aims:
+        return [0.0, 0.0]
+    return [sum(a[0] for a in aims) / len(aims), sum(a[1] for a in aims) / len(aims)]
+
+
 class GuardedInsert(Moves):
     """Down into the pipe with robot/move's guard; a contact fails it `contact` (expected:
     no error event) with the next aim written, for `RetryOnCode` to try again.
@@ -113,8 +126,8 @@ class GuardedInsert(Moves):
                  reads: Sequence[board.KeyLike] = ()) -> None:
         self.cfg = cfg
         self.hole = hole
-        super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS))
-        board.register(self.bb, (), (OFFSET, CONTACTS))
+        super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS, AIMS))
+        board.register(self.bb, (), (OFFSET, CONTACTS, AIMS))
 
     def _targets(self, bb: Client) -> list[dict[str, Any]]:
         x, y, top = self.hole(bb)
@@ -134,7 +147,8 @@ class GuardedInsert(Moves):
         over = cz + BACK_OFF
         return [
             down(cx, cy, over, yaw, linear=True, free_yaw=True),  # off the rim, unguarded
-            *blended({**down(ax, ay, over, yaw, linear=True, free_yaw=True),
+            # over at the slow speed too: a quick sidestep's jolt reads as a push
+            *blended({**down(ax, ay, over, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True),
                       "stop_force": STOP_FORCE}, slow),
         ]
 
@@ -143,6 +157,9 @@ class GuardedInsert(Moves):
         body = reply.body or {}
         contact = body.get("contact")
         if contact is None:
+            if nxt is None:  # down at depth untouched: this aim went in
+                aims = AIMS.get(self.bb, [])
+                AIMS.write(self.bb, [*aims, list(OFFSET.get(self.bb, [0.0, 0.0]))])
             return nxt
         x, y, top = self.hole(self.bb)
         tcp = list(contact["tcp"])
@@ -154,7 +171,10 @@ class GuardedInsert(Moves):
         foot_over_rim = tcp[2] - lever - top
         contacts = [*contacts, {"tcp": tcp, "wrench": static, "offset": offset}]
         CONTACTS.write(self.bb, contacts)
-        aim = next_offset(offset, static, lever, len(contacts))
+        if static is not None and contact_point(static, lever) is None:
+            aim = list(offset)  # nothing pushes at rest: the stop was the motion's jolt
+        else:
+            aim = next_offset(offset, static, lever, len(contacts))
         OFFSET.write(self.bb, aim)
         if self.ctx is not None:
             self.ctx.emit("insert.contact", hole=[x, y, top], attempt=len(contacts),
@@ -171,7 +191,7 @@ class GuardedInsert(Moves):
 
 
 def _fresh(bb: Client) -> str | None:
-    OFFSET.write(bb, [0.0, 0.0])
+    OFFSET.write(bb, start_aim(AIMS.get(bb, [])))
     CONTACTS.write(bb, [])
     return None
 
@@ -201,7 +221,7 @@ def guarded_insertion(cfg: CellConfig, hole: HoleFn, on_jam: Callable[[Client], 
         return [down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True)]
 
     return py_trees.composites.Sequence("GuardedInsertion", memory=True, children=[
-        Compute("FreshInsertion", _fresh, writes=(OFFSET, CONTACTS)),
+        Compute("FreshInsertion", _fresh, reads=(AIMS,), writes=(OFFSET, CONTACTS)),
         py_trees.composites.Selector("InOrTakenOut", memory=True, children=[
             RetryOnCode("UntilItGoesIn", insert, code="contact", attempts=ATTEMPTS),
             py_trees.composites.Sequence("TakeOut", memory=True, children=[
