@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from cell.vision.camera import CameraModel
@@ -218,3 +219,37 @@ def register_to_edge(
         q_a = g_a - np.einsum("ij,ij->i", g_a - tips, n)[:, None] * n + shift
         q_f = g_f - np.einsum("ij,ij->i", g_f - tips, n)[:, None] * n + shift
     return center, axis
+
+
+def occlusion_edges(gray: np.ndarray, mask: np.ndarray, black_level: float = 4.0) -> np.ndarray:
+    """Relative brightness steps (float32) inside a blob: where a pellet's outline crosses another.
+
+    All pellets are black, but not equally dark: their sides and faces are shaded by their
+    own normals, so where an upper pellet's outline passes over a lower one the grey image
+    steps. |∇I| / (I + 6) of the lightly blurred, black-level-subtracted image (a ratio, so
+    the light level cancels), kept 2 px inside the blob (its own outline is not internal).
+    """
+    img = cv2.GaussianBlur(np.maximum(gray.astype(np.float32) - black_level, 0.0), (0, 0), 1.0)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1)
+    out = cv2.magnitude(gx, gy) / (img + 6.0)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    out[~inner] = 0.0
+    return out
+
+
+def edge_support(edges: np.ndarray, poly: np.ndarray, under: np.ndarray) -> tuple[float, int]:
+    """Mean of `edges` along a polygon's outline where it lies over `under` (and how many px).
+
+    `poly` is in the crop's pixels; the outline is sampled every pixel and only samples on
+    `under` (the raster of the pellet it would hide, shrunk by 2 px) count.
+    """
+    pts = np.round(densify(poly, 1.0)).astype(np.int64)
+    h, w = edges.shape
+    ok = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
+    pts = pts[ok]
+    core = cv2.erode(under.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    on = core[pts[:, 1], pts[:, 0]]
+    if not np.any(on):
+        return 0.0, 0
+    return float(edges[pts[on, 1], pts[on, 0]].mean()), int(np.count_nonzero(on))

@@ -52,6 +52,8 @@ from cell.vision.cluster import (
     PoseHypothesis,
     align_to_outline,
     densify,
+    edge_support,
+    occlusion_edges,
     register_to_edge,
     segment_distance,
     strip_extreme,
@@ -79,6 +81,8 @@ OVERLAP_WEIGHT = 0.1  # re-covering a pixel an earlier pellet explained costs a 
 END_WEIGHT = 1.0  # a blob pixel left uncovered at the registered end costs one explained
 END_BOX = (-2.0, 1.0)  # the end region: from 2 px beyond the tip to a radius inside
 MAX_OUTSIDE = 0.12  # share of a silhouette allowed outside the blob
+ORDER_EVIDENCE = 1.2  # × the brightness step: what the swapped pair's occluding outline shows
+ORDER_MARGIN = 0.05  # × one pellet's area: how much worse the swapped pair may explain the blob
 MIN_GAIN = 0.2  # × one pellet's image area: a weaker best hypothesis ends the search
 SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
 CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
@@ -93,6 +97,7 @@ class _ClusterView:
         x, y, w, h = region.bbox
         p = self.PAD
         self.cam, self.spec = cam, spec
+        self._frame = gray
         self.off = np.array([x - p, y - p], np.float64)
         self.mask = cv2.copyMakeBorder(region.mask, p, p, p, p, cv2.BORDER_CONSTANT, value=0) > 0
         self.remaining = self.mask.copy()
@@ -514,7 +519,90 @@ class _ClusterView:
                     hyps[k], masks[k], changed = top, self.raster(top), True
             if not changed:
                 break
-        return hyps
+        return self.order_pairs(hyps)
+
+    def order_pairs(self, hyps: list[PoseHypothesis]) -> list[PoseHypothesis]:
+        """Which of two overlapping pellets lies on the other, by the edge the upper one shows.
+
+        The union of two black silhouettes hardly says which pellet is on top, but the
+        image does: the upper pellet's outline runs on across the lower one as a brightness
+        step (`occlusion_edges`). For each slant resting on a flat pellet, the swapped pair
+        (the slant laid flat from its end, the flat one resting on it, `contact`) is tried;
+        it is taken when its occluding outline shows a clearly stronger step
+        (`ORDER_EVIDENCE` ×) and it explains the blob about as well (`ORDER_MARGIN`).
+        """
+        out = list(hyps)
+        edges: np.ndarray | None = None
+        masks = [self.raster(h) for h in out]
+        for k in range(len(out)):
+            s = out[k]
+            if s.state != "lying" or s.inclination < SLANT_MIN or s.end is None:
+                continue
+            for j in range(len(out)):
+                f = out[j]
+                if (j == k or f.state != "lying" or f.inclination >= SLANT_MIN or f.end is None
+                        or np.count_nonzero(masks[k] & masks[j]) < CONFLICT * self.single):
+                    continue
+                if edges is None:
+                    edges = occlusion_edges(self._gray_crop(), self.mask)
+                swapped = self._swap(k, j, out, masks)
+                if swapped is None:
+                    continue
+                s2, f2 = swapped
+                now, n_now = edge_support(edges, self._poly(s), masks[j])
+                then, n_then = edge_support(edges, self._poly(f2), self.raster(s2))
+                if n_then < 0.5 * self.radius_px or then < ORDER_EVIDENCE * now:
+                    continue
+                gain_now = self._pair_gain(out, masks, k, j, s, f)
+                gain_then = self._pair_gain(out, masks, k, j, s2, f2)
+                if gain_then >= gain_now - ORDER_MARGIN * self.single:
+                    out[k], out[j] = s2, f2
+                    masks[k], masks[j] = self.raster(s2), self.raster(f2)
+                    break
+        return out
+
+    def _swap(
+        self, k: int, j: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]
+    ) -> tuple[PoseHypothesis, PoseHypothesis] | None:
+        """Slant k laid flat from its end, and flat pellet j resting on it (None if it can't)."""
+        s, f = hyps[k], hyps[j]
+        assert s.end is not None and f.end is not None
+        flat = self.lying([(s.end, 0.0, True)])[0]
+        mid = self.cam.project(f.center[None])[0] - self.off
+        there = self.cam.project(flat.center[None])[0] - self.off
+        lean = self.contact(f.end, bool((there - mid) @ f.end.d > 0), flat)
+        if lean is None or lean.inside < 1 - MAX_OUTSIDE:
+            return None
+        return flat, lean
+
+    def _pair_gain(
+        self, hyps: list[PoseHypothesis], masks: list[np.ndarray], k: int, j: int,
+        a: PoseHypothesis, b: PoseHypothesis,
+    ) -> float:
+        """Blob pixels a and b (for k and j) cover beyond the others, − 2 × their pixels outside."""
+        others = np.zeros(self.mask.shape, bool)
+        for i, m in enumerate(masks):
+            if i not in (k, j):
+                others |= m
+        both = self.raster(a) | self.raster(b)
+        new = np.count_nonzero(both & self.mask & ~others)
+        outside = np.count_nonzero(both & ~self.mask)
+        return float(new - OUTSIDE_WEIGHT * outside)
+
+    def _poly(self, hyp: PoseHypothesis) -> np.ndarray:
+        """A hypothesis' silhouette in the crop's pixels."""
+        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
+        return poly - self.off
+
+    def _gray_crop(self) -> np.ndarray:
+        """The grey image under the view's crop (white outside the frame)."""
+        h, w = self.mask.shape
+        x0, y0 = int(self.off[0]), int(self.off[1])
+        out = np.full((h, w), 255.0, np.float32)
+        gx0, gy0 = max(x0, 0), max(y0, 0)
+        gx1, gy1 = min(x0 + w, self._frame.shape[1]), min(y0 + h, self._frame.shape[0])
+        out[gy0 - y0 : gy1 - y0, gx0 - x0 : gx1 - x0] = self._frame[gy0:gy1, gx0:gx1]
+        return out
 
     def _flat_overlap(self, px: np.ndarray, k: int, hyps: list[PoseHypothesis],
                       masks: list[np.ndarray]) -> list[tuple[int, int]]:

@@ -319,3 +319,23 @@ def test_a_dense_blob_tries_more_edges_than_a_small_one() -> None:
         else:
             assert got == EDGES_TRIED + math.ceil(EDGES_PER_PELLET * (area - SMALL_BLOB))
             assert got > EDGES_TRIED
+
+
+def test_occlusion_edges_show_the_step_inside_a_blob_only() -> None:
+    from cell.vision.cluster import edge_support, occlusion_edges
+
+    gray = np.full((60, 80), 200.0, np.float32)
+    gray[10:50, 10:70] = 12.0  # one blob of two pellets: a darker one ...
+    gray[10:50, 40:70] = 30.0  # ... and a lighter one beside it, the step at x = 40
+    mask = (gray < 100).astype(np.uint8)
+    edges = occlusion_edges(gray, mask)
+    assert edges[30, 39:41].max() > 5 * edges[30, 20]  # the internal step
+    assert edges[5, 5] == 0.0 and edges[10, 30] == 0.0  # outside, and on the blob's outline
+    under = np.zeros(mask.shape, bool)
+    under[10:50, 10:70] = True
+    on_step = np.array([[40.0, 12.0], [40.0, 48.0], [41.0, 48.0], [41.0, 12.0]])
+    off_step = on_step - [15.0, 0.0]
+    strong, n = edge_support(edges, on_step, under)
+    weak, _ = edge_support(edges, off_step, under)
+    assert n > 20 and strong > 3 * weak
+    assert edge_support(edges, on_step + [100.0, 0.0], under) == (0.0, 0)
