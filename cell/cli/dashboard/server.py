@@ -28,7 +28,7 @@ from cell.cli.dashboard.hub import Cursor, Hub
 logger = logging.getLogger(__name__)
 
 STATIC = Path(__file__).parent / "static"
-PUSH_HZ = 4.0  # page updates per second at most
+PUSH_HZ = 2.0  # page updates per second at most (a redraw of the page costs the browser)
 HEARTBEAT_S = 10.0  # a comment line keeps proxies and the page's timeout quiet
 SHUTDOWN_S = 2.0
 

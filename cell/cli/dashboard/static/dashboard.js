@@ -16,7 +16,8 @@ let source = null;
 let chosen = new URLSearchParams(location.search).get("cell");  // null: the server picks
 function fresh(cell) {
   return { cell, alive: {}, goneAt: null, state: null, metrics: null, snapshot: null,
-           cycles: [], images: {}, shownImage: null, loading: false, open: new Map() };
+           cycles: [], images: {}, shownImage: null, loading: false, open: new Map(),
+           treeSig: null };
 }
 let s = fresh(null);  // the state of the cell shown
 
@@ -196,9 +197,21 @@ function drawTree() {
   if (!s.snapshot || !s.snapshot.tree) {
     root.replaceChildren(Object.assign(document.createElement("li"),
       { className: "muted", textContent: "no tree snapshot yet" }));
+    s.treeSig = null;
     return;
   }
+  // most snapshots change only what is folded away: redraw only when a shown row changes
+  const sig = shown(s.snapshot.tree, "0");
+  if (sig === s.treeSig) return;
+  s.treeSig = sig;
   root.replaceChildren(node(s.snapshot.tree, "0"));
+}
+
+function shown(n, path) {
+  const kids = n.children || [];
+  let out = `${path}:${n.status}:${n.name}:${n.feedback || ""};`;
+  if (kids.length && isOpen(n, path)) kids.forEach((k, i) => { out += shown(k, `${path}/${i}`); });
+  return out;
 }
 
 function isOpen(n, path) {
@@ -226,7 +239,7 @@ function node(n, path) {
   else if (n.status === "FAILURE" && n.feedback) extra.push(Object.assign(document.createElement("span"),
     { className: "feedback", textContent: ` — ${n.feedback}` }));
   row.append(...extra);
-  if (kids.length) row.onclick = () => { s.open.set(path, !open); drawTree(); };
+  if (kids.length) row.onclick = () => { s.open.set(path, !open); s.treeSig = null; drawTree(); };
   li.append(row);
   if (open) {
     const ul = document.createElement("ul");
