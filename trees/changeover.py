@@ -3,11 +3,24 @@
 A sleeping pellet is held across its diameter with its axis along the TCP's x axis.
 Turning the tool a quarter turn about the closing axis (TCP y) stands the axis up; the
 tool then points sideways (`tree.changeover_tool_yaw_deg`) over the change-over
-pedestal. A slant pellet is held at its (estimated) inclination: like the paper, which
-lays an inclined pellet down "horizontally like a Sleeping pellet" when it is not near
-upright, it is first laid flat on the pedestal with the tool down, so the second
-attempt stands it up as a sleeping one — turning by the estimated π/2 − θ instead
-would carry the estimate's error into the standing pellet.
+pedestal. A slant pellet is held at its inclination θ, and the turn that stands it
+up is π/2 − θ, the way its raised end rises (`rise_yaw`). The estimate's error goes
+into the standing pellet, but a pellet 40 mm tall and 20 mm wide only tips over past
+26°, and the worker's θ is within 5° of the truth (2.1° mean over 17 slant picks of
+the bench), its rising end right 136 times in 136. So it is stood up at the first
+set-down. (Laying every slant pellet flat first, as the paper lays an inclined one down
+"horizontally like a Sleeping pellet", made every third set-down of a hole run one
+that lay down, and cost each slant pellet a second set-down, look and re-grasp.) Only
+a slant pellet whose rising end was not seen is still laid flat first, so that the
+second attempt stands it up as a sleeping one.
+
+A slant pellet stood up this way comes down with the tool tilted (θ below horizontal,
+not level as for a sleeping one), and let go 2 mm over the pedestal it can hang on one
+opened pad (the pad's friction holds its 15 g) and leave with the retreat: 2 of 18 in
+the sim, and 4 of 18 over a 3 mm wider gap. So it is set down on contact: from the
+usual release point a slow guarded line (robot/move `stop_force`) goes down until its
+foot meets the pedestal, whatever its length, and only then do the fingers open (18 of
+18 stood).
 
 A pellet stood up is let go where the TCP is, and the fingers had centred it across
 their closing axis and along the tool axis, so it stands at the pedestal centre to
@@ -54,6 +67,9 @@ from trees.perceive import Capture, Detect
 
 RETREAT = 0.075  # m back along the tool axis after release
 PLACE_GAP = 0.002  # m above the pedestal when the pellet is let go
+SET_DOWN_REACH = 0.006  # m below the release point a set-down on contact may go at most
+SET_DOWN_FORCE = 30.0  # N: its guard: the foot pressed on the pedestal, not just touching it
+SET_DOWN_SPEED = 0.3
 ATTEMPTS = 3
 PEDESTAL_GATE = 0.07  # m: a pellet seen this near the pedestal centre is the one set down
 
@@ -62,15 +78,21 @@ LAY_DOWN_ABOVE = SLANT_MIN  # held inclinations above this (slant pellets) are l
 
 
 def lays_down(held: HeldPellet) -> bool:
-    """A slant pellet is laid flat on the pedestal before it is stood up."""
-    return held.inclination > LAY_DOWN_ABOVE
+    """A slant pellet whose rising end is not known is laid flat before it is stood up."""
+    return held.inclination > LAY_DOWN_ABOVE and not held.sign_known
 
 
 def place_orientation(held: HeldPellet, transport_yaw: float) -> np.ndarray:
-    """TCP rotation at the pedestal: a quarter turn stands a lying pellet up; none lays one."""
-    phi = 0.0 if lays_down(held) else held.sign * math.pi / 2
+    """TCP rotation at the pedestal: the turn that stands the held pellet's axis up (a
+    quarter turn for a sleeping one, π/2 − θ for one held at θ); none lays one flat."""
+    phi = 0.0 if lays_down(held) else held.sign * (math.pi / 2 - held.inclination)
     R_down = Rotation.from_euler("z", transport_yaw) * Rotation.from_euler("x", math.pi)
     return (R_down * Rotation.from_euler("y", phi)).as_matrix()
+
+
+def sets_down_on_contact(held: HeldPellet) -> bool:
+    """A slant pellet stood up at once is lowered onto the pedestal before it is let go."""
+    return not held.upright and held.inclination > LAY_DOWN_ABOVE and not lays_down(held)
 
 
 def _pedestal(cfg: CellConfig) -> tuple[tuple[float, float], float]:
@@ -118,6 +140,15 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
             _pose(place, R),  # a short joint move (no wrist singularity), to rest at the place
         )
 
+    def set_down(bb: Any) -> list[dict[str, Any]]:
+        held = board.HELD.read(bb)
+        if not sets_down_on_contact(held):
+            return []
+        R = place_orientation(held, _transport_yaw(cfg, held))
+        low = place_point(cfg, held) - [0.0, 0.0, SET_DOWN_REACH]
+        return [{**_pose(low, R, speed=SET_DOWN_SPEED), "linear": True,
+                 "stop_force": SET_DOWN_FORCE}]
+
     def retreat(bb: Any) -> list[dict[str, Any]]:
         held = board.HELD.read(bb)
         yaw = _transport_yaw(cfg, held)
@@ -153,6 +184,7 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
 
     return {
         "to_pedestal": to_pedestal,
+        "set_down": set_down,
         "retreat": retreat,
         "look": look,
         "regrasp": regrasp,
@@ -306,6 +338,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             Moves("ToPedestal", t["to_pedestal"], reads=(board.HELD,)),
+            Moves("SetDownOnContact", t["set_down"], reads=(board.HELD,)),
             Gripper("Release", "open", width=release_width(cfg)),
             Moves("Retreat", t["retreat"], reads=(board.HELD,)),
             py_trees.composites.Selector("Regrip", memory=True, children=[

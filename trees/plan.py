@@ -57,7 +57,8 @@ def held_from(pellet: Pellet, grasp_yaw: float) -> HeldPellet:
     incl = pellet.inclination if pellet.state == "slant" else 0.0
     rise = pellet.rise_yaw
     sign = 1.0 if rise is None or math.cos(rise - grasp_yaw) >= 0 else -1.0
-    return HeldPellet(upright=False, inclination=incl, sign=sign)
+    return HeldPellet(upright=False, inclination=incl, sign=sign,
+                      sign_known=pellet.state != "slant" or rise is not None)
 
 
 def tracks_of(bb: py_trees.blackboard.Client) -> Tracks:

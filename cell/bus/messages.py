@@ -349,6 +349,9 @@ class HeldPellet(Message):
     upright: bool
     inclination: float = 0.0
     sign: float = Field(1.0, description="+1/-1: which way the quarter turn stands it up")
+    sign_known: bool = Field(
+        True, description="the sign is seen (a slant pellet's rising end), not guessed",
+    )
 
 
 class PlaceTarget(Message):

@@ -26,8 +26,9 @@ def test_threshold_is_one_fact() -> None:
 def test_truth_and_change_over_split_at_the_slant_threshold() -> None:
     assert state_of(SLANT_MIN - EPS) == "sleeping"
     assert state_of(SLANT_MIN + EPS) == "slant"
-    below = HeldPellet(upright=False, inclination=SLANT_MIN - EPS, sign=1.0)
-    above = HeldPellet(upright=False, inclination=SLANT_MIN + EPS, sign=1.0)
+    # (a slant pellet whose rising end is seen is stood up at once: laid flat only unseen)
+    below = HeldPellet(upright=False, inclination=SLANT_MIN - EPS, sign=1.0, sign_known=False)
+    above = HeldPellet(upright=False, inclination=SLANT_MIN + EPS, sign=1.0, sign_known=False)
     assert not lays_down(below) and lays_down(above)
 
 

@@ -36,6 +36,8 @@ HELD = {
     "sleeping": HeldPellet(upright=False, inclination=0.0, sign=1.0),
     "sleeping, turned the other way": HeldPellet(upright=False, inclination=0.0, sign=-1.0),
     "slant": HeldPellet(upright=False, inclination=0.6, sign=1.0),
+    "slant, its rising end not seen": HeldPellet(upright=False, inclination=0.6, sign=1.0,
+                                                 sign_known=False),
 }
 
 
@@ -166,3 +168,60 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
     # where it stands: the cell looks at the pedestal before the re-grasp, so any place on
     # its top does; near the centre is what the set-down aims at
     assert float(np.median(offsets)) < SET_DOWN_MEDIAN_OFF, offsets
+
+
+# a slant pellet's inclination as the worker estimates it (2.1 degrees off on average over
+# the bench's 17 slant picks, 4.6 at most, mostly under): the turn at the pedestal
+# carries the error into the standing pellet
+SLANT_CASES = [(incl, err, sign, 1.0) for incl in (25.0, 40.0, 55.0)
+               for err in (-5.0, 0.0, 3.0) for sign in (1.0, -1.0)]
+# and pellets 4 % shorter or longer (sim.size_spread = 0.04): set down on contact
+SLANT_CASES += [(incl, -2.0, 1.0, k) for incl in (30.0, 50.0) for k in (0.96, 1.04)]
+
+
+def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
+    cell: tuple[CellConfig, World, SimKuka]
+) -> None:
+    """Gripped as it leans (held still by a joint to the world while the fingers close,
+    then free), carried to the pedestal, turned by pi/2 minus the estimate and let go:
+    it stands on the pedestal every time. (Let go 2 mm over the pedestal instead of set
+    down on contact, 2 of the 18 nominal ones hung on a pad and left with the retreat.)"""
+    cfg, world, robot = cell
+    targets = make_targets(cfg)
+    ped = Stations.from_config(cfg).pedestal
+    length = cfg.pellet.length
+    fallen = []
+    for incl_deg, err_deg, sign, size in SLANT_CASES:
+        world.reset(pellets=0)
+        robot.on_reset()
+        incl, yaw = math.radians(incl_deg), 0.3
+        rise = yaw if sign > 0 else yaw + math.pi
+        axis = Rotation.from_euler("z", rise) * Rotation.from_euler("y", math.pi / 2 - incl)
+        centre = [0.0, 0.0, 0.05]
+        body = world.add_pellet(centre, axis.as_quat().tolist(), length=length * size,
+                                diameter=cfg.pellet.diameter * size)
+        hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                  centre, childFrameOrientation=axis.as_quat().tolist(),
+                                  physicsClientId=world.client)
+        g = Grasp.down(0.0, 0.0, centre[2], yaw)
+        gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
+        follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        p.removeConstraint(hold, physicsClientId=world.client)
+        held = HeldPellet(upright=False, inclination=incl + math.radians(err_deg), sign=sign)
+        bb = Board({board.HELD.path: held})
+        follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
+        (down,) = targets["set_down"](bb)  # a guarded line onto the pedestal
+        robot.begin_move_path([MoveStep.model_validate(
+            {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
+        assert robot.run_until_idle(10.0) and robot.contact is not None
+        gripper(robot, "open", width=release_width(cfg))
+        follow(robot, targets["retreat"](bb))
+        world.settle()
+        pos, quat = world.pellet_pose(body)
+        tilt = 90.0 - math.degrees(inclination(quat))
+        on_top = abs(pos[2] - (ped.top_z + length * size / 2)) < 2e-3
+        if not (tilt < 10.0 and on_top and math.dist(pos[:2], ped.centre) < SET_DOWN_MAX_OFF):
+            fallen.append((incl_deg, err_deg, sign, size, pos.round(4).tolist(),
+                           round(tilt, 1)))
+    assert fallen == [], fallen

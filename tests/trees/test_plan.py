@@ -9,6 +9,7 @@ import numpy as np
 import py_trees
 import pytest
 from py_trees.common import Status
+from scipy.spatial.transform import Rotation
 
 from cell.bus.messages import HeldPellet, Pellet, PickPlan
 from cell.config import CellConfig
@@ -223,10 +224,29 @@ def test_a_sleeping_pellet_is_stood_up_on_the_pedestal(sign: float) -> None:
     assert p[:2] == pytest.approx(cfg.layout.changeover)
 
 
-def test_a_slant_pellet_is_laid_flat_first() -> None:
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_slant_pellet_whose_rising_end_is_seen_is_stood_up_at_once(sign: float) -> None:
+    """Held at θ with its axis rising along ±TCP x: the turn π/2 − θ stands the axis up."""
+    cfg = CellConfig()
+    incl = math.radians(35)
+    held = HeldPellet(upright=False, inclination=incl, sign=sign)
+    grasp_yaw = 0.4
+    # the axis as the pick holds it: rising at `incl` along +x of the tool (-x for sign -1)
+    rise = grasp_yaw if sign > 0 else grasp_yaw + math.pi
+    world_axis = [math.cos(incl) * math.cos(rise), math.cos(incl) * math.sin(rise),
+                  math.sin(incl)]
+    tool_down = (Rotation.from_euler("z", grasp_yaw) * Rotation.from_euler("x", math.pi))
+    in_tool = tool_down.inv().apply(world_axis)
+    R = place_orientation(held, math.radians(cfg.tree.changeover_tool_yaw_deg))
+    assert abs(float((R @ in_tool)[2])) == pytest.approx(1.0, abs=1e-9)
+    top = Stations.from_config(cfg).pedestal.top_z  # let go as a sleeping one stood up
+    assert place_point(cfg, held)[2] == pytest.approx(top + cfg.pellet.length / 2 + 0.002)
+
+
+def test_a_slant_pellet_whose_rising_end_is_not_seen_is_laid_flat_first() -> None:
     cfg = CellConfig()
     incl = LAY_DOWN_ABOVE + math.radians(20)
-    held = HeldPellet(upright=False, inclination=incl)
+    held = HeldPellet(upright=False, inclination=incl, sign_known=False)
     R = place_orientation(held, 0.0)
     assert R[:, 2] == pytest.approx([0, 0, -1])  # the tool straight down: no quarter turn
     top = Stations.from_config(cfg).pedestal.top_z
