@@ -91,6 +91,16 @@ def misjudged(pair: dict[str, Any] | None) -> bool:
 
 
 # -- one run ----------------------------------------------------------------------------
+def on_plate(pellet: dict[str, Any], layout: dict[str, Any]) -> bool:
+    """A pellet's centre over the hole plate (it tipped over a pipe's rim onto it)."""
+    holes = (layout or {}).get("holes") or {}
+    if "center" not in holes or "size" not in holes:
+        return False
+    (cx, cy, _), (ex, ey) = holes["center"], holes["size"]
+    x, y = pellet["position"][:2]
+    return abs(x - cx) <= ex / 2 and abs(y - cy) <= ey / 2
+
+
 def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None) -> str:
     code = (error or {}).get("code", "no_pick_done")
     stage = (error or {}).get("stage", "")
@@ -220,7 +230,9 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
             placed += 1
             continue
         loc = t["location"]
-        if loc in ("table", "floor"):
+        if mode == "hole" and loc == "table" and was_held and on_plate(t, layout):
+            cause = "insertion: let go over the rim, on the hole plate"
+        elif loc in ("table", "floor"):
             cause = "pellet dropped on the way" if was_held else "knocked off the tray (push)"
         elif loc == "gripper":
             cause = "still in the gripper at the end"

@@ -156,6 +156,10 @@ def test_an_insertion_judged_not_seated_is_an_attempt_the_truth_decides() -> Non
         rec("error", None, stage="NotSeatedError", code="not_seated", message="over the rim"),
     ]
     final = [{**up, "location": "table", "position": [0.1, 0.0, 0.02]}]
-    run = {**_run(), "mode": "hole", "records": records, "initial": {"pellets": [up]},
-           "final": {"pellets": final, "layout": LAYOUT}}
-    assert run_metrics(run)["insertions"] == [0]
+    plate = {"holes": {**LAYOUT["holes"], "center": [0.1, 0.0, 0.01], "size": [0.2, 0.1]}}
+    start = {**up, "location": "pick_area"}
+    run = {**_run(), "mode": "hole", "records": records, "initial": {"pellets": [start]},
+           "final": {"pellets": final, "layout": plate}}
+    m = run_metrics(run)
+    assert m["insertions"] == [0]
+    assert m["failures"] == {"pellet: insertion: let go over the rim, on the hole plate": 1}
