@@ -222,6 +222,9 @@ def test_the_contact_point_is_read_from_the_push_and_its_moment() -> None:
     # the next aim steps away from it: towards -x
     aim = next_offset([0.0, 0.0], wrench, lever, 1)
     assert aim[0] < 0 and abs(aim[1]) < 1e-9
+    # no push up, a push sideways (the pellet's side on the rim's edge): that way
+    side = next_offset([0.0, 0.0], [-3.0, 0.0, 0.5, 0.0, 0.0, 0.0], lever, 1)
+    assert side[0] < 0 and abs(side[1]) < 1e-9
     # a pull, or no push: a spiral step instead, never twice the same way
     assert contact_point([0, 0, -5.0, 0, 0, 0], lever) is None
     a, b = next_offset([0, 0], None, lever, 1), next_offset([0, 0], None, lever, 2)

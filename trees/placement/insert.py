@@ -10,9 +10,13 @@ STOP_FORCE — on the rim, before the pellet has turned (under 1 degree). Held s
 there, the arm's static wrench says where the pellet touches: the push is the rim's
 and the moment about the TCP is that push times its arm, so the contact point sits
 `lever` below the TCP at (-(m_y + lever f_x) / f_z, (m_x - lever f_y) / f_z). The
-pipe's centre lies the other way. Peg-in-hole practice, then: back off the rim, move
-RECENTRE_STEP away from the contact (where the push is too weak to tell, along a
-spiral), and go down again, guarded, at most ATTEMPTS times in all. The aim that
+pipe's centre lies the other way (with no push up, the pellet's side leans on the
+rim's edge, and the way the rim pushes it is the way to go). Peg-in-hole practice,
+then: back off the rim, move RECENTRE_STEP away from the contact (where the wrench
+tells nothing, along a spiral), and go down again, guarded, at most ATTEMPTS times in
+all. A stop with the foot already ENTERED into the bore is the pellet rubbing the
+wall on its way in: the bore guides it, and it goes on down to depth under a looser
+guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim that
 went in is kept: the cell's aim errs the same way from one pipe to the next (the
 hand-eye calibration's millimetre; on the bench the first contacts pushed the same
 way, insertion after insertion), so each insertion starts from the mean of the aims
@@ -61,7 +65,11 @@ BACK_OFF = 0.003  # m up off the rim after a contact, before moving over
 RECENTRE_STEP = 0.0015  # m: each re-centring moves the pellet this far from where it touched
 MAX_OFFSET = 0.006  # m: the search stays this near the opening seen
 ATTEMPTS = 6  # guarded descents into one pipe, the first one included
-MIN_PUSH = 2.0  # N: a static push weaker than this tells no direction
+MIN_PUSH = 2.0  # N: a static push up weaker than this tells no contact point
+MIN_SIDE = 0.5  # N: a static push sideways weaker than this tells no direction either
+# m: a foot this far inside the bore when the guard stops it is in: the bore guides it
+ENTERED = 0.003
+IN_BORE_FORCE = 30.0  # N: the guard of the rest of the way down once it is in
 GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # rad: the spiral's turn from one point to the next
 
 HoleFn = Callable[[Client], list[float]]  # the opening [x, y, z] aimed at
@@ -89,12 +97,17 @@ def next_offset(offset: Sequence[float], wrench: Sequence[float] | None, lever: 
                 attempt: int) -> list[float]:
     """The re-centred aim: RECENTRE_STEP away from the contact, within MAX_OFFSET.
 
-    With no direction from the wrench, the step goes along a golden-angle spiral (the
-    attempt-th turn), so that no two tries go the same way.
+    With no push up, the step goes the way the rim pushes the pellet's side; with no
+    push at all, along a golden-angle spiral (the attempt-th turn), so that no two tries
+    go the same way.
     """
     point = contact_point(wrench, lever) if wrench is not None else None
     if point is not None and math.hypot(*point) > 1e-4:
         away = math.atan2(-point[1], -point[0])
+    elif wrench is not None and math.hypot(wrench[0], wrench[1]) >= MIN_SIDE:
+        # no push up: the pellet's side leans on the rim's edge, which pushes it sideways,
+        # towards the bore
+        away = math.atan2(wrench[1], wrench[0])
     else:
         away = attempt * GOLDEN
     dx = offset[0] + RECENTRE_STEP * math.cos(away)
@@ -128,13 +141,22 @@ class GuardedInsert(Moves):
         self.hole = hole
         super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS, AIMS))
         board.register(self.bb, (), (OFFSET, CONTACTS, AIMS))
+        self._in_bore = False  # this descent's foot is in the bore: on to depth
+
+    def first_request(self) -> Request | None:
+        self._in_bore = False
+        return super().first_request()
+
+    def _depth(self) -> float:
+        """The TCP height of the insertion's end (the foot INSERT_DEPTH into the pipe)."""
+        return self.hole(self.bb)[2] - INSERT_DEPTH + grip_to_foot(self.cfg)
 
     def _targets(self, bb: Client) -> list[dict[str, Any]]:
         x, y, top = self.hole(bb)
         ox, oy = OFFSET.get(bb, [0.0, 0.0])
         ax, ay = x + ox, y + oy
         yaw = base_yaw(self.cfg, x, y)
-        z = top - INSERT_DEPTH + grip_to_foot(self.cfg)
+        z = self._depth()
         contacts = CONTACTS.get(bb, [])
         slow = down(ax, ay, z, yaw, linear=True, speed=INSERT_SPEED, free_yaw=True)
         if not contacts:  # fast down to just over the pipe, then slowly in: no stop
@@ -144,7 +166,8 @@ class GuardedInsert(Moves):
                 slow,
             )
         cx, cy, cz = contacts[-1]["tcp"][:3]
-        over = cz + BACK_OFF
+        # off the rim, the foot out of the bore if it was in
+        over = max(cz, top + grip_to_foot(self.cfg)) + BACK_OFF
         return [
             down(cx, cy, over, yaw, linear=True, free_yaw=True),  # off the rim, unguarded
             # over at the slow speed too: a quick sidestep's jolt reads as a push
@@ -169,12 +192,22 @@ class GuardedInsert(Moves):
         lever = grip_to_foot(self.cfg)
         # the foot's height where it stopped, over the pipe's opening (0: on the rim)
         foot_over_rim = tcp[2] - lever - top
+        if foot_over_rim < -ENTERED and not self._in_bore:
+            # in the bore, rubbing its wall: the bore guides it the rest of the way
+            self._in_bore = True
+            if self.ctx is not None:
+                self.ctx.emit("insert.contact", hole=[x, y, top], attempt=len(contacts),
+                              offset=[round(v, 5) for v in offset],
+                              foot_over_rim=round(foot_over_rim, 4), wrench=static,
+                              trip_wrench=contact.get("wrench"), in_bore=True)
+            yaw = base_yaw(self.cfg, x, y)
+            self._queue = [{**down(tcp[0], tcp[1], self._depth(), yaw, linear=True,
+                                   speed=INSERT_SPEED, free_yaw=True),
+                            "stop_force": IN_BORE_FORCE}]
+            return self._next()
         contacts = [*contacts, {"tcp": tcp, "wrench": static, "offset": offset}]
         CONTACTS.write(self.bb, contacts)
-        if static is not None and contact_point(static, lever) is None:
-            aim = list(offset)  # nothing pushes at rest: the stop was the motion's jolt
-        else:
-            aim = next_offset(offset, static, lever, len(contacts))
+        aim = next_offset(offset, static, lever, len(contacts))
         OFFSET.write(self.bb, aim)
         if self.ctx is not None:
             self.ctx.emit("insert.contact", hole=[x, y, top], attempt=len(contacts),
