@@ -193,10 +193,12 @@ class _ClusterView:
             return self._ends[key]
         r = self.radius_px
         along = (END_BOX[0], END_BOX[1] * r)
-        corners = np.array([tip + d * t + n * s for t in along for s in (-1.0, 2 * r + 1)])
+        (tx, ty), (dx, dy), (nx, ny) = tip.tolist(), d.tolist(), n.tolist()
+        cx = [tx + dx * t + nx * s for t in along for s in (-1.0, 2 * r + 1)]
+        cy = [ty + dy * t + ny * s for t in along for s in (-1.0, 2 * r + 1)]
         h, w = self.mask.shape
-        x0, y0 = (int(v) for v in np.clip(np.floor(corners.min(axis=0)), 0, [w, h]))
-        x1, y1 = (int(v) for v in np.clip(np.ceil(corners.max(axis=0)) + 1, 0, [w, h]))
+        x0, y0 = min(max(math.floor(min(cx)), 0), w), min(max(math.floor(min(cy)), 0), h)
+        x1, y1 = min(max(math.ceil(max(cx)) + 1, 0), w), min(max(math.ceil(max(cy)) + 1, 0), h)
         xx, yy = self._xx[y0:y1, x0:x1] - tip[0], self._yy[y0:y1, x0:x1] - tip[1]
         t, a = xx * d[0] + yy * d[1], xx * n[0] + yy * n[1]
         box = (t >= along[0]) & (t <= along[1]) & (a >= -1.0) & (a <= 2 * r + 1)
