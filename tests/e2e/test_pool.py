@@ -105,7 +105,9 @@ def test_the_pool_spreads_frames_and_survives_a_stalled_a_dead_and_a_new_worker(
     assert watch.until(lambda: any(e["worker"] == "b" for e in watch.kinds("perception.retry")),
                        timeout=120), "no frame was taken from the stalled worker"
     lost = [e for e in watch.kinds("perception.retry") if e["worker"] == "b"]
-    assert lost[0]["reason"] == "it timed out" and lost[0]["to"] in ("a", "c")
+    # past its timeout Zenoh ends the query with a "Timeout" reply, or with none at all
+    assert lost[0]["reason"] in ("it timed out", "nobody answered"), lost[0]
+    assert lost[0]["to"] in ("a", "c")
     b.kill()  # and dead
     b.wait(timeout=10)
 
