@@ -109,19 +109,28 @@ def test_cli_exits_2_naming_the_field() -> None:
     assert "sim.physics_hz" in proc.stderr
 
 
-def test_cli_exits_2_in_one_line_when_the_listen_port_is_taken() -> None:
+@pytest.mark.parametrize("how", [["run", "--set", "bus.listen=tcp/127.0.0.1:{port}"],
+                                 ["router", "--listen", "tcp/127.0.0.1:{port}"]])
+def test_cli_exits_2_in_one_line_when_the_listen_port_is_taken(how: list[str]) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
         proc = subprocess.run(
-            [sys.executable, "-m", "cell.cli", "run", "--set", f"bus.listen=tcp/127.0.0.1:{port}"],
+            [sys.executable, "-m", "cell.cli", *(a.format(port=port) for a in how)],
             capture_output=True, text=True, timeout=60,
         )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     (line,) = [x for x in proc.stderr.splitlines() if x.startswith("cell:")]
     assert f"tcp/127.0.0.1:{port}" in line and "in use" in line
+
+
+def test_cli_endpoint_flags_are_checked_by_name() -> None:
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "router", "--listen", "tcp/1.2.3:x"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "bus.listen" in proc.stderr and "tcp/1.2.3:x" in proc.stderr
 
 
 def test_cli_bench_refuses_unknown_modes() -> None:
