@@ -534,6 +534,10 @@ class _ClusterView:
         (`ORDER_EVIDENCE` ×) and it explains the blob about as well (`ORDER_MARGIN`).
         """
         out = list(hyps)
+        lying = [h.state == "lying" and h.end is not None for h in out]
+        slants = [ok and h.inclination >= SLANT_MIN for ok, h in zip(lying, out, strict=True)]
+        if not any(slants) or sum(lying) < 2:
+            return out
         edges: np.ndarray | None = None
         masks = [self.raster(h) for h in out]
         for k in range(len(out)):
