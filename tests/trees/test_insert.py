@@ -40,6 +40,7 @@ from trees.placement.insert import (
     grip_to_foot,
     guarded_insertion,
     next_offset,
+    spiral_point,
     start_aim,
 )
 
@@ -239,3 +240,10 @@ def test_the_insertion_depth_leaves_the_foot_inside_the_pipe(cfg: CellConfig) ->
 def test_an_insertion_starts_from_the_mean_of_the_aims_that_went_in() -> None:
     assert start_aim([]) == [0.0, 0.0]
     assert start_aim([[-0.0015, 0.0], [-0.0005, -0.001]]) == pytest.approx([-0.001, -0.0005])
+
+
+def test_the_spiral_round_the_first_aim_spreads_out_and_never_repeats() -> None:
+    points = [spiral_point([0.001, 0.0], k) for k in range(1, ATTEMPTS)]
+    radii = [math.hypot(x - 0.001, y) for x, y in points]
+    assert radii == sorted(radii) and radii[-1] < 0.003
+    assert min(math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1:]) > 0.0005

@@ -1,30 +1,30 @@
 """Into the pipe without a jam: a guarded descent, re-centred on contact, or taken out.
 
 A pipe's bore is 2 mm wider than a nominal pellet (0.6 mm a side for one 4 % larger),
-and its rim has no chamfer. A pellet whose foot lands on the rim does not slide off
-it: pushed on by a stiff arm it turns in the fingers (17-19 degrees for an aim 4-6 mm
-off, in the sim), and let go it leans over the rim or wedges across the bore, half
-in. So the descent into the pipe is a guarded motion (robot/move's `stop_force`):
-the arm stops where the force on the tool, from its joint torques, first passes
-STOP_FORCE — on the rim, before the pellet has turned (under 1 degree). Held still
-there, the arm's static wrench says where the pellet touches: the push is the rim's
-and the moment about the TCP is that push times its arm, so the contact point sits
-`lever` below the TCP at (-(m_y + lever f_x) / f_z, (m_x - lever f_y) / f_z). The
-pipe's centre lies the other way (with no push up, the pellet's side leans on the
-rim's edge, and the way the rim pushes it is the way to go). Peg-in-hole practice,
-then: back off the rim, move RECENTRE_STEP away from the contact (where the wrench
-tells nothing, along a spiral), and go down again, guarded, at most ATTEMPTS times in
-all. A stop with the foot already ENTERED into the bore is the pellet rubbing the
-wall on its way in: the bore guides it, and it goes on down to depth under a looser
-guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim that
-went in is kept: the cell's aim errs the same way from one pipe to the next (the
-hand-eye calibration's millimetre; on the bench the first contacts pushed the same
-way, insertion after insertion), so each insertion starts from the mean of the aims
-that went in before (`AIMS`), and most go in at the first descent. A pellet that
-still does not go in is never let go half in: it is lifted out still held, the
-insertion fails `jammed` (an error event, and the report says so), the pipe is the
-last to be tried again, and the next cycle sets the pellet down in the pick area to
-be picked again (`trees/setdown.py`).
+and its rim has no chamfer. A pellet whose foot lands on the rim does not slide off it:
+pushed on by a stiff arm it turns in the fingers (17-19 degrees for an aim 4-6 mm off,
+in the sim), and let go it leans over the rim or wedges across the bore, half in. So the
+descent into the pipe is a guarded motion (robot/move's `stop_force`): the arm stops
+where the force on the tool, from its joint torques, first passes STOP_FORCE — on the
+rim, before the pellet has turned (under 1 degree). Held still there, the arm's static
+wrench says where the pellet touches: the push is the rim's and the moment about the TCP
+is that push times its arm, so the contact point sits `lever` below the TCP at (-(m_y +
+lever f_x) / f_z, (m_x - lever f_y) / f_z). The pipe's centre lies the other way (with
+no push up, the pellet's side leans on the rim's edge, and the way the rim pushes it is
+the way to go). Peg-in-hole practice, then: back off the rim, move RECENTRE_STEP away
+from the contact (where the push at rest is under GUIDING_PUSH, too weak to guide, to
+the next point of a spiral round the first aim), and go down again, guarded, at most
+ATTEMPTS times in all. A stop with the foot already ENTERED into the bore is the pellet
+rubbing the wall on its way in: the bore guides it, and it goes on down to depth under a
+looser guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim
+that went in is kept: the cell's aim errs the same way from one pipe to the next (the
+hand-eye calibration's millimetre; on the bench the first contacts pushed the same way,
+insertion after insertion), so each insertion starts from the mean of the aims that went
+in before (`AIMS`), and most go in at the first descent. A pellet that still does not go
+in is never let go half in: it is lifted out still held, the insertion fails `jammed`
+(an error event, and the report says so), the pipe is the last to be tried again, and
+the next cycle sets the pellet down in the pick area to be picked again
+(`trees/setdown.py`).
 """
 
 from __future__ import annotations
@@ -64,8 +64,12 @@ STOP_FORCE = 10.0
 BACK_OFF = 0.003  # m up off the rim after a contact, before moving over
 RECENTRE_STEP = 0.0015  # m: each re-centring moves the pellet this far from where it touched
 MAX_OFFSET = 0.006  # m: the search stays this near the opening seen
-ATTEMPTS = 6  # guarded descents into one pipe, the first one included
+ATTEMPTS = 10  # guarded descents into one pipe, the first one included
 MIN_PUSH = 2.0  # N: a static push up weaker than this tells no contact point
+# N: a static push weaker than this is no guide (on the bench, steps from such pushes
+# wandered off, 4-6 mm from the aim): the search goes round the first aim instead
+GUIDING_PUSH = 2.0
+SPIRAL_STEP = 0.0008  # m: the k-th point round the first aim is this times sqrt(k) off it
 MIN_SIDE = 0.5  # N: a static push sideways weaker than this tells no direction either
 # m: a foot this far inside the bore when the guard stops it is in: the bore guides it
 ENTERED = 0.003
@@ -91,6 +95,13 @@ def contact_point(wrench: Sequence[float], lever: float) -> tuple[float, float] 
     if fz < MIN_PUSH:
         return None
     return -(my + lever * fx) / fz, (mx - lever * fy) / fz
+
+
+def spiral_point(centre: Sequence[float], k: int) -> list[float]:
+    """The k-th point (k >= 1) of a golden-angle spiral round `centre`: points spread
+    evenly over a disc of radius SPIRAL_STEP * sqrt(k)."""
+    r = SPIRAL_STEP * math.sqrt(k)
+    return [centre[0] + r * math.cos(k * GOLDEN), centre[1] + r * math.sin(k * GOLDEN)]
 
 
 def next_offset(offset: Sequence[float], wrench: Sequence[float] | None, lever: float,
@@ -207,7 +218,10 @@ class GuardedInsert(Moves):
             return self._next()
         contacts = [*contacts, {"tcp": tcp, "wrench": static, "offset": offset}]
         CONTACTS.write(self.bb, contacts)
-        aim = next_offset(offset, static, lever, len(contacts))
+        if static is not None and math.hypot(*static[:3]) >= GUIDING_PUSH:
+            aim = next_offset(offset, static, lever, len(contacts))
+        else:  # no guide in the wrench: the next point round the first aim
+            aim = spiral_point(contacts[0]["offset"], len(contacts))
         OFFSET.write(self.bb, aim)
         if self.ctx is not None:
             self.ctx.emit("insert.contact", hole=[x, y, top], attempt=len(contacts),
