@@ -45,3 +45,26 @@ def robot(world: World, cfg: CellConfig) -> Iterator[SimKuka]:
     with r:
         yield r
 
+
+
+def pick_standing(robot: SimKuka, cfg: CellConfig, width: float = 0.03,
+                  diameter: float | None = None) -> int:
+    """Stand a pellet at the world origin, grip it from above and lift it to 16 cm; its body."""
+    from cell.bus.messages import Grasp, MoveStep
+    from trees.common import STANDING_GRIP_DOWN
+
+    L = cfg.pellet.length
+    body = robot.world.add_pellet([0.0, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0],
+                                  diameter=diameter)
+    robot.world.settle()
+    grasp = Grasp.down(0.0, 0.0, L - STANDING_GRIP_DOWN, 0.0)
+    robot.begin_gripper("open", width=width)
+    assert robot.run_until_idle(3.0)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=L + 0.06)),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(10.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0) and robot.gripper is not None and robot.gripper.holding
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
+    assert robot.run_until_idle(10.0)
+    return body

@@ -17,6 +17,7 @@ from drivers.errors import MotionError
 from drivers.motion import JointLimits, finite_differences, limit_ratio
 from drivers.transforms import matrix_to_pose, pose_to_matrix
 from sim.world import World
+from tests.drivers.conftest import pick_standing
 
 TOL = 1 + 1e-6
 
@@ -296,21 +297,7 @@ def test_a_held_upright_pellet_does_not_creep_over_when_the_tool_turns(
     over by 3.4 degrees; the driver gives a closed grip 200)."""
     from scipy.spatial.transform import Rotation
 
-    from cell.bus.messages import Grasp
-    from trees.common import STANDING_GRIP_DOWN
-
-    L = cfg.pellet.length
-    body = robot.world.add_pellet([0.0, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0])
-    robot.world.settle()
-    grasp = Grasp.down(0.0, 0.0, L - STANDING_GRIP_DOWN, 0.0)
-    robot.begin_gripper("open", width=0.03)
-    assert robot.run_until_idle(3.0)
-    robot.begin_move_path([MoveStep(pose=grasp.pose(z=L + 0.06)),
-                           MoveStep(pose=grasp.pose(), linear=True)])
-    assert robot.run_until_idle(10.0)
-    robot.begin_gripper("close")
-    assert robot.run_until_idle(3.0) and robot.gripper is not None and robot.gripper.holding
-    _go(robot, grasp.pose(z=0.16), linear=True)
+    body = pick_standing(robot, cfg)
 
     def tilt() -> float:
         axis = Rotation.from_quat(robot.world.pellet_pose(body)[1]).as_matrix()[:, 2]

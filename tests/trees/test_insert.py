@@ -22,10 +22,10 @@ from scipy.spatial.transform import Rotation
 
 from cell.bus import keys
 from cell.bus.client import wait_alive
-from cell.bus.messages import Grasp, MoveStep
 from cell.config import CellConfig
 from cell.stations import hole_plate
 from drivers.bullet.peer import SimPeer
+from tests.drivers.conftest import pick_standing
 from tests.trees.conftest import Bus, bb_get, last_error, make_tree, tick_until_done
 from trees.bus_action import Context
 from trees.common import STANDING_GRIP_DOWN, release_width
@@ -89,19 +89,7 @@ def hold_upright(s: Served, cfg: CellConfig, off_x: float = 0.0,
     """Pick a pellet standing on the tray and hold it upright over the cell, `off_x` (m)
     off the fingers' centre along the pads (the TCP's x axis); returns its body."""
     world, robot = s.peer.world, s.peer.robot
-    L = cfg.pellet.length
-    body = world.add_pellet([0.0, 0.0, L / 2 + 0.0005], [0.0, 0.0, 0.0, 1.0], diameter=diameter)
-    world.settle()
-    grasp = Grasp.down(0.0, 0.0, L - STANDING_GRIP_DOWN, 0.0)
-    robot.begin_gripper("open", width=0.034)
-    assert robot.run_until_idle(3.0)
-    robot.begin_move_path([MoveStep(pose=grasp.pose(z=L + 0.06)),
-                           MoveStep(pose=grasp.pose(), linear=True)])
-    assert robot.run_until_idle(10.0)
-    robot.begin_gripper("close")
-    assert robot.run_until_idle(3.0) and robot.gripper is not None and robot.gripper.holding
-    robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
-    assert robot.run_until_idle(10.0)
+    body = pick_standing(robot, cfg, width=0.034, diameter=diameter)
     if off_x:  # slide it along the pads, as a grasp off the pellet's centre leaves it
         pos, quat = world.pellet_pose(body)
         shifted = pos + robot.tcp_pose()[:3, 0] * off_x
