@@ -183,7 +183,6 @@ def start_run(tmp: Path, endpoint: str, cell_id: str, calibration: Path,
 # -- the tests ------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (make test installs it)")
 def test_dashboard_watches_a_run_and_stops_it(tmp_path: Path) -> None:
     from playwright.sync_api import expect
 
