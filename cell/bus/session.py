@@ -15,18 +15,24 @@ from cell.config import BusSection
 logger = logging.getLogger(__name__)
 
 
+def _base_config(bus: BusSection, mode: str) -> zenoh.Config:
+    """The pass-through JSON5 file (or an empty config) with the mode and scouting set."""
+    if bus.security.config_file:
+        conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    return conf
+
+
 def zenoh_config(bus: BusSection, *, listen: bool, role: str = "monitor") -> zenoh.Config:
     """Zenoh config of a peer: the first one listens on `bus.listen`, the others connect.
 
     With `bus.tls_dir`, every endpoint is TLS, the peer shows its `role`'s certificate
     and applies the cell's access rules (`cell.bus.security`).
     """
-    if bus.security.config_file:
-        conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
-    else:
-        conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(bus.mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    conf = _base_config(bus, bus.mode)
     ends: dict[str, list[str]] = {"listen": bus.listen, "connect": bus.connect,
                                   "peer_listen": bus.peer_listen}
     if bus.tls_dir:
@@ -52,12 +58,7 @@ def router_config(bus: BusSection, *, admin: bool = False) -> zenoh.Config:
     `admin` serves Zenoh's admin space (`@/<zid>/router/**`) read-only, so stock Zenoh
     tools can see who is connected and what is routed.
     """
-    if bus.security.config_file:
-        conf = zenoh.Config.from_file(str(Path(bus.security.config_file)))
-    else:
-        conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("router"))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    conf = _base_config(bus, "router")
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
     conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
     if admin:
