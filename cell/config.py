@@ -173,6 +173,10 @@ class SimSection(_Model):
     mix: StateMix = StateMix()
     cluster_fraction: Annotated[float, Field(ge=0, le=1)] = 0.4
     size_spread: Annotated[float, Field(ge=0, le=0.2)] = 0.02
+    # a pellet that finds no free spot in a crowded tray: false drops it from above (it may
+    # land on others: a second layer), true slides it against a pellet already there (a
+    # single layer, touching); the dense bench's trays (`cell bench --dense`) set it
+    single_layer: bool = False
     lighting: Lighting = Lighting()
     real_time_factor: Annotated[float, Field(ge=0)] = 0.0  # 0: as fast as possible
     # between actions: "wall" keeps physics stepping in step with the wall clock (the arm

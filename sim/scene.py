@@ -222,6 +222,33 @@ class SceneBuilder:
             self._remove(body)
         return None
 
+    def place_touching(self, plan: PelletPlan, attempts: int = 200) -> int | None:
+        """Slide the pellet against a random pellet already there, from a random side.
+
+        A crowded tray has no free spot left for a rejection sample, but it has room in
+        the gaps beside the pellets: the pellet comes in along the table until it nearly
+        touches its anchor, and keeps `CONTACT_GAP` from everything else.
+        """
+        if not self.bodies:
+            return None
+        body: int | None = None
+        for _ in range(attempts):
+            anchor = self.bodies[int(self.rng.integers(len(self.bodies)))]
+            pos_a, _ = p.getBasePositionAndOrientation(anchor, physicsClientId=self.client)
+            heading = float(self.rng.uniform(-math.pi, math.pi))
+            toward = np.array([math.cos(heading), math.sin(heading)])
+            pos, quat = self._pose(plan, [0.0, 0.0], float(self.rng.uniform(0, math.pi)))
+            if body is None:
+                body = self.create(pos, quat, plan.diameter, plan.length)
+            if not self._slide_to(body, anchor, np.asarray(pos_a[:2]), toward, quat, pos[2]):
+                continue
+            if self._inside(body, 0.002) and self._clear(body, CONTACT_GAP, [anchor]):
+                self.bodies.append(body)
+                return body
+        if body is not None:
+            self._remove(body)
+        return None
+
     def drop_anywhere(self, plan: PelletPlan, level: int) -> int:
         """Last resort for crowded scenes: drop the pellet from above (may form a second layer)."""
         xy = self.rng.uniform(-self.half * 0.8, self.half * 0.8, size=2)
@@ -252,6 +279,10 @@ def spawn_pellets(
         b = builder.place_isolated(plans[i])
         if b is None:
             b = builder.place_isolated(plans[i], gap=CONTACT_GAP, attempts=300)
+        if b is None and cfg.sim.single_layer:
+            if plans[i].state == "slant":
+                plans[i].state = "sleeping"
+            b = builder.place_touching(plans[i])
         if b is None:
             logger.warning("pick area crowded: pellet %d dropped from above", i)
             b = builder.drop_anywhere(plans[i], len(body_of))

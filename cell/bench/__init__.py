@@ -19,9 +19,11 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from cell.bench.metrics import aggregate, run_metrics
 from cell.bench.report import format_markdown, write_plots
@@ -32,15 +34,31 @@ logger = logging.getLogger(__name__)
 
 # the hole plate of the bench: 8 pipes in two rows (the default plate has 4)
 HOLE_PLATE = ("layout.hole_count=8", "layout.hole_pitch=0.05")
+# a dense tray: more of it in clusters, and a pellet with no free spot left slides against
+# a neighbour instead of landing on top (the trays stay one layer; sim/scene.py)
+DENSE_TRAY = ("sim.single_layer=true", "sim.cluster_fraction=0.6")
 
 
 @dataclass(frozen=True)
 class Preset:
-    """How much work a bench does: scenes per mode and pellets per scene."""
+    """How much work a bench does: scenes per mode and pellets per scene.
+
+    With `most` a mode's scenes hold between `pellets` and `most` pellets, drawn from each
+    scene's seed; `sets` are `--set`s of every scene of the preset.
+    """
 
     scenes: dict[str, int]
     pellets: dict[str, int]
     baseline_scenes: int
+    most: dict[str, int] = field(default_factory=dict)
+    sets: tuple[str, ...] = ()
+
+    def pellets_of(self, mode: str, seed: int) -> int:
+        """The pellets of one scene: fixed, or drawn from its seed in [pellets, most]."""
+        least = self.pellets[mode]
+        if mode not in self.most:
+            return least
+        return int(np.random.default_rng(seed).integers(least, self.most[mode] + 1))
 
 
 PRESETS = {
@@ -50,6 +68,9 @@ PRESETS = {
     "full": Preset({"bin": 28, "grid": 28, "hole": 42}, {"bin": 12, "grid": 12, "hole": 8}, 50),
     # the test's: two scenes
     "tiny": Preset({"bin": 1, "hole": 1}, {"bin": 3, "hole": 3}, 1),
+    # full trays (issue 16): 30-40 pellets in one layer, many touching, into the bin (a
+    # grid or a hole plate holds 12); no perception baselines (the quick bench has them)
+    "dense": Preset({"bin": 4}, {"bin": 30}, 0, most={"bin": 40}, sets=DENSE_TRAY),
 }
 
 
@@ -60,9 +81,9 @@ def plan_scenes(preset: Preset, seed: int, scenes: int | None = None,
     for mode, n in preset.scenes.items():
         if modes and mode not in modes:
             continue
-        extra = HOLE_PLATE if mode == "hole" else ()
+        extra = (*preset.sets, *(HOLE_PLATE if mode == "hole" else ()))
         for k in range(scenes if scenes is not None else n):
-            out.append(Scene(mode, seed + k, preset.pellets[mode], extra))
+            out.append(Scene(mode, seed + k, preset.pellets_of(mode, seed + k), extra))
     return out
 
 
@@ -131,7 +152,7 @@ def run_cell_bench(cfg: CellConfig, preset: str = "quick", seed: int = 0,
         "timed_out": sum(bool(r["timed_out"]) for r in runs),
     })
     result["baselines"] = (perception_baselines(cfg, p.baseline_scenes, seed)
-                           if baselines else {})
+                           if baselines and p.baseline_scenes > 0 else {})
     result["wall_time_s"] = time.monotonic() - t0
     (folder / "bench.json").write_text(json.dumps(result, indent=1) + "\n")
     (folder / "bench.md").write_text(format_markdown(result))

@@ -41,6 +41,7 @@ logger = logging.getLogger(__name__)
 BENCH_ID = "bench"
 TRUTH_ON = {"perceived", "pick.started", "pick.done", "place.done"}
 RUN_TIMEOUT_S = 900.0  # one scene; a run that takes longer is killed and counted as such
+PELLET_TIMEOUT_S = 45.0  # and at least this much wall time per pellet (a dense tray's 40)
 STARTUP_TIMEOUT_S = 90.0
 
 
@@ -197,7 +198,8 @@ def run_scenes(scenes: list[Scene], base_sets: list[str], config: str | None,
     for k, scene in enumerate(scenes):
         logger.info("scene %d/%d: %s seed %d, %d pellets", k + 1, len(scenes), scene.mode,
                     scene.seed, scene.pellets)
-        results.append(run_scene(scene, base_sets, config, root))
+        timeout = max(RUN_TIMEOUT_S, PELLET_TIMEOUT_S * scene.pellets)
+        results.append(run_scene(scene, base_sets, config, root, timeout))
         if progress is not None:
             progress(k + 1, len(scenes), results[-1])
     return results

@@ -135,7 +135,7 @@ def cmd_bench(args: argparse.Namespace, cfg: CellConfig) -> int:
                           f"{totals.get('placed', '?')}/{run['pellets']} placed by the report, "
                           f"{run['wall_s']:.0f} s wall")
 
-        preset = "full" if args.full else "quick"
+        preset = "full" if args.full else "dense" if args.dense else "quick"
         modes = tuple(m.strip() for m in args.modes.split(",")) if args.modes else None
         known = ("bin", "grid", "hole")
         if modes is not None and (not modes or any(m not in known for m in modes)):
@@ -450,6 +450,9 @@ def _bench_flags(p: argparse.ArgumentParser) -> None:
                       help="cell (default): >= 100 pellets in three modes, < 15 min; "
                            "perception: 10 scenes, 3 dense ones")
     size.add_argument("--full", action="store_true", help="cell: >= 1000 pellets")
+    size.add_argument("--dense", action="store_true",
+                      help="cell: 4 full trays of 30-40 pellets in one layer, many touching, "
+                           "into the bin")
     p.add_argument("--modes", metavar="M,M", help="cell: only these placement modes")
     p.add_argument("--out", metavar="DIR", default="bench-results",
                    help="cell: results folder (markdown, JSON, plots, run logs)")
