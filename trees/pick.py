@@ -11,6 +11,7 @@ from py_trees.common import Status
 
 from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
+from cell.planning.nudge import NUDGE_GAP
 from trees import board
 from trees.common import (
     APPROACH_DZ,
@@ -26,7 +27,6 @@ from trees.common import (
 from trees.motion import Gripper, Moves, TryMoves
 from trees.plan import tracks_of
 
-NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can wedge into
 MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the straight descent
 
 

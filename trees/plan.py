@@ -6,9 +6,12 @@ controller's `Tracks`. The stage is a sequence of small steps:
 
     TrackPellets → RunPlanner → one of: MarkClear | TakePick | Nudge | MarkStuck
 
-A nudge stirs a clutter in which every pellet is blocked (the paper's case 5) before
-the cell gives up on it: one blocked pellet is pushed towards the tray centre, then the
-cell looks again, at most `MAX_NUDGES` times in a row.
+A nudge moves a clutter in which every pellet is blocked (the paper's case 5) apart
+before the cell gives up on it: the pellet whose push into free space frees the most
+others is pushed (`cell.planning.nudge`), then the cell looks again. Where no pellet can
+be pushed safely, the clutter is stirred instead (one blocked pellet swept towards the
+tray centre). At most `MAX_NUDGES` in a row: after that the pellets left are truly stuck
+and reported skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ from scipy.spatial.transform import Rotation
 from cell.bus.messages import Grasp, HeldPellet, Pellet, PickPlan, Waypoint
 from cell.config import CellConfig
 from cell.geometry import fold_yaw
-from cell.planning import policy
+from cell.planning import evaluate_all, policy
 from cell.planning.model import PlanParams
+from cell.planning.nudge import plan_nudge
 from trees import board
 from trees.common import Stage
 from trees.tracks import Tracks
@@ -207,39 +211,66 @@ class TakePick(Stage):
 
 
 class Nudge(Stage):
-    """Every pellet left is blocked: plan a push-only sweep of one of them (bounded)."""
+    """Every pellet left is blocked: plan a push-only sweep that moves them apart (bounded)."""
 
-    reads = (LOOK, REASONS, board.NUDGES)
-    writes = (board.PICK, board.NUDGES)
+    reads = (LOOK, LOOK_IDS, REASONS, board.NUDGES)
+    writes = (board.TRACKS, board.PICK, board.NUDGES)
+
+    def __init__(self, name: str, cfg: CellConfig) -> None:
+        super().__init__(name, cfg)
+        self.params = PlanParams.from_config(cfg)
 
     def run(self) -> Status:
         attempt = board.NUDGES.get(self.bb, 0) + 1
         if attempt > MAX_NUDGES:
             return Status.FAILURE
         board.NUDGES.write(self.bb, attempt)
-        plan = nudge_plan(self.cfg, LOOK.read(self.bb), attempt)
+        look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
+        observations = policy.observations_from(look)
+        failed = tracks_of(self.bb).failed_picks(ids)
+        given_up = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
+        apart = plan_nudge(observations, evaluate_all(observations, self.params), self.params,
+                           exclude=given_up)
+        if apart is not None:
+            z = self.cfg.planning.push_height
+            plan = PickPlan(index=-1, case="nudge", push_only=True, push_z=z,
+                            reason=apart.reason(),
+                            grasp=Grasp.down(*apart.end, z, fold_yaw(apart.pusher_yaw)),
+                            path=[Waypoint(section=-1, x=apart.start[0], y=apart.start[1])])
+            extra = {"method": "apart", "pellet": ids[apart.index],
+                     "carried": [ids[i] for i in apart.carried],
+                     "frees": [ids[i] for i in apart.frees], "reason": apart.reason()}
+        else:
+            plan = nudge_plan(self.cfg, look, attempt)
+            extra = {"method": "stir", "reason": "no pellet can be pushed into free space: "
+                                                 "a sweep towards the tray centre"}
         board.PICK.write(self.bb, plan)
         self.feedback_message = f"all blocked: nudge {attempt}/{MAX_NUDGES}, then look again"
+        logger.info("nudge %d/%d: %s", attempt, MAX_NUDGES, extra["reason"])
         self.emit("nudge", attempt=attempt, path=[[w.x, w.y] for w in plan.path],
-                  reasons=REASONS.read(self.bb))
+                  reasons=REASONS.read(self.bb), end=[plan.grasp.x, plan.grasp.y], **extra)
         return Status.SUCCESS
 
 
 class MarkStuck(Stage):
     """Only pellets that cannot be picked are left (case 5): report them and stop."""
 
-    reads = (LOOK, LOOK_IDS, REASONS)
+    reads = (LOOK, LOOK_IDS, REASONS, board.NUDGES)
     writes = (board.TRACKS, board.STUCK, board.STUCK_REASONS)
 
     def run(self) -> Status:
         look, reasons = LOOK.read(self.bb), REASONS.read(self.bb)
+        nudges = board.NUDGES.get(self.bb, 0)
+        why = (f"{nudges} nudges in a row left none of them pickable" if nudges
+               else "none of them can be picked")
         failed = tracks_of(self.bb).failed_picks(LOOK_IDS.read(self.bb))
         given_up = [LOOK_IDS.read(self.bb)[i] for i, n in failed.items()
                     if n >= self.cfg.tree.retries]
         board.STUCK.write(self.bb, True)
         board.STUCK_REASONS.write(self.bb, reasons)
         self.feedback_message = f"{len(look)} pellets left, none can be picked (case 5)"
-        self.emit("stuck", left=len(look), reasons=reasons, given_up=given_up)
+        self.emit("stuck", left=len(look), reasons=reasons, given_up=given_up, why=why,
+                  nudges=nudges)
         return Status.SUCCESS
 
 

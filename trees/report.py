@@ -215,12 +215,13 @@ class RunReport:
 
     def _on_stuck(self, event: dict[str, Any]) -> None:
         given_up = {int(t) for t in event.get("given_up", [])}
+        why = f": {event['why']}" if event.get("why") else ""
         for rec in self.pellets.values():
             if rec.result == "pending" and rec.id in given_up:
                 rec.result, rec.detail = "failed", f"given up after failed picks; {rec.detail}"
             elif rec.result == "pending":
                 rec.result = "skipped"
-                rec.detail = "surrounded on all sides (Algorithm 3, case 5)"
+                rec.detail = f"surrounded on all sides (Algorithm 3, case 5){why}"
 
     def _on_full(self, event: dict[str, Any]) -> None:
         for rec in self.pellets.values():

@@ -23,6 +23,9 @@ Definitions (ground truth = the simulator's `sim/truth`):
   (`changeover_lying`) are counted beside.
 - insertion contacts and jams: the guarded descents into a pipe that stopped on contact
   (`insert.contact`, each one re-centred) and the pellets taken out `jammed`.
+- nudges: the push-only sweeps of a clutter in which nothing could be picked, by method
+  (`apart`: one pellet pushed into free space; `stir`: towards the tray centre), the
+  runs that ended stuck and why, and the pellets the run reports skipped.
 - every pellet not at its target and every failed pick attempt gets one cause.
 """
 
@@ -281,6 +284,11 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
                                and r["event"].get("code") == "changeover_lying"
                                for r in records),
         "insert_contacts": sum(r["event"].get("kind") == "insert.contact" for r in records),
+        "nudges": dict(Counter(r["event"].get("method", "stir") for r in records
+                               if r["event"].get("kind") == "nudge")),
+        "stuck_why": [r["event"].get("why", "") for r in records
+                      if r["event"].get("kind") == "stuck"],
+        "report_skipped": int(totals.get("skipped") or 0),
         "jams": sum(r["event"].get("kind") == "error" and r["event"].get("code") == "jammed"
                     for r in records),
         # every placed pellet's cycle by stage, in placing order (the report's view)
@@ -339,6 +347,10 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
                                            sum(len(r["insertions"]) for r in hole_runs)),
         "insertion_attempts": sum(len(r["insertions"]) for r in hole_runs),
         "insert_contacts": sum(r.get("insert_contacts", 0) for r in runs),
+        "nudges": dict(sum((Counter(r.get("nudges", {})) for r in runs), Counter())),
+        "stuck": [f"{r['mode']} seed {r['seed']}: {w}" for r in runs
+                  for w in r.get("stuck_why", [])],
+        "skipped": sum(r.get("report_skipped", 0) for r in runs),
         "jams": sum(r.get("jams", 0) for r in runs),
         "changeover_first_try": ratio(sum(sum(r.get("changeover_first", [])) for r in runs),
                                       sum(len(r.get("changeover_first", [])) for r in runs)),

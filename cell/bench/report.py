@@ -79,6 +79,11 @@ def format_markdown(result: dict[str, Any]) -> str:
             f"{t}: " + ", ".join(f"{d} {n}" for d, n in sorted(row.items()))
             for t, row in r.get("classification_confusion", {}).items()),
         "",
+        "Nudges of a blocked clutter: " + (", ".join(
+            f"{n} {m}" for m, n in sorted((r.get("nudges") or {}).items())) or "none")
+        + f"; pellets the runs report skipped: {r.get('skipped', 0)}"
+        + "".join(f"; ended stuck: {w}" for w in r.get("stuck") or []) + ".",
+        "",
         "### Failures by cause",
         "",
         "| cause | count |",
