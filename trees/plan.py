@@ -234,12 +234,12 @@ class Nudge(Stage):
         if apart is not None:
             z = self.cfg.planning.push_height
             plan = PickPlan(index=-1, case="nudge", push_only=True, push_z=z,
-                            reason=apart.reason(),
+                            reason=apart.reason(ids),
                             grasp=Grasp.down(*apart.end, z, fold_yaw(apart.pusher_yaw)),
                             path=[Waypoint(section=-1, x=apart.start[0], y=apart.start[1])])
             extra = {"method": "apart", "pellet": ids[apart.index],
                      "carried": [ids[i] for i in apart.carried],
-                     "frees": [ids[i] for i in apart.frees], "reason": apart.reason()}
+                     "frees": [ids[i] for i in apart.frees], "reason": apart.reason(ids)}
         else:
             plan = nudge_plan(self.cfg, look, attempt)
             extra = {"method": "stir", "reason": "no pellet can be pushed into free space: "

@@ -62,14 +62,19 @@ class Nudge:
         """The tool's yaw for the sweep (the grasp yaw: the fingers side by side across it)."""
         return (self.heading + (math.pi / 2 if self.in_line else 0.0)) % math.pi
 
-    def reason(self) -> str:
-        """One line for the events and the log."""
+    def reason(self, names: Sequence[int] | None = None) -> str:
+        """One line for the events and the log; pellets by index, or by `names[index]` (the
+        controller's track ids)."""
+        def name(i: int) -> int:
+            return i if names is None else names[i]
+
         deg = math.degrees(self.heading) % 360
-        carried = f" (carrying pellets {list(self.carried)})" if self.carried else ""
-        frees = (f"then pellets {list(self.frees)} can be picked" if self.frees
+        carried = (f" (carrying pellets {[name(i) for i in self.carried]})" if self.carried
+                   else "")
+        frees = (f"then pellets {[name(i) for i in self.frees]} can be picked" if self.frees
                  else "it frees none by itself")
-        return (f"nudge pellet {self.index} {self.length * 1000:.0f} mm towards {deg:.0f} deg"
-                f"{carried}: {frees}")
+        return (f"nudge pellet {name(self.index)} {self.length * 1000:.0f} mm towards "
+                f"{deg:.0f} deg{carried}: {frees}")
 
 
 @dataclass(frozen=True)

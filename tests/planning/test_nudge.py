@@ -98,7 +98,10 @@ def test_a_gap_in_the_clutter_is_used_and_the_nudge_frees_what_it_says() -> None
     assert pick is not None and pick.index in nudge.frees
     assert nudge.pusher_yaw == pytest.approx(
         (nudge.heading + (math.pi / 2 if nudge.in_line else 0.0)) % math.pi)
-    assert f"nudge pellet {nudge.index}" in nudge.reason()
+    assert f"nudge pellet {nudge.index} " in nudge.reason()
+    names = [100 + i for i in range(len(obs))]  # the controller names pellets by track
+    assert f"nudge pellet {100 + nudge.index} " in nudge.reason(names)
+    assert str([100 + i for i in nudge.frees]) in nudge.reason(names)
 
 
 def test_pellets_given_up_may_be_pushed_but_are_not_counted_freed() -> None:

@@ -162,6 +162,26 @@ def test_an_empty_pick_area_is_clear(
     assert [e["kind"] for e in events] == ["perceived", "clear"]
 
 
+def test_a_blocked_clutter_is_nudged_apart_where_a_push_frees_pellets(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    # sleeping pellets 50 x 34 mm apart over the tray, the middle one missing: every one is
+    # blocked (case 5 or the rim), and the gap is the one place the pusher fits
+    look = [pellet((i - 2) * 0.05, (j - 3) * 0.034) for i in range(5) for j in range(7)]
+    del look[17]
+    nudge = run_plan(cfg, ctx, look)
+    assert nudge is not None and nudge.is_nudge and nudge.push_only
+    event = events[-1]
+    assert event["kind"] == "nudge" and event["method"] == "apart" and event["frees"]
+    assert event["path"] == [[nudge.path[0].x, nudge.path[0].y]]
+    assert event["end"] == [nudge.grasp.x, nudge.grasp.y]
+    assert f"nudge pellet {event['pellet']} " in event["reason"] == nudge.reason
+    # the sweep comes down in the gap and runs at push height
+    start = np.array([nudge.path[0].x, nudge.path[0].y])
+    assert float(np.linalg.norm(start)) < 0.03
+    assert nudge.push_z == cfg.planning.push_height
+
+
 def test_each_nudge_pushes_one_pellet_towards_the_centre() -> None:
     cfg = CellConfig()
     dets = [pellet(0.08, 0.05), pellet(-0.10, 0.06), pellet(0.0, -0.11)]
