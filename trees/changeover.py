@@ -22,11 +22,18 @@ usual release point a slow guarded line (robot/move `stop_force`) goes down unti
 foot meets the pedestal, whatever its length, and only then do the fingers open (18 of
 18 stood).
 
-A pellet stood up is let go where the TCP is, and the fingers had centred it across
-their closing axis and along the tool axis, so it stands at the pedestal centre to
-about a millimetre. It is gripped again there from above without a look: closing at the
-height of its top either holds it (it stands) or meets nothing (it fell over: a lying
-pellet is below the fingers). Only then, and after a slant pellet was laid flat, a
+A pellet stood up is let go where the TCP is. The fingers had centred it across their
+closing axis, to a tenth of a millimetre; along the tool axis (horizontal at the
+pedestal) it sits where the lying grasp left it, and it stands 0.5-4.5 mm off the
+pedestal centre that way (in the sim, always out along the tool: 2 mm median). It is
+gripped again there from above without a look, the fingers closing along that tool
+direction (`blind_grip`): they centre it where it is uncertain, and the direction it is
+already centred in lies along the pads. Gripped with the pads along the tool direction
+instead (the yaw a free turn picked), it stayed in the fingers as far off as it stood
+(0.6-4.3 mm along the pads over 8 seeded change-overs; 0.0-1.5 mm closing along the
+tool), and a pellet held off the TCP axis aims its foot off the pipe by as much.
+Closing at the height of its top either holds it (it stands) or meets nothing (it fell
+over: a lying pellet is below the fingers). Only then, and after a slant pellet was laid flat, a
 capture of the pedestal tells (Hough circles of the top face) whether it stands or
 lies; a standing one is gripped upright (and centred both ways), a lying one as it
 lies, and the change-over is tried again (bounded).
@@ -175,8 +182,9 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
                                     DESCENT_SPEED)
 
     def regrasp_standing(bb: Any) -> list[dict[str, Any]]:
-        # where it was let go, to a millimetre: the descent needs no care
-        return approach_and_descend(board.REGRASP.read(bb), True, 1.0)
+        # where it was let go, to a few millimetres: the descent needs no care; the yaw is
+        # the blind grip's own (not free): the fingers close along the uncertain direction
+        return approach_and_descend(board.REGRASP.read(bb), False, 1.0)
 
     def lift(bb: Any) -> list[dict[str, Any]]:
         g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
@@ -265,9 +273,24 @@ def decide_regrasp(cfg: CellConfig) -> Any:
     return fn
 
 
+def blind_grip_yaw(cfg: CellConfig) -> float:
+    """TCP yaw (its x axis, along the pads) of the grip of a pellet stood up on the pedestal.
+
+    The pads lie along the set-down's closing axis (its TCP y: horizontal, across the
+    tool, at the transport yaw less a quarter turn), so the fingers close along the tool
+    direction, the way the pellet stands off the centre. Of the two such yaws, the one a
+    quarter turn less: from the retreat the arm reaches it in the time a free turn took
+    (1.19 s against 1.18 s in the sim; the other one 1.68 s).
+    """
+    yaw = math.radians(cfg.tree.changeover_tool_yaw_deg) - math.pi / 2
+    return math.atan2(math.sin(yaw), math.cos(yaw))
+
+
 def stood_up(cfg: CellConfig) -> Any:
-    """The pellet let go standing is where the TCP let it go: grip it there, as standing."""
+    """The pellet let go standing is where the TCP let it go: grip it there, as standing,
+    closing along the tool direction of the set-down (`blind_grip_yaw`)."""
     grasp, held = standing_grip(cfg, *_pedestal(cfg)[0])
+    grasp = Grasp.down(grasp.x, grasp.y, grasp.z, blind_grip_yaw(cfg))
 
     def fn(bb: Any) -> str | None:
         board.REGRASP.write(bb, grasp)

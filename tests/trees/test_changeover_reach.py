@@ -29,7 +29,7 @@ from drivers.bullet.sim_kuka import SimKuka
 from sim.truth import inclination
 from sim.world import World
 from trees import board
-from trees.changeover import make_targets
+from trees.changeover import make_targets, stood_up
 from trees.common import release_width
 
 HELD = {
@@ -42,13 +42,17 @@ HELD = {
 
 
 class Board:
-    """The blackboard as the target functions read it (a key's `read` is `bb.get(path)`)."""
+    """The blackboard as the target functions read it and a Compute writes it (a key's
+    `read` is `bb.get(path)`, its `write` `bb.set(path, value)`)."""
 
     def __init__(self, values: dict[str, Any]) -> None:
         self.values = values
 
     def get(self, key: str) -> Any:
         return self.values[key]
+
+    def set(self, key: str, value: Any, overwrite: bool = True) -> None:
+        self.values[key] = value
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +130,12 @@ SET_DOWNS = 16
 # fingers: 1.5 / 2.5 / 2.8 mm. Upright on the pedestal's top (60 mm wide) within 10 mm.
 SET_DOWN_MAX_OFF = 0.010
 SET_DOWN_MEDIAN_OFF = 0.003
+# Gripped again blind (`stood_up`), closing along the set-down's tool direction, the pellet
+# is held on the TCP axis: over 6 seeded set-downs 0.0-0.2 mm off it along the pads, 1.5 mm
+# once (it stood off sideways too); the pads along the tool direction left it 0.6-4.3 mm
+# off, as far as it stood, and its foot as far off the pipe at the insertion.
+IN_HAND_MEDIAN_OFF = 0.0008
+IN_HAND_MAX_OFF = 0.0025
 
 
 def test_a_pellet_stood_up_on_the_pedestal_stays_there(
@@ -139,7 +149,7 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
     ped = Stations.from_config(cfg).pedestal
     d, length = cfg.pellet.diameter, cfg.pellet.length
     rng = random.Random(0)
-    fallen, offsets = [], []
+    fallen, offsets, in_hand = [], [], []
     for k in range(SET_DOWNS):
         yaw, turned = rng.uniform(-math.pi, math.pi), rng.random() < 0.5
         along, across = rng.uniform(-0.002, 0.002), rng.uniform(-0.001, 0.001)
@@ -164,7 +174,20 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
         if not (standing and abs(pos[2] - (ped.top_z + length / 2)) < 2e-3
                 and offsets[-1] < SET_DOWN_MAX_OFF):
             fallen.append((k, pos.round(4).tolist(), round(math.degrees(inclination(quat)), 1)))
+            continue
+        # gripped again where it was let go, blind, and lifted: on the TCP axis
+        regrip = Board({})
+        stood_up(cfg)(regrip)
+        follow(robot, targets["regrasp_standing"](regrip))
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        assert robot.gripper is not None and robot.gripper.holding
+        follow(robot, targets["lift"](regrip))
+        T = robot.tcp_pose()
+        pos, _ = world.pellet_pose(body)
+        in_hand.append(float(np.hypot(*(T[:3, :3].T @ (np.asarray(pos) - T[:3, 3]))[:2])))
     assert fallen == []
+    assert float(np.median(in_hand)) < IN_HAND_MEDIAN_OFF, in_hand
+    assert max(in_hand) < IN_HAND_MAX_OFF, in_hand
     # where it stands: the cell looks at the pedestal before the re-grasp, so any place on
     # its top does; near the centre is what the set-down aims at
     assert float(np.median(offsets)) < SET_DOWN_MEDIAN_OFF, offsets

@@ -237,6 +237,32 @@ def test_hole_placement_uses_each_hole_once(
     assert not [e for e in events if e["kind"] == "error"]
 
 
+def test_the_next_pipe_is_located_from_over_the_plate_while_pellets_are_left(
+    driver: FakeDriver,
+    holes_worker: list[list[float]],
+    ctx: Context,
+    events: list[dict[str, Any]],
+) -> None:
+    """A seated pellet leaves the arm over the plate: the next free pipe is located from
+    there, and the next placement inserts without a look of its own before; with no
+    pellet left in play, no look is taken for a pellet that will not come."""
+    tracks = Tracks([Track(0, (0.01, 0.02)), Track(1, (-0.02, 0.0))], current=0, held=True)
+    py_trees.blackboard.Blackboard.set(board.TRACKS.path, tracks)
+    tree = make_tree(placement.create(with_placement(ctx.cfg, mode="hole")), ctx)
+    first, second = sorted(holes_worker)
+    assert tick_until_done(tree) == Status.SUCCESS
+    # the plate, the close look, the seat check, and the next pipe's close look
+    assert driver.captures == 4
+    assert bb_get("/place/hole") == second and bb_get("/place/hole_ready") is True
+    tracks.start(1)
+    tracks.lifted()
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert driver.captures == 5  # only the seat check: nothing left in play to look for
+    assert [e["hole"] for e in events if e["kind"] == "place.done"] == [first, second]
+    assert bb_get("/place/hole_ready") is False
+    assert not [e for e in events if e["kind"] == "error"]
+
+
 def _not_seated(ctx: Context, seat: dict[str, Any], events: list[dict[str, Any]],
                 mode: str, driver: FakeDriver) -> py_trees.trees.BehaviourTree:
     """A placement whose seat check says the pellet did not go in (and the fingers, felt,

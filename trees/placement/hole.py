@@ -13,6 +13,10 @@ goes straight up and back to that close look: the frame then against the frame b
 beside the pipe fails the stage `not_seated`: the pipe counts as taken, the pellet is
 reported failed, never placed. One that stayed in the fingers is set down and picked
 again (`trees/placement/seat.py`).
+
+A seated pellet leaves the arm over the plate with nothing in hand, a pipe pitch from
+the next free pipe: the next pipe is located there and then (`locate_next`), not from the
+pick area before the next pick, which cost a trip to the plate and back each pellet.
 """
 
 from __future__ import annotations
@@ -237,6 +241,34 @@ def know_the_hole(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     ])
 
 
+def _more_to_insert(cfg: CellConfig) -> Callable[[Client], bool]:
+    """A pipe free (by the wide view, else the layout) and a pellet still in play."""
+
+    def fn(bb: Client) -> bool:
+        used = HOLES_USED.get(bb, [])
+        free = _unused(PLATE.get(bb, []), used) or _unused(plate_pipes(cfg), used)
+        tracks = board.TRACKS.get(bb, None)
+        return bool(free) and tracks is not None and any(t.in_play for t in tracks.tracks)
+
+    return fn
+
+
+def locate_next(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """The next pipe located from over the plate, when one is free and a pellet is left.
+
+    Never a failure of the placement just made: a pipe not located here is located
+    before the next pick (`know_the_hole` as `placement.ready`), as after a restart.
+    """
+    return py_trees.composites.Selector("NextHoleOrLater", memory=True, children=[
+        py_trees.composites.Sequence("LocateNextHole", memory=True, children=[
+            Condition("MoreToInsert", _more_to_insert(cfg),
+                      reads=(PLATE, HOLES_USED, board.TRACKS)),
+            know_the_hole(cfg),
+        ]),
+        py_trees.behaviours.Success("BeforeTheNextPick"),
+    ])
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Lower the pellet into the pipe located (before the pick), let go, check the seat."""
     t = _targets(cfg)
@@ -258,4 +290,5 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                      _unmark, (HOLES_USED,)),
         Emit("PlacedEvent", "place.done", lambda bb: {"mode": "hole", "hole": HOLE.read(bb)},
              reads=(HOLE,)),
+        locate_next(cfg),  # the next pipe, while the arm is over the plate with nothing in hand
     ])
