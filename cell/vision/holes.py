@@ -60,6 +60,9 @@ def detect_holes(
             continue  # outside the region asked about (e.g. the hole plate)
         if not _bright_rim(gray, u, v, r_in, r_out):
             continue  # a pipe opening is a light rim around a dark bore
+        if _straight_down(cam, pos):
+            u, v = _bore_centre(gray, float(u), float(v), r_in, r_out)
+            pos = cam.pixel_to_plane(np.array([[u, v]]), top_z)[0]
         holes.append(
             Hole((float(u), float(v)), float(r), (float(pos[0]), float(pos[1]), float(pos[2])))
         )
@@ -78,6 +81,79 @@ def _bright_rim(gray: np.ndarray, u: float, v: float, r_in: float, r_out: float)
     bx = np.clip(np.round(u + 0.4 * r_in * np.cos(ang)).astype(int), 0, w - 1)
     bore = float(np.median(gray[by, bx]))
     return float(np.mean(rim > bore + 60)) > 0.8
+
+
+EDGE_RAYS = 90  # rays from the Hough centre along which the bore's edge is found
+EDGE_STEP = 0.25  # px between the samples along a ray
+# rad off straight down (horizontal offset / height of the camera over the opening) that a
+# pipe is seen within for its bore's edge to be the rim's: seen further off, the lit inner
+# wall shows on the far side and the dark bore's edge there is the wall's foot, pulled
+# towards the camera (on the wide view of the plate, 0.40 m up, the edge circle's centres
+# were 0.67 mm off the truth (median), Hough's 0.38 mm). The close look (0.25 m over the
+# opening, a few mm off it) is within 0.02.
+STRAIGHT_DOWN = 0.03
+
+
+def _straight_down(cam: CameraModel, pos: np.ndarray) -> bool:
+    """The opening at `pos` is seen from nearly straight above."""
+    c = cam.center
+    return bool(np.hypot(pos[0] - c[0], pos[1] - c[1]) < STRAIGHT_DOWN * max(c[2] - pos[2], 1e-6))
+
+
+def _bore_centre(gray: np.ndarray, u: float, v: float, r_in: float,
+                 r_out: float) -> tuple[float, float]:
+    """The centre of the bore's edge circle, to a fraction of a pixel; (u, v) when the
+    edge is not found all round.
+
+    Hough's centres lie on a half-pixel grid (0.23 or 0.70 mm off at the close look, 0.47
+    mm a pixel, in the sim) and it locks onto the inner or the outer rim, while a pipe
+    takes a pellet only 0.6 mm narrower a side. Along each ray the grey rises from the
+    dark bore to the light rim: where it crosses halfway between the two (interpolated
+    between samples) is an edge point, and a least-squares circle through them, outliers
+    dropped once, is the bore.
+    """
+    h, w = gray.shape
+    ang = np.linspace(0, 2 * np.pi, EDGE_RAYS, endpoint=False)
+    radii = np.arange(0.5 * r_in, 0.5 * (r_in + r_out), EDGE_STEP)
+    xs = u + np.outer(np.cos(ang), radii)
+    ys = v + np.outer(np.sin(ang), radii)
+    if xs.min() < 0 or ys.min() < 0 or xs.max() > w - 2 or ys.max() > h - 2:
+        return u, v
+    x0, y0 = np.floor(xs).astype(int), np.floor(ys).astype(int)
+    fx, fy = xs - x0, ys - y0
+    g = gray.astype(float)
+    prof = (g[y0, x0] * (1 - fx) * (1 - fy) + g[y0, x0 + 1] * fx * (1 - fy)
+            + g[y0 + 1, x0] * (1 - fx) * fy + g[y0 + 1, x0 + 1] * fx * fy)
+    pts = []
+    for k in range(EDGE_RAYS):
+        row = prof[k]
+        lo, hi = float(row[: len(row) // 3].min()), float(row.max())
+        if hi - lo < 30:
+            continue  # no edge on this ray (a shadow, a pellet beside the pipe)
+        half = 0.5 * (lo + hi)
+        above = np.nonzero(row >= half)[0]
+        j = int(above[0]) if len(above) else 0
+        if j == 0:
+            continue
+        t = (half - row[j - 1]) / max(row[j] - row[j - 1], 1e-6)
+        r = radii[j - 1] + t * EDGE_STEP
+        pts.append((u + r * np.cos(ang[k]), v + r * np.sin(ang[k])))
+    if len(pts) < EDGE_RAYS * 0.6:
+        return u, v
+    P = np.asarray(pts)
+    for _ in range(2):
+        A = np.column_stack([2 * P[:, 0], 2 * P[:, 1], np.ones(len(P))])
+        b = (P ** 2).sum(axis=1)
+        (cu, cv, c), *_ = np.linalg.lstsq(A, b, rcond=None)
+        r = float(np.sqrt(max(c + cu * cu + cv * cv, 0.0)))
+        res = np.abs(np.hypot(P[:, 0] - cu, P[:, 1] - cv) - r)
+        keep = res < max(1.0, 2.5 * float(np.median(res)))
+        if keep.all() or keep.sum() < EDGE_RAYS * 0.5:
+            break
+        P = P[keep]
+    if not (0.8 * r_in < r < 1.2 * r_in) or np.hypot(cu - u, cv - v) > 0.25 * r_in:
+        return u, v
+    return float(cu), float(cv)
 
 
 def _dedupe(holes: list[Hole], gap: float) -> list[Hole]:

@@ -52,6 +52,30 @@ def test_holes_found_within_a_millimetre(one_row: tuple[World, CellConfig], seed
     assert all(abs(h.position[2] - top_z) < 1e-9 for h in found)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_close_look_finds_the_bore_to_half_a_millimetre(
+    one_row: tuple[World, CellConfig], seed: int
+) -> None:
+    """Straight down over each pipe from the close look's height, as the hole placement
+    looks before an insertion: the bore's edge circle is within 0.5 mm of the pipe (the
+    clearance of a pellet 4 % wide is 0.6 mm a side). Hough's own centres, on a half-pixel
+    grid, were 0.23-0.70 mm off here (0.47 mm a pixel)."""
+    world, cfg = one_row
+    world.reset(seed, 0)
+    holes = world.layout()["holes"]
+    top_z = float(holes["holes"][0][2])
+    height = cfg.camera.capture_height - REFINE_DROP
+    errors = []
+    for x, y, _ in holes["holes"]:
+        T = camera_down(cfg, x, y, height)
+        frame = world.render_debug(T)
+        found = detect_holes(frame.rgb, CameraModel(frame.K, np.zeros(5), T), top_z,
+                             float(holes["inner_diameter"]))
+        errors.append(1000 * min(math.hypot(h.position[0] - x, h.position[1] - y)
+                                 for h in found))
+    assert max(errors) < 0.5, errors
+
+
 def _jammed_quat_and_centre(pipe: list[float], incl_deg: float, azimuth: float,
                             length: float) -> tuple[list[float], list[float]]:
     """A pellet leaning out over a pipe's rim at `incl_deg` from the plate, toward `azimuth`."""
