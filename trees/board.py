@@ -84,6 +84,9 @@ LOOK_PICKS: Key[int] = Key("/perception/look_picks")  # picks the look in use se
 PICK: Key[PickPlan] = Key("/plan/pick")
 HELD: Key[HeldPellet] = Key("/plan/held")  # how the pellet sits in the gripper
 REGRASP: Key[Grasp] = Key("/plan/regrasp")  # the grip at the change-over pedestal
+# the pellet in hand was stood up on the change-over pedestal (gripped there blind), not
+# picked upright: it comes to the placement another way and sits in the fingers its own way
+CHANGED_OVER: Key[bool] = Key("/plan/changed_over")
 NUDGES: Key[int] = Key("/plan/nudges")  # nudges of a blocked clutter since the last pick
 
 # -- /robot: the arm as the bus reports it --------------------------------------------------

@@ -373,15 +373,26 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Emit("ChangeoverEvent", "changeover", lambda bb: {"upright": True}),
         ],
     )
+    def marked(changed_over: bool) -> Compute:
+        return Compute("ChangedOver" if changed_over else "PickedUpright",
+                       lambda bb: board.CHANGED_OVER.write(bb, changed_over),
+                       writes=(board.CHANGED_OVER,))
+
     return py_trees.composites.Selector(
         "ChangeOver",
         memory=True,
         children=[
-            Condition(
-                "AlreadyUpright",
-                lambda bb: board.HELD.read(bb).upright,
-                reads=(board.HELD,),
-            ),
-            py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
+            py_trees.composites.Sequence("AlreadyUprightHeld", memory=True, children=[
+                Condition(
+                    "AlreadyUpright",
+                    lambda bb: board.HELD.read(bb).upright,
+                    reads=(board.HELD,),
+                ),
+                marked(False),
+            ]),
+            py_trees.composites.Sequence("StoodUp", memory=True, children=[
+                py_trees.decorators.Retry("ChangeOverRetry", attempt, ATTEMPTS),
+                marked(True),
+            ]),
         ],
     )

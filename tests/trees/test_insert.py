@@ -169,7 +169,7 @@ def test_a_pellet_landing_on_the_rim_is_recentred_and_goes_in(
     assert abs(contacts[0]["foot_over_rim"]) < 0.002
     assert not [e for e in events if e["kind"] == "error"]
     # the aim that went in is where the next insertion starts
-    (aim,) = bb_get(AIMS.path)
+    (aim,) = bb_get(AIMS.path)["picked"]  # of a pellet picked upright (not changed over)
     assert aim == pytest.approx(contacts[-1]["next_offset"], abs=1e-5) and math.hypot(*aim) > 0.001
     served.halt()
     assert settled_in_pipe(served, cfg, body, pipe(cfg))

@@ -17,10 +17,14 @@ the next point of a spiral round the first aim), and go down again, guarded, at 
 ATTEMPTS times in all. A stop with the foot already ENTERED into the bore is the pellet
 rubbing the wall on its way in: the bore guides it, and it goes on down to depth under a
 looser guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim
-that went in is kept: the cell's aim errs the same way from one pipe to the next (the
-hand-eye calibration's millimetre; on the bench the first contacts pushed the same way,
-insertion after insertion), so each insertion starts from the mean of the aims that went
-in before (`AIMS`), and most go in at the first descent. A pellet that still does not go
+that went in is kept: the cell's aim errs the same way from one pipe to the next, so each
+insertion starts from the mean of the aims that went in before (`AIMS`), and most go in at
+the first descent. It errs one way for a pellet stood up on the change-over pedestal and
+another for one picked upright, so each kind keeps its own (`provenance`): a pellet held
+upright creeps along the pads while the arm carries it (in the sim, 2.3-2.6 mm on the way
+from the pedestal to the plate, the same way every time, from a blind grip of one yaw;
+the fingers hold it across), and the hole's close look errs a few tenths of a millimetre
+the way the light falls. A pellet that still does not go
 in is never let go half in: it is lifted out still held, the insertion fails `jammed`
 (an error event, and the report says so), the pipe is the last to be tried again, and
 the next cycle sets the pellet down in the pick area to be picked again
@@ -80,7 +84,13 @@ HoleFn = Callable[[Client], list[float]]  # the opening [x, y, z] aimed at
 
 OFFSET: board.Key[list[float]] = board.Key("/place/insert_offset")  # [dx, dy] from the opening
 CONTACTS: board.Key[list[dict[str, Any]]] = board.Key("/place/insert_contacts")  # this pipe's
-AIMS: board.Key[list[list[float]]] = board.Key("/place/insert_aims")  # offsets that went in
+# offsets that went in, by how the pellet came (`provenance`)
+AIMS: board.Key[dict[str, list[list[float]]]] = board.Key("/place/insert_aims")
+
+
+def provenance(bb: Client) -> str:
+    """How the pellet in hand came: `changed_over` (stood up on the pedestal) or `picked`."""
+    return "changed_over" if board.CHANGED_OVER.get(bb, False) else "picked"
 
 
 def grip_to_foot(cfg: CellConfig) -> float:
@@ -150,7 +160,8 @@ class GuardedInsert(Moves):
                  reads: Sequence[board.KeyLike] = ()) -> None:
         self.cfg = cfg
         self.hole = hole
-        super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS, AIMS))
+        super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS, AIMS,
+                                                board.CHANGED_OVER))
         board.register(self.bb, (), (OFFSET, CONTACTS, AIMS))
         self._in_bore = False  # this descent's foot is in the bore: on to depth
 
@@ -192,8 +203,10 @@ class GuardedInsert(Moves):
         contact = body.get("contact")
         if contact is None:
             if nxt is None:  # down at depth untouched: this aim went in
-                aims = AIMS.get(self.bb, [])
-                AIMS.write(self.bb, [*aims, list(OFFSET.get(self.bb, [0.0, 0.0]))])
+                aims = dict(AIMS.get(self.bb, {}))
+                kind = provenance(self.bb)
+                aims[kind] = [*aims.get(kind, []), list(OFFSET.get(self.bb, [0.0, 0.0]))]
+                AIMS.write(self.bb, aims)
             return nxt
         x, y, top = self.hole(self.bb)
         tcp = list(contact["tcp"])
@@ -238,7 +251,7 @@ class GuardedInsert(Moves):
 
 
 def _fresh(bb: Client) -> str | None:
-    OFFSET.write(bb, start_aim(AIMS.get(bb, [])))
+    OFFSET.write(bb, start_aim(AIMS.get(bb, {}).get(provenance(bb), [])))
     CONTACTS.write(bb, [])
     return None
 
@@ -268,7 +281,8 @@ def guarded_insertion(cfg: CellConfig, hole: HoleFn, on_jam: Callable[[Client], 
         return [down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True)]
 
     return py_trees.composites.Sequence("GuardedInsertion", memory=True, children=[
-        Compute("FreshInsertion", _fresh, reads=(AIMS,), writes=(OFFSET, CONTACTS)),
+        Compute("FreshInsertion", _fresh, reads=(AIMS, board.CHANGED_OVER),
+                writes=(OFFSET, CONTACTS)),
         py_trees.composites.Selector("InOrTakenOut", memory=True, children=[
             RetryOnCode("UntilItGoesIn", insert, code="contact", attempts=ATTEMPTS),
             py_trees.composites.Sequence("TakeOut", memory=True, children=[
