@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from cell.vision.camera import CameraModel
+from cell.vision.geometry import edge_lines
 from cell.vision.pose import PelletSpec
 
 
@@ -102,29 +103,26 @@ def align_to_outline(
 ) -> np.ndarray | None:
     """Translation (2,) that best lays a convex polygon's boundary on outline points.
 
-    Outline points within `near` pixels of the boundary count, each by its distance along
-    the boundary's normal there (least squares, point to line). None when the points do
-    not fix both directions (fewer than 8, or all along one line).
+    Outline points within `near` pixels of the boundary count, each by its signed distance
+    to the nearest edge line, along that edge's normal (least squares, point to line).
+    None when the points do not fix both directions (fewer than 8, or all along one line).
     """
     lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
     outline = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
-    q = densify(poly, 1.0)
-    e = np.roll(q, -1, axis=0) - np.roll(q, 1, axis=0)  # tangents of the densified boundary
-    normals = np.empty_like(e)
-    normals[:, 0], normals[:, 1] = e[:, 1], -e[:, 0]
-    normals /= np.maximum(np.hypot(*e.T), 1e-12)[:, None]
-    # squared distances, outline point × boundary point (per coordinate: no (M, Q, 2) temporary)
-    d2 = (outline[:, None, 0] - q[None, :, 0]) ** 2 + (outline[:, None, 1] - q[None, :, 1]) ** 2
-    nearest = d2.argmin(axis=1)
-    keep = d2[np.arange(len(outline)), nearest] < near * near
+    if len(outline) < 8:
+        return None
+    nrm, off = edge_lines([np.asarray(poly, np.float64)])
+    d = outline.astype(np.float64) @ nrm[0].T - off[0]
+    edge = d.argmax(axis=1)
+    res = d[np.arange(len(outline)), edge]
+    keep = np.abs(res) < near
     if np.count_nonzero(keep) < 8:
         return None
-    nn = normals[nearest[keep]]
-    res = ((outline[keep] - q[nearest[keep]]) * nn).sum(axis=1)
+    nn = nrm[0][edge[keep]]
     A = nn.T @ nn
     if np.linalg.eigvalsh(A)[0] < 0.025 * len(nn):  # the normals must span both directions
         return None
-    return np.asarray(np.linalg.solve(A, nn.T @ res), np.float64)
+    return np.asarray(np.linalg.solve(A, nn.T @ res[keep]), np.float64)
 
 
 def densify(poly: np.ndarray, step: float = 1.0) -> np.ndarray:

@@ -30,10 +30,13 @@ Hypothesise and verify, one pellet at a time:
 5. The best hypothesis is kept, its silhouette removed from the mask, and the search
    repeats until what is left is too small or nothing explains it.
 
-Last, the found pellets are made physically consistent (`_ClusterView.settle`): two
+Then the found pellets are made physically consistent (`_ClusterView.settle`): two
 lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
 and a slant resting on a sleeping pellet touches it: its axis passes one diameter from
 the support's axis, which fixes its inclination far better than its silhouette does.
+Last, every lying pellet is refined against the blob's outline where that outline is
+its own (`cell.vision.refine`): one edge's side placed it, all its free sides and ends
+measure it.
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ from cell.vision.pose import (
     single_area_px,
     top_radius_px,
 )
+from cell.vision.refine import refine_cluster
 from cell.vision.segmentation import Region
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -444,6 +448,13 @@ class _ClusterView:
         seen = float(np.hypot(*(ends[1] - ends[0])[:2]))
         return math.acos(min(seen / self.spec.length, 1.0))
 
+    def frame_outline(self) -> np.ndarray:
+        """The blob's outline in frame pixels, without the stretches the frame's border cuts."""
+        pts = self.outline + self.off
+        h, w = self._frame.shape[:2]
+        ok = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w - 1) & (pts[:, 1] < h - 1)
+        return np.asarray(pts[ok], np.float64)
+
     # -- consistency -----------------------------------------------------------------------
     def raster(self, hyp: PoseHypothesis) -> np.ndarray:
         """A hypothesis' silhouette as a crop-sized boolean image."""
@@ -716,7 +727,10 @@ def cluster_poses(
             break
         found.append(hyp)
         view.remove(hyp)
-    return [view.detection(h) for h in view.settle(found)]
+    settled = view.settle(found)
+    if settled:
+        settled = refine_cluster(cam, spec, view.frame_outline(), settled)
+    return [view.detection(h) for h in settled]
 
 
 def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -65,6 +65,45 @@ def silhouettes(
     return [cv2.convexHull(p).reshape(-1, 2) for p in px]
 
 
+def edge_lines(polys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals (P, S, 2) and offsets (P, S) of convex polygons' edge lines.
+
+    Polygons with fewer than S vertices are padded with their last vertex; a padding
+    edge has no length and an infinite offset, so no point is ever outside it.
+    """
+    n = max(len(p) for p in polys)
+    a = np.array([np.concatenate([p, np.repeat(p[-1:], n - len(p), axis=0)]) for p in polys],
+                 np.float64)
+    e = np.roll(a, -1, axis=1) - a  # the roll still closes each padded polygon
+    nxt = a + e
+    area = (a[..., 0] * nxt[..., 1] - nxt[..., 0] * a[..., 1]).sum(axis=1)
+    length = np.hypot(e[..., 0], e[..., 1])
+    nrm = np.empty_like(e)  # the hull's orientation decides which side is out
+    nrm[..., 0], nrm[..., 1] = e[..., 1], -e[..., 0]
+    nrm *= (np.where(area > 0, 1.0, -1.0)[:, None] / np.maximum(length, 1e-12))[..., None]
+    off = np.where(length > 1e-9, (nrm * a).sum(axis=2), np.inf)
+    return nrm, off
+
+
+def signed_distances(points: np.ndarray, polys: list[np.ndarray]) -> np.ndarray:
+    """Signed distances (P, N) of points to each of many convex polygons, positive outside.
+
+    The largest of a point's signed distances to a polygon's edge lines: exact inside and
+    wherever an edge is the nearest feature; beyond a vertex a little short, which for a
+    silhouette's dense hull (two rims of 24 points) is a small fraction of a pixel near
+    the outline, where the distances are used.
+    """
+    nrm, off = edge_lines(polys)
+    pts = np.asarray(points, np.float64)
+    d = (pts @ nrm.reshape(-1, 2).T).reshape(len(pts), *off.shape) - off  # matmul, not einsum
+    return np.asarray(d.max(axis=2).T)
+
+
+def signed_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """`signed_distances` to one convex polygon: (N,)."""
+    return signed_distances(points, [poly])[0]
+
+
 def polygon_centroid(poly: np.ndarray) -> np.ndarray:
     """Area centroid of a polygon (M, 2)."""
     m = cv2.moments(poly.astype(np.float32))

@@ -1,0 +1,305 @@
+"""Found cluster pellets refined against the blob's outline: sub-pixel pose from every free side.
+
+The longest-edge heuristic (`cell.vision.cluster_search`) places each pellet from one
+polygon edge and one end: the axis is that edge's direction, fitted to the contour along
+one side, and a slant's inclination comes from a few candidates or from its contact with
+the support. But a pellet in a cluster usually shows more of itself on the blob's outline
+than the one edge: its other side, its free end, a slant's rounded lower cap. All pellets
+are black, so the outline of the blob is exactly the outer boundary of the union of their
+silhouettes; where a stretch of that outline lies on one pellet's predicted silhouette
+(and on no other's), it measures that pellet's pose.
+
+So each outline point is given to the pellet whose predicted outline it lies on, and
+every lying pellet is fitted by Gauss–Newton to the signed distances of its points to
+its predicted silhouette (a convex polygon, the hull of its projected rims), twice (the
+second time with the points given out again): position on its plane and yaw for a
+sleeping pellet, and the inclination too for a slant, whose lower end stays on the table. Many points along two
+sides fix the axis far better than one edge's line fit, and a slant's foreshortened
+length (its lower cap to its upper end) fixes its inclination. A slant also rests on its
+support: one residual keeps its axis one diameter from the support's axis (the cylinders
+touch), which holds the inclination when the upper end hides in the blob.
+
+Outline points are the centres of the mask's boundary pixels, and where they lie against
+the true silhouette depends on the segmentation and the image: 0.3 px outside it on the
+sim's renders (0.29–0.34 px for standing, sleeping and slant pellets alike, at the true
+poses), 0.7 px inside it on anti-aliased drawings. Left in, that offset pulls a pellet
+seen on one side only sideways and a slant's length (its inclination) off, so the fit
+takes it out: the median signed distance of all the blob's evidence points, estimated
+again after every step, one figure for the blob (its pellets share the segmentation and
+the light).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from cell.pellet import SLANT_MIN
+from cell.vision.camera import CameraModel
+from cell.vision.cluster import PoseHypothesis, segment_distance
+from cell.vision.geometry import axis_vector, edge_lines, signed_distance, silhouettes
+from cell.vision.pose import PelletSpec
+
+NEAR_PX = 2.5  # outline points this close to a pellet's predicted outline are its evidence
+MAX_GROWTH_PX = 1.5  # the mask's outline lies at most this far off the silhouettes
+ITERATIONS = 3
+MIN_POINTS = 12  # fewer evidence points: the pellet is left as it is
+MAX_STEP_PX = 3.0  # a step that moves the silhouette further is not a refinement
+CONTACT_WEIGHT = 6.0  # the support contact counts as this many outline points
+STOP_PX = 0.05  # a step that moves the silhouette less ends the fit
+
+
+@dataclass(frozen=True)
+class LyingPose:
+    """A lying pellet: the table-plane point of its lower end (slant) or centre, yaw, inclination.
+
+    `yaw` is the direction the axis rises (any direction for a sleeping pellet).
+    """
+
+    x: float
+    y: float
+    yaw: float
+    inclination: float
+
+    @classmethod
+    def of(cls, center: np.ndarray, axis: np.ndarray, spec: PelletSpec) -> LyingPose:
+        """From a centre and an axis (either sign)."""
+        up = axis if axis[2] >= 0 else -axis
+        th = math.asin(min(max(float(up[2]), -1.0), 1.0))
+        low = center - up * spec.length / 2 if th > 0 else center
+        return cls(float(low[0]), float(low[1]), math.atan2(up[1], up[0]), th)
+
+    def center_axis(self, spec: PelletSpec) -> tuple[np.ndarray, np.ndarray]:
+        """Centre and unit (rising) axis in the world; the lower end rests on the table."""
+        a = axis_vector(self.yaw, self.inclination)
+        r = spec.diameter / 2
+        if self.inclination <= 0:
+            return np.array([self.x, self.y, r]), a
+        low = np.array([self.x, self.y, r * math.cos(self.inclination)])
+        return low + a * spec.length / 2, a
+
+    def moved(self, delta: np.ndarray) -> LyingPose:
+        """This pose plus a step (dx, dy, dyaw[, dinclination])."""
+        th = self.inclination + (float(delta[3]) if len(delta) > 3 else 0.0)
+        return LyingPose(self.x + float(delta[0]), self.y + float(delta[1]),
+                         self.yaw + float(delta[2]), th)
+
+
+def evidence(outline: np.ndarray, polys: list[np.ndarray],
+             near: float = NEAR_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Which pellet (index, or −1) each outline point measures: the one whose outline it is on.
+
+    A point counts for the pellet whose predicted outline is within `near` pixels, when no
+    other pellet's is (where two silhouettes meet, the blob's outline belongs to neither
+    alone) and it lies inside no other silhouette. Returns the owners and each point's
+    signed distance to its owner's silhouette (positive outside).
+    """
+    n = len(outline)
+    if not polys or not n:
+        return np.full(n, -1), np.zeros(n)
+    sd = np.full((len(polys), n), np.inf)
+    for k, poly in enumerate(polys):  # only the points near each silhouette's box
+        lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
+        sel = np.flatnonzero(np.all((outline >= lo) & (outline <= hi), axis=1))
+        if len(sel):
+            sd[k, sel] = signed_distance(outline[sel], poly)
+    near_k = np.abs(sd) < near
+    owner = np.argmin(np.abs(sd), axis=0)
+    alone = near_k.sum(axis=0) == 1
+    buried = (sd < -near).sum(axis=0) > 0
+    return np.where(alone & ~buried, owner, -1), sd[owner, np.arange(n)]
+
+
+def _polys(cam: CameraModel, spec: PelletSpec, poses: list[LyingPose]) -> list[np.ndarray]:
+    geo = [p.center_axis(spec) for p in poses]
+    return silhouettes(cam, np.array([g[0] for g in geo]), np.array([g[1] for g in geo]),
+                       spec.diameter, spec.length)
+
+
+def _contact_gaps(spec: PelletSpec, poses: list[LyingPose],
+                  support: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Distances between slants' axes and their support's, minus one diameter (m)."""
+    geo = [p.center_axis(spec) for p in poses]
+    c, a = np.array([g[0] for g in geo]), np.array([g[1] for g in geo])
+    half = spec.length / 2
+    s0, s1 = support[0] - support[1] * half, support[0] + support[1] * half
+    dist, _, _ = segment_distance(c - a * half, c + a * half, s0, s1)
+    return np.asarray(dist - spec.diameter)
+
+
+def _huber(r: np.ndarray) -> float:
+    a = np.abs(r)  # beyond 1 px: a stray point does not pull the fit
+    return float(np.where(a < 1.0, 0.5 * a * a, a - 0.5).sum())
+
+
+@dataclass
+class _Fit:
+    """One pellet's Gauss–Newton state: pose, outline points, support, residuals, Jacobian."""
+
+    pose: LyingPose
+    points: np.ndarray
+    support: tuple[np.ndarray, np.ndarray] | None
+    r: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    J: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    active: bool = True
+
+    @property
+    def slant(self) -> bool:
+        return self.pose.inclination > 0
+
+
+_STEPS = np.array([2e-4, 2e-4, 2e-3, 3e-3])  # m, m, rad, rad: the numeric Jacobian's steps
+
+
+def _evaluate(cam: CameraModel, spec: PelletSpec, fits: list[_Fit], poses: list[LyingPose],
+              growth: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Residuals and Jacobians of many pellets at given poses, all projected at once.
+
+    Residual rows: the signed distances of the pellet's outline points to its predicted
+    silhouette, less the mask's `growth` (px), then for a slant with a support the contact
+    gap in pixels, × √`CONTACT_WEIGHT`.
+    """
+    f_px = cam.focal() / max(cam.center[2], 1e-6)
+    cands: list[LyingPose] = []
+    for fit, pose in zip(fits, poses, strict=True):
+        k = 4 if fit.slant else 3
+        cands += [pose] + [pose.moved(row) for row in np.eye(k) * _STEPS[:k]]
+    polys = _polys(cam, spec, cands)
+    nrm, off = edge_lines(polys)
+    out, at = [], 0
+    for fit in fits:
+        k = 4 if fit.slant else 3
+        sl = slice(at, at + k + 1)
+        n_, s_ = nrm[sl], off[sl]  # (k+1, S, 2), (k+1, S); a matmul is far quicker than einsum
+        d = (fit.points @ n_.reshape(-1, 2).T).reshape(len(fit.points), *s_.shape) - s_
+        R = d.max(axis=2).T - growth
+        if fit.slant and fit.support is not None:
+            gap = _contact_gaps(spec, cands[sl], fit.support)
+            R = np.c_[R, math.sqrt(CONTACT_WEIGHT) * f_px * gap]
+        out.append((R[0], ((R[1:] - R[0]) / _STEPS[:k, None]).T))
+        at += k + 1
+    return out
+
+
+def _regrow(fits: list[_Fit], growth: float) -> float:
+    """The mask's growth again, from all the pellets' outline residuals at their poses now.
+
+    The median signed distance of every outline point to its pellet's silhouette; each
+    pellet's residuals are shifted to the new figure (its Jacobian does not change).
+    """
+    sd = np.concatenate([f.r[: len(f.points)] for f in fits]) + growth
+    new = float(np.clip(np.median(sd), -MAX_GROWTH_PX, MAX_GROWTH_PX))
+    for f in fits:
+        f.r = f.r.copy()
+        f.r[: len(f.points)] += growth - new
+    return new
+
+
+def fit_poses(
+    cam: CameraModel,
+    spec: PelletSpec,
+    fits: list[_Fit],
+    growth: float = 0.0,
+    iterations: int = ITERATIONS,
+) -> list[LyingPose]:
+    """Lying pellets fitted to their outline points together (damped Gauss–Newton, Huber).
+
+    The pellets' points are disjoint, so each has its own small normal equations; they
+    are only projected together. Sleeping pellets move on the table and turn; slant ones
+    also tilt, kept above the slant boundary. A step that does not lower a pellet's cost
+    is undone and ends that pellet's fit. `growth` is where to start how far (px) the
+    outline points lie outside the true silhouettes; it is estimated again after every
+    step (`_regrow`), the pellets' common nuisance parameter.
+    """
+    lo_th, hi_th = SLANT_MIN + math.radians(0.5), math.radians(75.0)
+    for fit, (r, J) in zip(fits, _evaluate(cam, spec, fits, [f.pose for f in fits], growth),
+                           strict=True):
+        fit.r, fit.J = r, J
+    growth = _regrow(fits, growth)
+    for _ in range(iterations):
+        todo = [f for f in fits if f.active]
+        if not todo:
+            break
+        trial, moves = [], []
+        for fit in todo:
+            w = 1.0 / np.maximum(np.abs(fit.r), 1.0)
+            A = fit.J.T @ (fit.J * w[:, None])
+            A += np.diag(np.diag(A)) * 1e-3 + np.eye(len(A)) * 1e-9
+            delta = -np.linalg.solve(A, fit.J.T @ (w * fit.r))
+            move = float(np.abs(fit.J[: len(fit.points)] @ delta).max())
+            if move > MAX_STEP_PX:
+                delta *= MAX_STEP_PX / move
+            new = fit.pose.moved(delta)
+            if fit.slant:
+                new = replace(new, inclination=min(max(new.inclination, lo_th), hi_th))
+            trial.append(new)
+            moves.append(move)
+        for fit, new, move, (r, J) in zip(todo, trial, moves,
+                                          _evaluate(cam, spec, todo, trial, growth), strict=True):
+            if _huber(r) >= _huber(fit.r):
+                fit.active = False
+                continue
+            fit.pose, fit.r, fit.J = new, r, J
+            fit.active = move >= STOP_PX
+        growth = _regrow(fits, growth)
+    return [f.pose for f in fits]
+
+
+def refine_cluster(
+    cam: CameraModel,
+    spec: PelletSpec,
+    outline: np.ndarray,
+    hyps: list[PoseHypothesis],
+    rounds: int = 2,
+) -> list[PoseHypothesis]:
+    """The found pellets of one blob refined against its outline (frame pixels).
+
+    Each round gives every outline point to the pellet whose predicted outline it lies
+    on (`evidence`), then fits the lying pellets to their points. Standing pellets keep
+    their pose (their Hough circle and outline alignment fix them) but their silhouettes
+    still claim the outline around them. A slant leans on the flat pellet whose axis
+    passes nearest its own.
+    """
+    out = list(hyps)
+    for _ in range(rounds):
+        polys = silhouettes(cam, np.array([h.center for h in out]),
+                            np.array([h.axis for h in out]), spec.diameter, spec.length)
+        owner, sd = evidence(outline, polys)
+        if not np.any(owner >= 0):
+            break
+        # how far the mask's outline lies outside the silhouettes: the segmentation's, shared
+        growth = float(np.clip(np.median(sd[owner >= 0]), -MAX_GROWTH_PX, MAX_GROWTH_PX))
+        index, fits = [], []
+        for k, h in enumerate(out):
+            pts = outline[owner == k]
+            if h.state != "lying" or len(pts) < MIN_POINTS:
+                continue
+            pose = LyingPose.of(h.center, h.axis, spec)
+            if h.inclination < SLANT_MIN:
+                pose = LyingPose(float(h.center[0]), float(h.center[1]), pose.yaw, 0.0)
+            support = _support(spec, pose, k, out) if pose.inclination > 0 else None
+            index.append(k)
+            fits.append(_Fit(pose, pts, support))
+        if not fits:
+            break
+        for k, new in zip(index, fit_poses(cam, spec, fits, growth), strict=True):
+            c, a = new.center_axis(spec)
+            slant = new.inclination > 0
+            out[k] = replace(out[k], center=c, axis=a, inclination=new.inclination,
+                             rise_yaw=new.yaw if slant else None)
+    return out
+
+
+def _support(spec: PelletSpec, pose: LyingPose, k: int,
+             hyps: list[PoseHypothesis]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(centre, axis) of the flat pellet a slant leans on: the nearest, within a diameter."""
+    best, gap = None, spec.diameter
+    for j, o in enumerate(hyps):
+        if j == k or o.state != "lying" or o.inclination >= SLANT_MIN:
+            continue
+        g = abs(float(_contact_gaps(spec, [pose], (o.center, o.axis))[0]))
+        if g < gap:
+            best, gap = (o.center, o.axis), g
+    return best
