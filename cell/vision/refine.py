@@ -11,13 +11,15 @@ silhouettes; where a stretch of that outline lies on one pellet's predicted silh
 
 So each outline point is given to the pellet whose predicted outline it lies on, and
 every lying pellet is fitted by Gauss–Newton to the signed distances of its points to
-its predicted silhouette (a convex polygon, the hull of its projected rims), twice (the
-second time with the points given out again): position on its plane and yaw for a
-sleeping pellet, and the inclination too for a slant, whose lower end stays on the table. Many points along two
-sides fix the axis far better than one edge's line fit, and a slant's foreshortened
-length (its lower cap to its upper end) fixes its inclination. A slant also rests on its
-support: one residual keeps its axis one diameter from the support's axis (the cylinders
-touch), which holds the inclination when the upper end hides in the blob.
+its predicted silhouette (a convex polygon, the hull of its projected rims), twice when
+a slant is among them (the second time with the points given out again): position on
+its plane and yaw for a
+sleeping pellet, and the inclination too for a slant, whose lower end stays on the
+table. Many points along two sides fix the axis far better than one edge's line fit,
+and a slant's foreshortened length (its lower cap to its upper end) fixes its
+inclination. A slant also rests on its support: one residual keeps its axis one
+diameter from the support's axis (the cylinders touch), which holds the inclination
+when the upper end hides in the blob.
 
 Outline points are the centres of the mask's boundary pixels, and where they lie against
 the true silhouette depends on the segmentation and the image: 0.3 px outside it on the
@@ -153,33 +155,60 @@ class _Fit:
 _STEPS = np.array([2e-4, 2e-4, 2e-3, 3e-3])  # m, m, rad, rad: the numeric Jacobian's steps
 
 
+_R90 = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
 def _evaluate(cam: CameraModel, spec: PelletSpec, fits: list[_Fit], poses: list[LyingPose],
               growth: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Residuals and Jacobians of many pellets at given poses, all projected at once.
 
     Residual rows: the signed distances of the pellet's outline points to its predicted
     silhouette, less the mask's `growth` (px), then for a slant with a support the contact
-    gap in pixels, × √`CONTACT_WEIGHT`.
+    gap in pixels, × √`CONTACT_WEIGHT`. A point's distance changes as the silhouette's
+    edge nearest it moves along that edge's normal, so the columns of the moves on the
+    table (x, y, yaw) come from the image motion of the pellet's pivot (the local 2×2
+    Jacobian of the projection there, a rotation about it for yaw) without projecting
+    the pellet again; only the inclination, which changes the silhouette's shape, is
+    projected once more (a numeric derivative).
     """
     f_px = cam.focal() / max(cam.center[2], 1e-6)
     cands: list[LyingPose] = []
+    pivots = []
     for fit, pose in zip(fits, poses, strict=True):
-        k = 4 if fit.slant else 3
-        cands += [pose] + [pose.moved(row) for row in np.eye(k) * _STEPS[:k]]
+        cands.append(pose)
+        if fit.slant:
+            cands.append(pose.moved(np.array([0.0, 0.0, 0.0, _STEPS[3]])))
+        c, _ = pose.center_axis(spec)
+        z = spec.diameter / 2 * math.cos(pose.inclination) if fit.slant else c[2]
+        pivots.append([pose.x, pose.y, z])
     polys = _polys(cam, spec, cands)
     nrm, off = edge_lines(polys)
+    piv = np.asarray(pivots, np.float64)
+    eps = _STEPS[0]
+    img = cam.project(np.vstack([piv, piv + [eps, 0.0, 0.0], piv + [0.0, eps, 0.0]]))
+    m = len(fits)
     out, at = [], 0
-    for fit in fits:
-        k = 4 if fit.slant else 3
-        sl = slice(at, at + k + 1)
-        n_, s_ = nrm[sl], off[sl]  # (k+1, S, 2), (k+1, S); a matmul is far quicker than einsum
+    for i, fit in enumerate(fits):
+        k = 2 if fit.slant else 1
+        n_, s_ = nrm[at : at + k], off[at : at + k]  # matmul: far quicker than einsum here
         d = (fit.points @ n_.reshape(-1, 2).T).reshape(len(fit.points), *s_.shape) - s_
-        R = d.max(axis=2).T - growth
+        edge = d[:, 0].argmax(axis=1)
+        r = d[:, 0][np.arange(len(fit.points)), edge] - growth
+        normal = n_[0][edge]
+        M = np.c_[img[m + i] - img[i], img[2 * m + i] - img[i]] / eps  # px per m on the table
+        swirl = (M @ _R90 @ np.linalg.inv(M) @ (fit.points - img[i]).T).T  # px per rad of yaw
+        cols = [-(normal @ M[:, 0]), -(normal @ M[:, 1]), -(normal * swirl).sum(axis=1)]
+        if fit.slant:
+            cols.append((d[:, 1].max(axis=1) - growth - r) / _STEPS[3])
+        J = np.stack(cols, axis=1)
         if fit.slant and fit.support is not None:
-            gap = _contact_gaps(spec, cands[sl], fit.support)
-            R = np.c_[R, math.sqrt(CONTACT_WEIGHT) * f_px * gap]
-        out.append((R[0], ((R[1:] - R[0]) / _STEPS[:k, None]).T))
-        at += k + 1
+            pose = poses[i]
+            moved = [pose] + [pose.moved(row) for row in np.eye(4) * _STEPS]
+            gap = math.sqrt(CONTACT_WEIGHT) * f_px * _contact_gaps(spec, moved, fit.support)
+            r = np.append(r, gap[0])
+            J = np.vstack([J, (gap[1:] - gap[0]) / _STEPS])
+        out.append((r, J))
+        at += k
     return out
 
 
@@ -263,6 +292,8 @@ def refine_cluster(
     passes nearest its own.
     """
     out = list(hyps)
+    if not any(h.state == "lying" and h.inclination >= SLANT_MIN for h in hyps):
+        rounds = 1  # flat pellets' silhouettes keep their shape: their points hardly change
     for _ in range(rounds):
         polys = silhouettes(cam, np.array([h.center for h in out]),
                             np.array([h.axis for h in out]), spec.diameter, spec.length)
