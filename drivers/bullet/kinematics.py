@@ -32,6 +32,7 @@ class Kinematics:
         bx, by = cfg.layout.robot_base
         self.body = load_robot_body(self.client, cfg, (bx, by))
         self.links = robot_links(self.client, self.body)
+        self._arm, self._finger_joints = list(self.links.arm), list(self.links.fingers)
         self.lower = np.asarray(cfg.robot.min_position, dtype=float)
         self.upper = np.asarray(cfg.robot.max_position, dtype=float)
         n = p.getNumJoints(self.body, physicsClientId=self.client)
@@ -42,6 +43,10 @@ class Kinematics:
         ]
         self._fingers = np.full(len(self._movable) - ARM_JOINTS, cfg.robot.gripper_max_width / 2)
         self._pairs = self._collision_pairs()
+        # the pairs' links as rows of the boxes `self_collision` fetches, for its broad phase
+        self._box_links = sorted({link for pair in self._pairs for link in pair})
+        row = {link: i for i, link in enumerate(self._box_links)}
+        self._pair_rows = np.array([[row[a], row[b]] for a, b in self._pairs], dtype=int)
 
     def close(self) -> None:
         """Disconnect the private physics client."""
@@ -50,11 +55,16 @@ class Kinematics:
 
     # -- forward kinematics ------------------------------------------------------------------
     def _set(self, q: Sequence[float] | np.ndarray, fingers: float | None = None) -> None:
-        for j, v in zip(self.links.arm, q, strict=True):
-            p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
+        # one call for the arm: the planner sets joints tens of thousands of times a motion,
+        # and seven resetJointState calls cost four times this one
+        if len(q) != ARM_JOINTS:
+            raise ValueError(f"{len(q)} joint positions for {ARM_JOINTS} arm joints")
+        p.resetJointStatesMultiDof(self.body, self._arm, [[float(v)] for v in q],
+                                   physicsClientId=self.client)
         if fingers is not None:
-            for j in self.links.fingers:
-                p.resetJointState(self.body, j, fingers, physicsClientId=self.client)
+            p.resetJointStatesMultiDof(self.body, self._finger_joints,
+                                       [[fingers]] * len(self._finger_joints),
+                                       physicsClientId=self.client)
 
     def _link_pose(self, link: int) -> np.ndarray:
         st = p.getLinkState(
@@ -140,7 +150,14 @@ class Kinematics:
         half = None if gripper_width is None else gripper_width / 2
         self._set(q, half)
         margin = self.cfg.robot.self_collision_margin
-        hits = [pr for pr in self._pairs if self._pair_distance(pr, margin) is not None]
+        # broad phase: only links whose bounding boxes come within the margin can (the
+        # exact distance query costs ~10 us a pair, 71 pairs)
+        boxes = np.array([p.getAABB(self.body, link, physicsClientId=self.client)
+                          for link in self._box_links])  # (links, min|max, xyz)
+        a, b = boxes[self._pair_rows[:, 0]], boxes[self._pair_rows[:, 1]]
+        near = np.all((a[:, 0] - margin <= b[:, 1]) & (b[:, 0] - margin <= a[:, 1]), axis=1)
+        hits = [self._pairs[i] for i in np.flatnonzero(near)
+                if self._pair_distance(self._pairs[i], margin) is not None]
         return [(self._name(a), self._name(b)) for a, b in hits]
 
     def _name(self, link: int) -> str:

@@ -14,7 +14,7 @@ import pybullet as p
 from cell.bus.messages import MoveStep
 from cell.config import CellConfig
 from drivers.base import Mode, Robot
-from drivers.bullet.kinematics import Kinematics
+from drivers.bullet.kinematics import IK_POS_TOL, IK_ROT_TOL, Kinematics
 from drivers.bullet.kuka_model import load_kuka, robot_links
 from drivers.bullet.sim_gripper import SimGripper
 from drivers.errors import MotionError
@@ -32,7 +32,7 @@ from drivers.motion import (
     plan_joint_move,
     plan_linear_move,
 )
-from drivers.transforms import matrix_to_pose, pose_to_matrix
+from drivers.transforms import matrix_to_pose, pose_error, pose_to_matrix, rotation_log
 from sim.world import SOLVER_ITERATIONS, World
 
 logger = logging.getLogger(__name__)
@@ -314,9 +314,15 @@ class SimKuka(Robot):
     ) -> None:
         """Limits, workspace (every sample) and self-collision (every few samples) of a path."""
         check_positions(qs, self.limits, "trajectory")
-        for i in range(1, len(qs)):
-            T = poses[i] if poses is not None else kin.fk(qs[i])
-            self._check_workspace(T, f"trajectory sample {i}")
+        ws = self.cfg.robot.workspace
+        xyz = np.array([(poses[i] if poses is not None else kin.fk(qs[i]))[:3, 3]
+                        for i in range(1, len(qs))]).reshape(-1, 3)
+        out = np.any((xyz < np.asarray(ws.min) - 1e-9) | (xyz > np.asarray(ws.max) + 1e-9), axis=1)
+        if out.any():
+            i = int(np.argmax(out)) + 1
+            T = np.eye(4)
+            T[:3, 3] = xyz[i - 1]
+            self._check_workspace(T, f"trajectory sample {i}")  # raises, naming the sample
         for i in [*range(COLLISION_CHECK_EVERY, len(qs), COLLISION_CHECK_EVERY), len(qs) - 1]:
             self._check_collision(kin, qs[i], f"trajectory sample {i}")
 
@@ -497,14 +503,15 @@ class SimKuka(Robot):
             # round) that a turn 30 degrees on reaches without. Of the turns about as
             # quick as the quickest (by Ruckig), the smallest: a held pellet is turned
             # about its own axis no more than it must (each turn costs it grip).
-            goals = list(_tried((functools.partial(self._joint_goal, q0, T, near_home)
-                                 for T in turns), errors))
-            times = [plan_joint_move(q0, q, self.limits).duration for q in goals]
+            goals = self._turn_goals(q0, turns, near_home, errors)  # (turn, goal) pairs
+            times = [plan_joint_move(q0, q, self.limits).duration for _, q in goals]
             limit = TURN_SLACK * min(times, default=0.0) + TURN_SLACK_S
             # within the limit in turn order (goals are), then the rest quickest first
             order = sorted(range(len(goals)),
                            key=lambda i: (0.0, i) if times[i] <= limit else (1.0, times[i]))
-            plans = _tried((functools.partial(self._plan_joints, q0, goals[i], speed)
+            plans = _tried((functools.partial(self._plan_joints, q0,
+                                              self._best_goal(q0, turns[goals[i][0]], goals[i][1],
+                                                              near_home), speed)
                             for i in order), errors)
         for plan in plans:
             return plan
@@ -522,6 +529,73 @@ class SimKuka(Robot):
             Tc[:3, :3] = T[:3, :3] @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             out.append(Tc)
         return out
+
+    def _turn_goals(self, q0: np.ndarray, turns: list[np.ndarray], near_home: bool,
+                    errors: list[MotionError]) -> list[tuple[int, np.ndarray]]:
+        """A joint goal of each of a target's turns about the tool axis the arm reaches, in order.
+
+        The tool axis is A7's axis, so one turn's goal is another's with A7 turned by the
+        difference, where that stays within A7's limits and clear of the arm (the camera
+        turns with the flange). IK (10-50 ms a goal, with its seeds) solves two turns half
+        a turn apart, the first and the one opposite: an arm configuration that cannot
+        reach the first for A7's limits reaches the opposite one (A7 spans 350 degrees).
+        Every turn's goal is then the one nearest the seed of those two configurations'
+        with A7 turned; IK runs again only for a turn neither reaches. IK's own goal of a
+        turn can hold the redundant arm's elbow elsewhere and be quicker to reach (20 % for
+        a pipe in a test): `_best_goal` asks it for the turn that is chosen.
+        """
+        kin = self._require()
+        assert self.gripper is not None
+        width = self._plan_width if self._plan_width is not None else self.gripper.width
+        seed = np.asarray(self.cfg.robot.home, dtype=float) if near_home else q0
+        solved: list[tuple[np.ndarray, np.ndarray]] = []  # turns IK solved, and their goals
+
+        def solve(T: np.ndarray) -> np.ndarray | None:
+            for q in _tried([functools.partial(self._joint_goal, q0, T, near_home)], errors):
+                solved.append((T, q))
+                return q
+            return None
+
+        opposite = min(range(len(turns)), key=lambda k: abs(abs(_spin(turns[0], turns[k]))
+                                                             - math.pi))
+        for k in dict.fromkeys([0, opposite]):
+            solve(turns[k])
+        goals: list[tuple[int, np.ndarray]] = []
+        for k, T in enumerate(turns):
+            options = [q for ref in solved
+                       if (q := self._turned(kin, ref, T, seed, width)) is not None]
+            if not options and (q := solve(T)) is not None:
+                options = [q]
+            if options:
+                goals.append((k, min(options, key=lambda q: float(np.sum((q - seed) ** 2)))))
+        return goals
+
+    def _best_goal(self, q0: np.ndarray, T: np.ndarray, goal: np.ndarray,
+                   near_home: bool) -> np.ndarray:
+        """Of a turn's goal and IK's own for it, the one quicker to reach from q0."""
+        try:
+            solved = self._joint_goal(q0, T, near_home)
+        except MotionError:
+            return goal
+        return min((goal, solved), key=lambda q: plan_joint_move(q0, q, self.limits).duration)
+
+    def _turned(self, kin: Kinematics, solved: tuple[np.ndarray, np.ndarray], T: np.ndarray,
+                seed: np.ndarray, width: float) -> np.ndarray | None:
+        """The goal of turn T from a solved turn's by A7 alone (nearest the seed's A7), or None."""
+        T_solved, q_solved = solved
+        spin = _spin(T_solved, T)
+        lo, hi = self.limits.lower[6], self.limits.upper[6]
+        for sign in (1.0, -1.0):
+            options = [a for k in (-1, 0, 1)
+                       if lo <= (a := q_solved[6] + sign * spin + k * 2 * math.pi) <= hi]
+            if not options:
+                continue
+            q = q_solved.copy()
+            q[6] = min(options, key=lambda a: abs(a - seed[6]))
+            dp, dr = pose_error(kin.fk(q), T)
+            if dp < IK_POS_TOL and dr < IK_ROT_TOL:
+                return None if kin.self_collision(q, width) else q
+        return None
 
     def _joint_goal(self, q0: np.ndarray, T: np.ndarray, near_home: bool = False) -> np.ndarray:
         """The joints a joint move to the TCP pose T ends at (nearest q0, or home)."""
@@ -678,6 +752,11 @@ class SimKuka(Robot):
             if self.step():
                 return True
         return False
+
+
+def _spin(A: np.ndarray, B: np.ndarray) -> float:
+    """The turn about the tool axis from pose A to pose B (rad; they differ by that alone)."""
+    return float(rotation_log(A[:3, :3].T @ B[:3, :3])[2])
 
 
 def _parse_pose(pose: Sequence[float] | np.ndarray) -> np.ndarray:

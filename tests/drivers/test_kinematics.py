@@ -62,3 +62,23 @@ def test_self_collision_and_limits(kin: Kinematics) -> None:
     assert ("base", "gripper_palm") in hits
     assert kin.within_limits([0, 0, 0, 0, 0, 0, 3.0])
     assert not kin.within_limits([0, 0, 0, 0, 0, 0, 3.1])
+
+
+def test_the_broad_phase_finds_every_self_collision_the_exhaustive_check_finds(
+    kin: Kinematics, cfg: CellConfig
+) -> None:
+    """The bounding-box broad phase only skips pairs the margin cannot reach."""
+    rng = np.random.default_rng(7)
+    margin = cfg.robot.self_collision_margin
+    home = np.asarray(cfg.robot.home)
+    colliding = 0
+    for k in range(300):
+        q = (rng.uniform(kin.lower, kin.upper) if k % 2
+             else np.clip(home + rng.normal(0.0, 0.5, 7), kin.lower, kin.upper))
+        width = float(rng.uniform(0.0, cfg.robot.gripper_max_width))
+        found = kin.self_collision(q, width)
+        every = [(kin._name(a), kin._name(b)) for a, b in kin._pairs
+                 if kin._pair_distance((a, b), margin) is not None]  # at q, set just above
+        assert sorted(found) == sorted(every), np.round(q, 3).tolist()
+        colliding += bool(every)
+    assert 10 < colliding < 290  # both kinds were tried

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -344,3 +345,34 @@ def test_the_force_on_the_tool_is_told_by_the_joint_torques_and_guards_a_motion(
     with pytest.raises(MotionError) as exc:
         robot.begin_move_path([MoveStep(pose=tool_down(0.05, 0.0, L, 0.0))], stop_force=500.0)
     assert exc.value.code == "out_of_range"
+
+
+@pytest.mark.parametrize("target", [(0.005, -0.36, 0.115), (-0.2, -0.31, 0.10), (0.05, 0.33, 0.14)])
+def test_a_free_yaw_move_from_two_ik_solves_is_as_quick_as_from_one_for_every_turn(
+    robot: SimKuka, target: tuple[float, float, float]
+) -> None:
+    """A free-yaw move's turns get their goals from two IK solves and A7 turns: each
+    reaches its turn, every turn IK reaches has one, and the move is as quick as the one
+    chosen the same way from IK's goal of every turn."""
+    from drivers.bullet.sim_kuka import TURN_SLACK, TURN_SLACK_S
+    from drivers.motion import plan_joint_move
+    from drivers.transforms import pose_error
+
+    _go(robot, tool_down(0.0, 0.0, 0.16, 0.0), linear=False)
+    q0, width = robot.plan_start()
+    x, y, z = target
+    pose = tool_down(x, y, z, math.atan2(y, 0.55))
+    turns = robot._turns(q0, pose_to_matrix(pose))
+    goals = robot._turn_goals(q0, turns, False, [])
+    kin = robot._require()
+    by_ik: list[np.ndarray] = []
+    for T in turns:
+        with contextlib.suppress(MotionError):
+            by_ik.append(robot._joint_goal(q0, T))
+    assert len(goals) >= len(by_ik) > 0
+    assert max(pose_error(kin.fk(q), turns[k])[0] for k, q in goals) < 2e-4
+    times = [plan_joint_move(q0, q, robot.limits).duration for q in by_ik]
+    limit = TURN_SLACK * min(times) + TURN_SLACK_S
+    as_before = next(t for t in times if t <= limit)  # the first turn within the slack
+    (t, _, _, _), _ = robot.plan_path([MoveStep(pose=pose, free_yaw=True)], q0, width)
+    assert float(t[-1]) <= 1.02 * as_before + 0.01, (float(t[-1]), as_before)
