@@ -157,7 +157,9 @@ class Controller:
                 halted = estop
                 board.HALTED.write(self.bb, halted)
                 self.emit("estop" if halted else "resume")
-            self.report.on_tick("waiting" if halted else stage_of(self.root.tip()))
+            tip = self.root.tip()
+            self.report.on_tick("waiting" if halted else stage_of(tip),
+                                "halted" if halted else tip.name if tip is not None else None)
             if not halted:
                 self.tree.tick()
             self._snapshot(halted)

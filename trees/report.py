@@ -85,15 +85,20 @@ class RunReport:
     errors: dict[str, int] = field(default_factory=dict)
     held: bool = False  # the current pellet is in the gripper (pick.done seen)
     stage_s: dict[str, float] = field(default_factory=dict)  # since the last placement
+    behaviour_s: dict[str, float] = field(default_factory=dict)  # whole run, by running leaf
     _stage: str | None = None  # what ran since `_stage_since` (sim time)
     _stage_since: float = 0.0
+    _tip: str | None = None  # the leaf that ran since `_stage_since`
 
-    def on_tick(self, stage: str | None) -> None:
-        """The sim time since the last tick went to what ran then; `stage` runs from now."""
+    def on_tick(self, stage: str | None, tip: str | None = None) -> None:
+        """The sim time since the last tick went to what ran then; `stage` (its leaf `tip`)
+        runs from now."""
+        spent = self.sim_time - self._stage_since
         if self._stage is not None:
-            spent = self.sim_time - self._stage_since
             self.stage_s[self._stage] = self.stage_s.get(self._stage, 0.0) + spent
-        self._stage, self._stage_since = stage, self.sim_time
+        if self._tip is not None:
+            self.behaviour_s[self._tip] = self.behaviour_s.get(self._tip, 0.0) + spent
+        self._stage, self._stage_since, self._tip = stage, self.sim_time, tip
 
     @property
     def tracks(self) -> list[PelletRecord]:
@@ -175,7 +180,7 @@ class RunReport:
         # the controller's event carries the breakdown (the ticks are not on the bus), so
         # a report rebuilt from recorded events has it too
         breakdown = event.get("breakdown_s") or self.cycle_breakdown()
-        self.on_tick(self._stage)  # up to this moment
+        self.on_tick(self._stage, self._tip)  # up to this moment
         if (rec := self._get(self.current)) is not None:
             rec.result = "placed"
             if rec.started_sim is not None:
@@ -325,6 +330,10 @@ class RunReport:
                 "cycle_breakdown_s": self.mean_breakdown(),
                 **self.timing(),
             },
+            # the whole run's sim time by the leaf behaviour that ran, most first: where a
+            # stage's time went
+            "time_by_behaviour_s": {k: round(v, 3) for k, v in sorted(
+                self.behaviour_s.items(), key=lambda kv: -kv[1])},
         }
 
     def mean_breakdown(self) -> dict[str, float] | None:

@@ -350,6 +350,24 @@ def test_a_placed_pellets_cycle_is_split_by_stage(tracker: Cell) -> None:
     assert run.report()["totals"]["cycle_breakdown_s"] == placed["breakdown_s"]
 
 
+def test_the_run_time_is_split_by_the_behaviour_that_ran(tracker: Cell) -> None:
+    run = tracker.run
+    tracker.on_state(10.0)
+    run.on_tick("view_move", "ToPickView")
+    tracker.on_state(12.0)
+    run.on_tick("place", "Up")
+    tracker.on_state(12.5)
+    run.on_tick("place", "IntoPocket")
+    tracker.on_state(13.0)
+    run.on_tick("place", "Up")
+    tracker.on_state(14.5)
+    run.on_tick(None)
+    by_behaviour = run.report()["time_by_behaviour_s"]
+    assert by_behaviour == {"Up": pytest.approx(2.0), "ToPickView": pytest.approx(2.0),
+                            "IntoPocket": pytest.approx(0.5)}
+    assert list(by_behaviour)[:2] in (["Up", "ToPickView"], ["ToPickView", "Up"])  # most first
+
+
 def test_every_behaviour_of_the_cycle_has_its_stage() -> None:
     from trees.factory import create_root
     from trees.report import STAGES, stage_of
