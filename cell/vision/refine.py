@@ -41,7 +41,7 @@ import numpy as np
 from cell.pellet import SLANT_MIN
 from cell.vision.camera import CameraModel
 from cell.vision.cluster import PoseHypothesis, segment_distance
-from cell.vision.geometry import axis_vector, edge_lines, signed_distance, silhouettes
+from cell.vision.geometry import axis_vector, edge_lines, silhouettes
 from cell.vision.pose import PelletSpec
 
 NEAR_PX = 2.5  # outline points this close to a pellet's predicted outline are its evidence
@@ -49,7 +49,9 @@ MAX_GROWTH_PX = 1.5  # the mask's outline lies at most this far off the silhouet
 ITERATIONS = 3
 MIN_POINTS = 12  # fewer evidence points: the pellet is left as it is
 MAX_STEP_PX = 3.0  # a step that moves the silhouette further is not a refinement
-CONTACT_WEIGHT = 6.0  # the support contact counts as this many outline points
+# the support contact counts as this many outline points: its gap is about as uncertain
+# as a point's distance (the pellets' ±2 % size spread is 0.4 mm, half a pixel, of gap)
+CONTACT_WEIGHT = 2.0
 STOP_PX = 0.05  # a step that moves the silhouette less ends the fit
 
 
@@ -102,11 +104,12 @@ def evidence(outline: np.ndarray, polys: list[np.ndarray],
     if not polys or not n:
         return np.full(n, -1), np.zeros(n)
     sd = np.full((len(polys), n), np.inf)
+    nrm, off = edge_lines(polys)
     for k, poly in enumerate(polys):  # only the points near each silhouette's box
         lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
         sel = np.flatnonzero(np.all((outline >= lo) & (outline <= hi), axis=1))
         if len(sel):
-            sd[k, sel] = signed_distance(outline[sel], poly)
+            sd[k, sel] = (outline[sel] @ nrm[k].T - off[k]).max(axis=1)
     near_k = np.abs(sd) < near
     owner = np.argmin(np.abs(sd), axis=0)
     alone = near_k.sum(axis=0) == 1
