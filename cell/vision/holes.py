@@ -58,9 +58,11 @@ def detect_holes(
         pos = cam.pixel_to_plane(np.array([[u, v]]), top_z)[0]
         if roi is not None and np.hypot(pos[0] - roi[0], pos[1] - roi[1]) > roi[2]:
             continue  # outside the region asked about (e.g. the hole plate)
-        if not _bright_rim(gray, u, v, r_in, r_out):
+        down = _straight_down(cam, pos)
+        if not (_bright_rim(gray, u, v, r_in, r_out, SHADED_RIM, SHADED_ROUND) if down
+                else _bright_rim(gray, u, v, r_in, r_out)):
             continue  # a pipe opening is a light rim around a dark bore
-        if _straight_down(cam, pos):
+        if down:
             u, v = _bore_centre(gray, float(u), float(v), r_in, r_out)
             pos = cam.pixel_to_plane(np.array([[u, v]]), top_z)[0]
         holes.append(
@@ -69,7 +71,20 @@ def detect_holes(
     return _dedupe(holes, 0.6 * inner_diameter)
 
 
-def _bright_rim(gray: np.ndarray, u: float, v: float, r_in: float, r_out: float) -> bool:
+RIM_CONTRAST = 60  # grey levels a rim is brighter than its bore, all round
+RIM_ROUND = 0.8  # ... on this share of the rays from its centre
+# ... for an opening seen straight down (the close look): the arm's shadow falls across
+# the pipe under the camera, and a shaded rim keeps 30 % of its light (rims of 57-72
+# against bores of 11-14 under the seed-7 and seed-8 lights), with a dark notch of 6-8 of
+# the 36 rays on every rim as the renderer draws it: the close look missed them, and the
+# insertion aimed at the wide view's guess (6.7 mm off, on the bench: let go over the rim).
+# The opening it looks for is within 8 mm of the one chosen (`trees/placement/hole.py`)
+SHADED_RIM = 30
+SHADED_ROUND = 0.7
+
+
+def _bright_rim(gray: np.ndarray, u: float, v: float, r_in: float, r_out: float,
+                contrast: float = RIM_CONTRAST, share: float = RIM_ROUND) -> bool:
     """A pipe opening is a light rim all round a dark bore: check it angle by angle."""
     h, w = gray.shape
     ang = np.linspace(0, 2 * np.pi, 36, endpoint=False)
@@ -80,7 +95,7 @@ def _bright_rim(gray: np.ndarray, u: float, v: float, r_in: float, r_out: float)
     by = np.clip(np.round(v + 0.4 * r_in * np.sin(ang)).astype(int), 0, h - 1)
     bx = np.clip(np.round(u + 0.4 * r_in * np.cos(ang)).astype(int), 0, w - 1)
     bore = float(np.median(gray[by, bx]))
-    return float(np.mean(rim > bore + 60)) > 0.8
+    return float(np.mean(rim > bore + contrast)) > share
 
 
 EDGE_RAYS = 90  # rays from the Hough centre along which the bore's edge is found
