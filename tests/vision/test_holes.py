@@ -76,6 +76,40 @@ def test_a_close_look_finds_the_bore_to_half_a_millimetre(
     assert max(errors) < 0.5, errors
 
 
+# (seed, pipe): close looks where the arm's shadow lies across the pipe under the camera
+SHADED = [(7, (0.155, -0.285)), (7, (0.155, -0.335)), (8, (0.155, -0.335)), (8, (0.055, -0.335))]
+
+
+@pytest.mark.parametrize(("seed", "pipe"), SHADED)
+def test_a_close_look_finds_a_pipe_in_the_arms_shadow(seed: int, pipe: tuple[float, float]) -> None:
+    """The bench's plate (8 pipes), the arm at the close look the hole placement takes:
+    under these lights its shadow falls across the pipe below the camera, and the rim
+    test for a light rim all round (60 grey levels over the bore) missed it; the
+    insertion then aimed at the wide view's guess, 6.7 mm off."""
+    import functools
+
+    from cell.geometry import view_tcp
+    from drivers.bullet.kuka_model import load_kuka
+    from drivers.bullet.sim_kuka import SimKuka
+    from sim.render import intrinsics
+
+    cfg = load_config(sets=["layout.hole_count=8", "layout.hole_pitch=0.05"])
+    plate = hole_plate(cfg)
+    with World(cfg, functools.partial(load_kuka, cfg=cfg)) as world:
+        world.reset(seed, 0)
+        robot = SimKuka(world, cfg)
+        with robot:
+            robot.begin_move_pose(view_tcp(cfg, *pipe, cfg.camera.capture_height - REFINE_DROP))
+            assert robot.run_until_idle(20.0)
+            T = robot.camera_pose_true()
+            rgb = world.render(T)
+        K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+        found = detect_holes(rgb, CameraModel(K, np.zeros(5), T), plate.top_z,
+                             plate.inner_diameter)
+    error = min(math.hypot(h.position[0] - pipe[0], h.position[1] - pipe[1]) for h in found)
+    assert error < 0.0005, [h.position for h in found]
+
+
 def _jammed_quat_and_centre(pipe: list[float], incl_deg: float, azimuth: float,
                             length: float) -> tuple[list[float], list[float]]:
     """A pellet leaning out over a pipe's rim at `incl_deg` from the plate, toward `azimuth`."""
