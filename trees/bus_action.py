@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -68,6 +69,8 @@ class Context:
     # the perception workers alive (the controller's); None: every request goes to the
     # shared keys and Zenoh picks the worker
     pool: WorkerPool | None = None
+    # set when a reply comes: the controller then ticks at once (None: it ticks on its period)
+    wake: threading.Event | None = None
 
     def key(self, suffix: str) -> str:
         """Full key of a suffix."""
@@ -207,7 +210,7 @@ class BusAction(py_trees.behaviour.Behaviour):
             self._pending = PooledGet(
                 self.ctx.session, self.ctx.cfg.cell.id, req.suffix, req.payload, req.attachment,
                 req.timeout, self.ctx.pool, self.ctx.cfg.perception.request_timeout_s,
-                on_lost=self._lost)
+                on_lost=self._lost, wake=self.ctx.wake)
         except BusError as exc:
             self._fail(Failure(exc.code, exc.message))
             return

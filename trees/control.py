@@ -60,7 +60,11 @@ class Controller:
         self._metrics = session.declare_publisher(k(keys.METRICS), encoding=JSON)
         self.report = RunReport(cfg)
         self.pool = WorkerPool()
-        self.ctx = Context(session, cfg, events=self.emit, timing=self.report, pool=self.pool)
+        # a reply wakes the scheduler: the stage waiting for it goes on at once, not at the
+        # next tick (half a tick of every motion, gripper and perception request)
+        self.wake = threading.Event()
+        self.ctx = Context(session, cfg, events=self.emit, timing=self.report, pool=self.pool,
+                           wake=self.wake)
         self.root = create_root(cfg)
         self.tree = py_trees.trees.BehaviourTree(self.root)
         self.bb = py_trees.blackboard.Client(name="controller")
@@ -141,7 +145,10 @@ class Controller:
 
     # -- the scheduler -----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> Status:
-        """Tick until the tree finishes (or `stop`); e-stop halts ticking until release."""
+        """Tick until the tree finishes (or `stop`); e-stop halts ticking until release.
+
+        The tree ticks at `tree.tick_hz`, and at once when a reply it waits for comes.
+        """
         period = 1.0 / self.cfg.tree.tick_hz
         next_tick = time.monotonic()
         next_metrics = next_tick
@@ -160,6 +167,7 @@ class Controller:
             tip = self.root.tip()
             self.report.on_tick("waiting" if halted else stage_of(tip),
                                 "halted" if halted else tip.name if tip is not None else None)
+            self.wake.clear()  # a reply from here on wakes the next tick
             if not halted:
                 self.tree.tick()
             self._snapshot(halted)
@@ -170,7 +178,7 @@ class Controller:
             if self.root.status in (Status.SUCCESS, Status.FAILURE):
                 break
             next_tick += period
-            time.sleep(max(0.0, next_tick - time.monotonic()))
+            self.wake.wait(max(0.0, next_tick - time.monotonic()))  # a reply ticks at once
             next_tick = max(next_tick, time.monotonic() - period)
         status = self.root.status
         self.emit("done", status=status.value)

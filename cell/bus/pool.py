@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -108,6 +109,30 @@ def worker_key(cell_id: str, worker: str, service: str) -> str:
 LostHook = Callable[[str, str, str], None]  # (worker that lost it, why, worker it went to)
 
 
+class _Replies:
+    """The replies of one get as its callback hands them over, and whether it has ended.
+
+    A callback (not a channel) so that the reply can wake the one who waits for it: the
+    controller ticks its tree when a reply comes, not at its next tick (half a tick, 10 ms,
+    of every motion, gripper and perception request).
+    """
+
+    def __init__(self, wake: threading.Event | None) -> None:
+        self.items: deque[zenoh.Reply] = deque()
+        self.ended = False
+        self._wake = wake
+
+    def put(self, reply: zenoh.Reply) -> None:
+        self.items.append(reply)
+        if self._wake is not None:
+            self._wake.set()
+
+    def end(self) -> None:
+        self.ended = True
+        if self._wake is not None:
+            self._wake.set()
+
+
 class PooledGet:
     """One query in flight, polled without blocking: the controller's and the bench's.
 
@@ -120,8 +145,10 @@ class PooledGet:
     def __init__(self, session: zenoh.Session, cell_id: str, suffix: str,
                  payload: bytes | None = None, attachment: bytes | None = None,
                  timeout: float = 10.0, pool: WorkerPool | None = None,
-                 worker_timeout: float | None = None, on_lost: LostHook | None = None) -> None:
+                 worker_timeout: float | None = None, on_lost: LostHook | None = None,
+                 wake: threading.Event | None = None) -> None:
         self.session, self.cell_id, self.suffix = session, cell_id, suffix
+        self.wake = wake  # set when a reply comes or the query ends
         self.payload, self.attachment = payload, attachment
         self.timeout, self.worker_timeout = timeout, worker_timeout
         self.pool = pool if suffix.startswith("perception/") else None
@@ -130,7 +157,7 @@ class PooledGet:
         self.worker: str | None = None  # the worker it is with now
         self.answered_by: str | None = None
         self.deadline = 0.0
-        self._replies: Any = None
+        self._replies: _Replies | None = None
         if not self._send():
             raise BusError("no_reply", f"{suffix}: no perception worker left to ask")
 
@@ -151,7 +178,9 @@ class PooledGet:
             kwargs["payload"] = self.payload
         if self.attachment is not None:
             kwargs["attachment"] = self.attachment
-        self._replies = self.session.get(key, **kwargs)
+        # a fresh box per send: a rerouted query's late replies go to the old one
+        self._replies = replies = _Replies(self.wake)
+        self.session.get(key, zenoh.handlers.Callback(replies.put, drop=replies.end), **kwargs)
         self.deadline = time.monotonic() + timeout + 1.0
         return True
 
@@ -176,13 +205,15 @@ class PooledGet:
 
         The error codes: `no_reply` (nobody serves the key), `timeout`, `reply_error`.
         """
-        try:
-            reply = self._replies.try_recv()
-        except zenoh.ZError:
+        replies = self._replies
+        if replies is None:  # cancelled
+            return None
+        reply = replies.items.popleft() if replies.items else None
+        if reply is None and replies.ended and not replies.items:
             if self._reroute("nobody answered"):
                 return None
             self._release()
-            raise BusError("no_reply", f"nobody answered {self.suffix}") from None
+            raise BusError("no_reply", f"nobody answered {self.suffix}")
         if reply is None:
             gone = self.worker is not None and self.pool is not None and \
                 not self.pool.is_alive(self.worker)
