@@ -9,9 +9,9 @@ controller's `Tracks`. The stage is a sequence of small steps:
 A nudge moves a clutter in which every pellet is blocked (the paper's case 5) apart
 before the cell gives up on it: the pellet whose push into free space frees the most
 others is pushed (`cell.planning.nudge`), then the cell looks again. Where no pellet can
-be pushed safely, the clutter is stirred instead (one blocked pellet swept towards the
-tray centre). At most `MAX_NUDGES` in a row: after that the pellets left are truly stuck
-and reported skipped, with the reason.
+be pushed safely, or no such push frees one, the clutter is stirred instead (one blocked
+pellet swept towards the tray centre). At most `MAX_NUDGES` in a row: after that the
+pellets left are truly stuck and reported skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -231,7 +231,11 @@ class Nudge(Stage):
         given_up = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
         apart = plan_nudge(observations, evaluate_all(observations, self.params), self.params,
                            exclude=given_up)
-        if apart is not None:
+        # a push apart that frees none by the model gives way to the stir towards the
+        # centre, which comes down on the rim side: pellets boxed in by the rim have no room
+        # there for a safe push (seed 3 of the e2e pool test: 4 such pushes, 3 left stuck,
+        # where the stir had cleared them)
+        if apart is not None and apart.frees:
             z = self.cfg.planning.push_height
             plan = PickPlan(index=-1, case="nudge", push_only=True, push_z=z,
                             reason=apart.reason(ids),
@@ -242,8 +246,9 @@ class Nudge(Stage):
                      "frees": [ids[i] for i in apart.frees], "reason": apart.reason(ids)}
         else:
             plan = nudge_plan(self.cfg, look, attempt)
-            extra = {"method": "stir", "reason": "no pellet can be pushed into free space: "
-                                                 "a sweep towards the tray centre"}
+            why = ("no pellet can be pushed into free space" if apart is None
+                   else "no push into free space frees a pellet")
+            extra = {"method": "stir", "reason": f"{why}: a sweep towards the tray centre"}
         board.PICK.write(self.bb, plan)
         self.feedback_message = f"all blocked: nudge {attempt}/{MAX_NUDGES}, then look again"
         logger.info("nudge %d/%d: %s", attempt, MAX_NUDGES, extra["reason"])
