@@ -117,17 +117,22 @@ def evidence(outline: np.ndarray, polys: list[np.ndarray],
     return np.where(alone & ~buried, owner, -1), sd[owner, np.arange(n)]
 
 
-def _polys(cam: CameraModel, spec: PelletSpec, poses: list[LyingPose]) -> list[np.ndarray]:
-    geo = [p.center_axis(spec) for p in poses]
-    return silhouettes(cam, np.array([g[0] for g in geo]), np.array([g[1] for g in geo]),
-                       spec.diameter, spec.length)
+def _center_axes(spec: PelletSpec, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`LyingPose.center_axis` of many poses (N, 4: x, y, yaw, inclination) at once."""
+    x, y, yaw, th = poses.T
+    ct, st = np.cos(th), np.sin(th)
+    axis, center = np.empty((len(poses), 3)), np.empty((len(poses), 3))  # np.c_ costs more
+    axis[:, 0], axis[:, 1], axis[:, 2] = ct * np.cos(yaw), ct * np.sin(yaw), st
+    half = np.where(th > 0, spec.length / 2, 0.0)  # a slant's pivot is its lower end
+    center[:, 0], center[:, 1] = x + axis[:, 0] * half, y + axis[:, 1] * half
+    center[:, 2] = np.where(th > 0, spec.diameter / 2 * ct + st * half, spec.diameter / 2)
+    return center, axis
 
 
-def _contact_gaps(spec: PelletSpec, poses: list[LyingPose],
+def _contact_gaps(spec: PelletSpec, poses: np.ndarray,
                   support: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Distances between slants' axes and their support's, minus one diameter (m)."""
-    geo = [p.center_axis(spec) for p in poses]
-    c, a = np.array([g[0] for g in geo]), np.array([g[1] for g in geo])
+    """Distances between slants' axes (poses (N, 4)) and their support's, minus a diameter (m)."""
+    c, a = _center_axes(spec, poses)
     half = spec.length / 2
     s0, s1 = support[0] - support[1] * half, support[0] + support[1] * half
     dist, _, _ = segment_distance(c - a * half, c + a * half, s0, s1)
@@ -149,6 +154,10 @@ class _Fit:
     r: np.ndarray = field(default_factory=lambda: np.zeros(0))
     J: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     active: bool = True
+    # the pivot's image motion: px per m on the table (2×2), px per rad of yaw about it
+    # (2×2, on offsets from it), and where it was (pixel, table point) when they were made
+    motion: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = (
+        np.eye(2), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
 
     @property
     def slant(self) -> bool:
@@ -175,44 +184,53 @@ def _evaluate(cam: CameraModel, spec: PelletSpec, fits: list[_Fit], poses: list[
     projected once more (a numeric derivative).
     """
     f_px = cam.focal() / max(cam.center[2], 1e-6)
-    cands: list[LyingPose] = []
-    pivots = []
+    rows = []  # each pose, and a slant's again tilted a step
     for fit, pose in zip(fits, poses, strict=True):
-        cands.append(pose)
+        rows.append((pose.x, pose.y, pose.yaw, pose.inclination))
         if fit.slant:
-            cands.append(pose.moved(np.array([0.0, 0.0, 0.0, _STEPS[3]])))
-        c, _ = pose.center_axis(spec)
-        z = spec.diameter / 2 * math.cos(pose.inclination) if fit.slant else c[2]
-        pivots.append([pose.x, pose.y, z])
-    polys = _polys(cam, spec, cands)
-    nrm, off = edge_lines(polys)
-    piv = np.asarray(pivots, np.float64)
-    eps = _STEPS[0]
-    img = cam.project(np.vstack([piv, piv + [eps, 0.0, 0.0], piv + [0.0, eps, 0.0]]))
-    m = len(fits)
+            rows.append((pose.x, pose.y, pose.yaw, pose.inclination + _STEPS[3]))
+    centers, axes = _center_axes(spec, np.array(rows))
+    nrm, off = edge_lines(silhouettes(cam, centers, axes, spec.diameter, spec.length))
     out, at = [], 0
-    for i, fit in enumerate(fits):
+    for fit, pose in zip(fits, poses, strict=True):
         k = 2 if fit.slant else 1
         n_, s_ = nrm[at : at + k], off[at : at + k]  # matmul: far quicker than einsum here
         d = (fit.points @ n_.reshape(-1, 2).T).reshape(len(fit.points), *s_.shape) - s_
         edge = d[:, 0].argmax(axis=1)
         r = d[:, 0][np.arange(len(fit.points)), edge] - growth
         normal = n_[0][edge]
-        M = np.c_[img[m + i] - img[i], img[2 * m + i] - img[i]] / eps  # px per m on the table
-        swirl = (M @ _R90 @ np.linalg.inv(M) @ (fit.points - img[i]).T).T  # px per rad of yaw
+        M, S, px0, xy0 = fit.motion  # the pivot's image motion (fixed over a fit's small steps)
+        pivot = px0 + M @ (np.array([pose.x, pose.y]) - xy0)
+        swirl = (fit.points - pivot) @ S.T  # px per rad of yaw
         cols = [-(normal @ M[:, 0]), -(normal @ M[:, 1]), -(normal * swirl).sum(axis=1)]
         if fit.slant:
             cols.append((d[:, 1].max(axis=1) - growth - r) / _STEPS[3])
         J = np.stack(cols, axis=1)
         if fit.slant and fit.support is not None:
-            pose = poses[i]
-            moved = [pose] + [pose.moved(row) for row in np.eye(4) * _STEPS]
+            p = np.array([pose.x, pose.y, pose.yaw, pose.inclination])
+            moved = np.vstack([p, p + np.diag(_STEPS)])
             gap = math.sqrt(CONTACT_WEIGHT) * f_px * _contact_gaps(spec, moved, fit.support)
             r = np.append(r, gap[0])
             J = np.vstack([J, (gap[1:] - gap[0]) / _STEPS])
         out.append((r, J))
         at += k
     return out
+
+
+def _motions(cam: CameraModel, spec: PelletSpec, fits: list[_Fit]) -> None:
+    """Each fit's pivot image motion (`_Fit.motion`), all pivots projected at once.
+
+    The pivot is a slant's lower end centre or a sleeping pellet's centre; moving the
+    pellet on the table moves its image by the projection's local 2×2 Jacobian there, and
+    turning it about the pivot turns its image about the pivot's pixel by M·R90·M⁻¹.
+    """
+    r = spec.diameter / 2
+    piv = np.array([[f.pose.x, f.pose.y, r * math.cos(f.pose.inclination)] for f in fits])
+    eps, m = _STEPS[0], len(fits)
+    img = cam.project(np.vstack([piv, piv + [eps, 0.0, 0.0], piv + [0.0, eps, 0.0]]))
+    for i, fit in enumerate(fits):
+        M = np.stack([img[m + i] - img[i], img[2 * m + i] - img[i]], axis=1) / eps
+        fit.motion = (M, M @ _R90 @ np.linalg.inv(M), img[i], piv[i, :2])
 
 
 def _regrow(fits: list[_Fit], growth: float) -> float:
@@ -246,6 +264,7 @@ def fit_poses(
     step (`_regrow`), the pellets' common nuisance parameter.
     """
     lo_th, hi_th = SLANT_MIN + math.radians(0.5), math.radians(75.0)
+    _motions(cam, spec, fits)
     for fit, (r, J) in zip(fits, _evaluate(cam, spec, fits, [f.pose for f in fits], growth),
                            strict=True):
         fit.r, fit.J = r, J
@@ -333,7 +352,8 @@ def _support(spec: PelletSpec, pose: LyingPose, k: int,
     for j, o in enumerate(hyps):
         if j == k or o.state != "lying" or o.inclination >= SLANT_MIN:
             continue
-        g = abs(float(_contact_gaps(spec, [pose], (o.center, o.axis))[0]))
+        p = np.array([[pose.x, pose.y, pose.yaw, pose.inclination]])
+        g = abs(float(_contact_gaps(spec, p, (o.center, o.axis))[0]))
         if g < gap:
             best, gap = (o.center, o.axis), g
     return best
