@@ -24,14 +24,14 @@ foot meets the pedestal, whatever its length, and only then do the fingers open 
 
 A pellet stood up is let go where the TCP is. The fingers had centred it across their
 closing axis, to a tenth of a millimetre; along the tool axis (horizontal at the
-pedestal) it sits where the lying grasp left it, and it stands 0.5-4.5 mm off the
-pedestal centre that way (in the sim, always out along the tool: 2 mm median). It is
-gripped again there from above without a look, the fingers closing along that tool
-direction (`blind_grip`): they centre it where it is uncertain, and the direction it is
-already centred in lies along the pads. Gripped with the pads along the tool direction
-instead (the yaw a free turn picked), it stayed in the fingers as far off as it stood
-(0.6-4.3 mm along the pads over 8 seeded change-overs; 0.0-1.5 mm closing along the
-tool), and a pellet held off the TCP axis aims its foot off the pipe by as much.
+pedestal) it sits where the lying grasp left it, and it stands off the pedestal centre
+that way (in the sim, 0.2-4.8 mm out along the tool over 8 seeded set-downs, 2.2 mm
+median). It is gripped again there from above without a look, the fingers closing along
+that tool direction (`blind_grip_yaw`): they centre it where it is uncertain, and the
+direction it is already centred in lies along the pads. Gripped with the pads nearly along
+the tool direction instead (the yaw a free turn picked), it stayed in the fingers about as
+far off as it stood (0.4-4.3 mm along the pads over the 8; 0.0-1.5 mm over 6 closing along
+the tool), and a pellet held off the TCP axis aims its foot off the pipe by as much.
 Closing at the height of its top either holds it (it stands) or meets nothing (it fell
 over: a lying pellet is below the fingers). Only then, and after a slant pellet was laid flat, a
 capture of the pedestal tells (Hough circles of the top face) whether it stands or

@@ -132,7 +132,7 @@ SET_DOWN_MAX_OFF = 0.010
 SET_DOWN_MEDIAN_OFF = 0.003
 # Gripped again blind (`stood_up`), closing along the set-down's tool direction, the pellet
 # is held on the TCP axis: over 6 seeded set-downs 0.0-0.2 mm off it along the pads, 1.5 mm
-# once (it stood off sideways too); the pads along the tool direction left it 0.6-4.3 mm
+# once (it stood off sideways too); the pads along the tool direction left it 0.4-4.3 mm
 # off, as far as it stood, and its foot as far off the pipe at the insertion.
 IN_HAND_MEDIAN_OFF = 0.0008
 IN_HAND_MAX_OFF = 0.0025
