@@ -6,9 +6,9 @@ Three things reach the report by other ways than events, and each comes back fro
 bus too: the sim time of an event is in the event (`sim_time`); the cycle by stage of
 a placed pellet, which the controller measures from its ticks, rides on `place.done`
 (`breakdown_s`); and the run's totals that come from timings (motions, perception) and
-clocks (sim and wall time) are in the last `metrics` the controller published, which it
-does after its `done` event. A run recorded only in part (the recorder started late)
-gives the report of the part it saw.
+clocks (sim and wall time), and its time by behaviour (ticks too), are in the last
+`metrics` the controller published, which it does after its `done` event. A run
+recorded only in part (the recorder started late) gives the report of the part it saw.
 """
 
 from __future__ import annotations
@@ -42,4 +42,6 @@ def rebuild_report(cfg: CellConfig, events: Iterable[dict[str, Any]],
     for name in (*run.timing(), *CLOCKS):
         if last_metrics is not None and name in last_metrics:
             totals[name] = last_metrics[name]
+    if last_metrics is not None and "time_by_behaviour_s" in last_metrics:
+        report["time_by_behaviour_s"] = last_metrics["time_by_behaviour_s"]
     return report

@@ -294,6 +294,7 @@ class RunReport:
             "wall_time_s": round(wall_s, 3),
             "cycle_time_s": round(float(np.mean(placed_times)), 3) if placed_times else None,
             **self.timing(),
+            "time_by_behaviour_s": self.by_behaviour(),
         }
 
     def confirmed(self) -> list[PelletRecord]:
@@ -330,11 +331,14 @@ class RunReport:
                 "cycle_breakdown_s": self.mean_breakdown(),
                 **self.timing(),
             },
-            # the whole run's sim time by the leaf behaviour that ran, most first: where a
-            # stage's time went
-            "time_by_behaviour_s": {k: round(v, 3) for k, v in sorted(
-                self.behaviour_s.items(), key=lambda kv: -kv[1])},
+            "time_by_behaviour_s": self.by_behaviour(),
         }
+
+    def by_behaviour(self) -> dict[str, float]:
+        """The run's sim time by the leaf behaviour that ran, most first: where a stage's
+        time went (from the ticks: the `metrics` carry it to a rebuilt report)."""
+        return {k: round(v, 3) for k, v in sorted(self.behaviour_s.items(),
+                                                  key=lambda kv: -kv[1])}
 
     def mean_breakdown(self) -> dict[str, float] | None:
         """The mean cycle of a placed pellet by stage (the parts add up to the mean cycle)."""
