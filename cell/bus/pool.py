@@ -209,6 +209,7 @@ class PooledGet:
         if replies is None:  # cancelled
             return None
         reply = replies.items.popleft() if replies.items else None
+        # ended, and nothing came before it ended (a reply may have come since the look above)
         if reply is None and replies.ended and not replies.items:
             if self._reroute("nobody answered"):
                 return None

@@ -293,12 +293,19 @@ class SimKuka(Robot):
         return kin
 
     def _check_workspace(self, T: np.ndarray, what: str) -> None:
+        """A TCP pose inside the workspace box, else `outside_workspace` naming `what`."""
+        self._check_points(T[None, :3, 3], lambda i: what)
+
+    def _check_points(self, xyz: np.ndarray, what: Callable[[int], str]) -> None:
+        """TCP positions (rows) inside the workspace box; the first outside named `what(row)`."""
         ws = self.cfg.robot.workspace
-        xyz = T[:3, 3]
-        if np.any(xyz < np.asarray(ws.min) - 1e-9) or np.any(xyz > np.asarray(ws.max) + 1e-9):
+        out = np.any((xyz < np.asarray(ws.min) - 1e-9) | (xyz > np.asarray(ws.max) + 1e-9),
+                     axis=1)
+        if out.any():
+            i = int(np.argmax(out))
             raise MotionError(
                 "outside_workspace",
-                f"{what} TCP {np.round(xyz, 4).tolist()} "
+                f"{what(i)} TCP {np.round(xyz[i], 4).tolist()} "
                 f"outside the workspace box {ws.min}..{ws.max}",
             )
 
@@ -314,15 +321,9 @@ class SimKuka(Robot):
     ) -> None:
         """Limits, workspace (every sample) and self-collision (every few samples) of a path."""
         check_positions(qs, self.limits, "trajectory")
-        ws = self.cfg.robot.workspace
         xyz = np.array([(poses[i] if poses is not None else kin.fk(qs[i]))[:3, 3]
                         for i in range(1, len(qs))]).reshape(-1, 3)
-        out = np.any((xyz < np.asarray(ws.min) - 1e-9) | (xyz > np.asarray(ws.max) + 1e-9), axis=1)
-        if out.any():
-            i = int(np.argmax(out)) + 1
-            T = np.eye(4)
-            T[:3, 3] = xyz[i - 1]
-            self._check_workspace(T, f"trajectory sample {i}")  # raises, naming the sample
+        self._check_points(xyz, lambda row: f"trajectory sample {row + 1}")
         for i in [*range(COLLISION_CHECK_EVERY, len(qs), COLLISION_CHECK_EVERY), len(qs) - 1]:
             self._check_collision(kin, qs[i], f"trajectory sample {i}")
 
