@@ -76,6 +76,27 @@ def strip_extreme(
     return float(t[sel].min()) if np.any(sel) else None
 
 
+def strip_extremes(
+    points: np.ndarray,
+    origins: np.ndarray,
+    d: np.ndarray,
+    n: np.ndarray,
+    across: tuple[float, float],
+    windows: np.ndarray,
+) -> np.ndarray:
+    """`strip_extreme` of many strips (E, 2 each) at once: (E,), NaN where a strip is empty.
+
+    `windows` (E, 2) bound each strip's coordinate along its `d`. One stacked product for
+    all strips (the same figures as one `strip_extreme` each).
+    """
+    rel = np.asarray(points, np.float64)[None] - np.asarray(origins, np.float64)[:, None]
+    t = np.matmul(rel, np.asarray(d, np.float64)[:, :, None])[..., 0]
+    s = np.matmul(rel, np.asarray(n, np.float64)[:, :, None])[..., 0]
+    sel = (s >= across[0]) & (s <= across[1])
+    sel &= (t >= windows[:, :1]) & (t <= windows[:, 1:])
+    return np.where(sel.any(axis=1), np.where(sel, t, np.inf).min(axis=1), np.nan)
+
+
 def segment_distance(
     p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

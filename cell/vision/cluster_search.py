@@ -59,7 +59,7 @@ from cell.vision.cluster import (
     occlusion_edges,
     register_to_edge,
     segment_distance,
-    strip_extreme,
+    strip_extremes,
 )
 from cell.vision.geometry import silhouette, silhouettes, wrap_pi
 from cell.vision.pose import (
@@ -125,6 +125,7 @@ class _ClusterView:
         self._contacts: dict[tuple[object, ...], float | None] = {}
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
+        self._rasters: dict[bytes, np.ndarray] = {}  # a pose's raster, by its centre and axis
 
     # -- verification ----------------------------------------------------------------------
     def score(self, hyp: PoseHypothesis, poly: np.ndarray | None = None) -> PoseHypothesis:
@@ -280,19 +281,26 @@ class _ClusterView:
         pellets = np.count_nonzero(self.remaining) / self.single
         return base + math.ceil(per_pellet * max(pellets - SMALL_BLOB, 0.0))
 
-    def tip(
-        self, pts: np.ndarray, p0: np.ndarray, d: np.ndarray, n: np.ndarray, vertex: np.ndarray
-    ) -> np.ndarray:
-        """Where the pellet seen along an edge ends, near the edge's vertex (on the edge line).
+    def tips(
+        self, pts: np.ndarray, edges: list[tuple[np.ndarray, ...]]
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(tip, d, n) of both ends of every edge: where a pellet seen along it ends.
 
-        The extreme of the blob's outline inside the pellet's strip near the vertex: a
-        sleeping pellet's flat end, a slant pellet's rounded cap, or the vertex itself when
-        a neighbour hides the end.
+        At each end, the extreme of the blob's outline inside the pellet's strip near the
+        vertex (on the edge line): a sleeping pellet's flat end, a slant pellet's rounded
+        cap, or the vertex itself when a neighbour hides the end. All ends' strips at once.
         """
-        t_v = float((vertex - p0) @ d)
+        if not edges:
+            return []
         r = self.radius_px
-        t = strip_extreme(pts, p0, d, n, (0.3 * r, 1.7 * r), (t_v - 1.3 * r, t_v + 0.6 * r))
-        return p0 + d * (t_v if t is None else t)
+        ends = [(p0, d, n, float((vertex - p0) @ d))
+                for a, b, p0, u, n in edges for vertex, d in ((a, u), (b, -u))]
+        t_v = np.array([e[3] for e in ends])
+        windows = np.stack([t_v - 1.3 * r, t_v + 0.6 * r], axis=1)
+        t = strip_extremes(pts, np.array([e[0] for e in ends]), np.array([e[1] for e in ends]),
+                           np.array([e[2] for e in ends]), (0.3 * r, 1.7 * r), windows)
+        t = np.where(np.isnan(t), t_v, t).tolist()
+        return [(p0 + d * tk, d, n) for (p0, d, n, _), tk in zip(ends, t, strict=True)]
 
     def lying(self, wanted: list[tuple[EdgeEnd, float, bool]]) -> list[PoseHypothesis]:
         """Lying pellets registered to edge ends, scored against the blob.
@@ -332,14 +340,14 @@ class _ClusterView:
         blob is slid on the table until its outline meets the blob's where the blob's is
         free (`align_to_outline`). Like every hypothesis, it is then scored against the blob.
         """
-        out = []
-        remaining = self.remaining.astype(np.uint8)
+        out, polys = [], []
         for k, (cu, cv_, _cr) in enumerate(self.circles):
-            if not _mask_at(remaining, np.array([cu, cv_])):
+            if not _mask_at(self.remaining, np.array([cu, cv_])):
                 continue
             for center, poly in self._standing_at(k):
-                out.append(self.score(PoseHypothesis("standing", center, _UP, math.pi / 2), poly))
-        return out
+                out.append(PoseHypothesis("standing", center, _UP, math.pi / 2))
+                polys.append(poly)
+        return self.score_many(out, polys) if out else []
 
     def _standing_at(self, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """(centre, silhouette) of the standing pellets circle k may be (cached per cluster)."""
@@ -381,10 +389,7 @@ class _ClusterView:
         if not contours:
             return None
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
-        ends: list[EdgeEnd] = []
-        for a, b, p0, u, n in edges:
-            for vertex, d in ((a, u), (b, -u)):
-                ends.append(self.edge_end(self.tip(pts, p0, d, n, vertex), d, n))
+        ends = [self.edge_end(tip, d, n) for tip, d, n in self.tips(pts, edges)]
         mid = SLANT_GRID[len(SLANT_GRID) // 2]
         hyps = self.lying([(e, th, True) for e in ends for th in (0.0, mid)])
         # the slant inclinations in full, for the edge ends that explain most
@@ -457,11 +462,21 @@ class _ClusterView:
 
     # -- consistency -----------------------------------------------------------------------
     def raster(self, hyp: PoseHypothesis) -> np.ndarray:
-        """A hypothesis' silhouette as a crop-sized boolean image."""
-        poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter, self.spec.length)
-        img = np.zeros(self.mask.shape, np.uint8)
-        cv2.fillPoly(img, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
-        return img > 0
+        """A hypothesis' silhouette as a crop-sized boolean image (read-only, made once a pose).
+
+        The consistency passes ask again and again for the same pellets' rasters.
+        """
+        key = hyp.center.tobytes() + hyp.axis.tobytes()
+        img = self._rasters.get(key)
+        if img is None:
+            poly = silhouette(self.cam, hyp.center, hyp.axis, self.spec.diameter,
+                              self.spec.length)
+            drawn = np.zeros(self.mask.shape, np.uint8)
+            cv2.fillPoly(drawn, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
+            img = drawn > 0
+            img.flags.writeable = False
+            self._rasters[key] = img
+        return img
 
     def contact(self, end: EdgeEnd, away: bool, support: PoseHypothesis) -> PoseHypothesis | None:
         """The slant registered to `end` that rests on a lying `support` pellet, if any.

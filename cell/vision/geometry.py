@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -57,12 +58,23 @@ def silhouettes(
     v[:, 0] = ay * u[:, 2] - az * u[:, 1]
     v[:, 1] = az * u[:, 0] - ax * u[:, 2]
     v[:, 2] = ax * u[:, 1] - ay * u[:, 0]
-    cs = _circle(n) * (diameter / 2)
-    ring = cs[None, :, 0, None] * u[:, None, :] + cs[None, :, 1, None] * v[:, None, :]
+    cos, sin = _rim(n, diameter)
+    ring = cos * u[:, None, :]
+    ring += sin * v[:, None, :]
     half = (a * (length / 2))[:, None, :]
-    pts = np.concatenate([c[:, None, :] + half + ring, c[:, None, :] - half + ring], axis=1)
-    px = cam.project(pts.reshape(-1, 3)).reshape(len(c), 2 * n, 2).astype(np.float32)
-    return [cv2.convexHull(p).reshape(-1, 2) for p in px]
+    pts = np.empty((len(c), 2 * n, 3))  # both rims written in place: no concatenation
+    np.add(c[:, None, :] + half, ring, out=pts[:, :n])
+    np.add(c[:, None, :] - half, ring, out=pts[:, n:])
+    px = cam.project(pts.reshape(-1, 3)).astype(np.float32).reshape(len(c), 2 * n, 2)
+    hull = cv2.convexHull
+    return [hull(p)[:, 0] for p in px]
+
+
+@functools.lru_cache(maxsize=16)
+def _rim(n: int, diameter: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rim's cosines and sines (1, n, 1) times its radius (made once per size)."""
+    cs = _circle(n) * (diameter / 2)
+    return cs[None, :, 0, None].copy(), cs[None, :, 1, None].copy()
 
 
 def edge_lines(polys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -72,9 +84,17 @@ def edge_lines(polys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     edge has no length and an infinite offset, so no point is ever outside it.
     """
     n = max(len(p) for p in polys)
-    a = np.array([np.concatenate([p, np.repeat(p[-1:], n - len(p), axis=0)]) for p in polys],
-                 np.float64)
-    e = np.roll(a, -1, axis=1) - a  # the roll still closes each padded polygon
+    if all(len(p) == n for p in polys):
+        a = np.array(polys, np.float64)
+    else:
+        a = np.empty((len(polys), n, 2))
+        for k, p in enumerate(polys):
+            a[k, : len(p)] = p
+            a[k, len(p) :] = p[-1]
+    nxt = np.empty_like(a)  # the next vertex, as np.roll would give it (the padding closes)
+    nxt[:, :-1] = a[:, 1:]
+    nxt[:, -1] = a[:, 0]
+    e = nxt - a
     nxt = a + e
     area = (a[..., 0] * nxt[..., 1] - nxt[..., 0] * a[..., 1]).sum(axis=1)
     length = np.hypot(e[..., 0], e[..., 1])
