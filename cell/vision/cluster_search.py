@@ -148,10 +148,9 @@ class _ClusterView:
         sizes = [len(p) for p in polys]
         cat = np.concatenate(polys).astype(np.float64) - self.off
         starts = np.cumsum([0, *sizes[:-1]])
-        lo = np.floor(np.minimum.reduceat(cat, starts, axis=0)).astype(np.int64)
+        lo = np.maximum(np.floor(np.minimum.reduceat(cat, starts, axis=0)).astype(np.int64), 0)
         hi = np.ceil(np.maximum.reduceat(cat, starts, axis=0)).astype(np.int64) + 1
-        lo = np.maximum(lo, 0)
-        hi = np.minimum(hi, [w, h])
+        np.minimum(hi, [w, h], out=hi)
         # polygon areas by the shoelace formula (cv2.contourArea's, of the float32 points)
         xy = cat.astype(np.float32).astype(np.float64)
         nxt = np.arange(1, len(xy) + 1)
@@ -160,19 +159,22 @@ class _ClusterView:
         areas = (np.abs(np.add.reduceat(cross, starts)) / 2).tolist()
         quarter = np.round((cat - np.repeat(lo, sizes, axis=0)) * 4).astype(np.int32)
         label = self._label
+        bounds = np.concatenate([lo, hi], axis=1).tolist()  # Python ints: quicker to slice by
+        cuts = [*starts.tolist(), len(cat)]
+        calc_hist, fill_poly, count = cv2.calcHist, cv2.fillPoly, cv2.countNonZero
         for k, hyp in enumerate(hyps):
-            x0, y0 = int(lo[k, 0]), int(lo[k, 1])
-            x1, y1 = int(hi[k, 0]), int(hi[k, 1])
+            x0, y0, x1, y1 = bounds[k]
             area = areas[k]
             if x1 <= x0 or y1 <= y0 or area <= 0:
                 hyp.gain, hyp.inside = -math.inf, 0.0
                 continue
             sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.fillPoly(sub, [quarter[starts[k] : starts[k] + sizes[k]]], 1, shift=2)
+            fill_poly(sub, [quarter[cuts[k] : cuts[k + 1]]], 1, shift=2)
             # 0: outside the blob, 1: unexplained blob, 2: explained by an earlier pellet,
             # 3: blob pixels the last removal's opening dropped (neither)
-            hist = cv2.calcHist([label[y0:y1, x0:x1]], [0], sub, [4], [0, 4]).ravel()
-            outside = float(hist[0]) + max(area - float(hist.sum()), 0.0)
+            hist = calc_hist([label[y0:y1, x0:x1]], [0], sub, [4], [0, 4])
+            h0, h1, h2, h3 = hist.ravel().tolist()
+            outside = h0 + max(area - (h0 + h1 + h2 + h3), 0.0)
             missed = 0
             e = hyp.end
             if e is not None:
@@ -181,13 +183,12 @@ class _ClusterView:
                 ix0, iy0, ix1, iy1 = max(x0, ex0), max(y0, ey0), min(x1, ex1), min(y1, ey1)
                 covered = 0
                 if ix1 > ix0 and iy1 > iy0:
-                    covered = cv2.countNonZero(
+                    covered = count(
                         sub[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
                         & e.blob[iy0 - ey0 : iy1 - ey0, ix0 - ex0 : ix1 - ex0]
                     )
                 missed = e.pixels - covered
-            hyp.gain = (float(hist[1]) - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * float(hist[2])
-                        - END_WEIGHT * missed)
+            hyp.gain = h1 - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * h2 - END_WEIGHT * missed
             hyp.inside = 1.0 - outside / max(area, 1.0)
         return hyps
 
@@ -282,7 +283,7 @@ class _ClusterView:
         return base + math.ceil(per_pellet * max(pellets - SMALL_BLOB, 0.0))
 
     def tips(
-        self, pts: np.ndarray, edges: list[tuple[np.ndarray, ...]]
+        self, pts: np.ndarray, edges: Sequence[tuple[np.ndarray, ...]]
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(tip, d, n) of both ends of every edge: where a pellet seen along it ends.
 

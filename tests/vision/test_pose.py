@@ -19,6 +19,7 @@ from cell.vision.cluster import (
     register_to_edge,
     segment_distance,
     strip_extreme,
+    strip_extremes,
 )
 from cell.vision.cluster_search import cluster_poses
 from cell.vision.geometry import (
@@ -132,6 +133,23 @@ def test_strip_extreme_and_densify() -> None:
     assert strip_extreme(pts, np.zeros(2), d, n, (2.0, 8.0)) == pytest.approx(-10.0)
     assert strip_extreme(pts, np.zeros(2), d, n, (2.0, 8.0), (-5.0, 1.0)) == pytest.approx(0.0)
     assert strip_extreme(pts, np.zeros(2), d, n, (20.0, 30.0)) is None
+
+
+def test_strip_extremes_equal_one_strip_at_a_time() -> None:
+    """The batched strips give exactly `strip_extreme`'s figures, NaN for an empty strip."""
+    rng = np.random.default_rng(3)
+    pts = rng.integers(0, 120, (400, 2)).astype(np.float64)
+    origins = rng.uniform(20, 100, (9, 2))
+    ang = rng.uniform(0, 2 * math.pi, 9)
+    d = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    windows = np.stack([rng.uniform(-40, 0, 9), rng.uniform(0, 40, 9)], axis=1)
+    windows[4] = (500.0, 600.0)  # no point this far along: an empty strip
+    got = strip_extremes(pts, origins, d, n, (2.0, 9.0), windows)
+    for k in range(9):
+        one = strip_extreme(pts, origins[k], d[k], n[k], (2.0, 9.0), tuple(windows[k]))
+        assert (np.isnan(got[k]) if one is None else got[k] == one)
+    assert np.isnan(got[4])
 
 
 def test_align_to_outline_recovers_a_shift_from_the_free_part() -> None:
