@@ -65,6 +65,9 @@ class PelletSection(_Model):
     diameter: PosFloat = 0.020
     length: PosFloat = 0.040
     mass: PosFloat = 0.015
+    # the parts' size tolerance (relative): the cell takes a grasp wider than the
+    # diameter this much over for one that caught a second pellet (sim.size_spread <= it)
+    tolerance: Annotated[float, Field(ge=0, le=0.2)] = 0.05
 
 
 class BusSecurity(_Model):
@@ -495,11 +498,16 @@ def validate_config(data: dict[str, Any]) -> CellConfig:
     """Validate a nested dict; raise ConfigError naming the first bad field."""
     _check_moved(data)
     try:
-        return CellConfig.model_validate(data)
+        cfg = CellConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         field = ".".join(str(p) for p in err["loc"])
         raise ConfigError(field, err["msg"]) from exc
+    if cfg.sim.size_spread > cfg.pellet.tolerance:
+        raise ConfigError("sim.size_spread", f"{cfg.sim.size_spread} is over the parts' "
+                          f"tolerance pellet.tolerance = {cfg.pellet.tolerance}: the "
+                          "cell would take the larger pellets for two in the fingers")
+    return cfg
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:

@@ -35,6 +35,15 @@ def grasp_width(cfg: CellConfig) -> float:
     return PlanParams.from_config(cfg).open_span
 
 
+# m the fingers' pads and joints give under the grasp force, beyond the pellet's own size
+PAD_GIVE = 0.0003
+
+
+def one_pellet_width(cfg: CellConfig) -> float:
+    """The widest the fingers stop when they close on one pellet across its diameter."""
+    return cfg.pellet.diameter * (1 + cfg.pellet.tolerance) + PAD_GIVE
+
+
 def base_yaw(cfg: CellConfig, x: float, y: float) -> float:
     """Direction from the robot base to a point on the table."""
     bx, by = cfg.layout.robot_base

@@ -84,7 +84,12 @@ class TryMoves(Moves):
 
 
 class Gripper(BusAction):
-    """Opens, or closes with a force; `expect_holding` makes an empty close a failure."""
+    """Opens, or closes with a force; `expect_holding` makes an empty close a failure.
+
+    `max_width` makes a close that holds something wider a failure too (`crowded_grasp`):
+    fingers that closed on one pellet across its diameter stop at that diameter, and a
+    pellet caught with it (one leaning on it, seen lying) holds them further apart.
+    """
 
     def __init__(
         self,
@@ -93,9 +98,11 @@ class Gripper(BusAction):
         force: float | None = None,
         expect_holding: bool | None = None,
         width: float | None = None,
+        max_width: float | None = None,
     ) -> None:
         super().__init__(name)
         self.command = command
+        self.max_width = max_width
         self.force = force
         self.width = width
         self.expect_holding = expect_holding
@@ -120,4 +127,12 @@ class Gripper(BusAction):
             )
         if self.expect_holding is False and holding:
             raise Failure("still_holding", "the gripper still holds something")
+        width = body.get("width")
+        if (self.max_width is not None and holding and isinstance(width, int | float)
+                and width > self.max_width):
+            raise Failure(
+                "crowded_grasp",
+                f"the fingers closed at {width * 1e3:.1f} mm, wider than one pellet "
+                f"({self.max_width * 1e3:.1f} mm at most): another is caught with it",
+            )
         return None

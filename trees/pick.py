@@ -22,6 +22,7 @@ from trees.common import (
     blended,
     grasp_width,
     move,
+    one_pellet_width,
     pick_view,
 )
 from trees.motion import Gripper, Moves, TryMoves
@@ -191,6 +192,33 @@ def create_push_only(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     )
 
 
+def _crowded(bb: Client) -> bool:
+    err = board.ERROR.get(bb, None)
+    return err is not None and err.code == "crowded_grasp"
+
+
+def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """Close on the pellet; fingers held wider than one pellet let go there and back off.
+
+    A pellet that leans on the target but was seen lying (a slant one taken for a sleeping
+    one, so the planner did not make the target wait) is caught between a finger and the
+    target: lifted, it rides along and falls off on the way, out of the tray. Let go where
+    it lies, both stay in the tray; the cycle fails (a failed pick of the target, which
+    goes after the others) and the next one looks again.
+    """
+    force = cfg.robot.gripper_default_force
+    return py_trees.composites.Selector("CloseOnOne", memory=True, children=[
+        Gripper("Close", "close", force=force, expect_holding=True,
+                max_width=one_pellet_width(cfg)),
+        py_trees.composites.Sequence("LetGoOfTwo", memory=True, children=[
+            Condition("Crowded", _crowded, reads=(board.ERROR,)),
+            Gripper("LetGo", "open", width=grasp_width(cfg)),
+            Moves("BackOff", _planned(lift_targets), reads=(board.PICK,)),
+            py_trees.behaviours.Failure("PickFailed"),
+        ]),
+    ])
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Pick: straight down (or along the path, when pushing first did not clear it), close, lift."""
     force = cfg.robot.gripper_default_force
@@ -199,7 +227,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         memory=True,
         children=[
             _sweep(cfg, "Descend"),
-            Gripper("Close", "close", force=force, expect_holding=True),
+            _close_on_one(cfg),
             Moves("Lift", _planned(lift_targets), reads=(board.PICK,)),
             Gripper("StillHolding", "close", force=force, expect_holding=True),
             Lifted("PickedEvent", cfg),

@@ -107,6 +107,8 @@ def on_plate(pellet: dict[str, Any], layout: dict[str, Any]) -> bool:
 def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None) -> str:
     code = (error or {}).get("code", "no_pick_done")
     stage = (error or {}).get("stage", "")
+    if code == "crowded_grasp":
+        return "a neighbour caught in the grasp (let go there)"
     if code in ("grasp_failed", "still_holding") or stage.startswith(("Close", "StillHolding")):
         if misjudged(pair):
             return "perception misjudged the pellet"

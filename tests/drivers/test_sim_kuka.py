@@ -376,3 +376,35 @@ def test_a_free_yaw_move_from_two_ik_solves_is_as_quick_as_from_one_for_every_tu
     as_before = next(t for t in times if t <= limit)  # the first turn within the slack
     (t, _, _, _), _ = robot.plan_path([MoveStep(pose=pose, free_yaw=True)], q0, width)
     assert float(t[-1]) <= 1.02 * as_before + 0.01, (float(t[-1]), as_before)
+
+
+# seen in a grid run (seed 0): a slant pellet (35 deg) leans on a sleeping one and was
+# seen lying; the sleeping one was picked after a sweep from its free end at push height
+SUPPORT = ([0.07465, -0.06776, 0.01006], [-0.69381, 0.13648, 0.69388, 0.13611])
+LEANING = ([0.05546, -0.0824, 0.01888], [-0.14952, 0.4395, 0.2866, 0.83806])
+
+
+@pytest.mark.parametrize("leaning", [False, True])
+def test_a_pellet_leaning_on_the_grasped_one_holds_the_fingers_wider_than_one(
+    robot: SimKuka, world: World, cfg: CellConfig, leaning: bool
+) -> None:
+    from cell.bus.messages import Grasp
+    from trees.common import grasp_width, one_pellet_width
+
+    for pos, quat in (SUPPORT, LEANING) if leaning else (SUPPORT,):
+        world.add_pellet(pos, quat, cfg.pellet.diameter, cfg.pellet.length)
+    world.settle()
+    grasp = Grasp.down(0.074513, -0.068145, 0.01, 2.750461)
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    start = (0.104096, -0.080345)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(*start, 0.06)),
+                           MoveStep(pose=grasp.pose(*start, 0.012), linear=True),
+                           MoveStep(pose=grasp.pose(z=0.012), linear=True, speed=0.3),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    gripper = robot.state()["gripper"]
+    assert gripper["holding"]
+    assert (gripper["width"] > one_pellet_width(cfg)) is leaning

@@ -64,6 +64,7 @@ class FakeDriver:
     cfg: CellConfig
     move_s: float = 0.25
     hold_on_close: bool = True
+    held_width: float | None = None  # the width a close that holds reports (default: diameter)
     moves: list[dict[str, Any]] = field(default_factory=list)  # every robot/move body received
     grips: list[dict[str, Any]] = field(default_factory=list)  # every robot/gripper body
     captures: int = 0
@@ -186,7 +187,8 @@ class FakeDriver:
     def _on_gripper(self, payload: bytes | None, answer: Answer) -> dict[str, Any]:
         req = parse(GripperRequest, payload)
         self.holding = req.command == "close" and self.hold_on_close
-        width = self.cfg.pellet.diameter if self.holding else 0.0
+        held = self.cfg.pellet.diameter if self.held_width is None else self.held_width
+        width = held if self.holding else 0.0
         if req.command == "open":
             width = self.cfg.robot.gripper_max_width
         return {"ok": True, "width": width, "holding": self.holding}
