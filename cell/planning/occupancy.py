@@ -9,10 +9,13 @@ from typing import Any
 
 from cell.planning.model import Obs, PlanParams
 from cell.planning.sections import ALL_SECTIONS, SectionFrame
-from cell.planning.shapes import Rect, Shape, footprint, hits_wall, overlaps
+from cell.planning.shapes import Rect, Shape, depth_into, footprint, hits_wall, overlaps
 
 # A slant pellet rests on another slant pellet only if its centre is this much higher.
 _SLANT_ON_SLANT_DZ = 0.001
+# m: two pellets lying on the table cannot overlap; a corner of one seen this deep inside
+# another (perception is off by well under a millimetre where they touch) rests on it
+STACKED_DEPTH = 0.003
 
 
 @dataclass(frozen=True)
@@ -102,10 +105,17 @@ def supporters(observations: Sequence[Obs], params: PlanParams,
     end head-on, which is then taken as a support too (conservative: that neighbour waits
     one pick longer). A slant pellet rests on another slant pellet only if its centre is
     higher, so the relation has no cycles.
+
+    Two pellets seen sleeping whose footprints overlap cannot both lie on the table: the one
+    whose corner reaches deeper into the other rests on it, a slant pellet seen lying (its
+    raised end over the other's middle). Taken for a support, the other waits: picked
+    first, it would lift the leaning one with it.
     """
     shapes = footprints(observations, params) if shapes is None else shapes
     out: dict[int, tuple[int, ...]] = {}
     for j, oj in enumerate(observations):
+        if oj.state == "sleeping" and (on := _stacked_on(j, observations, shapes)):
+            out[j] = on
         if oj.state != "slant" or oj.yaw is None:
             continue
         axis = _axis_shadow(oj, params)
@@ -119,6 +129,23 @@ def supporters(observations: Sequence[Obs], params: PlanParams,
         if found:
             out[j] = tuple(found)
     return out
+
+
+def _stacked_on(j: int, observations: Sequence[Obs],
+                shapes: Sequence[Shape]) -> tuple[int, ...]:
+    """The pellets seen sleeping that sleeping pellet `j` reaches deep into (it rests on them)."""
+    a = shapes[j]
+    if not isinstance(a, Rect):
+        return ()
+    found = []
+    for k, ok in enumerate(observations):
+        b = shapes[k]
+        if k == j or ok.state != "sleeping" or not isinstance(b, Rect):
+            continue
+        depth = depth_into(a, b)
+        if depth > STACKED_DEPTH and depth > depth_into(b, a):
+            found.append(k)
+    return tuple(found)
 
 
 def leaned_on_by(observations: Sequence[Obs], params: PlanParams,

@@ -107,6 +107,15 @@ def _rects_overlap(a: Rect, b: Rect) -> bool:
     return True
 
 
+def depth_into(a: Rect, b: Rect) -> float:
+    """How deep the deepest corner of `a` lies inside `b` (0 when none is inside)."""
+    deepest = 0.0
+    for x, y in a.corners():
+        u, v = b.to_local(x, y)
+        deepest = max(deepest, min(b.hx - abs(u), b.hy - abs(v)))
+    return deepest
+
+
 def overlaps(a: Shape, b: Shape, margin: float = 0.0) -> bool:
     """True when the shapes come nearer than margin (rectangles grown square-cornered)."""
     if isinstance(a, Disc) and isinstance(b, Disc):

@@ -9,7 +9,7 @@ import pytest
 from cell.planning import Obs, leaned_on_by, occupancy, section_frame, supporters
 from cell.planning.occupancy import footprints
 from cell.planning.sections import ALL_SECTIONS
-from tests.planning.scene import CU, CV, PARAMS, D, at, slant, sleeping, standing
+from tests.planning.scene import CU, CV, PARAMS, D, L, at, slant, sleeping, standing
 
 P = (0.01, -0.015)
 YAWS = [0.0, math.radians(37), math.radians(120)]
@@ -93,3 +93,30 @@ def test_slant_rests_only_on_a_lower_slant_pellet() -> None:
     low = slant(0.0, 0.0, math.pi / 2, 0.3)
     high = slant(0.02, 0.0, 0.0, 0.9)
     assert supporters([low, high], PARAMS) == {1: (0,)}
+
+
+# a grid run (seed 0): a slant pellet (35 deg) leaning on a sleeping one was seen lying,
+# its corner 8.5 mm inside the other's footprint; picked first, the other lifted it along
+SUPPORT = sleeping(0.074513, -0.068146, 2.75046)
+SEEN_LYING = sleeping(0.055421, -0.085258, 0.453973)
+
+
+def test_a_pellet_seen_lying_deep_inside_another_rests_on_it() -> None:
+    scene = [SUPPORT, SEEN_LYING, sleeping(0.05, 0.05, 0.0)]
+    assert supporters(scene, PARAMS) == {1: (0,)}
+    assert leaned_on_by(scene, PARAMS) == {0: (1,)}
+
+
+@pytest.mark.parametrize("into", [0.0, 0.001, 0.0025])
+def test_sleeping_pellets_touching_end_to_side_rest_on_nothing(into: float) -> None:
+    # a T: the end of one against the long side of the other, perception a little off
+    side = sleeping(0.0, 0.0, 0.0)
+    end = sleeping(0.0, D / 2 + L / 2 - into, math.pi / 2)
+    assert supporters([side, end], PARAMS) == {}
+    assert supporters([end, side], PARAMS) == {}
+
+
+def test_two_sleeping_pellets_overlapping_alike_rest_on_neither() -> None:
+    # crossed in the middle, neither reaching deeper: no cycle, no support
+    a, b = sleeping(0.0, 0.0, 0.0), sleeping(0.0, 0.0, math.pi / 2)
+    assert supporters([a, b], PARAMS) == {}

@@ -189,3 +189,15 @@ def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) ->
                                standing(side * 0.104, 0.032)], PARAMS)
     assert not near.pickable and near.blocked == "the path would push pellets [1] into the tray rim"
     assert "into the tray rim" in near.summary()
+
+
+def test_the_pellet_a_lying_one_rests_on_waits_for_it() -> None:
+    from tests.planning.test_occupancy import SEEN_LYING, SUPPORT
+
+    # the recorded pair, moved to the tray centre (clear of the rim)
+    dx, dy = -0.065, 0.077
+    support, leaner = (sleeping(o.position[0] + dx, o.position[1] + dy, o.yaw or 0.0)
+                       for o in (SUPPORT, SEEN_LYING))
+    plan, reasons = plan_next_pick([support, leaner], PARAMS)
+    assert "pellet 0 (sleeping): waits, slant pellets [1] lean on it" in reasons
+    assert plan is not None and plan.index == 1
