@@ -47,6 +47,8 @@ def silhouettes(
     """Silhouette polygons of many cylinders at once (batched projection)."""
     c = np.asarray(centers, np.float64).reshape(-1, 3)
     a = np.asarray(axes, np.float64).reshape(-1, 3)
+    if len(c) == 1:
+        return [_silhouette_one(cam, c[0].tolist(), a[0].tolist(), diameter, length, n)]
     a = a / np.sqrt((a * a).sum(axis=1))[:, None]
     ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
     flat = np.abs(az) < 0.9
@@ -68,6 +70,31 @@ def silhouettes(
     px = cam.project(pts.reshape(-1, 3)).astype(np.float32).reshape(len(c), 2 * n, 2)
     hull = cv2.convexHull
     return [hull(p)[:, 0] for p in px]
+
+
+def _silhouette_one(
+    cam: CameraModel, c: list[float], a: list[float], diameter: float, length: float, n: int
+) -> np.ndarray:
+    """`silhouettes` of one cylinder: its frame (u, v, axis) in scalars, the same figures.
+
+    Most silhouettes are asked for one at a time; numpy's per-call cost on 3-vectors is
+    most of their time, and Python's float arithmetic is the same IEEE arithmetic.
+    """
+    norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    ax, ay, az = a[0] / norm, a[1] / norm, a[2] / norm
+    u = (ay, -ax, 0.0) if abs(az) < 0.9 else (0.0, az, -ay)
+    un = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    ux, uy, uz = u[0] / un, u[1] / un, u[2] / un
+    v = np.array([ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux])
+    cos, sin = _rim(n, diameter)
+    ring = cos[0] * np.array([ux, uy, uz])
+    ring += sin[0] * v
+    h = length / 2
+    hx, hy, hz = ax * h, ay * h, az * h
+    pts = np.empty((2 * n, 3))
+    np.add(np.array([c[0] + hx, c[1] + hy, c[2] + hz]), ring, out=pts[:n])
+    np.add(np.array([c[0] - hx, c[1] - hy, c[2] - hz]), ring, out=pts[n:])
+    return np.asarray(cv2.convexHull(cam.project(pts).astype(np.float32))[:, 0])
 
 
 @functools.lru_cache(maxsize=16)
