@@ -165,8 +165,9 @@ def rim_points(centers: np.ndarray, axes: np.ndarray, spec: PelletSpec) -> np.nd
     """World points (N, 48, 3) on the two end rims of lying pellets (axes not vertical)."""
     c = np.asarray(centers, np.float64).reshape(-1, 3)
     a = np.asarray(axes, np.float64).reshape(-1, 3)
-    u = np.stack([-a[:, 1], a[:, 0], np.zeros(len(a))], axis=1)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u = np.zeros((len(a), 3))
+    u[:, 0], u[:, 1] = -a[:, 1], a[:, 0]
+    u /= np.sqrt((u * u).sum(axis=1, keepdims=True))  # np.linalg.norm's figures
     v = np.empty_like(u)  # a × u, as np.cross computes it, without its overhead
     v[:, 0] = a[:, 1] * u[:, 2] - a[:, 2] * u[:, 1]
     v[:, 1] = a[:, 2] * u[:, 0] - a[:, 0] * u[:, 2]
@@ -202,32 +203,41 @@ def register_to_edge(
     th = np.asarray(inclination, np.float64).reshape(-1)
     away = np.asarray(rising_away, bool).reshape(-1)
     r, L = spec.diameter / 2, spec.length
-    lo, hi = r * np.cos(th), r * np.cos(th) + L * np.sin(th)
-    z_a, z_f = np.where(away, lo, hi), np.where(away, hi, lo)
-    rise = np.where(away, np.sin(th), -np.sin(th))
-    f_px = cam.focal() / np.maximum(cam.center[2] - z_a, 1e-6)
-    r_px = r * f_px
-    q_a, q_f = tips.copy(), tips + d * (L * np.cos(th) * f_px)[:, None]
+    cos, sin = np.cos(th), np.sin(th)
+    lo, hi = r * cos, r * cos + L * sin
+    z = np.concatenate([np.where(away, lo, hi), np.where(away, hi, lo)])  # (z_a, z_f)
+    rise = np.where(away, sin, -sin)
     m = len(tips)
+    f_px = cam.focal() / np.maximum(cam.center[2] - z[:m], 1e-6)
+    r_px = r * f_px
+    q = np.empty((2 * m, 2))  # the side's two ends (q_a, q_f) in the image
+    q[:m] = tips
+    q[m:] = tips + d * (L * cos * f_px)[:, None]
     center, axis = np.zeros((m, 3)), np.zeros((m, 3))
+    perp = np.zeros((m, 3))
     sign = np.ones((m, 1))
+    k = 2 * _RIM
+    pts = np.empty((m * k + 2 * m, 3))  # rims, then the side generator's two ends
     for it in range(iterations):
-        P = cam.pixel_to_plane(np.vstack([q_a, q_f]), np.concatenate([z_a, z_f]))
+        P = cam.pixel_to_plane(q, z)
         A, F = P[:m], P[m:]
         w = (F - A)[:, :2]
-        w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
-        perp = np.stack([-w[:, 1], w[:, 0], np.zeros(m)], axis=1)
+        w /= np.maximum(np.sqrt((w * w).sum(axis=1, keepdims=True)), 1e-12)
+        perp[:, 0], perp[:, 1] = -w[:, 1], w[:, 0]
         if it == 0:  # which horizontal normal the image normal n is (the view is from above)
             g = cam.project(np.vstack([A, A + perp * r]))
             sign = np.where(np.einsum("ij,ij->i", g[m:] - g[:m], n) < 0, -1.0, 1.0)[:, None]
         perp *= sign
-        axis = np.concatenate([w * np.cos(th)[:, None], rise[:, None]], axis=1)
+        axis = np.empty((m, 3))
+        axis[:, :2] = w * cos[:, None]
+        axis[:, 2] = rise
         center = A + perp * r + axis * L / 2
         if it == iterations - 1:
             break  # the slide below would only feed another iteration
-        rims = rim_points(center, axis, spec)
-        px = cam.project(np.vstack([rims.reshape(-1, 3), A, A + axis * L]))
-        k = rims.shape[1]
+        pts[: m * k] = rim_points(center, axis, spec).reshape(-1, 3)
+        pts[m * k : m * k + m] = A
+        pts[m * k + m :] = A + axis * L
+        px = cam.project(pts)
         rel = px[: m * k].reshape(m, k, 2) - tips[:, None]
         t = np.einsum("ijk,ik->ij", rel, d)
         s = np.einsum("ijk,ik->ij", rel, n)
@@ -235,8 +245,8 @@ def register_to_edge(
         t_end = np.where(strip.any(axis=1), np.where(strip, t, np.inf).min(axis=1), 0.0)
         g_a, g_f = px[m * k : m * k + m], px[m * k + m :]
         shift = -t_end[:, None] * d
-        q_a = g_a - np.einsum("ij,ij->i", g_a - tips, n)[:, None] * n + shift
-        q_f = g_f - np.einsum("ij,ij->i", g_f - tips, n)[:, None] * n + shift
+        q[:m] = g_a - np.einsum("ij,ij->i", g_a - tips, n)[:, None] * n + shift
+        q[m:] = g_f - np.einsum("ij,ij->i", g_f - tips, n)[:, None] * n + shift
     return center, axis
 
 
