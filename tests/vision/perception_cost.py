@@ -5,7 +5,8 @@ cell's critical path (issue 10: at most 20 ms a 10-pellet frame). The frames are
 perception bench's (seeded scenes from the capture pose, the renderer's true camera),
 rendered once and kept in an .npz so that two versions of the code are timed on the very
 same pixels; each frame is detected `--runs` times with the worker's pipeline (the default
-`perception.*` configuration, one thread like the bench) and its minimum wall time is kept.
+`perception.*` configuration, one thread like the bench) and its minimum wall time is kept,
+and its minimum CPU time (the process's: steadier than the wall clock on a shared machine).
 The detections' digest says whether two versions gave the same answer.
 
     PYTHONPATH=$PWD .venv/bin/python -m tests.vision.perception_cost --runs 5
@@ -82,6 +83,7 @@ def main() -> None:
     frames = [(data["rgb"][k], CameraModel(data["K"][k], np.zeros(5), data["T"][k]))
               for k in range(len(seeds))]
     best = [float("inf")] * len(frames)
+    best_cpu = [float("inf")] * len(frames)
     digests = [""] * len(frames)
     profiler = cProfile.Profile() if args.profile else None
     with single_threaded():
@@ -89,17 +91,20 @@ def main() -> None:
             for k, (rgb, cam) in enumerate(frames):
                 if profiler:
                     profiler.enable()
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 result = detect_frame(rgb, cam, spec, p.segmentation, p.isolated, model,
                                       p.cluster)
                 best[k] = min(best[k], time.perf_counter() - t0)
+                best_cpu[k] = min(best_cpu[k], time.process_time() - c0)
                 if profiler:
                     profiler.disable()
                 digests[k] = digest(result.pellets)
     if profiler and args.profile:
         profiler.dump_stats(str(args.profile))
-    ms = np.array(best) * 1e3
+    ms, cpu = np.array(best) * 1e3, np.array(best_cpu) * 1e3
     print(json.dumps({
+        "cpu_ms_median": round(float(np.median(cpu)), 2),
+        "cpu_ms_p90": round(float(np.percentile(cpu, 90)), 2),
         "frame_ms_median": round(float(np.median(ms)), 2),
         "frame_ms_p90": round(float(np.percentile(ms, 90)), 2),
         "frame_ms_mean": round(float(ms.mean()), 2),
