@@ -128,8 +128,9 @@ def align_to_outline(
     to the nearest edge line, along that edge's normal (least squares, point to line).
     None when the points do not fix both directions (fewer than 8, or all along one line).
     """
-    lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
-    outline = outline[np.all((outline >= lo) & (outline <= hi), axis=1)]
+    (x0, y0), (x1, y1) = (poly.min(axis=0) - near).tolist(), (poly.max(axis=0) + near).tolist()
+    x, y = outline[:, 0], outline[:, 1]
+    outline = outline[(x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)]
     if len(outline) < 8:
         return None
     nrm, off = edge_lines([np.asarray(poly, np.float64)])
@@ -140,10 +141,13 @@ def align_to_outline(
     if np.count_nonzero(keep) < 8:
         return None
     nn = nrm[0][edge[keep]]
-    A = nn.T @ nn
-    if np.linalg.eigvalsh(A)[0] < 0.025 * len(nn):  # the normals must span both directions
+    (a, b), (_, c) = (nn.T @ nn).tolist()
+    # the normals must span both directions: the 2×2 normal matrix's smaller eigenvalue
+    if (a + c) / 2 - math.hypot((a - c) / 2, b) < 0.025 * len(nn):
         return None
-    return np.asarray(np.linalg.solve(A, nn.T @ res[keep]), np.float64)
+    ra, rb = (nn.T @ res[keep]).tolist()
+    det = a * c - b * b  # Cramer's rule: the same solution as LAPACK's, to rounding
+    return np.array([(c * ra - b * rb) / det, (a * rb - b * ra) / det])
 
 
 def densify(poly: np.ndarray, step: float = 1.0) -> np.ndarray:
