@@ -82,7 +82,7 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
 
 def ratio_image_mask(gray: np.ndarray, params: RatioParams = RatioParams()) -> np.ndarray:
     """Binary pellet mask (uint8 0/255) from reflectance ratios of a grey image."""
-    raw = gray.astype(np.float32) - np.float32(params.black_level)
+    raw = np.subtract(gray, np.float32(params.black_level), dtype=np.float32)  # one new frame
     np.maximum(raw, 1.0, out=raw)
     img = cv2.GaussianBlur(raw, (0, 0), params.blur_sigma) if params.blur_sigma > 0 else raw
     out = np.zeros(img.shape, np.uint8)
