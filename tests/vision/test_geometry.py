@@ -1,13 +1,16 @@
-"""Axis-angle arithmetic of symmetric pellets."""
+"""Axis-angle arithmetic of symmetric pellets, and cylinder silhouettes."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 
+from cell.vision.camera import CameraModel
 from cell.vision.evaluate import axis_diff_deg
-from cell.vision.geometry import axis_error, wrap_pi
+from cell.vision.geometry import axis_error, edge_lines, silhouettes, wrap_pi
+from sim.render import intrinsics, look_at
 
 
 def test_axis_error_is_symmetric_and_modulo_pi() -> None:
@@ -44,3 +47,29 @@ def test_match_reports_the_inclination_error() -> None:
     assert math.isclose(m.inclination_error_deg, math.degrees(0.05), abs_tol=1e-9)
     (m,), _, _ = match([flat], truth)
     assert math.isclose(m.inclination_error_deg, math.degrees(0.7), abs_tol=1e-9)
+
+
+def test_one_silhouette_is_the_batched_one() -> None:
+    """A cylinder alone (scalar frame) gets exactly the polygon it gets in a batch."""
+    cam = CameraModel(intrinsics(640, 480, 60.0), np.zeros(5), look_at([0, 0, 0.4], [0, 0, 0]))
+    rng = np.random.default_rng(1)
+    centers = rng.normal(0.0, 0.08, (40, 3))
+    axes = rng.normal(0.0, 1.0, (40, 3))
+    axes[::4, :2] *= 0.01  # nearly vertical: the other branch of the rim's frame
+    batched = silhouettes(cam, centers, axes, 0.02, 0.03)
+    for c, a, poly in zip(centers, axes, batched, strict=True):
+        alone = silhouettes(cam, c, a, 0.02, 0.03)[0]
+        assert alone.dtype == poly.dtype and np.array_equal(alone, poly)
+
+
+def test_edge_lines_pad_short_polygons() -> None:
+    """Padded edges never hold a point outside; real edges are the polygon's own."""
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    triangle = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    nrm, off = edge_lines([square, triangle])
+    assert nrm.shape == (2, 4, 2) and off.shape == (2, 4)
+    assert np.isinf(off[1]).sum() == 1 and np.isfinite(off[0]).all()  # the one padding edge
+    inside, outside = np.array([0.3, 0.3]), np.array([0.9, 0.9])
+    depth = (nrm @ inside - off).max(axis=1)  # signed distance: inside, to the nearest edge
+    assert depth.tolist() == pytest.approx([-0.3, (0.3 + 0.3 - 1) / math.sqrt(2)])
+    assert (nrm[1] @ outside - off[1]).max() > 0
