@@ -199,12 +199,17 @@ def _dark_regions(
     (m − ref)/(m + ref) < −0.2, i.e. m < ref·2/3. A region's median is below a level only
     if at least half its pixels are, so one count of the pixels below that level per label
     (`np.bincount`) leaves the few regions whose median is worth computing, each on its
-    own bounding box (no sort of the frame's labels).
+    own bounding box (no sort of the frame's labels). A region whose median is too bright
+    for a pellet's against even the window's brightest pixel is dropped before its ring is
+    drawn (most candidates: lit shadows, about two in three).
     """
     level = ref * (1 + CANDIDATE_RATIO) / (1 - CANDIDATE_RATIO)
     below = np.bincount(labels[img < level * 1.01], minlength=len(stats))
     area = stats[:, cv2.CC_STAT_AREA]
     maybe = np.flatnonzero((area >= 4) & (2 * below >= area))
+    # the surround is a quantile of pixels of `img`, so no brighter than its brightest: a
+    # median above this is no pellet whatever its ring holds (a hair over, for rounding)
+    brightest_median = (1 + params.pellet_ratio) / (1 - params.pellet_ratio) * float(img.max())
     out: dict[int, np.ndarray] = {}
     for lab in maybe[maybe > 0]:
         x, y, w, h = stats[lab, :4]
@@ -212,6 +217,8 @@ def _dark_regions(
         median = quantile(img[y : y + h, x : x + w][sel], 0.5)
         if (median - ref) / (median + ref) >= CANDIDATE_RATIO:
             continue
+        if median >= brightest_median * (1 + 1e-6):
+            continue  # no ring needed (two dilations): its ratio is above pellet_ratio
         x0, y0, x1, y1 = _pad((x, y, x + w, y + h), img.shape, params)
         ring = _ring((labels[y0:y1, x0:x1] == lab).astype(np.uint8), params)
         ring_vals = img[y0:y1, x0:x1][ring]
