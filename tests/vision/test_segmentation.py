@@ -95,3 +95,42 @@ def test_dark_windows_hold_every_dark_pixel_with_its_margin() -> None:
                    (x1 - x > 8 or x1 == 143) and (y1 - y > 8 or y1 == 101)
                    for x0, y0, x1, y1 in boxes)
     assert dark_windows(np.full((40, 40), 200.0, np.float32), 100.0, 8) == []
+
+
+def test_dark_regions_are_every_region_darker_than_its_ring(scenes: list[Scene]) -> None:
+    """The bright-median shortcut drops no pellet: the same regions as every ring's ratio."""
+    import cv2
+
+    from cell.vision.segmentation import (
+        CANDIDATE_RATIO,
+        RatioParams,
+        _dark_regions,
+        _pad,
+        _ratio_edges,
+        _ring,
+        to_gray,
+    )
+
+    params = RatioParams()
+    for scene in scenes:
+        raw = np.maximum(to_gray(scene.frame.rgb) - params.black_level, 1.0)
+        img = cv2.GaussianBlur(raw, (0, 0), params.blur_sigma)
+        ref = quantile(img[::2, ::2], 0.9)
+        edge = _ratio_edges(img, params)
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(
+            cv2.bitwise_not(edge), connectivity=4, ltype=cv2.CV_32S)
+        want = set()
+        for lab in range(1, len(stats)):
+            x, y, w, h = stats[lab, :4]
+            values = img[y : y + h, x : x + w][labels[y : y + h, x : x + w] == lab]
+            median = quantile(values, 0.5)
+            if stats[lab, 4] < 4 or (median - ref) / (median + ref) >= CANDIDATE_RATIO:
+                continue
+            x0, y0, x1, y1 = _pad((x, y, x + w, y + h), img.shape, params)
+            ring = _ring((labels[y0:y1, x0:x1] == lab).astype(np.uint8), params)
+            if ring.any():
+                surround = quantile(img[y0:y1, x0:x1][ring], params.surround_quantile)
+                if (median - surround) / (median + surround) < params.pellet_ratio:
+                    want.add(lab)
+        got = _dark_regions(img, labels, stats, ref, params)
+        assert want and set(got) == want, f"seed {scene.seed}"
