@@ -12,7 +12,7 @@ from cell.vision.cluster import PoseHypothesis
 from cell.vision.geometry import axis_error, axis_vector, signed_distances, silhouettes
 from cell.vision.pipeline import single_area_px
 from cell.vision.pose import PelletSpec
-from cell.vision.refine import LyingPose, evidence, refine_cluster
+from cell.vision.refine import LyingPose, _median, evidence, refine_cluster
 from cell.vision.segmentation import segment
 from tests.vision.test_pose import _camera, _pellets_image, _slant_on_base
 
@@ -90,3 +90,11 @@ def test_refinement_recovers_a_slant_and_its_support(incl_deg: float) -> None:
         assert 1000 * np.linalg.norm(h.center - c) < 0.4
     assert abs(math.degrees(out[1].inclination) - incl_deg) < 1.5
     assert out[0].inclination == 0.0
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 256, 301])
+def test_median_is_numpys(n: int) -> None:
+    values = np.random.default_rng(n).normal(0.0, 1.0, n)
+    assert _median(values) == float(np.median(values))
+    values[n // 2] = math.inf
+    assert _median(values) == float(np.median(values))
