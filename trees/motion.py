@@ -88,7 +88,8 @@ class Gripper(BusAction):
 
     `max_width` makes a close that holds something wider a failure too (`crowded_grasp`):
     fingers that closed on one pellet across its diameter stop at that diameter, and a
-    pellet caught with it (one leaning on it, seen lying) holds them further apart.
+    pellet caught with it (one leaning on it, seen lying) holds them further apart. It may
+    be a function of the blackboard (keys in `reads`): the limit of this grasp, or None.
     """
 
     def __init__(
@@ -98,18 +99,22 @@ class Gripper(BusAction):
         force: float | None = None,
         expect_holding: bool | None = None,
         width: float | None = None,
-        max_width: float | None = None,
+        max_width: float | Callable[[Client], float | None] | None = None,
+        reads: Sequence[KeyLike] = (),
     ) -> None:
         super().__init__(name)
         self.command = command
         self.max_width = max_width
+        self._limit: float | None = None
         self.force = force
         self.width = width
         self.expect_holding = expect_holding
         self.bb = self.attach_blackboard_client(name=name)
-        board.register(self.bb, writes=(board.HOLDING,))
+        board.register(self.bb, reads, (board.HOLDING,))
 
     def first_request(self) -> Request:
+        limit = self.max_width
+        self._limit = limit(self.bb) if callable(limit) else limit
         body: dict[str, Any] = {"command": self.command}
         if self.force is not None:
             body["force"] = self.force
@@ -128,11 +133,11 @@ class Gripper(BusAction):
         if self.expect_holding is False and holding:
             raise Failure("still_holding", "the gripper still holds something")
         width = body.get("width")
-        if (self.max_width is not None and holding and isinstance(width, int | float)
-                and width > self.max_width):
+        if (self._limit is not None and holding and isinstance(width, int | float)
+                and width > self._limit):
             raise Failure(
                 "crowded_grasp",
                 f"the fingers closed at {width * 1e3:.1f} mm, wider than one pellet "
-                f"({self.max_width * 1e3:.1f} mm at most): another is caught with it",
+                f"({self._limit * 1e3:.1f} mm at most): another is caught with it",
             )
         return None

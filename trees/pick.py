@@ -197,6 +197,17 @@ def _crowded(bb: Client) -> bool:
     return err is not None and err.code == "crowded_grasp"
 
 
+def _one_pellet_limit(cfg: CellConfig) -> Callable[[Client], float | None]:
+    """The widest close on one pellet of this pick; none for a slant one.
+
+    The fingers close across a standing or sleeping pellet's diameter and stop there. A
+    slant one (40 deg up) they meet at a slant, up to 1.2 mm wider than its diameter alone
+    (21.5 mm on a 20.4 mm pellet, grid seed 2): as wide as a lying one with another caught.
+    """
+    limit = one_pellet_width(cfg)
+    return lambda bb: None if board.PICK.read(bb).state == "slant" else limit
+
+
 def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """Close on the pellet; fingers held wider than one pellet let go there and back off.
 
@@ -209,7 +220,7 @@ def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     force = cfg.robot.gripper_default_force
     return py_trees.composites.Selector("CloseOnOne", memory=True, children=[
         Gripper("Close", "close", force=force, expect_holding=True,
-                max_width=one_pellet_width(cfg)),
+                max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
         py_trees.composites.Sequence("LetGoOfTwo", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),
             Gripper("LetGo", "open", width=grasp_width(cfg)),

@@ -408,3 +408,34 @@ def test_a_pellet_leaning_on_the_grasped_one_holds_the_fingers_wider_than_one(
     gripper = robot.state()["gripper"]
     assert gripper["holding"]
     assert (gripper["width"] > one_pellet_width(cfg)) is leaning
+
+
+def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    """Why a slant pick's close has no crowded-grasp limit (trees/pick.py)."""
+    from cell.bus.messages import Grasp
+    from trees.common import grasp_width, one_pellet_width
+
+    # grid seed 2: a slant pellet (42.5 deg, 20.37 mm) on a sleeping one, picked alone
+    world.add_pellet([-0.04616, 0.02555, 0.0207], [0.26134, 0.30654, -0.57633, 0.71105],
+                     0.020374, 0.040293)
+    world.add_pellet([-0.04197, 0.00597, 0.01006], [-0.23964, 0.6653, 0.23173, 0.66802],
+                     0.020144, 0.040559)
+    world.settle()
+    grasp = Grasp.down(-0.046204, 0.025148, 0.020696, -1.3969097)
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    start = (-0.052023, 0.058277)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(*start, 0.06)),
+                           MoveStep(pose=grasp.pose(*start, 0.012), linear=True),
+                           MoveStep(pose=grasp.pose(z=0.012), linear=True, speed=0.3),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    assert robot.state()["gripper"]["width"] > one_pellet_width(cfg)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
+    assert robot.run_until_idle(10.0)
+    lifted = [i for i, info in enumerate(world.pellets) if world.pellet_pose(info.body)[0][2] > 0.1]
+    assert lifted == [0]  # one pellet in the fingers all the same

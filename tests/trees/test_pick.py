@@ -19,8 +19,9 @@ from trees.common import grasp_width, one_pellet_width
 from trees.motion import Gripper
 
 
-def _plan() -> PickPlan:
-    plan, _ = plan_next_pick([pellet(0.05, 0.02, "sleeping", yaw=0.3)])
+def _plan(state: str = "sleeping") -> PickPlan:
+    incl = 0.7 if state == "slant" else 0.0
+    plan, _ = plan_next_pick([pellet(0.05, 0.02, state, yaw=0.3, inclination=incl)])
     assert plan is not None
     writer = py_trees.blackboard.Client(name="test-pick")
     board.register(writer, writes=(board.PICK,))
@@ -86,3 +87,11 @@ def test_a_size_spread_over_the_tolerance_is_refused_naming_the_field() -> None:
     with pytest.raises(ConfigError, match="sim.size_spread"):
         load_config(sets=["sim.size_spread=0.08"])
     assert load_config(sets=["sim.size_spread=0.08", "pellet.tolerance=0.1"])
+
+
+def test_a_slant_pick_has_no_width_limit(driver: FakeDriver, ctx: Context, cfg: CellConfig) -> None:
+    _plan("slant")
+    driver.held_width = 0.0215  # measured: a lone slant pellet met at a slant
+    tree = make_tree(pick.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert [g["command"] for g in driver.grips] == ["open", "close", "close"]
