@@ -141,13 +141,10 @@ def align_to_outline(
     if np.count_nonzero(keep) < 8:
         return None
     nn = nrm[0][edge[keep]]
-    (a, b), (_, c) = (nn.T @ nn).tolist()
-    # the normals must span both directions: the 2×2 normal matrix's smaller eigenvalue
-    if (a + c) / 2 - math.hypot((a - c) / 2, b) < 0.025 * len(nn):
+    A = nn.T @ nn
+    if np.linalg.eigvalsh(A)[0] < 0.025 * len(nn):  # the normals must span both directions
         return None
-    ra, rb = (nn.T @ res[keep]).tolist()
-    det = a * c - b * b  # Cramer's rule: the same solution as LAPACK's, to rounding
-    return np.array([(c * ra - b * rb) / det, (a * rb - b * ra) / det])
+    return np.asarray(np.linalg.solve(A, nn.T @ res[keep]), np.float64)
 
 
 def densify(poly: np.ndarray, step: float = 1.0) -> np.ndarray:
