@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 from cell.planning.algorithm3 import CASE_TEXT, Case, Path, plan_path
 from cell.planning.model import Obs, PlanParams
-from cell.planning.occupancy import Occupancy, footprints, near, occupancy
+from cell.planning.occupancy import Occupancy, footprints, near, occupancy, supporters
 from cell.planning.sections import (
     CENTRE,
     SectionFrame,
@@ -42,6 +42,9 @@ from cell.planning.shapes import (
 )
 
 CLEARANCE_CAP = 0.03  # m: farther than this from the fingers makes no difference
+# A slant pellet gripped at least this many diameters up (its centre) is gripped above the
+# sleeping pellets round it: their tops are a diameter up (see `obstacles_of`)
+ABOVE_LYING = 0.9
 
 
 @dataclass(frozen=True)
@@ -163,22 +166,69 @@ def _yaw_key(ev: Evaluation) -> tuple[int, int, int, float]:
     return (0 if ev.pickable else 1, len(ev.hurdles), ev.legs, -round(ev.clearance, 4))
 
 
-def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
-                    reference: Point = (0.0, 0.0),
-                    shapes: Sequence[Shape] | None = None) -> Evaluation:
-    """Evaluate picking pellet `index` among the others (standing: the best grasp yaw)."""
+def obstacles_of(index: int, observations: Sequence[Obs], params: PlanParams,
+                 shapes: Sequence[Shape], skip: Sequence[int] = ()) -> list[tuple[int, Shape]]:
+    """The other pellets (but `skip`) whose footprints can occupy the sections or sweeps."""
     obs = observations[index]
-    shapes = footprints(observations, params) if shapes is None else shapes
     # Everything the sections and sweeps can reach lies within this disc around the pellet.
     fp = gripper_footprint(params)
     reach = Disc(obs.position[0], obs.position[1], math.hypot(
         math.hypot(params.length, params.diameter) / 2 + params.end_gap + fp.along,
         params.diameter / 2 + fp.across))
-    obstacles = [(i, s) for i, s in enumerate(shapes)
-                 if i != index and near(reach, s, params.safety_margin)]
+    return [(i, s) for i, s in enumerate(shapes)
+            if i != index and i not in skip and near(reach, s, params.safety_margin)]
+
+
+def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
+                shapes: Sequence[Shape], under: Sequence[int],
+                reference: Point) -> Evaluation | None:
+    """A slant pellet gripped straight down over the lying pellets round it, if it can be.
+
+    Gripped a diameter up (`ABOVE_LYING`, its centre), the fingers come down beside it to
+    about the tops of the sleeping pellets round it and of those it leans on, and press
+    them aside at most. Counted as occupants they made every slant pellet leaning on a
+    neighbour by the rim "case 5", its support wait for it, and the cell stir the tray (10
+    stirs, 0.6 s a pellet, in a quick bench); gripped straight down, each of 5 such slant
+    pellets replayed came up alone. Only straight down: a path swept at its grasp height
+    through them pushed one out of the tray, replayed.
+    """
+    obs = observations[index]
+    if obs.state != "slant" or grasp_z(obs, params) < ABOVE_LYING * params.diameter:
+        return None
+    skip = [i for i, o in enumerate(observations) if o.state == "sleeping" or i in under]
+    obstacles = obstacles_of(index, observations, params, shapes, skip)
+    frame = section_frame(obs, params)
+    fingers = frame.fingers_at(0.0, 0.0)
+    if any(hits_wall(f, params) or any(overlaps(f, shape, params.safety_margin)
+                                       for _, shape in obstacles) for f in fingers):
+        return None
+    occ = occupancy(frame, obstacles, params)
+    path = Path(plan_path(occ, frame, reference).case, (CENTRE,))
+    clearance = min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
+                     *(distance(f, shape) for f in fingers for _, shape in obstacles)])
+    return Evaluation(index, obs, frame, occ, path, (), clearance)
+
+
+def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
+                    reference: Point = (0.0, 0.0),
+                    shapes: Sequence[Shape] | None = None,
+                    under: Sequence[int] | None = None) -> Evaluation:
+    """Evaluate picking pellet `index` among the others (standing: the best grasp yaw).
+
+    A slant pellet that cannot be picked so may yet be gripped straight down over the lying
+    pellets round it (`_over_lying`; `under`: the pellets it leans on, `supporters`).
+    """
+    obs = observations[index]
+    shapes = footprints(observations, params) if shapes is None else shapes
+    obstacles = obstacles_of(index, observations, params, shapes)
     if obs.lying:
-        return _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
-                               reference)
+        ev = _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
+                             reference)
+        if ev.pickable or obs.state != "slant":
+            return ev
+        if under is None:
+            under = supporters(observations, params, shapes).get(index, ())
+        return _over_lying(index, observations, params, shapes, under, reference) or ev
     best: Evaluation | None = None
     for yaw in candidate_axis_yaws(params):
         ev = _evaluate_frame(index, obs, section_frame(obs, params, yaw), obstacles, params,
@@ -193,7 +243,8 @@ def evaluate_all(observations: Sequence[Obs], params: PlanParams,
                  reference: Point = (0.0, 0.0)) -> list[Evaluation]:
     """Evaluate every pellet of a scene."""
     shapes = footprints(observations, params)
-    return [evaluate_pellet(i, observations, params, reference, shapes)
+    leans = supporters(observations, params, shapes)
+    return [evaluate_pellet(i, observations, params, reference, shapes, leans.get(i, ()))
             for i in range(len(observations))]
 
 

@@ -19,7 +19,7 @@ from cell.planning import (
     pick_order_report,
     plan_next_pick,
 )
-from tests.planning.scene import CU, PARAMS, at, slant, sleeping, standing
+from tests.planning.scene import CU, CV, PARAMS, at, slant, sleeping, standing
 
 
 def _closing_deg(closing_yaw: float) -> float:
@@ -201,3 +201,30 @@ def test_the_pellet_a_lying_one_rests_on_waits_for_it() -> None:
     plan, reasons = plan_next_pick([support, leaner], PARAMS)
     assert "pellet 0 (sleeping): waits, slant pellets [1] lean on it" in reasons
     assert plan is not None and plan.index == 1
+
+
+# grid seed 1, before a stir: a slant pellet leaning on a sleeping one, by the rim
+LEANS_BY_THE_RIM = [
+    Obs("sleeping", (-0.002527, 0.06352, 0.01), 0.394607, 0.0, True, 0.9861),
+    Obs("slant", (-0.014953, 0.079608, 0.019868), 2.449274, 0.630448, True, 0.9986),
+]
+
+
+def test_a_slant_pellet_is_gripped_straight_down_over_the_lying_ones_round_it() -> None:
+    plan, reasons = plan_next_pick(LEANS_BY_THE_RIM, PARAMS)
+    assert plan is not None and plan.index == 1 and plan.state == "slant"
+    assert plan.path == [] and plan.hurdles == []  # straight down, pushing nothing
+    assert "pellet 0 (sleeping): waits, slant pellets [1] lean on it" in reasons
+
+
+def test_a_standing_pellet_beside_a_slant_one_still_blocks_its_fingers() -> None:
+    slant_one = LEANS_BY_THE_RIM[1]
+    sx, sy = at(slant_one.position[:2], slant_one.yaw or 0.0, 0.0, CV)  # a finger's place
+    plan, _ = plan_next_pick([*LEANS_BY_THE_RIM, standing(sx, sy)], PARAMS)
+    assert plan is None or plan.index != 1
+
+
+def test_a_low_slant_pellet_is_not_gripped_over_its_neighbours() -> None:
+    low = Obs("slant", (-0.014953, 0.079608, 0.014), 2.449274, 0.25, True, 0.9986)
+    plan, _ = plan_next_pick([LEANS_BY_THE_RIM[0], low], PARAMS)
+    assert plan is None or plan.index != 1
