@@ -111,12 +111,17 @@ def segment_distance(
     a, e, f = (d1 * d1).sum(axis=1), float(d2 @ d2), r @ d2
     c, b = (d1 * r).sum(axis=1), d1 @ d2
     denom = a * e - b * b
-    s = np.where(denom > 1e-18, np.clip((b * f - c * e) / np.maximum(denom, 1e-18), 0, 1), 0.0)
+    s = np.where(denom > 1e-18, _unit((b * f - c * e) / np.maximum(denom, 1e-18)), 0.0)
     t = (b * s + f) / e
-    s = np.where(t < 0, np.clip(-c / a, 0, 1), np.where(t > 1, np.clip((b - c) / a, 0, 1), s))
-    t = np.clip(t, 0, 1)
+    s = np.where(t < 0, _unit(-c / a), np.where(t > 1, _unit((b - c) / a), s))
+    t = _unit(t)
     gap = p0 + d1 * s[:, None] - (q0 + d2 * t[:, None])
-    return np.linalg.norm(gap, axis=1), s, t
+    return np.sqrt((gap * gap).sum(axis=1)), s, t  # np.linalg.norm's figures
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    """np.clip(x, 0, 1) by two ufuncs (np.clip's wrapper costs more than the work here)."""
+    return np.minimum(np.maximum(x, 0.0), 1.0)
 
 
 def align_to_outline(

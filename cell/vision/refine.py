@@ -133,6 +133,12 @@ def _contact_gaps(spec: PelletSpec, poses: np.ndarray,
                   support: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Distances between slants' axes (poses (N, 4)) and their support's, minus a diameter (m)."""
     c, a = _center_axes(spec, poses)
+    return _gaps_of(spec, c, a, support)
+
+
+def _gaps_of(spec: PelletSpec, c: np.ndarray, a: np.ndarray,
+             support: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """`_contact_gaps` of slants given by their centres and axes (N, 3 each)."""
     half = spec.length / 2
     s0, s1 = support[0] - support[1] * half, support[0] + support[1] * half
     dist, _, _ = segment_distance(c - a * half, c + a * half, s0, s1)
@@ -200,15 +206,25 @@ def _evaluate(cam: CameraModel, spec: PelletSpec, fits: list[_Fit], poses: list[
     projected once more (a numeric derivative).
     """
     f_px = cam.focal() / max(cam.center[2], 1e-6)
-    rows = []  # each pose, and a slant's again tilted a step
+    rows: list[tuple[float, ...]] = []  # each pose, and a slant's again tilted a step
     for fit, pose in zip(fits, poses, strict=True):
         rows.append((pose.x, pose.y, pose.yaw, pose.inclination))
         if fit.slant:
             rows.append((pose.x, pose.y, pose.yaw, pose.inclination + _STEPS[3]))
-    centers, axes = _center_axes(spec, np.array(rows))
-    nrm, off = edge_lines(silhouettes(cam, centers, axes, spec.diameter, spec.length))
-    out, at = [], 0
+    drawn = len(rows)
+    contact_at = []  # where a slant's contact poses (its own, then each moved a step) begin
     for fit, pose in zip(fits, poses, strict=True):
+        contact_at.append(len(rows))
+        if fit.slant and fit.support is not None:
+            p = (pose.x, pose.y, pose.yaw, pose.inclination)
+            rows.append(p)
+            rows += [tuple(v + step if i == j else v for j, v in enumerate(p))
+                     for i, step in enumerate(_STEPS.tolist())]
+    centers, axes = _center_axes(spec, np.array(rows))  # row by row: one call for them all
+    nrm, off = edge_lines(silhouettes(cam, centers[:drawn], axes[:drawn], spec.diameter,
+                                      spec.length))
+    out, at = [], 0
+    for fit, pose, c0 in zip(fits, poses, contact_at, strict=True):
         k = 2 if fit.slant else 1
         n_, s_ = nrm[at : at + k], off[at : at + k]  # matmul: far quicker than einsum here
         d = (fit.points @ n_.reshape(-1, 2).T).reshape(len(fit.points), *s_.shape) - s_
@@ -223,9 +239,9 @@ def _evaluate(cam: CameraModel, spec: PelletSpec, fits: list[_Fit], poses: list[
             cols.append((d[:, 1].max(axis=1) - growth - r) / _STEPS[3])
         J = np.stack(cols, axis=1)
         if fit.slant and fit.support is not None:
-            p = np.array([pose.x, pose.y, pose.yaw, pose.inclination])
-            moved = np.vstack([p, p + np.diag(_STEPS)])
-            gap = math.sqrt(CONTACT_WEIGHT) * f_px * _contact_gaps(spec, moved, fit.support)
+            moved = slice(c0, c0 + 5)
+            gap = math.sqrt(CONTACT_WEIGHT) * f_px * _gaps_of(spec, centers[moved], axes[moved],
+                                                               fit.support)
             r = np.append(r, gap[0])
             J = np.vstack([J, (gap[1:] - gap[0]) / _STEPS])
         out.append((r, J))
