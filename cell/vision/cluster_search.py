@@ -144,23 +144,8 @@ class _ClusterView:
         self, hyps: list[PoseHypothesis], polys: list[np.ndarray]
     ) -> list[PoseHypothesis]:
         """`score` of many hypotheses, their silhouettes laid on the crop all at once."""
-        h, w = self.mask.shape
-        sizes = [len(p) for p in polys]
-        cat = np.concatenate(polys).astype(np.float64) - self.off
-        starts = np.cumsum([0, *sizes[:-1]])
-        lo = np.maximum(np.floor(np.minimum.reduceat(cat, starts, axis=0)).astype(np.int64), 0)
-        hi = np.ceil(np.maximum.reduceat(cat, starts, axis=0)).astype(np.int64) + 1
-        np.minimum(hi, [w, h], out=hi)
-        # polygon areas by the shoelace formula (cv2.contourArea's, of the float32 points)
-        xy = cat.astype(np.float32).astype(np.float64)
-        nxt = np.arange(1, len(xy) + 1)
-        nxt[starts + np.array(sizes) - 1] = starts
-        cross = xy[:, 0] * xy[nxt, 1] - xy[nxt, 0] * xy[:, 1]
-        areas = (np.abs(np.add.reduceat(cross, starts)) / 2).tolist()
-        quarter = np.round((cat - np.repeat(lo, sizes, axis=0)) * 4).astype(np.int32)
+        bounds, areas, quarter, cuts = self._layout(polys)
         label = self._label
-        bounds = np.concatenate([lo, hi], axis=1).tolist()  # Python ints: quicker to slice by
-        cuts = [*starts.tolist(), len(cat)]
         calc_hist, fill_poly, count = cv2.calcHist, cv2.fillPoly, cv2.countNonZero
         for k, hyp in enumerate(hyps):
             x0, y0, x1, y1 = bounds[k]
@@ -191,6 +176,41 @@ class _ClusterView:
             hyp.gain = h1 - OUTSIDE_WEIGHT * outside - OVERLAP_WEIGHT * h2 - END_WEIGHT * missed
             hyp.inside = 1.0 - outside / max(area, 1.0)
         return hyps
+
+    def _layout(
+        self, polys: list[np.ndarray]
+    ) -> tuple[list[list[int]], list[float], np.ndarray, list[int]]:
+        """Silhouettes on the crop: boxes [x0, y0, x1, y1], areas, quarter-pixel points, cuts.
+
+        The areas are the shoelace formula's (cv2.contourArea's, of the float32 points);
+        polygon k's points are quarter[cuts[k] : cuts[k + 1]], relative to its box.
+        """
+        h, w = self.mask.shape
+        if len(polys) == 1:  # most scores are of one silhouette: no segment bookkeeping
+            cat = polys[0].astype(np.float64) - self.off
+            x0, y0 = np.floor(cat.min(axis=0)).tolist()
+            x1, y1 = np.ceil(cat.max(axis=0)).tolist()
+            box = [max(int(x0), 0), max(int(y0), 0), min(int(x1) + 1, w), min(int(y1) + 1, h)]
+            xy = cat.astype(np.float32).astype(np.float64)
+            nxt = np.concatenate([xy[1:], xy[:1]])
+            cross = xy[:, 0] * nxt[:, 1] - nxt[:, 0] * xy[:, 1]
+            area = float(np.abs(np.add.reduceat(cross, [0]))[0] / 2)
+            quarter = np.round((cat - np.array(box[:2])) * 4).astype(np.int32)
+            return [box], [area], quarter, [0, len(cat)]
+        sizes = [len(p) for p in polys]
+        cat = np.concatenate(polys).astype(np.float64) - self.off
+        starts = np.cumsum([0, *sizes[:-1]])
+        lo = np.maximum(np.floor(np.minimum.reduceat(cat, starts, axis=0)).astype(np.int64), 0)
+        hi = np.ceil(np.maximum.reduceat(cat, starts, axis=0)).astype(np.int64) + 1
+        np.minimum(hi, [w, h], out=hi)
+        xy = cat.astype(np.float32).astype(np.float64)
+        nxt = np.arange(1, len(xy) + 1)
+        nxt[starts + np.array(sizes) - 1] = starts
+        cross = xy[:, 0] * xy[nxt, 1] - xy[nxt, 0] * xy[:, 1]
+        areas = (np.abs(np.add.reduceat(cross, starts)) / 2).tolist()
+        quarter = np.round((cat - np.repeat(lo, sizes, axis=0)) * 4).astype(np.int32)
+        bounds = np.concatenate([lo, hi], axis=1).tolist()  # Python ints: quicker to slice by
+        return bounds, areas, quarter, [*starts.tolist(), len(cat)]
 
     def edge_end(self, tip: np.ndarray, d: np.ndarray, n: np.ndarray) -> EdgeEnd:
         """An edge's end, with the blob pixels a pellet ending there must cover (made once)."""
