@@ -77,7 +77,18 @@ class CameraModel:
 
     def pixel_to_plane(self, pixels: np.ndarray, z: float | np.ndarray) -> np.ndarray:
         """World points (N, 3) where the rays of pixels (N, 2) meet the plane(s) z = const."""
-        d = self.rays(np.atleast_2d(pixels))
+        pts = np.asarray(pixels, np.float64).reshape(-1, 2)
+        if self._distorted:
+            d = self.rays(pts)
+        else:  # `rays` inline, in place: called for a point or two, hundreds of times a frame
+            h = np.empty((len(pts), 3))
+            h[:, :2] = pts
+            h[:, 2] = 1.0
+            h = _mul(h, self._K_inv_T)
+            h[:, :2] /= h[:, 2:3]
+            h[:, 2] = 1.0
+            d = _mul(h, self._R_wc_T)
+            d /= np.sqrt(np.add.reduce(d * d, axis=1, keepdims=True))
         c = self.center
         s = (np.asarray(z, np.float64) - c[2]) / d[:, 2]
         return c + d * s[:, None]
