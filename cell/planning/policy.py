@@ -3,9 +3,13 @@
 Policy, applied in this order:
 
 1. Never a pellet without a path: case 5 (the paper: "do not pick up this pellet") or a
-   path whose fingers would hit the tray rim.
+   path whose fingers would hit the tray rim. A slant pellet gripped a diameter up is
+   gripped straight down over the sleeping pellets round it and those it leans on, when
+   nothing else is where its fingers come down (`evaluate._over_lying`).
 2. Never a pellet that a slant pellet leans on (the slant one's projected axis lies over
-   it): it waits until the slant one is gone, or the slant one would fall into the grasp.
+   it), nor one that a pellet seen sleeping rests on (a corner of it deep inside this
+   one's footprint: a slant pellet seen lying, `occupancy.supporters`): it waits until
+   the other is gone, or the other would fall into the grasp or be lifted with it.
 3. Fewest hurdle pellets pushed (0 = cases 1, 2a, 3b, and pushing cases whose occupant
    sits outside the fingers' sweep); pushes disturb the scene and every one may fail.
 4. Higher detection score, in steps of `score_step` (scores closer than that are noise,
