@@ -167,8 +167,11 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         # through their lower side (a line followed to the sample: full speed touches
         # nothing the slow one would not)
         back = place - R[:, 2] * RETREAT + [0, 0, 0.08]
-        return [move([*back.tolist(), *Rotation.from_matrix(R).as_quat().tolist()],
-                     linear=True)]
+        # and on, without a stop, over the pellet and down to its top: the blind grip's
+        # own move (`grip_blind`) is then of no length
+        return blended(move([*back.tolist(), *Rotation.from_matrix(R).as_quat().tolist()],
+                            linear=True),
+                       *approach_and_descend(blind_grasp(cfg), False, 1.0))
 
     def look(bb: Any) -> list[dict[str, Any]]:
         return [view(view_tcp(cfg, cx, cy, top + cfg.camera.capture_height - 0.05))]
@@ -183,8 +186,9 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
 
     def regrasp_standing(bb: Any) -> list[dict[str, Any]]:
         # where it was let go, to a few millimetres: the descent needs no care; the yaw is
-        # the blind grip's own (not free): the fingers close along the uncertain direction
-        return approach_and_descend(board.REGRASP.read(bb), False, 1.0)
+        # the blind grip's own (not free): the fingers close along the uncertain direction.
+        # The retreat ran on to it: a move of no length, unless the arm is elsewhere
+        return [move(board.REGRASP.read(bb).pose(), linear=True)]
 
     def lift(bb: Any) -> list[dict[str, Any]]:
         g, free = board.REGRASP.read(bb), board.HELD.read(bb).upright
@@ -286,11 +290,17 @@ def blind_grip_yaw(cfg: CellConfig) -> float:
     return math.atan2(math.sin(yaw), math.cos(yaw))
 
 
+def blind_grasp(cfg: CellConfig) -> Grasp:
+    """The grip of a pellet stood up on the pedestal where the TCP let it go, closing
+    along the tool direction of the set-down (`blind_grip_yaw`)."""
+    grasp, _ = standing_grip(cfg, *_pedestal(cfg)[0])
+    return Grasp.down(grasp.x, grasp.y, grasp.z, blind_grip_yaw(cfg))
+
+
 def stood_up(cfg: CellConfig) -> Any:
-    """The pellet let go standing is where the TCP let it go: grip it there, as standing,
-    closing along the tool direction of the set-down (`blind_grip_yaw`)."""
-    grasp, held = standing_grip(cfg, *_pedestal(cfg)[0])
-    grasp = Grasp.down(grasp.x, grasp.y, grasp.z, blind_grip_yaw(cfg))
+    """The pellet let go standing is where the TCP let it go: grip it there, as standing."""
+    _, held = standing_grip(cfg, *_pedestal(cfg)[0])
+    grasp = blind_grasp(cfg)
 
     def fn(bb: Any) -> str | None:
         board.REGRASP.write(bb, grasp)
