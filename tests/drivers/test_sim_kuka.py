@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -378,6 +379,26 @@ def test_a_free_yaw_move_from_two_ik_solves_is_as_quick_as_from_one_for_every_tu
     assert float(t[-1]) <= 1.02 * as_before + 0.01, (float(t[-1]), as_before)
 
 
+def _sweep_and_close(robot: SimKuka, cfg: CellConfig, grasp: Any,
+                     start: tuple[float, float]) -> float:
+    """The recorded pick: open, down at `start` to push height, sweep to the grasp, down,
+    close; the finger opening it holds."""
+    from trees.common import grasp_width
+
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(*start, 0.06)),
+                           MoveStep(pose=grasp.pose(*start, 0.012), linear=True),
+                           MoveStep(pose=grasp.pose(z=0.012), linear=True, speed=0.3),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    gripper = robot.state()["gripper"]
+    assert gripper["holding"]
+    return float(gripper["width"])
+
+
 # seen in a grid run (seed 0): a slant pellet (35 deg) leans on a sleeping one and was
 # seen lying; the sleeping one was picked after a sweep from its free end at push height
 SUPPORT = ([0.07465, -0.06776, 0.01006], [-0.69381, 0.13648, 0.69388, 0.13611])
@@ -389,25 +410,14 @@ def test_a_pellet_leaning_on_the_grasped_one_holds_the_fingers_wider_than_one(
     robot: SimKuka, world: World, cfg: CellConfig, leaning: bool
 ) -> None:
     from cell.bus.messages import Grasp
-    from trees.common import grasp_width, one_pellet_width
+    from trees.common import one_pellet_width
 
     for pos, quat in (SUPPORT, LEANING) if leaning else (SUPPORT,):
         world.add_pellet(pos, quat, cfg.pellet.diameter, cfg.pellet.length)
     world.settle()
-    grasp = Grasp.down(0.074513, -0.068145, 0.01, 2.750461)
-    robot.begin_gripper("open", width=grasp_width(cfg))
-    assert robot.run_until_idle(3.0)
-    start = (0.104096, -0.080345)
-    robot.begin_move_path([MoveStep(pose=grasp.pose(*start, 0.06)),
-                           MoveStep(pose=grasp.pose(*start, 0.012), linear=True),
-                           MoveStep(pose=grasp.pose(z=0.012), linear=True, speed=0.3),
-                           MoveStep(pose=grasp.pose(), linear=True)])
-    assert robot.run_until_idle(15.0)
-    robot.begin_gripper("close")
-    assert robot.run_until_idle(3.0)
-    gripper = robot.state()["gripper"]
-    assert gripper["holding"]
-    assert (gripper["width"] > one_pellet_width(cfg)) is leaning
+    width = _sweep_and_close(robot, cfg, Grasp.down(0.074513, -0.068145, 0.01, 2.750461),
+                             (0.104096, -0.080345))
+    assert (width > one_pellet_width(cfg)) is leaning
 
 
 def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
@@ -415,7 +425,7 @@ def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
 ) -> None:
     """Why a slant pick's close has no crowded-grasp limit (trees/pick.py)."""
     from cell.bus.messages import Grasp
-    from trees.common import grasp_width, one_pellet_width
+    from trees.common import one_pellet_width
 
     # grid seed 2: a slant pellet (42.5 deg, 20.37 mm) on a sleeping one, picked alone
     world.add_pellet([-0.04616, 0.02555, 0.0207], [0.26134, 0.30654, -0.57633, 0.71105],
@@ -424,17 +434,7 @@ def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
                      0.020144, 0.040559)
     world.settle()
     grasp = Grasp.down(-0.046204, 0.025148, 0.020696, -1.3969097)
-    robot.begin_gripper("open", width=grasp_width(cfg))
-    assert robot.run_until_idle(3.0)
-    start = (-0.052023, 0.058277)
-    robot.begin_move_path([MoveStep(pose=grasp.pose(*start, 0.06)),
-                           MoveStep(pose=grasp.pose(*start, 0.012), linear=True),
-                           MoveStep(pose=grasp.pose(z=0.012), linear=True, speed=0.3),
-                           MoveStep(pose=grasp.pose(), linear=True)])
-    assert robot.run_until_idle(15.0)
-    robot.begin_gripper("close")
-    assert robot.run_until_idle(3.0)
-    assert robot.state()["gripper"]["width"] > one_pellet_width(cfg)
+    assert _sweep_and_close(robot, cfg, grasp, (-0.052023, 0.058277)) > one_pellet_width(cfg)
     robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
     assert robot.run_until_idle(10.0)
     lifted = [i for i, info in enumerate(world.pellets) if world.pellet_pose(info.body)[0][2] > 0.1]
