@@ -16,7 +16,7 @@ clearance between the grasping fingers and anything else (capped), then the firs
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from cell.planning.algorithm3 import CASE_TEXT, Case, Path, plan_path
@@ -43,7 +43,7 @@ from cell.planning.shapes import (
 
 CLEARANCE_CAP = 0.03  # m: farther than this from the fingers makes no difference
 # A slant pellet gripped at least this many diameters up (its centre) is gripped above the
-# sleeping pellets round it: their tops are a diameter up (see `obstacles_of`)
+# sleeping pellets round it: their tops are a diameter up (see `_over_lying`)
 ABOVE_LYING = 0.9
 
 
@@ -137,17 +137,23 @@ def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[i
     return out
 
 
+def _clearance(frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+               params: PlanParams) -> float:
+    """Between the grasping fingers and the nearest pellet or rim (capped)."""
+    fingers = frame.fingers_at(0.0, 0.0)
+    grasp = frame.gripper_at(0.0, 0.0)
+    close = [shape for _, shape in obstacles if near(grasp, shape, CLEARANCE_CAP)]
+    return min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
+                *(distance(f, shape) for f in fingers for shape in close)])
+
+
 def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
                     obstacles: Sequence[tuple[int, Shape]], params: PlanParams,
                     reference: Point) -> Evaluation:
     """Evaluate one pellet for one section frame."""
     occ = occupancy(frame, obstacles, params)
     path = plan_path(occ, frame, reference)
-    fingers = frame.fingers_at(0.0, 0.0)
-    grasp = frame.gripper_at(0.0, 0.0)
-    close = [shape for _, shape in obstacles if near(grasp, shape, CLEARANCE_CAP)]
-    clearance = min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
-                     *(distance(f, shape) for f in fingers for shape in close)])
+    clearance = _clearance(frame, obstacles, params)
     if path.blocked:
         return Evaluation(index, obs, frame, occ, path, (), clearance, path.blocked)
     sweeps = _sweeps(path, frame)
@@ -204,9 +210,7 @@ def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
         return None
     occ = occupancy(frame, obstacles, params)
     path = Path(plan_path(occ, frame, reference).case, (CENTRE,))
-    clearance = min([CLEARANCE_CAP, *(wall_clearance(f, params.tray_size) for f in fingers),
-                     *(distance(f, shape) for f in fingers for _, shape in obstacles)])
-    return Evaluation(index, obs, frame, occ, path, (), clearance)
+    return Evaluation(index, obs, frame, occ, path, (), _clearance(frame, obstacles, params))
 
 
 def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
@@ -240,10 +244,11 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
 
 
 def evaluate_all(observations: Sequence[Obs], params: PlanParams,
-                 reference: Point = (0.0, 0.0)) -> list[Evaluation]:
-    """Evaluate every pellet of a scene."""
+                 reference: Point = (0.0, 0.0),
+                 leans: Mapping[int, tuple[int, ...]] | None = None) -> list[Evaluation]:
+    """Evaluate every pellet of a scene (`leans`: its `supporters`, computed when not given)."""
     shapes = footprints(observations, params)
-    leans = supporters(observations, params, shapes)
+    leans = supporters(observations, params, shapes) if leans is None else leans
     return [evaluate_pellet(i, observations, params, reference, shapes, leans.get(i, ()))
             for i in range(len(observations))]
 

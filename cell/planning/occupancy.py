@@ -149,10 +149,14 @@ def _stacked_on(j: int, observations: Sequence[Obs],
 
 
 def leaned_on_by(observations: Sequence[Obs], params: PlanParams,
-                 shapes: Sequence[Shape] | None = None) -> dict[int, tuple[int, ...]]:
-    """For every pellet that supports slant pellets, the slant pellets leaning on it."""
+                 shapes: Sequence[Shape] | None = None,
+                 leans: Mapping[int, tuple[int, ...]] | None = None,
+                 ) -> dict[int, tuple[int, ...]]:
+    """For every pellet that supports slant pellets, the slant pellets leaning on it
+    (`leans`: the scene's `supporters`, computed when not given)."""
     out: dict[int, list[int]] = {}
-    for j, under in supporters(observations, params, shapes).items():
+    leans = supporters(observations, params, shapes) if leans is None else leans
+    for j, under in leans.items():
         for k in under:
             out.setdefault(k, []).append(j)
     return {k: tuple(v) for k, v in out.items()}

@@ -31,7 +31,7 @@ from cell.bus.messages import Grasp, Pellet, PickPlan, Waypoint
 from cell.geometry import fold_yaw
 from cell.planning.evaluate import Evaluation, evaluate_all, grasp_z
 from cell.planning.model import Obs, PlanParams, as_obs
-from cell.planning.occupancy import leaned_on_by
+from cell.planning.occupancy import leaned_on_by, supporters
 from cell.planning.shapes import Point
 
 Detection = Obs | Pellet | Mapping[str, Any]
@@ -85,8 +85,9 @@ class _Ranked:
 
 def _rank(observations: Sequence[Obs], params: PlanParams, reference: Point) -> _Ranked:
     """Evaluate a scene and order the pellets that can be picked now."""
-    evals = evaluate_all(observations, params, reference)
-    waiting = leaned_on_by(observations, params)
+    leans = supporters(observations, params)
+    evals = evaluate_all(observations, params, reference, leans)
+    waiting = leaned_on_by(observations, params, leans=leans)
     ready = [ev for ev in evals if ev.pickable and ev.index not in waiting]
     return _Ranked(evals, waiting, sorted(ready, key=lambda ev: _rank_key(ev, params)))
 
