@@ -109,13 +109,14 @@ def _pedestal(cfg: CellConfig) -> tuple[tuple[float, float], float]:
 
 
 def place_point(cfg: CellConfig, held: HeldPellet) -> np.ndarray:
-    """Where the TCP lets go: the pellet's lower end (or side) just above the pedestal."""
+    """Where the TCP lets go: the pellet's lower end (or side) just above the pedestal (a
+    pellet gripped `shift` towards the end that goes up hangs that much lower)."""
     (cx, cy), top = _pedestal(cfg)
     L, d = cfg.pellet.length, cfg.pellet.diameter
     if lays_down(held):
         incl = held.inclination
         return np.array([cx, cy, top + L / 2 * math.sin(incl) + d / 2 * math.cos(incl) + PLACE_GAP])
-    return np.array([cx, cy, top + L / 2 + PLACE_GAP])
+    return np.array([cx, cy, top + L / 2 + held.shift + PLACE_GAP])
 
 
 def _transport_yaw(cfg: CellConfig, held: HeldPellet) -> float:

@@ -54,15 +54,17 @@ def in_pick_area(cfg: CellConfig, pellet: Pellet) -> bool:
     return abs(x) < half and abs(y) < half
 
 
-def held_from(pellet: Pellet, grasp_yaw: float) -> HeldPellet:
-    """How the pellet sits in the gripper once closed: upright, or lying with a tilt."""
+def held_from(pellet: Pellet, grasp_yaw: float, shift: float = 0.0) -> HeldPellet:
+    """How the pellet sits in the gripper once closed: upright, or lying with a tilt (and
+    gripped `shift` from its centre towards its raised end)."""
     if pellet.state == "standing":
         return HeldPellet(upright=True, inclination=math.pi / 2)
     incl = pellet.inclination if pellet.state == "slant" else 0.0
     rise = pellet.rise_yaw
     sign = 1.0 if rise is None or math.cos(rise - grasp_yaw) >= 0 else -1.0
     return HeldPellet(upright=False, inclination=incl, sign=sign,
-                      sign_known=pellet.state != "slant" or rise is not None)
+                      sign_known=pellet.state != "slant" or rise is not None,
+                      shift=shift if rise is not None else 0.0)
 
 
 def tracks_of(bb: py_trees.blackboard.Client) -> Tracks:
@@ -195,7 +197,7 @@ class TakePick(Stage):
         pushed = track.pushes if track else 0
         plan = plan.model_copy(update={"push_only": bool(plan.path) and pushed < looks})
         board.PICK.write(self.bb, plan)
-        board.HELD.write(self.bb, held_from(target, plan.grasp.yaw))
+        board.HELD.write(self.bb, held_from(target, plan.grasp.yaw, plan.grip_shift))
         board.NUDGES.write(self.bb, 0)
         self.feedback_message = f"{plan.state} pellet, case {plan.case}"
         if plan.push_only:

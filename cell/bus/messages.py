@@ -328,6 +328,10 @@ class PickPlan(Message):
     path: list[Waypoint] = Field(default_factory=list)
     hurdles: list[int] = Field(default_factory=list, description="detection indices pushed")
     pushed_sections: list[int] = Field(default_factory=list)
+    grip_shift: float = Field(
+        0.0, ge=0.0, description="m from the target's centre to the grasp along its axis, "
+        "towards its raised end (a slant pellet gripped off centre; 0: centred)",
+    )
     reason: str = ""
     track: int | None = Field(None, description="the controller's track id of the target")
     push_only: bool = Field(False, description="sweep, back up and look again before picking")
@@ -351,6 +355,10 @@ class HeldPellet(Message):
     sign: float = Field(1.0, description="+1/-1: which way the quarter turn stands it up")
     sign_known: bool = Field(
         True, description="the sign is seen (a slant pellet's rising end), not guessed",
+    )
+    shift: float = Field(
+        0.0, ge=0.0, description="m from the pellet's centre to the grip along its axis, "
+        "towards the end the quarter turn raises",
     )
 
 

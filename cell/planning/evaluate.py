@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from cell.planning.algorithm3 import CASE_TEXT, Case, Path, plan_path
 from cell.planning.model import Obs, PlanParams
@@ -45,6 +45,9 @@ CLEARANCE_CAP = 0.03  # m: farther than this from the fingers makes no differenc
 # A slant pellet gripped at least this many diameters up (its centre) is gripped above the
 # sleeping pellets round it: their tops are a diameter up (see `_over_lying`)
 ABOVE_LYING = 0.9
+# m along such a slant pellet's axis, towards its raised end, that its grip may move to
+# clear a neighbour (see `_over_lying`)
+GRIP_SHIFTS = (0.0, 0.003, 0.006, 0.009)
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,7 @@ class Evaluation:
     hurdles: tuple[int, ...]
     clearance: float  # m between the grasping fingers and the nearest pellet or rim
     blocked: str | None = None  # why it cannot be picked now
+    shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
 
     @property
     def case(self) -> Case:
@@ -185,6 +189,16 @@ def obstacles_of(index: int, observations: Sequence[Obs], params: PlanParams,
             if i != index and i not in skip and near(reach, s, params.safety_margin)]
 
 
+def grip_point(obs: Obs, shift: float) -> tuple[float, float, float]:
+    """The point `shift` along a slant pellet's axis from its centre, towards its raised end."""
+    if shift == 0.0 or obs.rise_yaw is None:
+        return obs.position
+    run = shift * math.cos(obs.inclination)
+    x, y, z = obs.position
+    return (x + run * math.cos(obs.rise_yaw), y + run * math.sin(obs.rise_yaw),
+            z + shift * math.sin(obs.inclination))
+
+
 def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
                 shapes: Sequence[Shape], under: Sequence[int],
                 reference: Point) -> Evaluation | None:
@@ -197,20 +211,33 @@ def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
     stirs, 0.6 s a pellet, in a quick bench); gripped straight down, each of 5 such slant
     pellets replayed came up alone. Only straight down: a path swept at its grasp height
     through them pushed one out of the tray, replayed.
+
+    Where a finger would come down on another slant pellet, the grip may move up to 9 mm
+    along the axis towards the raised end (`GRIP_SHIFTS`, a known rising end only): the
+    fingers move off the neighbour and come down higher. Two slant pellets that each
+    kept the other's fingers out were the stir left in a quick bench (the same scene in
+    bin and grid seed 0), and the pick after it the one pick that failed. Of the shifts
+    that clear, the one farthest from anything is taken (the smaller on a tie).
     """
     obs = observations[index]
     if obs.state != "slant" or grasp_z(obs, params) < ABOVE_LYING * params.diameter:
         return None
     skip = [i for i, o in enumerate(observations) if o.state == "sleeping" or i in under]
     obstacles = obstacles_of(index, observations, params, shapes, skip)
-    frame = section_frame(obs, params)
-    fingers = frame.fingers_at(0.0, 0.0)
-    if any(hits_wall(f, params) or any(overlaps(f, shape, params.safety_margin)
-                                       for _, shape in obstacles) for f in fingers):
-        return None
-    occ = occupancy(frame, obstacles, params)
-    path = Path(plan_path(occ, frame, reference).case, (CENTRE,))
-    return Evaluation(index, obs, frame, occ, path, (), _clearance(frame, obstacles, params))
+    best: Evaluation | None = None
+    for shift in GRIP_SHIFTS if obs.rise_yaw is not None else (0.0,):
+        grip = replace(obs, position=grip_point(obs, shift))
+        frame = section_frame(grip, params)
+        fingers = frame.fingers_at(0.0, 0.0)
+        if any(hits_wall(f, params) or any(overlaps(f, shape, params.safety_margin)
+                                           for _, shape in obstacles) for f in fingers):
+            continue
+        clearance = _clearance(frame, obstacles, params)
+        if best is None or round(clearance, 3) > round(best.clearance, 3):
+            occ = occupancy(frame, obstacles, params)
+            path = Path(plan_path(occ, frame, reference).case, (CENTRE,))
+            best = Evaluation(index, obs, frame, occ, path, (), clearance, shift=shift)
+    return best
 
 
 def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
@@ -253,6 +280,7 @@ def evaluate_all(observations: Sequence[Obs], params: PlanParams,
             for i in range(len(observations))]
 
 
-def grasp_z(obs: Obs, params: PlanParams) -> float:
-    """TCP height of the grasp: the pellet's centre, never below `min_grasp_z`."""
-    return max(obs.position[2], params.min_grasp_z)
+def grasp_z(obs: Obs, params: PlanParams, shift: float = 0.0) -> float:
+    """TCP height of the grasp: the pellet's centre (or `grip_point`), never below
+    `min_grasp_z`."""
+    return max(grip_point(obs, shift)[2], params.min_grasp_z)

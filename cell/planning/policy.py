@@ -29,7 +29,7 @@ from typing import Any
 
 from cell.bus.messages import Grasp, Pellet, PickPlan, Waypoint
 from cell.geometry import fold_yaw
-from cell.planning.evaluate import Evaluation, evaluate_all, grasp_z
+from cell.planning.evaluate import Evaluation, evaluate_all, grasp_z, grip_point
 from cell.planning.model import Obs, PlanParams, as_obs
 from cell.planning.occupancy import leaned_on_by, supporters
 from cell.planning.shapes import Point
@@ -108,14 +108,15 @@ def _plan(ev: Evaluation, params: PlanParams) -> PickPlan:
     o, frame = ev.obs, ev.frame
     # the gripper is symmetric: of the axis yaw and its half turn, the one nearer the
     # wrist's zero
-    grasp = Grasp.down(o.position[0], o.position[1], grasp_z(o, params),
-                       fold_yaw(frame.axis_yaw))
+    x, y, _ = grip_point(o, ev.shift)
+    grasp = Grasp.down(x, y, grasp_z(o, params, ev.shift), fold_yaw(frame.axis_yaw))
     path = [Waypoint(section=s, x=x, y=y) for s, (x, y) in ev.waypoints()[:-1]]
     reason = (f"pellet {ev.index} ({o.state}, score {o.score:.2f}): {ev.summary()}; "
               f"fingers close at {math.degrees(frame.closing_yaw):.0f} deg")
     return PickPlan(index=ev.index, state=o.state, case=str(ev.case), grasp=grasp,
                     push_z=params.push_height, path=path, hurdles=list(ev.hurdles),
-                    pushed_sections=list(ev.path.pushed_sections), reason=reason)
+                    pushed_sections=list(ev.path.pushed_sections), grip_shift=ev.shift,
+                    reason=reason)
 
 
 def plan_next_pick(detections: Sequence[Detection] | Mapping[str, Any],

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import random
+from dataclasses import replace
 from typing import Any
 
 import pytest
@@ -228,3 +229,31 @@ def test_a_low_slant_pellet_is_not_gripped_over_its_neighbours() -> None:
     low = Obs("slant", (-0.014953, 0.079608, 0.014), 2.449274, 0.25, True, 0.9986)
     plan, _ = plan_next_pick([LEANS_BY_THE_RIM[0], low], PARAMS)
     assert plan is None or plan.index != 1
+
+
+# bin seed 0 of a quick bench, before its one stir: two slant pellets, each leaning on a
+# sleeping one, a finger of each coming down on the other
+CROSSED_SLANT = [
+    Obs("slant", (0.049504, -0.009152, 0.020688), 0.456975, 0.717958, True, 0.9923, 0.456975),
+    Obs("sleeping", (0.067029, -0.001051, 0.01), 1.670043, 0.0, True, 0.975),
+    Obs("slant", (0.012864, -0.00162, 0.019988), 0.986624, 0.642258, True, 0.9901, 4.128216),
+    Obs("sleeping", (-0.00005, -0.01978, 0.01), 1.959465, 0.0, True, 0.9867),
+]
+
+
+def test_a_slant_pellet_is_gripped_off_centre_where_its_centred_fingers_meet_another() -> None:
+    centred = evaluate_pellet(0, CROSSED_SLANT, PARAMS, under=(1,))
+    assert centred.shift > 0.0 and centred.pickable
+    plan, _ = plan_next_pick(CROSSED_SLANT, PARAMS)
+    assert plan is not None and plan.index == 0 and plan.grip_shift == centred.shift
+    o = CROSSED_SLANT[0]
+    # the grip is that far along the axis towards the raised end: out and up
+    run = math.hypot(plan.grasp.x - o.position[0], plan.grasp.y - o.position[1])
+    assert run == pytest.approx(plan.grip_shift * math.cos(o.inclination), abs=1e-9)
+    assert math.atan2(plan.grasp.y - o.position[1], plan.grasp.x - o.position[0]) == \
+        pytest.approx(o.rise_yaw)
+    assert plan.grasp.z == pytest.approx(o.position[2] + plan.grip_shift * math.sin(o.inclination))
+    # with its rising end unknown it is not gripped off centre, and the clutter is stuck
+    unknown = [replace(o, rise_yaw=None), *CROSSED_SLANT[1:]]
+    plan, _ = plan_next_pick(unknown, PARAMS)
+    assert plan is None

@@ -196,10 +196,14 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
 # a slant pellet's inclination as the worker estimates it (2.1 degrees off on average over
 # the bench's 17 slant picks, 4.6 at most, mostly under): the turn at the pedestal
 # carries the error into the standing pellet
-SLANT_CASES = [(incl, err, sign, 1.0) for incl in (25.0, 40.0, 55.0)
+SLANT_CASES = [(incl, err, sign, 1.0, 0.0) for incl in (25.0, 40.0, 55.0)
                for err in (-5.0, 0.0, 3.0) for sign in (1.0, -1.0)]
 # and pellets 4 % shorter or longer (sim.size_spread = 0.04): set down on contact
-SLANT_CASES += [(incl, -2.0, 1.0, k) for incl in (30.0, 50.0) for k in (0.96, 1.04)]
+SLANT_CASES += [(incl, -2.0, 1.0, k, 0.0) for incl in (30.0, 50.0) for k in (0.96, 1.04)]
+# and gripped 9 mm off its centre towards the raised end (`evaluate.GRIP_SHIFTS`): it
+# hangs 9 mm lower in the fingers
+SLANT_CASES += [(incl, err, sign, 1.0, 0.009) for incl in (30.0, 45.0) for err in (-3.0, 2.0)
+                for sign in (1.0, -1.0)]
 
 
 def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
@@ -213,8 +217,9 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
     targets = make_targets(cfg)
     ped = Stations.from_config(cfg).pedestal
     length = cfg.pellet.length
-    fallen = []
-    for incl_deg, err_deg, sign, size in SLANT_CASES:
+    pedestal = world.sim_bodies()["changeover"]
+    fallen, early = [], []
+    for incl_deg, err_deg, sign, size, shift in SLANT_CASES:
         world.reset(pellets=0)
         robot.on_reset()
         incl, yaw = math.radians(incl_deg), 0.3
@@ -226,14 +231,20 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
         hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
                                   centre, childFrameOrientation=axis.as_quat().tolist(),
                                   physicsClientId=world.client)
-        g = Grasp.down(0.0, 0.0, centre[2], yaw)
+        run = shift * math.cos(incl)
+        g = Grasp.down(run * math.cos(rise), run * math.sin(rise),
+                       centre[2] + shift * math.sin(incl), yaw)
         gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
         follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
         gripper(robot, "close", force=cfg.robot.gripper_default_force)
         p.removeConstraint(hold, physicsClientId=world.client)
-        held = HeldPellet(upright=False, inclination=incl + math.radians(err_deg), sign=sign)
+        held = HeldPellet(upright=False, inclination=incl + math.radians(err_deg), sign=sign,
+                          shift=shift)
         bb = Board({board.HELD.path: held})
         follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
+        # the move there brings its foot down to just over the pedestal, not into it
+        if p.getContactPoints(bodyA=body, bodyB=pedestal, physicsClientId=world.client):
+            early.append((incl_deg, err_deg, sign, size, shift))
         (down,) = targets["set_down"](bb)  # a guarded line onto the pedestal
         robot.begin_move_path([MoveStep.model_validate(
             {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
@@ -245,6 +256,7 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
         tilt = 90.0 - math.degrees(inclination(quat))
         on_top = abs(pos[2] - (ped.top_z + length * size / 2)) < 2e-3
         if not (tilt < 10.0 and on_top and math.dist(pos[:2], ped.centre) < SET_DOWN_MAX_OFF):
-            fallen.append((incl_deg, err_deg, sign, size, pos.round(4).tolist(),
+            fallen.append((incl_deg, err_deg, sign, size, shift, pos.round(4).tolist(),
                            round(tilt, 1)))
     assert fallen == [], fallen
+    assert early == [], early

@@ -261,6 +261,12 @@ def test_a_slant_pellet_whose_rising_end_is_seen_is_stood_up_at_once(sign: float
     assert abs(float((R @ in_tool)[2])) == pytest.approx(1.0, abs=1e-9)
     top = Stations.from_config(cfg).pedestal.top_z  # let go as a sleeping one stood up
     assert place_point(cfg, held)[2] == pytest.approx(top + cfg.pellet.length / 2 + 0.002)
+    # gripped 9 mm towards its raised end (as the plan says), it hangs 9 mm lower
+    slant = Pellet(state="slant", pixel=[0, 0], position=[0, 0, 0.02], yaw=rise % math.pi,
+                   inclination=incl, rise_yaw=rise % (2 * math.pi))
+    shifted = plan.held_from(slant, grasp_yaw, 0.009)
+    assert (shifted.sign, shifted.shift) == (sign, 0.009)
+    assert place_point(cfg, shifted)[2] == pytest.approx(top + cfg.pellet.length / 2 + 0.011)
 
 
 def test_a_slant_pellet_whose_rising_end_is_not_seen_is_laid_flat_first() -> None:
