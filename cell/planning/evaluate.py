@@ -63,6 +63,7 @@ class Evaluation:
     clearance: float  # m between the grasping fingers and the nearest pellet or rim
     blocked: str | None = None  # why it cannot be picked now
     shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
+    over_lying: bool = False  # a slant pellet gripped straight down over the lying ones
 
     @property
     def case(self) -> Case:
@@ -96,6 +97,10 @@ class Evaluation:
             text += f"; path {route}"
         if self.hurdles:
             text += f"; pushes pellets {list(self.hurdles)}"
+        if self.over_lying:
+            text += "; gripped straight down over the lying pellets round it"
+        if self.shift:
+            text += f", {self.shift * 1e3:.0f} mm off centre towards its raised end"
         if self.blocked and self.case is not Case.C5:
             text += f"; not pickable: {self.blocked}"
         return text
@@ -236,7 +241,8 @@ def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
         if best is None or round(clearance, 3) > round(best.clearance, 3):
             occ = occupancy(frame, obstacles, params)
             path = Path(plan_path(occ, frame, reference).case, (CENTRE,))
-            best = Evaluation(index, obs, frame, occ, path, (), clearance, shift=shift)
+            best = Evaluation(index, obs, frame, occ, path, (), clearance, shift=shift,
+                              over_lying=True)
     return best
 
 
@@ -247,7 +253,11 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     """Evaluate picking pellet `index` among the others (standing: the best grasp yaw).
 
     A slant pellet that cannot be picked so may yet be gripped straight down over the lying
-    pellets round it (`_over_lying`; `under`: the pellets it leans on, `supporters`).
+    pellets round it (`_over_lying`; `under`: the pellets it leans on, `supporters`). Nor
+    may its path push a pellet it leans on: swept at push height, its support stayed under
+    it and the fingers closed on both (a quick bench's hole seed 2, in two runs: both came
+    up, and the sleeping one fell back into the tray 13 cm away); gripped straight down,
+    the slant pellet came up alone in each of 22 recorded such picks replayed.
     """
     obs = observations[index]
     shapes = footprints(observations, params) if shapes is None else shapes
@@ -255,10 +265,14 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     if obs.lying:
         ev = _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
                              reference)
-        if ev.pickable or obs.state != "slant":
+        if obs.state != "slant":
             return ev
         if under is None:
             under = supporters(observations, params, shapes).get(index, ())
+        if pushed := sorted(set(ev.hurdles) & set(under)):
+            ev = replace(ev, blocked=f"the path would push pellets {pushed} it leans on")
+        if ev.pickable:
+            return ev
         return _over_lying(index, observations, params, shapes, under, reference) or ev
     best: Evaluation | None = None
     for yaw in candidate_axis_yaws(params):

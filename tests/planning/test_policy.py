@@ -257,3 +257,26 @@ def test_a_slant_pellet_is_gripped_off_centre_where_its_centred_fingers_meet_ano
     unknown = [replace(o, rise_yaw=None), *CROSSED_SLANT[1:]]
     plan, _ = plan_next_pick(unknown, PARAMS)
     assert plan is None
+
+
+# hole seed 2 of a quick bench: a slant pellet leaning on a sleeping one, which its path
+# pushed; the fingers closed on both and both came up
+LEANS_ON_ITS_HURDLE = [
+    Obs("sleeping", (-0.024381, 0.00403, 0.01), 1.857707, 0.0, True, 0.9832),
+    Obs("slant", (-0.038491, -0.008437, 0.021123), 0.729875, 0.772875, True, 0.9847, 0.729875),
+]
+
+
+def test_a_slant_pellet_path_never_pushes_the_pellet_it_leans_on() -> None:
+    ev = evaluate_pellet(1, LEANS_ON_ITS_HURDLE, PARAMS)
+    assert ev.pickable and ev.over_lying and ev.hurdles == ()
+    plan, reasons = plan_next_pick(LEANS_ON_ITS_HURDLE, PARAMS)
+    assert plan is not None and plan.index == 1
+    assert plan.path == [] and plan.hurdles == []  # straight down, pushing nothing
+    assert "gripped straight down over the lying pellets round it" in plan.reason
+    assert "pellet 0 (sleeping): waits, slant pellets [1] lean on it" in reasons
+    # with a standing pellet where its fingers come down, it is not picked at all
+    sx, sy = at(LEANS_ON_ITS_HURDLE[1].position[:2], 0.729875, 0.0, -CV)
+    blocked = evaluate_pellet(1, [*LEANS_ON_ITS_HURDLE, standing(sx, sy)], PARAMS)
+    assert not blocked.pickable
+    assert blocked.blocked == "the path would push pellets [0] it leans on"
