@@ -13,6 +13,8 @@ Definitions (ground truth = the simulator's `sim/truth`):
 - perception: every pick-area capture's detections against the truth of that moment
   (Hungarian on xy, 15 mm gate): axis error of sleeping and slant pellets (modulo π),
   position error, state classification accuracy; also the aimed pellet of every pick.
+  A look kept for a later pick (`perceived` with `kept`) is no capture: its detections
+  were counted when they were made.
 - cycle time per mode: simulated seconds of the runs / pellets placed; motion share:
   arm-motion seconds / simulated seconds; limit ratio: simulated seconds / the sum of
   Ruckig's minimum-time durations of the motions commanded (1 = the arm at its limits
@@ -161,10 +163,12 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
         if rec["event"].get("kind") == "perceived" and "truth" in rec:
             pairs, m, f = score_detections(rec["event"].get("pellets", []),
                                            rec["truth"]["pellets"])
+            last_seen = {p["truth_id"] for p in pairs}
+            if rec["event"].get("kept"):
+                continue
             pairs_all += pairs
             missed += m
             false += f
-            last_seen = {p["truth_id"] for p in pairs}
 
     shared = shared_slots(final)
     by_id = {int(t["id"]): t for t in final}

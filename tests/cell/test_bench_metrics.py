@@ -101,6 +101,16 @@ def test_a_run_gives_picks_clearance_and_causes() -> None:
     assert len(m["pairs"]) == 3 and m["missed"] == 0
 
 
+def test_a_look_kept_for_the_next_pick_is_not_scored_again() -> None:
+    run = _run()
+    first = run["records"][0]
+    kept = rec("perceived", first["truth"]["pellets"][1:],
+               pellets=first["event"]["pellets"][1:], kept=True)
+    run["records"].insert(4, kept)  # after the first place, before the second pick
+    m = run_metrics(run)
+    assert len(m["pairs"]) == 3 and m["missed"] == 0 and m["false"] == 0
+
+
 def test_placed_ids_are_the_pellets_at_their_target() -> None:
     assert placed_ids(_run()) == {0, 1}
 
