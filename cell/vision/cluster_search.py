@@ -29,6 +29,16 @@ Hypothesise and verify, one pellet at a time:
    half) and explain clearly more than the best flat hypothesis.
 5. The best hypothesis is kept, its silhouette removed from the mask, and the search
    repeats until what is left is too small or nothing explains it.
+6. Search again. Greedy coverage has one blind spot: inside a blob nearly every proposal
+   lies wholly in the mask, so a silhouette straddling two pellets (its side along one's,
+   its end along the other's) covers as much as either, and a slant's foreshortened
+   silhouette covers less. Kept, the straddler leaves pieces no pellet explains. So when
+   the consistent result (below) leaves much of the blob unexplained (`RETRY_LEFT`), the
+   search is run again from its closest calls, each time keeping at one step another
+   pellet than it did (`ALTERNATIVES`; a slant need not beat lying flat there), and the
+   result that explains the blob best is kept. Only small blobs (`BRANCH_PELLETS`), with a
+   bounded number of steps (`BRANCH_STEPS`): in a pile of many, what is left is mostly
+   pellets buried under others, which no other choice at one step uncovers.
 
 Then the found pellets are made physically consistent (`_ClusterView.settle`): two
 lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
@@ -43,7 +53,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -89,7 +99,23 @@ ORDER_EVIDENCE = 1.2  # × the brightness step: what the swapped pair's occludin
 ORDER_MARGIN = 0.05  # × one pellet's area: how much worse the swapped pair may explain the blob
 MIN_GAIN = 0.2  # × one pellet's image area: a weaker best hypothesis ends the search
 SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
+RETRY_LEFT = 0.3  # × one pellet's area: a blob left this unexplained is searched again
+ALTERNATIVES = 2  # hypotheses per step the search might have kept instead
+BRANCHES = 6  # searches again, at most, from the closest calls
+BRANCH_STEPS = 12  # search steps all the searches again of a blob take, at most
+BRANCH_PELLETS = 4  # a blob the search found more pellets in is not searched again
+SAME_TURN_DEG = 10.0  # two hypotheses closer in axis, place and tilt are one pellet
+SAME_TILT_DEG = 20.0
 CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
+
+
+@dataclass
+class _Step:
+    """One step of the greedy search: what was unexplained, the kept hypothesis, the ranking."""
+
+    state: tuple[np.ndarray, np.ndarray, np.ndarray]  # remaining, explained, label before it
+    pick: PoseHypothesis
+    ranked: list[PoseHypothesis]  # the step's hypotheses inside the blob, best first
 
 
 class _ClusterView:
@@ -240,7 +266,7 @@ class _ClusterView:
         )
         drawn = np.zeros(self.mask.shape, np.uint8)
         cv2.fillPoly(drawn, [np.round((poly - self.off) * 4).astype(np.int32)], 1, shift=2)
-        self.explained |= (drawn > 0) & self.mask
+        self.explained = self.explained | ((drawn > 0) & self.mask)  # new: `_Step`s keep the old
         left = (self.remaining & (drawn == 0)).astype(np.uint8)
         self.remaining = cv2.morphologyEx(left, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
         label = np.where(self.remaining, 1, np.where(self.explained, 2, 3)).astype(np.uint8)
@@ -396,19 +422,23 @@ class _ClusterView:
         return self._standing[k]
 
     def best(self) -> PoseHypothesis | None:
-        """The hypothesis that explains most of the unexplained blob.
+        """The hypothesis that explains most of the unexplained blob."""
+        return self.ranked()[0]
+
+    def ranked(self) -> tuple[PoseHypothesis | None, list[PoseHypothesis]]:
+        """The best hypothesis of the unexplained blob, and all those inside it, best first.
 
         Each of the longest edges proposes, from each of its ends, a sleeping pellet and
         slant ones (two-stage centre); the ends whose proposals explain most get the full
-        inclination search. Hough circles propose standing pellets. A slant must lean on
-        another pellet and explain clearly more than the best flat hypothesis.
+        inclination search. Hough circles propose standing pellets. The best must, if a
+        slant, lean on another pellet and explain clearly more than the best flat one.
         """
         contours, _ = cv2.findContours(
             self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
         )
         edges = self.edges(contours)
         if not contours:
-            return None
+            return None, []
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
         ends = [self.edge_end(tip, d, n) for tip, d, n in self.tips(pts, edges)]
         mid = SLANT_GRID[len(SLANT_GRID) // 2]
@@ -434,8 +464,72 @@ class _ClusterView:
             # a slant must lean on something, and explain clearly more than lying flat
             if slant and (top.gain < flat + SLANT_MARGIN * self.single or not self.supported(top)):
                 continue
-            return top
-        return None
+            return top, ok
+        return None, ok
+
+    def search(self, limit: int, first: PoseHypothesis | None = None) -> list[_Step]:
+        """The greedy search from the view's state: the best hypothesis kept, removed, again.
+
+        `first`, a hypothesis of the view's state, is kept first whatever the ranking says.
+        Ends when what is left is too small or its best hypothesis explains too little.
+        """
+        steps: list[_Step] = []
+        for _ in range(limit):
+            if np.count_nonzero(self.remaining) < 0.35 * self.single:
+                break
+            state = (self.remaining, self.explained, self._label)
+            hyp, ranked = (first, []) if first is not None else self.ranked()
+            first = None
+            if hyp is None or hyp.gain < MIN_GAIN * self.single:
+                break
+            steps.append(_Step(state, hyp, ranked))
+            self.remove(hyp)
+        return steps
+
+    def restore(self, step: _Step) -> None:
+        """Back to what was unexplained before a step of the search."""
+        self.remaining, self.explained, self._label = step.state
+
+    def alternatives(self, steps: list[_Step]) -> list[tuple[int, PoseHypothesis]]:
+        """(step, hypothesis) the search might have kept instead, the closest calls first.
+
+        At each step, the best `ALTERNATIVES` hypotheses other than the kept one, each a
+        different pellet from it and from one another (`_same`); a slant among them must
+        lean on something, but need not beat lying flat.
+        """
+        out: list[tuple[float, int, PoseHypothesis]] = []
+        for k, step in enumerate(steps):
+            taken = [step.pick]
+            for h in step.ranked:
+                if len(taken) > ALTERNATIVES or h.gain < MIN_GAIN * self.single:
+                    break
+                if any(self._same(h, t) for t in taken):
+                    continue
+                if h.state == "lying" and h.inclination > 0 and not self.supported(h):
+                    continue
+                taken.append(h)
+                out.append((step.pick.gain - h.gain, k, h))
+        out.sort(key=lambda o: o[0])
+        return [(k, h) for _, k, h in out]
+
+    def _same(self, a: PoseHypothesis, b: PoseHypothesis) -> bool:
+        """Whether two hypotheses are about the same pellet: place, axis and inclination."""
+        if a.state != b.state:
+            return False
+        pa, pb = self.cam.project(np.vstack([a.center, b.center]))
+        turn = abs(wrap_pi(math.atan2(a.axis[1], a.axis[0]) - math.atan2(b.axis[1], b.axis[0])))
+        turn = min(turn, math.pi - turn)  # an axis either way round
+        return bool(np.hypot(*(pa - pb)) < 0.5 * self.radius_px
+                    and turn < math.radians(SAME_TURN_DEG)
+                    and abs(a.inclination - b.inclination) < math.radians(SAME_TILT_DEG))
+
+    def unexplained(self, hyps: list[PoseHypothesis]) -> float:
+        """Blob pixels no pellet covers, + 2 × pellet pixels outside the blob."""
+        union = np.zeros(self.mask.shape, bool)
+        for h in hyps:
+            union |= self.raster(h)
+        return float(np.count_nonzero(self.mask & ~union)
+                     + OUTSIDE_WEIGHT * np.count_nonzero(union & ~self.mask))
 
     def supported(self, hyp: PoseHypothesis) -> bool:
         """Whether another pellet shows under a slant hypothesis' upper half (it leans on one).
@@ -552,7 +646,7 @@ class _ClusterView:
         and offered as flat (unless that overlaps a flat pellet) and as a slant resting on
         each flat pellet it overlaps (`contact`). The offer that best explains what the
         others leave of the blob is kept; lying flat wins unless a slant explains clearly
-        more (`SLANT_MARGIN`). Ends the view's search: its bookkeeping is reused.
+        more (`SLANT_MARGIN`). Uses the view's bookkeeping: `restore` it to search again.
         """
         hyps = list(hyps)
         for _ in range(2):
@@ -754,16 +848,25 @@ def cluster_poses(
     """
     view = _ClusterView(gray, region, cam, spec)
     max_pellets = max(max_pellets, math.ceil(2 * np.count_nonzero(view.mask) / view.single))
-    found: list[PoseHypothesis] = []
-    for _ in range(max_pellets):
-        if np.count_nonzero(view.remaining) < 0.35 * view.single:
-            break
-        hyp = view.best()
-        if hyp is None or hyp.gain < MIN_GAIN * view.single:
-            break
-        found.append(hyp)
-        view.remove(hyp)
-    settled = view.settle(found)
+    steps = view.search(max_pellets)
+    settled = view.settle([s.pick for s in steps])
+    left = view.unexplained(settled)
+    if left > RETRY_LEFT * view.single and len(steps) <= BRANCH_PELLETS:
+        # a pellet straddling two explained as much as either, and what it left no pellet
+        # explains: search again from the closest calls, keep what explains the blob best
+        budget = BRANCH_STEPS  # a search again costs the steps after its branch
+        for k, alt in view.alternatives(steps)[:BRANCHES]:
+            if len(steps) - k > budget:
+                continue
+            view.restore(steps[k])
+            tail = view.search(max_pellets - k, first=alt)
+            budget -= len(tail)
+            trial = view.settle([s.pick for s in steps[:k] + tail])
+            trial_left = view.unexplained(trial)
+            if trial_left < left:
+                settled, left = trial, trial_left
+            if left <= RETRY_LEFT * view.single or budget <= 0:
+                break
     if settled:
         settled = refine_cluster(cam, spec, view.frame_outline(), settled)
     return [view.detection(h) for h in settled]
