@@ -34,11 +34,12 @@ Hypothesise and verify, one pellet at a time:
    its end along the other's) covers as much as either, and a slant's foreshortened
    silhouette covers less. Kept, the straddler leaves pieces no pellet explains. So when
    the consistent result (below) leaves much of the blob unexplained (`RETRY_LEFT`), the
-   search is run again from its closest calls, each time keeping at one step another
-   pellet than it did (`ALTERNATIVES`; a slant need not beat lying flat there), and the
-   result that explains the blob best is kept. Only small blobs (`BRANCH_PELLETS`), with a
-   bounded number of steps (`BRANCH_STEPS`): in a pile of many, what is left is mostly
-   pellets buried under others, which no other choice at one step uncovers.
+   search is run again from its closest call, keeping at that step another pellet than it
+   did (`ALTERNATIVES`; a slant need not beat lying flat there); the new search's own close
+   calls join those still to try, and the result that explains the blob best is kept. Only
+   in small blobs (`BRANCH_PELLETS`), and for a few times the first search's steps
+   (`BRANCH_STEPS`): in a pile of many, what is left is mostly pellets buried under
+   others, which no other choice uncovers, and every search again costs the rest of one.
 
 Then the found pellets are made physically consistent (`_ClusterView.settle`): two
 lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
@@ -101,8 +102,7 @@ MIN_GAIN = 0.2  # × one pellet's image area: a weaker best hypothesis ends the 
 SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
 RETRY_LEFT = 0.3  # × one pellet's area: a blob left this unexplained is searched again
 ALTERNATIVES = 2  # hypotheses per step the search might have kept instead
-BRANCHES = 6  # searches again, at most, from the closest calls
-BRANCH_STEPS = 12  # search steps all the searches again of a blob take, at most
+BRANCH_STEPS = 5  # × the first search's steps: what all the searches again take, at most
 BRANCH_PELLETS = 4  # a blob the search found more pellets in is not searched again
 SAME_TURN_DEG = 10.0  # two hypotheses closer in axis, place and tilt are one pellet
 SAME_TILT_DEG = 20.0
@@ -850,26 +850,42 @@ def cluster_poses(
     max_pellets = max(max_pellets, math.ceil(2 * np.count_nonzero(view.mask) / view.single))
     steps = view.search(max_pellets)
     settled = view.settle([s.pick for s in steps])
-    left = view.unexplained(settled)
-    if left > RETRY_LEFT * view.single and len(steps) <= BRANCH_PELLETS:
-        # a pellet straddling two explained as much as either, and what it left no pellet
-        # explains: search again from the closest calls, keep what explains the blob best
-        budget = BRANCH_STEPS  # a search again costs the steps after its branch
-        for k, alt in view.alternatives(steps)[:BRANCHES]:
-            if len(steps) - k > budget:
-                continue
-            view.restore(steps[k])
-            tail = view.search(max_pellets - k, first=alt)
-            budget -= len(tail)
-            trial = view.settle([s.pick for s in steps[:k] + tail])
-            trial_left = view.unexplained(trial)
-            if trial_left < left:
-                settled, left = trial, trial_left
-            if left <= RETRY_LEFT * view.single or budget <= 0:
-                break
+    if len(steps) <= BRANCH_PELLETS:
+        settled = _search_again(view, steps, settled, max_pellets)
     if settled:
         settled = refine_cluster(cam, spec, view.frame_outline(), settled)
     return [view.detection(h) for h in settled]
+
+
+def _search_again(
+    view: _ClusterView, steps: list[_Step], settled: list[PoseHypothesis], max_pellets: int
+) -> list[PoseHypothesis]:
+    """The settled pellets, or those of a search again that explain the blob better.
+
+    While more than `RETRY_LEFT` of the blob is left unexplained, the closest call of all
+    searches so far (`alternatives`: a straddler kept where a slant nearly won) is taken
+    the other way and the search goes on from there; its own close calls join the queue.
+    All the searches again take at most `BRANCH_STEPS` × as many steps as the first.
+    """
+    left = view.unexplained(settled)
+    if left <= RETRY_LEFT * view.single:
+        return settled
+    queue = [(steps[k].pick.gain - alt.gain, k, alt, steps)
+             for k, alt in view.alternatives(steps)]
+    budget = BRANCH_STEPS * len(steps)
+    while queue and budget > 0 and left > RETRY_LEFT * view.single:
+        queue.sort(key=lambda q: q[0])
+        _, k, alt, path = queue.pop(0)
+        view.restore(path[k])
+        tail = view.search(max_pellets - k, first=alt)
+        budget -= len(tail)
+        trial = view.settle([s.pick for s in path[:k] + tail])
+        trial_left = view.unexplained(trial)
+        if trial_left < left:
+            settled, left = trial, trial_left
+        queue += [(tail[j].pick.gain - a.gain, k + j, a, path[:k] + tail)
+                  for j, a in view.alternatives(tail)]
+    return settled
 
 
 def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,10 +1,14 @@
-"""A slant pellet beside a straddling hypothesis in a small cluster, rendered and seen."""
+"""Slant pellets beside straddling hypotheses in small clusters, rendered and seen for real."""
 
 from __future__ import annotations
+
+import functools
+import math
 
 import numpy as np
 
 from cell.config import CellConfig
+from cell.geometry import view_tcp
 from cell.vision.camera import CameraModel
 from cell.vision.evaluate import match
 from cell.vision.pipeline import detect_frame
@@ -44,3 +48,62 @@ def test_a_slant_beside_a_straddler_is_found_after_a_second_search(
         assert m.position_error_mm < 1.0, m
     assert by_id[7].yaw_error_deg is not None and by_id[7].yaw_error_deg < 1.5, by_id[7]
     assert by_id[7].inclination_error_deg < 10.0, by_id[7]
+
+
+# The quick cell bench's bin run (seed 0) after its stir, at sim time 42.8 s: the pick
+# area's pellets as the sim had them (id: state, position, quaternion, true diameter and
+# length). 9 and 10 lean on each other and on 7; 9 also rests on 0. (Recorded by h13.)
+STIRRED = {
+    0: ("sleeping", (0.018962, 8.5e-05, 0.010128), (-0.567488, 0.421675, 0.41314, 0.573988),
+        0.020286, 0.039254),
+    7: ("sleeping", (-0.02336, -0.020775, 0.010189), (0.68743, -0.165648, -0.55089, -0.443308),
+        0.020398, 0.040769),
+    9: ("slant", (0.001664, -0.003749, 0.020782), (-0.336112, 0.238672, 0.117573, 0.90346),
+        0.020151, 0.039822),
+    10: ("slant", (-0.018365, -6e-06, 0.021367), (0.260141, 0.222693, -0.753979, 0.56058),
+         0.019708, 0.040354),
+}
+
+
+def test_slants_leaning_on_each_other_in_a_stirred_cluster_are_seen_slant(
+    cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """The frame of the bench's one failed pick (1 of 114), seen from the pick view.
+
+    The cell saw the four as three sleeping pellets: the search took first a slant that
+    straddled 7 and 10, laid flat, and then one straddling 7 and 9, and what they left
+    (two thirds of a pellet's area, of 9 and 10) no pellet explained. The planner gripped a
+    "sleeping" pellet at 1 cm where slant 9 stood 2 cm up, and the fingers closed on
+    nothing. Searched again from the closest calls twice over (10 kept first, then 9),
+    the four explain the blob: each must now be found in its state (within 5 mm), each
+    slant within 5 deg of its inclination.
+    """
+    from drivers.bullet.kuka_model import load_kuka
+    from drivers.bullet.sim_kuka import SimKuka
+    from sim.render import intrinsics
+
+    with World(cfg, functools.partial(load_kuka, cfg=cfg)) as world:
+        world.reset(0, 0)
+        world.restore(0, 0.0, [{"position": p, "quat": q, "diameter": d, "length": n}
+                               for _, p, q, d, n in STIRRED.values()])
+        robot = SimKuka(world, cfg)
+        with robot:
+            robot.begin_move_pose(view_tcp(cfg, 0.0, 0.0))
+            assert robot.run_until_idle(30.0)
+            for _ in range(30):
+                world.step()
+            truth = {t["id"]: t for t in world.truth_pellets()}
+            T = robot.camera_pose_true()
+            rgb = world.render(T, frame_index=3)
+    assert [t["state"] for t in truth.values()] == [s for s, *_ in STIRRED.values()]
+    K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+    cam = CameraModel(K, np.zeros(5), T)
+    found = detect_frame(rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    dets = [d for d in found.pellets if math.hypot(*d.position[:2]) < 0.06]
+    assert len(dets) == len(truth), [(d.state, d.position) for d in dets]
+    for t in truth.values():
+        near = min(dets, key=lambda d: math.dist(d.position[:2], t["position"][:2]))
+        assert math.dist(near.position[:2], t["position"][:2]) < 0.005, (t["id"], near)
+        assert near.state == t["state"], (t["id"], near)
+        if t["state"] == "slant":
+            assert abs(near.inclination - t["inclination"]) < math.radians(5.0), (t["id"], near)
