@@ -81,7 +81,7 @@ from cell.vision.pose import (
     single_area_px,
     top_radius_px,
 )
-from cell.vision.refine import refine_cluster
+from cell.vision.refine import refine_cluster, refine_proposals
 from cell.vision.segmentation import Region
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -106,6 +106,7 @@ BRANCH_STEPS = 5  # × the first search's steps: what all the searches again tak
 BRANCH_PELLETS = 4  # a blob the search found more pellets in is not searched again
 SAME_TURN_DEG = 10.0  # two hypotheses closer in axis, place and tilt are one pellet
 SAME_TILT_DEG = 20.0
+CLOSE_CALL = 0.1  # × one pellet's area: a slant and a flat offer this close are refined
 CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
 
 
@@ -152,6 +153,7 @@ class _ClusterView:
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
         self._rasters: dict[bytes, np.ndarray] = {}  # a pose's raster, by its centre and axis
+        self._frame_outline = self.frame_outline()
 
     # -- verification ----------------------------------------------------------------------
     def score(self, hyp: PoseHypothesis, poly: np.ndarray | None = None) -> PoseHypothesis:
@@ -790,7 +792,31 @@ class _ClusterView:
                 options.append(again)
             elif again is not None:
                 options += self._offers(again, k, hyps, masks)
-        return max(options, key=lambda o: o.gain) if options else None
+        return max(self._refined(options, k, hyps), key=lambda o: o.gain) if options else None
+
+    def _refined(
+        self, options: list[PoseHypothesis], k: int, hyps: list[PoseHypothesis]
+    ) -> list[PoseHypothesis]:
+        """A close call between lying flat and a slant, both refined against the outline.
+
+        Registered to one edge end, a slant's axis is that edge's; where neighbours break
+        its sides up, it is a few degrees off and explains less than the flat pellet the
+        same end proposes. When the best slant offer comes within `CLOSE_CALL` of the flat
+        one, both are refined against the outline beside the others (`refine_proposals`)
+        and scored again, the flat one still counting `SLANT_MARGIN` more.
+        """
+        flats = [o for o in options if o.inclination < SLANT_MIN]
+        slants = [o for o in options if o.inclination >= SLANT_MIN]
+        if not flats or not slants:
+            return options
+        flat, slant = max(flats, key=lambda o: o.gain), max(slants, key=lambda o: o.gain)
+        if abs(flat.gain - slant.gain) > CLOSE_CALL * self.single:
+            return options
+        others = [h for j, h in enumerate(hyps) if j != k]
+        ref = refine_proposals(self.cam, self.spec, self._frame_outline, others, [flat, slant])
+        flat2, slant2 = (self.score(replace(h)) for h in ref)
+        flat2.gain += SLANT_MARGIN * self.single
+        return [*options, flat2, slant2]
 
     def _offers(
         self, seed: PoseHypothesis, k: int, hyps: list[PoseHypothesis], masks: list[np.ndarray]

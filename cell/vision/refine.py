@@ -47,6 +47,7 @@ from cell.vision.pose import PelletSpec
 NEAR_PX = 2.5  # outline points this close to a pellet's predicted outline are its evidence
 MAX_GROWTH_PX = 1.5  # the mask's outline lies at most this far off the silhouettes
 ITERATIONS = 3
+PROPOSAL_ITERATIONS = 3  # Gauss–Newton steps of a pellet's alternative poses (`refine_proposals`)
 MIN_POINTS = 12  # fewer evidence points: the pellet is left as it is
 MAX_STEP_PX = 3.0  # a step that moves the silhouette further is not a refinement
 # the support contact counts as this many outline points: its gap is about as uncertain
@@ -103,18 +104,27 @@ def evidence(outline: np.ndarray, polys: list[np.ndarray],
     n = len(outline)
     if not polys or not n:
         return np.full(n, -1), np.zeros(n)
-    sd = np.full((len(polys), n), np.inf)
+    sd = _signed_distances(outline, polys, near)
+    near_k = np.abs(sd) < near
+    owner = np.argmin(np.abs(sd), axis=0)
+    alone = near_k.sum(axis=0) == 1
+    buried = (sd < -near).sum(axis=0) > 0
+    return np.where(alone & ~buried, owner, -1), sd[owner, np.arange(n)]
+
+
+def _signed_distances(outline: np.ndarray, polys: list[np.ndarray], near: float) -> np.ndarray:
+    """Signed distances (polygons × points, positive outside) of the outline points to each
+    convex silhouette; inf for points beyond `near` of a silhouette's box."""
+    sd = np.full((len(polys), len(outline)), np.inf)
+    if not polys:
+        return sd
     nrm, off = edge_lines(polys)
     for k, poly in enumerate(polys):  # only the points near each silhouette's box
         lo, hi = poly.min(axis=0) - near, poly.max(axis=0) + near
         sel = np.flatnonzero(np.all((outline >= lo) & (outline <= hi), axis=1))
         if len(sel):
             sd[k, sel] = (outline[sel] @ nrm[k].T - off[k]).max(axis=1)
-    near_k = np.abs(sd) < near
-    owner = np.argmin(np.abs(sd), axis=0)
-    alone = near_k.sum(axis=0) == 1
-    buried = (sd < -near).sum(axis=0) > 0
-    return np.where(alone & ~buried, owner, -1), sd[owner, np.arange(n)]
+    return sd
 
 
 def _center_axes(spec: PelletSpec, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -374,6 +384,55 @@ def refine_cluster(
             slant = new.inclination > 0
             out[k] = replace(out[k], center=c, axis=a, inclination=new.inclination,
                              rise_yaw=new.yaw if slant else None)
+    return out
+
+
+def refine_proposals(
+    cam: CameraModel,
+    spec: PelletSpec,
+    outline: np.ndarray,
+    others: list[PoseHypothesis],
+    proposals: list[PoseHypothesis],
+    iterations: int = PROPOSAL_ITERATIONS,
+) -> list[PoseHypothesis]:
+    """Alternative poses of one lying pellet, each refined against the outline beside `others`.
+
+    The proposals are alternatives for the same pellet (lying flat, or a slant), so each
+    gets the outline points that lie on its own predicted outline and on none of the other
+    pellets' (nor inside one); all are fitted at once (`fit_poses`, a few steps: enough to
+    turn a slant registered to an edge its neighbours broke up onto its own sides). A
+    proposal with too few points comes back as it was. A slant leans on the flat pellet
+    among `others` nearest it.
+    """
+    if not proposals:
+        return []
+    centers = np.array([h.center for h in [*others, *proposals]])
+    axes = np.array([h.axis for h in [*others, *proposals]])
+    sd = _signed_distances(outline, silhouettes(cam, centers, axes, spec.diameter, spec.length),
+                           NEAR_PX)
+    fixed, mine = sd[: len(others)], sd[len(others) :]
+    free = ~np.any(np.abs(fixed) < NEAR_PX, axis=0) & ~np.any(fixed < -NEAR_PX, axis=0)
+    index, fits, own = [], [], []
+    for k, h in enumerate(proposals):
+        sel = free & (np.abs(mine[k]) < NEAR_PX)
+        if h.state != "lying" or np.count_nonzero(sel) < MIN_POINTS:
+            continue
+        pose = LyingPose.of(h.center, h.axis, spec)
+        if h.inclination < SLANT_MIN:
+            pose = LyingPose(float(h.center[0]), float(h.center[1]), pose.yaw, 0.0)
+        support = _support(spec, pose, -1, others) if pose.inclination > 0 else None
+        index.append(k)
+        fits.append(_Fit(pose, outline[sel], support))
+        own.append(mine[k][sel])
+    out = list(proposals)
+    if not fits:
+        return out
+    growth = min(max(_median(np.concatenate(own)), -MAX_GROWTH_PX), MAX_GROWTH_PX)
+    for k, new in zip(index, fit_poses(cam, spec, fits, growth, iterations), strict=True):
+        c, a = new.center_axis(spec)
+        slant = new.inclination > 0
+        out[k] = replace(out[k], center=c, axis=a, inclination=new.inclination,
+                         rise_yaw=new.yaw if slant else None)
     return out
 
 

@@ -107,3 +107,46 @@ def test_slants_leaning_on_each_other_in_a_stirred_cluster_are_seen_slant(
         assert near.state == t["state"], (t["id"], near)
         if t["state"] == "slant":
             assert abs(near.inclination - t["inclination"]) < math.radians(5.0), (t["id"], near)
+
+
+def test_a_slant_whose_edge_is_a_few_degrees_off_is_not_laid_flat(
+    cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """The quick cell bench's bin run (seed 0, 12 pellets), its first look from the pick view.
+
+    Slant 4 (35 deg) leans on sleeping 8 at the pick area's edge; the cell saw it sleeping.
+    The search found it a slant, registered to the edge its support breaks up, 3 deg off;
+    made consistent, the slant resting on 8 explained 12 px less than lying flat from the
+    same end with its margin, so it was laid flat 12 deg off its axis, 9 mm from where it
+    is. Refined against the outline, the two are no close call: the slant explains the
+    blob and lying flat does not. Every slant must be found slant, 4 within 1 deg of its
+    axis and 3 deg of its inclination.
+    """
+    from drivers.bullet.kuka_model import load_kuka
+    from drivers.bullet.sim_kuka import SimKuka
+    from sim.render import intrinsics
+
+    with World(cfg, functools.partial(load_kuka, cfg=cfg)) as world:
+        world.reset(0, 12)
+        robot = SimKuka(world, cfg)
+        with robot:
+            robot.begin_move_pose(view_tcp(cfg, 0.0, 0.0))
+            assert robot.run_until_idle(30.0)
+            truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+            T = robot.camera_pose_true()
+            rgb = world.render(T, frame_index=0)
+    assert {int(t["id"]): t["state"] for t in truth if t["id"] in (4, 8)} == {
+        4: "slant", 8: "sleeping"}
+    K = intrinsics(cfg.camera.width, cfg.camera.height, cfg.camera.fov_deg)
+    cam = CameraModel(K, np.zeros(5), T)
+    found = detect_frame(rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    dets = [d for d in found.pellets if max(abs(d.position[0]), abs(d.position[1])) < 0.13]
+    matches, missed, _ = match(dets, truth)  # in the pick area (0.26 m square)
+    assert not missed, missed
+    by_id = {m.truth_id: m for m in matches}
+    assert all(m.detected_state == m.true_state for m in matches if m.true_state == "slant")
+    assert by_id[8].detected_state == "sleeping", by_id[8]
+    four = by_id[4]
+    assert four.yaw_error_deg is not None and four.yaw_error_deg < 1.0, four
+    assert four.inclination_error_deg < 3.0, four
+    assert four.position_error_mm < 1.0, four
