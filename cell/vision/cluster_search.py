@@ -45,6 +45,10 @@ Then the found pellets are made physically consistent (`_ClusterView.settle`): t
 lying pellets whose silhouettes overlap cannot both lie flat, so one rests on the other,
 and a slant resting on a sleeping pellet touches it: its axis passes one diameter from
 the support's axis, which fixes its inclination far better than its silhouette does.
+But its axis is still the edge's it was registered to, a few degrees off where its
+support breaks that edge up, and then it may explain less than lying flat from the same
+end: so when the two come close (`CLOSE_CALL`), both are first refined against the
+outline, as below, and the flat one must still lose by the slant's margin.
 Last, every lying pellet is refined against the blob's outline where that outline is
 its own (`cell.vision.refine`): one edge's side placed it, all its free sides and ends
 measure it.
