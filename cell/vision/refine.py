@@ -113,8 +113,10 @@ def evidence(outline: np.ndarray, polys: list[np.ndarray],
 
 
 def _signed_distances(outline: np.ndarray, polys: list[np.ndarray], near: float) -> np.ndarray:
-    """Signed distances (polygons × points, positive outside) of the outline points to each
-    convex silhouette; inf for points beyond `near` of a silhouette's box."""
+    """Signed distances (polygons × points) of outline points to convex silhouettes.
+
+    Positive outside; inf for the points beyond `near` of a silhouette's box.
+    """
     sd = np.full((len(polys), len(outline)), np.inf)
     if not polys:
         return sd
