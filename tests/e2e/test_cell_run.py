@@ -79,8 +79,11 @@ def test_bin(tmp_path: Path, calibration: Path) -> None:
     assert locations == ["bin"] * PELLETS, locations
     check_report(report, "bin", PELLETS)
     picks = check_events(tmp_path, report)
-    # the seeded scene has touching pellets: some pick pushes a hurdle aside on its way
-    assert sum(e["pushes"] for e in picks) > 0
+    # the seeded scene has touching pellets: some pick comes down at a free section and
+    # sweeps its path to the grasp (Algorithm 3's cases 2-4). None needs to push a hurdle
+    # aside any more (a slant pellet is gripped straight down, and pushes rank last); that
+    # a path's hurdles are the ones it pushes, `check_events` checks wherever they occur
+    assert any(e["plan"]["path"] and e["case"] != "1" for e in picks)
     # the bin takes any grasp: lying pellets are dropped as picked, no change-over
     assert any(p["initial_state"] != "standing" for p in report["pellets"])
     assert not any(p["changeover"] for p in report["pellets"])
