@@ -157,7 +157,6 @@ class _ClusterView:
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
         self._rasters: dict[bytes, np.ndarray] = {}  # a pose's raster, by its centre and axis
-        self._frame_outline = self.frame_outline()
 
     # -- verification ----------------------------------------------------------------------
     def score(self, hyp: PoseHypothesis, poly: np.ndarray | None = None) -> PoseHypothesis:
@@ -817,7 +816,8 @@ class _ClusterView:
         if abs(flat.gain - slant.gain) > CLOSE_CALL * self.single:
             return options
         others = [h for j, h in enumerate(hyps) if j != k]
-        ref = refine_proposals(self.cam, self.spec, self._frame_outline, others, [flat, slant])
+        ref = refine_proposals(self.cam, self.spec, self.frame_outline(), others,
+                               [flat, slant])
         flat2, slant2 = (self.score(replace(h)) for h in ref)
         flat2.gain += SLANT_MARGIN * self.single
         return [*options, flat2, slant2]
