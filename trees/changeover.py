@@ -66,6 +66,7 @@ from trees.common import (
     base_yaw,
     blended,
     move,
+    one_pellet_width,
     release_width,
     view,
 )
@@ -78,6 +79,13 @@ SET_DOWN_REACH = 0.006  # m below the release point a set-down on contact may go
 SET_DOWN_FORCE = 30.0  # N: its guard: the foot pressed on the pedestal, not just touching it
 SET_DOWN_SPEED = 0.3
 ATTEMPTS = 3
+# m: the blind grip's reach along its closing axis, either way of the TCP, beyond a pellet's
+# radius. A pellet stands off the pedestal centre along the tool direction as far as it sat
+# off the TCP in the lying grasp (0.2-6.7 mm in the test's set-downs, 8.2 mm for one 4 %
+# slimmer of a bench run); with the fingers open only `release_width` a finger came down on
+# the top of one 8 mm off, tipped it against the pedestal and closed on it leaning, 70
+# degrees over
+BLIND_REACH = 0.012
 PEDESTAL_GATE = 0.07  # m: a pellet seen this near the pedestal centre is the one set down
 
 
@@ -203,40 +211,51 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         "regrasp": regrasp,
         "regrasp_standing": regrasp_standing,
         "lift": lift,
-        "quarter_turn": quarter_turn,
+        "quarter_turn": quarter_turn(cfg),
     }
 
 
-def quarter_turn(bb: Any) -> list[dict[str, Any]]:
-    """The TCP where it is, turned 90° about the tool axis (to centre an upright pellet)."""
-    tcp = board.ROBOT_STATE.read(bb)["tcp"]
-    R = Rotation.from_quat(tcp[3:7]) * Rotation.from_euler("z", math.pi / 2)
-    # a straight-line move: the TCP stays put (a joint move may dip it on the way)
-    return [{"pose": [*tcp[:3], *R.as_quat().tolist()], "linear": True, "speed": DESCENT_SPEED}]
+def quarter_turn_joints(cfg: CellConfig, q: list[float]) -> list[float]:
+    """The arm where it is, its last joint turned a quarter turn, the way that stays nearer
+    the middle of that joint's range."""
+    lo, hi = cfg.robot.min_position[6], cfg.robot.max_position[6]
+    turns = [v for v in (q[6] + math.pi / 2, q[6] - math.pi / 2) if lo <= v <= hi]
+    return [*q[:6], min(turns, key=lambda v: abs(v - (lo + hi) / 2))]
 
 
-def centre_upright(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+def quarter_turn(cfg: CellConfig) -> Any:
+    """The TCP where it is, turned 90 degrees about the tool axis (to centre an upright
+    pellet): the last joint alone, whose axis the TCP lies on. (A straight-line move of the
+    TCP turning as far took 2.9 s under the angular limits; this takes under a second.)"""
+
+    def fn(bb: Any) -> list[dict[str, Any]]:
+        q = [float(v) for v in board.ROBOT_STATE.read(bb)["q"]]
+        return [{"joints": quarter_turn_joints(cfg, q)}]
+
+    return fn
+
+
+def centre_upright(cfg: CellConfig, skip: Condition | None = None) -> py_trees.behaviour.Behaviour:
     """Close, open, turn a quarter, close again: the fingers centre the pellet both ways.
 
     One parallel grip centres a pellet only across the fingers; the pedestal's detection
-    can be a few mm off along them, too much for a pocket or a pipe.
+    can be a few mm off along them, too much for a pocket or a pipe. `skip` (default: the
+    pellet is held lying) succeeds where no centring is needed.
     """
     force = cfg.robot.gripper_default_force
+    if skip is None:
+        skip = Condition("Lying", lambda bb: not board.HELD.read(bb).upright, reads=(board.HELD,))
     return py_trees.composites.Selector(
         "CentreIfUpright",
         memory=True,
         children=[
-            Condition(
-                "Lying",
-                lambda bb: not board.HELD.read(bb).upright,
-                reads=(board.HELD,),
-            ),
+            skip,
             py_trees.composites.Sequence(
                 "Centre",
                 memory=True,
                 children=[
                     Gripper("OpenToTurn", "open", width=release_width(cfg)),
-                    Moves("QuarterTurn", quarter_turn, reads=(board.ROBOT_STATE,)),
+                    Moves("QuarterTurn", quarter_turn(cfg), reads=(board.ROBOT_STATE,)),
                     Gripper("CloseCentred", "close", force=force, expect_holding=True),
                 ],
             ),
@@ -278,6 +297,12 @@ def decide_regrasp(cfg: CellConfig) -> Any:
     return fn
 
 
+def blind_open_width(cfg: CellConfig) -> float:
+    """How far the fingers open to let go on the pedestal: wide enough for the blind grip
+    that follows to come down round a pellet standing up to BLIND_REACH off along them."""
+    return cfg.pellet.diameter * (1 + cfg.pellet.tolerance) + 2 * BLIND_REACH
+
+
 def blind_grip_yaw(cfg: CellConfig) -> float:
     """TCP yaw (its x axis, along the pads) of the grip of a pellet stood up on the pedestal.
 
@@ -299,11 +324,13 @@ def blind_grasp(cfg: CellConfig) -> Grasp:
 
 
 def stood_up(cfg: CellConfig) -> Any:
-    """The pellet let go standing is where the TCP let it go: grip it there, as standing."""
+    """The pellet let go standing is where the TCP let it go: grip it there, as standing
+    (and say whether it was let go leaning, `LET_GO_LEANING`)."""
     _, held = standing_grip(cfg, *_pedestal(cfg)[0])
     grasp = blind_grasp(cfg)
 
     def fn(bb: Any) -> str | None:
+        board.LET_GO_LEANING.write(bb, sets_down_on_contact(board.HELD.read(bb)))
         board.REGRASP.write(bb, grasp)
         board.HELD.write(bb, held)
         return None
@@ -312,24 +339,43 @@ def stood_up(cfg: CellConfig) -> Any:
 
 
 class GripIfStanding(Gripper):
-    """A close at a standing pellet's top: holding says it stands; nothing is an answer."""
+    """A close at a standing pellet's top: one pellet's width across says it stands; nothing,
+    or wider, is an answer too.
 
-    def __init__(self, name: str, force: float) -> None:
-        super().__init__(name, "close", force=force, expect_holding=True)
+    A pellet that fell over lies below the fingers: they close on nothing. One that fell
+    leaning on the pedestal's side is caught across its slope, wider than it is across (32
+    mm for a 19 mm pellet tipped 72 degrees, in the sim), and carried so it jams at the pipe.
+    """
+
+    def __init__(self, name: str, cfg: CellConfig) -> None:
+        super().__init__(name, "close", force=cfg.robot.gripper_default_force,
+                         expect_holding=True, max_width=one_pellet_width(cfg))
 
     def reports(self, failure: Failure) -> bool:
-        """Closing on nothing means the pellet fell over: the look that follows finds it."""
-        return failure.code != "grasp_failed"
+        """Not standing: the look that follows finds how it lies."""
+        return failure.code not in ("grasp_failed", "crowded_grasp")
 
 
 def grip_blind(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """Grip a pellet stood up where it was let go, without a look (a slant one laid flat: no)."""
+    """Grip a pellet stood up where it was let go, without a look (a slant one laid flat: no).
+
+    A sleeping pellet is let go level and stands where the TCP let it go, off only along
+    the tool; the grip's closing centres it that way. A slant one is let go leaning by
+    the error of its inclination's estimate (10 degrees in a bench run) and rights itself
+    on its foot, its top going sideways as far (4.6 mm along the set-down's closing axis
+    there): the blind grip held it 4 mm off along its pads, 6.5 mm by the pipe, and its
+    insertion jammed. So one let go leaning is centred both ways before it is carried.
+    """
     t = make_targets(cfg)
     return py_trees.composites.Sequence("GripWhereLetGo", memory=True, children=[
         Condition("StoodUp", lambda bb: not lays_down(board.HELD.read(bb)), reads=(board.HELD,)),
-        Compute("AsStanding", stood_up(cfg), writes=(board.REGRASP, board.HELD)),
+        Compute("AsStanding", stood_up(cfg), reads=(board.HELD,),
+                writes=(board.REGRASP, board.HELD, board.LET_GO_LEANING)),
         Moves("RegraspStanding", t["regrasp_standing"], reads=(board.REGRASP,)),
-        GripIfStanding("CloseOnStanding", cfg.robot.gripper_default_force),
+        GripIfStanding("CloseOnStanding", cfg),
+        centre_upright(cfg, Condition("LetGoLevel",
+                                      lambda bb: not board.LET_GO_LEANING.get(bb, False),
+                                      reads=(board.LET_GO_LEANING,))),
     ])
 
 
@@ -373,7 +419,7 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         children=[
             Moves("ToPedestal", t["to_pedestal"], reads=(board.HELD,)),
             Moves("SetDownOnContact", t["set_down"], reads=(board.HELD,)),
-            Gripper("Release", "open", width=release_width(cfg)),
+            Gripper("Release", "open", width=blind_open_width(cfg)),
             Moves("Retreat", t["retreat"], reads=(board.HELD,)),
             py_trees.composites.Selector("Regrip", memory=True, children=[
                 grip_blind(cfg),

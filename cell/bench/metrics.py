@@ -21,8 +21,10 @@ Definitions (ground truth = the simulator's `sim/truth`):
   all the time, nothing else).
 - change-over first try: of the pellets picked lying (sleeping, slant) whose placement
   stood them up, those whose first set-down on the pedestal was re-grasped upright (a
-  `changeover` event before any error after the pick); set-downs that lay down
-  (`changeover_lying`) are counted beside.
+  `changeover` event before any error after the pick, the truth then showing the pellet
+  in the gripper within 10 degrees of upright: one caught leaning was carried on as
+  upright once, and jammed); set-downs that lay down (`changeover_lying`) are counted
+  beside.
 - insertion contacts and jams: the guarded descents into a pipe that stopped on contact
   (`insert.contact`, each one re-centred) and the pellets taken out `jammed`.
 - nudges: the push-only sweeps of a clutter in which nothing could be picked, by method
@@ -122,8 +124,19 @@ def _cause_of_attempt(error: dict[str, Any] | None, pair: dict[str, Any] | None)
     return f"pick failed ({code})"
 
 
+HELD_UPRIGHT_MIN_DEG = 80.0  # a pellet re-grasped upright: its axis this near vertical
+
+
+def held_upright(rec: dict[str, Any]) -> bool:
+    """The truth of a record (if it has one) shows no pellet held off upright."""
+    pellets = (rec.get("truth") or {}).get("pellets", [])
+    return all(math.degrees(float(t["inclination"])) >= HELD_UPRIGHT_MIN_DEG
+               for t in pellets if t.get("location") == "gripper")
+
+
 def changeover_first_tries(records: Sequence[dict[str, Any]]) -> list[bool]:
-    """Per pellet picked lying and then changed over: whether its first set-down stood."""
+    """Per pellet picked lying and then changed over: whether its first set-down stood
+    (and the truth, where recorded, shows it held upright after)."""
     first: dict[Any, bool] = {}
     state: str | None = None
     track: Any = None
@@ -136,7 +149,7 @@ def changeover_first_tries(records: Sequence[dict[str, Any]]) -> list[bool]:
         elif kind == "pick.done":
             pending = track if state in ("sleeping", "slant") else None
         elif pending is not None and kind == "changeover":
-            first.setdefault(pending, True)
+            first.setdefault(pending, held_upright(rec))
             pending = None
         elif pending is not None and kind == "error" and ev.get("code") != "estop":
             first.setdefault(pending, False)

@@ -39,7 +39,8 @@ from cell.config import BusSection, load_config
 logger = logging.getLogger(__name__)
 
 BENCH_ID = "bench"
-TRUTH_ON = {"perceived", "pick.started", "pick.done", "place.done"}
+# the held pellet's truth after a change-over: stood up, or caught leaning
+TRUTH_ON = {"perceived", "pick.started", "pick.done", "place.done", "changeover"}
 RUN_TIMEOUT_S = 900.0  # one scene; a run that takes longer is killed and counted as such
 PELLET_TIMEOUT_S = 45.0  # and at least this much wall time per pellet (a dense tray's 40)
 STARTUP_TIMEOUT_S = 90.0

@@ -158,6 +158,23 @@ def test_the_change_over_first_try_and_the_insertion_contacts_are_counted() -> N
     assert (out["insert_contacts"], out["jams"]) == (6, 2)
 
 
+def test_a_change_over_that_caught_the_pellet_leaning_is_no_first_try() -> None:
+    # the controller believed it upright (`changeover`), but the truth then shows the
+    # pellet in the gripper 70 degrees over: it jams at the pipe
+    def held(incl_deg: float) -> list[dict[str, Any]]:
+        return [{"id": 2, "location": "gripper", "inclination": math.radians(incl_deg)},
+                {"id": 3, "location": "pick_area", "inclination": 0.0}]
+
+    records = [
+        rec("pick.started", track=1, state="sleeping"), rec("pick.done"),
+        rec("changeover", held(20.0), upright=True), rec("place.done", mode="hole"),
+        rec("pick.started", track=2, state="sleeping"), rec("pick.done"),
+        rec("changeover", held(89.5), upright=True), rec("place.done", mode="hole"),
+    ]
+    assert run_metrics({**_run(), "mode": "hole", "records": records})["changeover_first"] == [
+        False, True]
+
+
 def test_an_insertion_judged_not_seated_is_an_attempt_the_truth_decides() -> None:
     up = pellet(0, 0.0, 0.0, loc="gripper", state="standing", z=0.03)
     records = [

@@ -29,8 +29,13 @@ from drivers.bullet.sim_kuka import SimKuka
 from sim.truth import inclination
 from sim.world import World
 from trees import board
-from trees.changeover import make_targets, stood_up
-from trees.common import release_width
+from trees.changeover import (
+    blind_open_width,
+    make_targets,
+    quarter_turn_joints,
+    stood_up,
+)
+from trees.common import one_pellet_width, release_width
 
 HELD = {
     "sleeping": HeldPellet(upright=False, inclination=0.0, sign=1.0),
@@ -165,7 +170,7 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
         follow(robot, [{"pose": g.pose(z=0.08)}, {"pose": g.pose(), "linear": True}])
         gripper(robot, "close", force=cfg.robot.gripper_default_force)
         follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
-        gripper(robot, "open", width=release_width(cfg))
+        gripper(robot, "open", width=blind_open_width(cfg))
         follow(robot, targets["retreat"](bb))
         world.settle()
         pos, quat = world.pellet_pose(body)
@@ -176,7 +181,7 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
             fallen.append((k, pos.round(4).tolist(), round(math.degrees(inclination(quat)), 1)))
             continue
         # gripped again where it was let go, blind, and lifted: on the TCP axis
-        regrip = Board({})
+        regrip = Board({board.HELD.path: bb.values[board.HELD.path]})
         stood_up(cfg)(regrip)
         follow(robot, targets["regrasp_standing"](regrip))
         gripper(robot, "close", force=cfg.robot.gripper_default_force)
@@ -249,7 +254,7 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
         robot.begin_move_path([MoveStep.model_validate(
             {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
         assert robot.run_until_idle(10.0) and robot.contact is not None
-        gripper(robot, "open", width=release_width(cfg))
+        gripper(robot, "open", width=blind_open_width(cfg))
         follow(robot, targets["retreat"](bb))
         world.settle()
         pos, quat = world.pellet_pose(body)
@@ -260,3 +265,101 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
                            round(tilt, 1)))
     assert fallen == [], fallen
     assert early == [], early
+
+
+def in_hand_offset(world: World, robot: SimKuka, body: int) -> tuple[float, float]:
+    """The pellet's centre off the TCP axis (along the pads, across them), m."""
+    T = robot.tcp_pose()
+    pos, _ = world.pellet_pose(body)
+    rel = T[:3, :3].T @ (np.asarray(pos) - T[:3, 3])
+    return float(rel[0]), float(rel[1])
+
+
+def test_the_blind_grip_comes_down_round_a_pellet_standing_off_along_its_fingers(
+    cell: tuple[CellConfig, World, SimKuka]
+) -> None:
+    """A bench run's sleeping pellet, 4 % slim, stood 8.2 mm off along the tool: with the
+    fingers open `release_width` one came down on its top, tipped it 72 degrees against
+    the pedestal and closed on it there (32 mm wide), and it jammed at the pipe. Open
+    `blind_open_width`, they come down round it, and a close that wide would be refused."""
+    cfg, world, robot = cell
+    targets = make_targets(cfg)
+    ped = Stations.from_config(cfg).pedestal
+    d, length = cfg.pellet.diameter * 0.96, cfg.pellet.length * 1.026
+    tool = math.radians(cfg.tree.changeover_tool_yaw_deg)
+    bb = Board({board.HELD.path: HeldPellet(upright=False, inclination=0.0, sign=1.0)})
+    held = []
+    for off in (-0.009, -0.006, 0.006, 0.009):  # along the tool direction
+        world.reset(pellets=0)
+        robot.on_reset()
+        x, y = ped.centre[0] + off * math.cos(tool), ped.centre[1] + off * math.sin(tool)
+        body = world.add_pellet([x, y, ped.top_z + length / 2], [0.0, 0.0, 0.0, 1.0],
+                                length=length, diameter=d)
+        world.settle()
+        gripper(robot, "open", width=blind_open_width(cfg))
+        follow(robot, targets["retreat"](bb))  # from where the set-down let go, on to its top
+        stood_up(cfg)(bb)
+        follow(robot, targets["regrasp_standing"](bb))
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        assert robot.gripper is not None and robot.gripper.holding
+        assert robot.gripper.width < one_pellet_width(cfg), (off, robot.gripper.width)
+        follow(robot, targets["lift"](bb))
+        _, quat = world.pellet_pose(body)
+        held.append((off, round(90.0 - math.degrees(inclination(quat)), 1),
+                     round(1000 * abs(in_hand_offset(world, robot, body)[1]), 2)))
+    assert all(tilt < 2.0 and across < 1.0 for _, tilt, across in held), held
+
+
+def test_a_slant_pellet_let_go_leaning_is_centred_both_ways(
+    cell: tuple[CellConfig, World, SimKuka]
+) -> None:
+    """Stood up with its inclination 8-10 degrees off, a slant pellet is let go leaning and
+    rights itself off the TCP along the blind grip's pads; the quarter turn of the last
+    joint (the TCP on its axis stays put) and a second close centre it both ways."""
+    cfg, world, robot = cell
+    targets = make_targets(cfg)
+    d, length = cfg.pellet.diameter * 1.04, cfg.pellet.length * 1.04
+    results = []
+    for incl_deg, err_deg, yaw in ((41.0, -8.0, 0.3), (35.0, -10.0, -2.85), (50.0, 10.0, 1.2)):
+        world.reset(pellets=0)
+        robot.on_reset()
+        incl = math.radians(incl_deg)
+        axis = Rotation.from_euler("z", yaw) * Rotation.from_euler("y", math.pi / 2 - incl)
+        centre = [0.0, 0.0, 0.05]
+        body = world.add_pellet(centre, axis.as_quat().tolist(), length=length, diameter=d)
+        hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                  centre, childFrameOrientation=axis.as_quat().tolist(),
+                                  physicsClientId=world.client)
+        g = Grasp.down(0.0, 0.0, centre[2], yaw)
+        gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
+        follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        p.removeConstraint(hold, physicsClientId=world.client)
+        bb = Board({board.HELD.path: HeldPellet(upright=False, sign=1.0,
+                                                inclination=incl + math.radians(err_deg))})
+        follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
+        (down,) = targets["set_down"](bb)
+        robot.begin_move_path([MoveStep.model_validate(
+            {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
+        assert robot.run_until_idle(10.0)
+        gripper(robot, "open", width=blind_open_width(cfg))
+        follow(robot, targets["retreat"](bb))
+        stood_up(cfg)(bb)
+        assert bb.values[board.LET_GO_LEANING.path] is True
+        follow(robot, targets["regrasp_standing"](bb))
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        blind = in_hand_offset(world, robot, body)
+        # the tree's `centre_upright`: open, the last joint a quarter turn, close
+        gripper(robot, "open", width=release_width(cfg))
+        before = robot.tcp_pose()[:3, 3]
+        follow(robot, [{"joints": quarter_turn_joints(cfg, robot.state()["q"])}])
+        drift = float(np.linalg.norm(robot.tcp_pose()[:3, 3] - before))
+        gripper(robot, "close", force=cfg.robot.gripper_default_force)
+        follow(robot, targets["lift"](bb))
+        _, quat = world.pellet_pose(body)
+        results.append((incl_deg, err_deg, round(1000 * abs(blind[0]), 2),
+                        round(1000 * float(np.hypot(*in_hand_offset(world, robot, body))), 2),
+                        round(1000 * drift, 3), round(90.0 - math.degrees(inclination(quat)), 1)))
+    # blind: 0.9-1.5 mm off along the pads here (4-6.5 mm in the bench run); centred
+    assert all(centred < 0.5 and drift < 0.2 and tilt < 2.0
+               for _, _, _, centred, drift, tilt in results), results
