@@ -187,6 +187,7 @@ SEAT_DARK_RATIO = 0.27  # this much darker than before: the black pellet, not a 
 SEAT_RADIUS = 0.075  # m around the place: where a pellet that did not go in comes to lie
 SEAT_MAX_DARK_MM2 = 25.0  # more plate turned black than this is a pellet (one lies on ~800)
 SEAT_GRID = 0.001  # m between the plate points looked at
+SEAT_MEAN_PX = 5  # px: the side of the square each point's grey is the mean of
 SEAT_FILLED_RATIO = 0.88  # the place's own mean grey, after / before: a seated pellet's top
 # face in an empty bore keeps 0.13-0.35 of a pocket floor's light and 0.26-0.77 of a pipe
 # bore's (40 lights each); an empty place keeps all of it
@@ -269,7 +270,12 @@ def seat_check(before: np.ndarray, after: np.ndarray, cam: CameraModel, place: S
     gray0, gray1 = to_gray(before), to_gray(after)
     ratio = float(gray1[face[1], face[0]].mean() / max(gray0[face[1], face[0]].mean(), 1.0))
     u, v = uv[inside, 0], uv[inside, 1]
-    g0, g1 = gray0[v, u], gray1[v, u]
+    # the surface compared by its local mean: a pellet lying there is a patch many pixels
+    # wide; on the dark plate a shadow keeps 30 % of the light, within one pixel's sensor
+    # noise of the 27 % limit (a bench run's seated pellet had 29 mm² of lone points
+    # scattered where the arm's shadow fell since the look before)
+    g0 = cv2.blur(gray0, (SEAT_MEAN_PX, SEAT_MEAN_PX))[v, u].astype(float)
+    g1 = cv2.blur(gray1, (SEAT_MEAN_PX, SEAT_MEAN_PX))[v, u].astype(float)
     mm2 = (SEAT_GRID * 1000) ** 2
     dark = float(np.count_nonzero(g1 < SEAT_DARK_RATIO * g0 - 2)) * mm2
     cleared = float(np.count_nonzero(g0 < SEAT_DARK_RATIO * g1 - 2)) * mm2

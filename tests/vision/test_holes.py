@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pybullet as p
 import pytest
@@ -126,9 +129,11 @@ def _jammed_quat_and_centre(pipe: list[float], incl_deg: float, azimuth: float,
 @pytest.mark.parametrize("seed", [0, 5, 8])
 def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed: int) -> None:
     """The same close view before and after: seated stays seated whatever the light (its
-    shadow is no pellet); a pellet that tipped over the rim (45 and 60 degrees, as the
-    jammed insertions of the soak lay) is not seated, nor an empty pipe (a soak's pellet
-    stayed in the open fingers and fell 8 cm away, out of the check's sight)."""
+    shadow is no pellet), a pellet 4 % larger too, leaning on the bore's wall (a bench
+    run's, at sim.size_spread = 0.04, was reported not seated: 28 mm² of black round it);
+    a pellet that tipped over the rim (45 and 60 degrees, as the jammed insertions of the
+    soak lay) is not seated, nor an empty pipe (a soak's pellet stayed in the open fingers
+    and fell 8 cm away, out of the check's sight)."""
     cfg = load_config()
     plate = hole_plate(cfg)
     x, y, top = plate.openings[5]
@@ -136,25 +141,48 @@ def test_the_seat_check_tells_a_seated_pellet_from_one_toppled_over_the_rim(seed
     T = np.asarray(camera_down(cfg, x, y, cfg.camera.capture_height - REFINE_DROP))
     verdicts = {}
     with World(cfg) as world:
-        for case in ("seated", 45, 60, "empty"):  # empty: the pellet stayed in the fingers
-            world.reset(seed, 0)
+        for case in ("seated", "seated, 4 % larger", 45, 60, "empty"):  # empty: the pellet
+            world.reset(seed, 0)                                         # stayed in the fingers
             frame = world.render_debug(T)
             if case == "seated":
                 world.add_pellet([x, y, plate.thickness + L / 2 + 0.0005], [0, 0, 0, 1])
+            elif case == "seated, 4 % larger":
+                k, slack = 1.04, plate.inner_diameter / 2 - 1.04 * cfg.pellet.diameter / 2
+                away = 1.1 * seed  # it stands against the wall that way
+                world.add_pellet([x + slack * math.cos(away), y + slack * math.sin(away),
+                                  plate.thickness + k * L / 2 + 0.0005], [0, 0, 0, 1],
+                                 length=k * L, diameter=k * cfg.pellet.diameter)
             elif case != "empty":
                 quat, centre = _jammed_quat_and_centre([x, y, top], float(case), 1.1 * seed, L)
                 world.add_pellet(centre, quat)
             world.settle(3.0)
             for pellet in world.pellets:
                 z = world.pellet_pose(pellet.body)[0][2]
-                assert (z < plate.thickness + L / 2 + 0.002) == (case == "seated"), (case, z)
+                seated = str(case).startswith("seated")
+                assert (z < plate.thickness + 1.04 * L / 2 + 0.002) == seated, (case, z)
             after = world.render(T, frame_index=1)  # its own sensor noise, as in a run
-            seat = seat_check(frame.rgb, after, CameraModel(frame.K, np.zeros(5), T),
-                              seat_place(cfg, "hole", (x, y)))
-            verdicts[case] = seat
-    assert verdicts["seated"].seated, verdicts
+            verdicts[case] = seat_check(frame.rgb, after, CameraModel(frame.K, np.zeros(5), T),
+                                        seat_place(cfg, "hole", (x, y)))
+    assert verdicts["seated"].seated and verdicts["seated, 4 % larger"].seated, verdicts
     assert not verdicts[45].seated and not verdicts[60].seated, verdicts
     assert not verdicts["empty"].seated and verdicts["empty"].dark_mm2 == 0, verdicts
+
+
+def test_a_seated_pellet_is_seated_where_the_arms_shadow_moved_since_the_look_before() -> None:
+    """A bench run's frames (hole seed 7, sim.size_spread = 0.04), cropped round the pipe:
+    the arm's shadow fell on half the plate since the look before. The dark plate keeps
+    30 % of its light there, within a pixel's sensor noise of the 27 % limit, and 29 mm² of
+    lone points scattered over it read as a pellet lying beside: the seated pellet was
+    reported `not_seated`. Compared by local means, nothing there turned black."""
+    data = Path(__file__).parent / "data" / "seat-shadow"
+    meta = json.loads((data / "camera.json").read_text())
+    before, after = (cv2.cvtColor(cv2.imread(str(data / f"{name}.png")), cv2.COLOR_BGR2RGB)
+                     for name in ("before", "after"))
+    cam = CameraModel(np.asarray(meta["K"]), np.asarray(meta["dist"]),
+                      np.asarray(meta["T_world_camera"]))
+    seat = seat_check(before, after, cam, seat_place(load_config(), "hole", tuple(meta["at"])),
+                      meta["filled"])
+    assert seat.seated and seat.dark_mm2 <= 5.0, seat
 
 
 @pytest.mark.parametrize("seed", [0, 5, 8])
