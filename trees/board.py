@@ -87,9 +87,10 @@ REGRASP: Key[Grasp] = Key("/plan/regrasp")  # the grip at the change-over pedest
 # the pellet in hand was stood up on the change-over pedestal (gripped there blind), not
 # picked upright: it comes to the placement another way and sits in the fingers its own way
 CHANGED_OVER: Key[bool] = Key("/plan/changed_over")
-# the pellet gripped again blind was let go leaning (a slant pellet stood up at once): it
-# righted itself off the TCP, and is centred both ways before it is carried
-LET_GO_LEANING: Key[bool] = Key("/plan/let_go_leaning")
+# the pellet changed over was centred both ways (closed on, turned a quarter, closed on
+# again): one let go leaning, or seen standing. Its pads lie a quarter turn from a blind
+# grip's, and it creeps along them another way on the way to a pipe
+CENTRED: Key[bool] = Key("/plan/centred")
 NUDGES: Key[int] = Key("/plan/nudges")  # nudges of a blocked clutter since the last pick
 
 # -- /robot: the arm as the bus reports it --------------------------------------------------

@@ -292,6 +292,7 @@ def decide_regrasp(cfg: CellConfig) -> Any:
             held = HeldPellet(upright=False)
         board.REGRASP.write(bb, grasp)
         board.HELD.write(bb, held)
+        board.CENTRED.write(bb, held.upright)  # `centre_upright` follows
         return None
 
     return fn
@@ -325,12 +326,12 @@ def blind_grasp(cfg: CellConfig) -> Grasp:
 
 def stood_up(cfg: CellConfig) -> Any:
     """The pellet let go standing is where the TCP let it go: grip it there, as standing
-    (and say whether it was let go leaning, `LET_GO_LEANING`)."""
+    (to be centred both ways, `CENTRED`, if it was let go leaning)."""
     _, held = standing_grip(cfg, *_pedestal(cfg)[0])
     grasp = blind_grasp(cfg)
 
     def fn(bb: Any) -> str | None:
-        board.LET_GO_LEANING.write(bb, sets_down_on_contact(board.HELD.read(bb)))
+        board.CENTRED.write(bb, sets_down_on_contact(board.HELD.read(bb)))
         board.REGRASP.write(bb, grasp)
         board.HELD.write(bb, held)
         return None
@@ -370,12 +371,11 @@ def grip_blind(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     return py_trees.composites.Sequence("GripWhereLetGo", memory=True, children=[
         Condition("StoodUp", lambda bb: not lays_down(board.HELD.read(bb)), reads=(board.HELD,)),
         Compute("AsStanding", stood_up(cfg), reads=(board.HELD,),
-                writes=(board.REGRASP, board.HELD, board.LET_GO_LEANING)),
+                writes=(board.REGRASP, board.HELD, board.CENTRED)),
         Moves("RegraspStanding", t["regrasp_standing"], reads=(board.REGRASP,)),
         GripIfStanding("CloseOnStanding", cfg),
-        centre_upright(cfg, Condition("LetGoLevel",
-                                      lambda bb: not board.LET_GO_LEANING.get(bb, False),
-                                      reads=(board.LET_GO_LEANING,))),
+        centre_upright(cfg, Condition("LetGoLevel", lambda bb: not board.CENTRED.get(bb, False),
+                                      reads=(board.CENTRED,))),
     ])
 
 
@@ -393,7 +393,7 @@ def look_and_grip(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             "DecideRegrasp",
             decide_regrasp(cfg),
             reads=(board.DETECTIONS,),
-            writes=(board.REGRASP, board.HELD),
+            writes=(board.REGRASP, board.HELD, board.CENTRED),
         ),
         Moves("Regrasp", t["regrasp"], reads=(board.REGRASP, board.HELD)),
         Gripper("CloseOnPedestal", "close", force=force, expect_holding=True),

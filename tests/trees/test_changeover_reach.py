@@ -345,7 +345,7 @@ def test_a_slant_pellet_let_go_leaning_is_centred_both_ways(
         gripper(robot, "open", width=blind_open_width(cfg))
         follow(robot, targets["retreat"](bb))
         stood_up(cfg)(bb)
-        assert bb.values[board.LET_GO_LEANING.path] is True
+        assert bb.values[board.CENTRED.path] is True
         follow(robot, targets["regrasp_standing"](bb))
         gripper(robot, "close", force=cfg.robot.gripper_default_force)
         blind = in_hand_offset(world, robot, body)

@@ -27,6 +27,7 @@ from cell.stations import hole_plate
 from drivers.bullet.peer import SimPeer
 from tests.drivers.conftest import pick_standing
 from tests.trees.conftest import Bus, bb_get, last_error, make_tree, tick_until_done
+from trees import board
 from trees.bus_action import Context
 from trees.common import STANDING_GRIP_DOWN, release_width
 from trees.motion import Gripper
@@ -40,6 +41,7 @@ from trees.placement.insert import (
     grip_to_foot,
     guarded_insertion,
     next_offset,
+    provenance,
     spiral_point,
     start_aim,
 )
@@ -229,6 +231,26 @@ def test_an_insertion_starts_from_the_mean_of_the_aims_that_went_in() -> None:
     assert start_aim([]) == [0.0, 0.0]
     assert start_aim([[-0.0015, 0.0], [-0.0005, -0.001]]) == pytest.approx([-0.001, -0.0005])
 
+
+
+class _Board(dict[str, Any]):
+    """A blackboard as `Key.get` reads it (KeyError while a key is not set)."""
+
+    def get(self, key: str, default: Any = None) -> Any:  # type: ignore[override]
+        return self[key]
+
+
+def test_each_way_a_pellet_came_to_the_pipe_starts_from_its_own_aims() -> None:
+    # picked upright; stood up and gripped blind; stood up and centred both ways (its pads
+    # a quarter turn round, creeping another way): three kinds of aims
+    assert provenance(_Board()) == "picked"  # type: ignore[arg-type]
+    assert provenance(_Board({board.CHANGED_OVER.path: False,
+                              board.CENTRED.path: True})) == "picked"  # type: ignore[arg-type]
+    assert provenance(_Board({board.CHANGED_OVER.path: True})) == "changed_over"  # type: ignore[arg-type]
+    assert provenance(_Board({board.CHANGED_OVER.path: True,
+                              board.CENTRED.path: False})) == "changed_over"  # type: ignore[arg-type]
+    assert provenance(_Board({board.CHANGED_OVER.path: True,
+                              board.CENTRED.path: True})) == "centred"  # type: ignore[arg-type]
 
 def test_the_spiral_round_the_first_aim_spreads_out_and_never_repeats() -> None:
     points = [spiral_point([0.001, 0.0], k) for k in range(1, ATTEMPTS)]

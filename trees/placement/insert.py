@@ -19,16 +19,18 @@ rubbing the wall on its way in: the bore guides it, and it goes on down to depth
 looser guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim
 that went in is kept: the cell's aim errs the same way from one pipe to the next, so each
 insertion starts from the mean of the aims that went in before (`AIMS`), and most go in at
-the first descent. It errs one way for a pellet stood up on the change-over pedestal and
-another for one picked upright, so each kind keeps its own (`provenance`): a pellet held
-upright creeps along the pads while the arm carries it (in the sim, 2.3-2.6 mm on the way
-from the pedestal to the plate, the same way every time, from a blind grip of one yaw;
-the fingers hold it across), and the hole's close look errs a few tenths of a millimetre
-the way the light falls. A pellet that still does not go
-in is never let go half in: it is lifted out still held, the insertion fails `jammed`
-(an error event, and the report says so), the pipe is the last to be tried again, and
-the next cycle sets the pellet down in the pick area to be picked again
-(`trees/setdown.py`).
+the first descent. It errs one way for a pellet stood up on the change-over pedestal,
+another for one centred there both ways (its pads a quarter turn round) and another for
+one picked upright, so each kind keeps its own (`provenance`): a pellet held upright
+creeps along the pads while the arm carries it (in the sim, 2.3-2.6 mm on the way from
+the pedestal to the plate, the same way every time, from a blind grip of one yaw; the
+fingers hold it across), and the hole's close look errs a few tenths of a millimetre the
+way the light falls. (Centred slant pellets started from the blind grips' mean, 2.6-4.4
+mm off the way their own pads did not creep, and two of a bench run's jammed.) A pellet
+that still does not go in is never let go half in: it is lifted out still held, the
+insertion fails `jammed` (an error event, and the report says so), the pipe is the last
+to be tried again, and the next cycle sets the pellet down in the pick area to be picked
+again (`trees/setdown.py`).
 """
 
 from __future__ import annotations
@@ -89,8 +91,12 @@ AIMS: board.Key[dict[str, list[list[float]]]] = board.Key("/place/insert_aims")
 
 
 def provenance(bb: Client) -> str:
-    """How the pellet in hand came: `changed_over` (stood up on the pedestal) or `picked`."""
-    return "changed_over" if board.CHANGED_OVER.get(bb, False) else "picked"
+    """How the pellet in hand came: `changed_over` (stood up on the pedestal and gripped
+    blind), `centred` (stood up and centred both ways: its pads a quarter turn from a blind
+    grip's) or `picked`."""
+    if not board.CHANGED_OVER.get(bb, False):
+        return "picked"
+    return "centred" if board.CENTRED.get(bb, False) else "changed_over"
 
 
 def grip_to_foot(cfg: CellConfig) -> float:
@@ -161,7 +167,7 @@ class GuardedInsert(Moves):
         self.cfg = cfg
         self.hole = hole
         super().__init__(name, self._targets, (*reads, OFFSET, CONTACTS, AIMS,
-                                                board.CHANGED_OVER))
+                                                board.CHANGED_OVER, board.CENTRED))
         board.register(self.bb, (), (OFFSET, CONTACTS, AIMS))
         self._in_bore = False  # this descent's foot is in the bore: on to depth
 
@@ -281,7 +287,7 @@ def guarded_insertion(cfg: CellConfig, hole: HoleFn, on_jam: Callable[[Client], 
         return [down(x, y, SAFE_Z, base_yaw(cfg, x, y), linear=True, free_yaw=True)]
 
     return py_trees.composites.Sequence("GuardedInsertion", memory=True, children=[
-        Compute("FreshInsertion", _fresh, reads=(AIMS, board.CHANGED_OVER),
+        Compute("FreshInsertion", _fresh, reads=(AIMS, board.CHANGED_OVER, board.CENTRED),
                 writes=(OFFSET, CONTACTS)),
         py_trees.composites.Selector("InOrTakenOut", memory=True, children=[
             RetryOnCode("UntilItGoesIn", insert, code="contact", attempts=ATTEMPTS),
