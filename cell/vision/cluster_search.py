@@ -92,6 +92,7 @@ _UP = np.array([0.0, 0.0, 1.0])
 EDGES_TRIED = 4  # longest polygon edges that propose pellets, per step (small blobs)
 PAIRS_REFINED = 2  # edge ends whose slant inclinations are all tried (small blobs)
 SMALL_BLOB = 3.0  # pellet areas: a blob this small or smaller tries only the above
+PIECE_EDGES = 3  # longest edges of each piece of the unexplained blob, tried besides those
 EDGES_PER_PELLET = 2.0  # more edges tried per pellet area beyond SMALL_BLOB (dense trays)
 PAIRS_PER_PELLET = 0.5  # more edge ends refined per pellet area beyond SMALL_BLOB
 SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
@@ -287,8 +288,12 @@ class _ClusterView:
         Each Douglas–Peucker edge a→b is refined by a line fit (p0, unit u) to the contour
         points along its middle; n is its normal into the polygon. Pieces of the blob that
         a pellet lying across another left apart are also joined by their convex hull, so
-        the pellet underneath still shows its long edges. `contours` are the unexplained
-        blob's outer contours when the caller has them already.
+        the pellet underneath still shows its long edges. The longest edges of all shapes
+        are tried (`tried`), and each piece's own longest `PIECE_EDGES` too: the hulls'
+        edges span the gaps between pieces and are the longest, so once the search has cut
+        a blob into pieces they would crowd out the sides of the pellets left in the
+        pieces. `contours` are the unexplained blob's outer contours when the caller has
+        them already.
         """
         if contours is None:
             contours, _ = cv2.findContours(
@@ -296,6 +301,7 @@ class _ClusterView:
             )
         pieces = [c.reshape(-1, 2) for c in contours if cv2.contourArea(c) >= 0.08 * self.single]
         shapes = [c for c in pieces if cv2.contourArea(c) >= 0.2 * self.single]
+        n_pieces = len(shapes)  # shapes[:n_pieces] are pieces, the rest hulls of two
         for i in range(len(pieces)):
             for j in range(i + 1, len(pieces)):
                 gap = np.min(np.hypot(*(pieces[i][:, None] - pieces[j][None]).transpose(2, 0, 1)))
@@ -303,7 +309,7 @@ class _ClusterView:
                     hull = cv2.convexHull(np.vstack([pieces[i], pieces[j]])).reshape(-1, 2)
                     shapes.append(densify(hull).round().astype(np.int32))
         found = []
-        for contour in shapes:
+        for shape, contour in enumerate(shapes):
             eps = max(2.0, 0.12 * self.radius_px)
             poly = cv2.approxPolyDP(contour.reshape(-1, 1, 2), eps, True)
             poly = poly.reshape(-1, 2).astype(np.float64)
@@ -315,12 +321,18 @@ class _ClusterView:
             for i in range(len(poly)):
                 a, b = poly[i], poly[(i + 1) % len(poly)]
                 if np.hypot(*(b - a)) >= 1.6 * self.radius_px:
-                    found.append((float(np.hypot(*(b - a))), a, b, pts, sign))
+                    found.append((float(np.hypot(*(b - a))), shape, a, b, pts, sign))
         found.sort(key=lambda e: -e[0])
+        n_tried = self.tried(EDGES_TRIED, EDGES_PER_PELLET)
+        per_piece = [0] * n_pieces
         out = []
-        for _, a, b, pts, sign in found[: self.tried(EDGES_TRIED, EDGES_PER_PELLET)]:
-            p0, u = _fit_edge(pts, a, b)
-            out.append((a, b, p0, u, sign * np.array([-u[1], u[0]])))
+        for rank, (_, shape, a, b, pts, sign) in enumerate(found):
+            own = shape < n_pieces and per_piece[shape] < PIECE_EDGES
+            if shape < n_pieces:
+                per_piece[shape] += 1
+            if rank < n_tried or own:
+                p0, u = _fit_edge(pts, a, b)
+                out.append((a, b, p0, u, sign * np.array([-u[1], u[0]])))
         return out
 
     def tried(self, base: int, per_pellet: float) -> int:

@@ -1,0 +1,49 @@
+"""Pellets of dense trays (40 to a frame) that the cluster search must find, rendered for real."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cell.config import CellConfig
+from cell.vision.camera import CameraModel
+from cell.vision.evaluate import match
+from cell.vision.pipeline import detect_frame
+from cell.vision.pose import PelletSpec
+from cell.workers.perception import load_model
+from sim.render import capture_pose
+from sim.world import World
+
+
+def test_pellets_left_in_the_pieces_of_a_cut_up_blob_are_found(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """The perception bench's dense scene 7 (40 pellets, capture pose), its blob of eight.
+
+    Slant 17 leans on sleeping 18, slant 16 on sleeping 26. Once the search had kept 18
+    and the pellets in the blob's middle, what was left were three pieces: 17's upper
+    part, 26 with 16 on it, the rest of 10. The pieces' convex hulls (joined so that a
+    pellet cut in two by one lying on it still shows its sides) have the longest edges,
+    and they took every edge the step tried: nothing proposed from 17's or 26's own sides,
+    so 17 and 26 were missed and 16 taken for a standing pellet (its raised end face).
+    Each piece's own longest edges are now tried too: 16 must be found slant within 1 mm
+    and 3 deg of its inclination, 17 slant within 3 mm, and 26 found.
+    """
+    world.reset(7, 40)
+    frame = world.render_debug(capture_pose(cfg), frame_index=0)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+    by_truth = {int(t["id"]): t for t in truth}
+    assert {i: by_truth[i]["state"] for i in (16, 17, 26)} == {
+        16: "slant", 17: "slant", 26: "sleeping"}
+    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    matches, missed, _ = match(found.pellets, truth)
+    assert not {16, 17, 26} & set(missed), missed
+    by_id = {m.truth_id: m for m in matches}
+    assert by_id[16].detected_state == "slant", by_id[16]
+    assert by_id[16].position_error_mm < 1.0, by_id[16]
+    assert by_id[16].inclination_error_deg < 3.0, by_id[16]
+    assert by_id[17].detected_state == "slant", by_id[17]
+    assert by_id[17].position_error_mm < 3.0, by_id[17]
+    assert math.isfinite(by_id[26].position_error_mm)
