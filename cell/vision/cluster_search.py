@@ -49,6 +49,12 @@ But its axis is still the edge's it was registered to, a few degrees off where i
 support breaks that edge up, and then it may explain less than lying flat from the same
 end: so when the two come close (`CLOSE_CALL`), both are first refined against the
 outline, as below, and the flat one must still lose by the slant's margin.
+A standing pellet's silhouette is about half a lying one's, so the greedy order (biggest
+gain first) may keep a lying pellet straddling one and its neighbour, in blobs of any
+size (the search again runs in small ones only). So a Hough circle whose standing
+silhouette runs mostly on the blob's outline, and which a lying pellet covers, is tried
+as a standing pellet, the rest of that pellet found again and the blob settled again;
+kept if it explains the blob better (`_stand_up`).
 Last, every lying pellet is refined against the blob's outline where that outline is
 its own (`cell.vision.refine`): one edge's side placed it, all its free sides and ends
 measure it.
@@ -109,6 +115,10 @@ RETRY_LEFT = 0.3  # × one pellet's area: a blob left this unexplained is search
 ALTERNATIVES = 2  # hypotheses per step the search might have kept instead
 BRANCH_STEPS = 5  # × the first search's steps: what all the searches again take, at most
 BRANCH_PELLETS = 4  # a blob the search found more pellets in is not searched again
+STAND_COVER = 0.6  # × a standing silhouette: a lying pellet covering this much straddles it
+STAND_MARGIN = 0.05  # × one pellet's area: how much better a standing pellet must explain
+STAND_FREE = 0.6  # share of its outline on the blob's: a standing pellet, not a raised end
+FREE_PX = 1.5  # an outline this close to the blob's is on it
 SAME_TURN_DEG = 10.0  # two hypotheses closer in axis, place and tilt are one pellet
 SAME_TILT_DEG = 20.0
 CLOSE_CALL = 0.1  # × one pellet's area: a slant and a flat offer this close are refined
@@ -507,6 +517,24 @@ class _ClusterView:
         """Back to what was unexplained before a step of the search."""
         self.remaining, self.explained, self._label = step.state
 
+    def start_from(self, keep: list[PoseHypothesis]) -> None:
+        """What the search leaves unexplained when it has kept the pellets `keep`."""
+        self.remaining = self.mask.copy()
+        self.explained = np.zeros_like(self.mask)
+        self._label = self.mask.astype(np.uint8)
+        for h in keep:
+            self.remove(h)
+
+    def free_share(self, poly: np.ndarray) -> float:
+        """Share of a silhouette's outline (frame pixels) that runs on the blob's outline."""
+        pts = densify(poly - self.off, 1.0)
+        lo, hi = pts.min(axis=0) - FREE_PX, pts.max(axis=0) + FREE_PX
+        near = self.outline[np.all((self.outline >= lo) & (self.outline <= hi), axis=1)]
+        if not len(near):
+            return 0.0
+        d = np.min(np.hypot(*(pts[:, None] - near[None]).transpose(2, 0, 1)), axis=1)
+        return float(np.mean(d < FREE_PX))
+
     def alternatives(self, steps: list[_Step]) -> list[tuple[int, PoseHypothesis]]:
         """(step, hypothesis) the search might have kept instead, the closest calls first.
 
@@ -894,6 +922,7 @@ def cluster_poses(
     settled = view.settle([s.pick for s in steps])
     if len(steps) <= BRANCH_PELLETS:
         settled = _search_again(view, steps, settled, max_pellets)
+    settled = _stand_up(view, settled)
     if settled:
         settled = refine_cluster(cam, spec, view.frame_outline(), settled)
     return [view.detection(h) for h in settled]
@@ -928,6 +957,44 @@ def _search_again(
         queue += [(tail[j].pick.gain - a.gain, k + j, a, path[:k] + tail)
                   for j, a in view.alternatives(tail)]
     return settled
+
+
+def _stand_up(view: _ClusterView, settled: list[PoseHypothesis]) -> list[PoseHypothesis]:
+    """The settled pellets, or with a standing pellet where a lying one straddles its circle.
+
+    A standing pellet's silhouette is about half a lying one's, so beside another pellet
+    the greedy order prefers a lying pellet across both (its end round the standing
+    pellet's top face, its sides along the other's) to either. For each Hough circle no
+    standing pellet was kept at, whose standing silhouette runs mostly on the blob's
+    outline (`STAND_FREE`: a slant's raised end face, the other circle Hough finds, lies
+    against the rest of its own pellet), each lying pellet covering most of that
+    silhouette (`STAND_COVER`) is replaced by the standing pellet and the best pellet for
+    what that leaves, and the blob settled again; kept when it explains the blob better
+    (`STAND_MARGIN`).
+    """
+    best, best_left = settled, view.unexplained(settled)
+    for k in range(len(view.circles)):
+        for center, poly in view._standing_at(k):
+            stand = view.score(PoseHypothesis("standing", center, _UP, math.pi / 2), poly)
+            if stand.inside < 1 - MAX_OUTSIDE or view.free_share(poly) < STAND_FREE:
+                continue
+            px = view.raster(stand)
+            area = max(int(np.count_nonzero(px)), 1)
+            if any(h.state == "standing" and np.count_nonzero(view.raster(h) & px) > 0.5 * area
+                   for h in best):
+                continue
+            over = [j for j, h in enumerate(best) if h.state == "lying"
+                    and np.count_nonzero(view.raster(h) & px) >= STAND_COVER * area]
+            for j in over:
+                keep = [h for i, h in enumerate(best) if i != j] + [stand]
+                view.start_from(keep)
+                again = view.best()
+                trial = view.settle(keep + ([again] if again is not None else []))
+                trial_left = view.unexplained(trial)
+                if trial_left < best_left - STAND_MARGIN * view.single:
+                    best, best_left = trial, trial_left
+                    break
+    return best
 
 
 def _fit_edge(contour: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

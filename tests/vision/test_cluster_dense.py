@@ -47,3 +47,32 @@ def test_pellets_left_in_the_pieces_of_a_cut_up_blob_are_found(
     assert by_id[17].detected_state == "slant", by_id[17]
     assert by_id[17].position_error_mm < 3.0, by_id[17]
     assert math.isfinite(by_id[26].position_error_mm)
+
+
+def test_a_standing_pellet_a_lying_one_straddled_is_stood_up(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """Dense scene 16 (40 pellets, capture pose; not one of the bench's dense seeds).
+
+    Standing pellet 10 touches slant 36, which leans on sleeping 27. The greedy search
+    kept a 21-degree slant across 10's top face and 36's upper half (it covers more of
+    the blob than a standing pellet, half a lying one's area, does) and 10 was missed.
+    Its Hough circle's standing silhouette runs mostly on the blob's outline, so it is
+    tried standing, with 36 found again beside it: 10 must be found standing within 1 mm,
+    and 36 and 27 within 3 mm of where they are.
+    """
+    world.reset(16, 40)
+    frame = world.render_debug(capture_pose(cfg), frame_index=0)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+    by_truth = {int(t["id"]): t for t in truth}
+    assert {i: by_truth[i]["state"] for i in (10, 27, 36)} == {
+        10: "standing", 27: "sleeping", 36: "slant"}
+    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    matches, missed, _ = match(found.pellets, truth)
+    assert not {10, 27, 36} & set(missed), missed
+    by_id = {m.truth_id: m for m in matches}
+    assert by_id[10].detected_state == "standing", by_id[10]
+    assert by_id[10].position_error_mm < 1.0, by_id[10]
+    for i in (27, 36):
+        assert by_id[i].position_error_mm < 3.0, by_id[i]
