@@ -19,7 +19,10 @@ table. Many points along two sides fix the axis far better than one edge's line 
 and a slant's foreshortened length (its lower cap to its upper end) fixes its
 inclination. A slant also rests on its support: one residual keeps its axis one
 diameter from the support's axis (the cylinders touch), which holds the inclination
-when the upper end hides in the blob.
+when the upper end hides in the blob. The fit keeps a slant above the slant boundary;
+one it pulls down onto that floor is a pellet the outline says lies flat (kept a slant,
+its pivot, the lower end, would put it a few millimetres off), so it is laid flat at its
+centre and fitted again as sleeping.
 
 Outline points are the centres of the mask's boundary pixels, and where they lie against
 the true silhouette depends on the segmentation and the image: 0.3 px outside it on the
@@ -54,6 +57,9 @@ MAX_STEP_PX = 3.0  # a step that moves the silhouette further is not a refinemen
 # as a point's distance (the pellets' ±2 % size spread is 0.4 mm, half a pixel, of gap)
 CONTACT_WEIGHT = 2.0
 STOP_PX = 0.05  # a step that moves the silhouette less ends the fit
+SLANT_FLOOR = SLANT_MIN + math.radians(0.5)  # a slant's fit keeps it this steep at least
+SLANT_CEILING = math.radians(75.0)
+FLOOR_TOL = math.radians(0.1)  # a slant fitted this near its floor wanted to lie flat
 
 
 @dataclass(frozen=True)
@@ -307,7 +313,7 @@ def fit_poses(
     outline points lie outside the true silhouettes; it is estimated again after every
     step (`_regrow`), the pellets' common nuisance parameter.
     """
-    lo_th, hi_th = SLANT_MIN + math.radians(0.5), math.radians(75.0)
+    lo_th, hi_th = SLANT_FLOOR, SLANT_CEILING
     _motions(cam, spec, fits)
     for fit, (r, J) in zip(fits, _evaluate(cam, spec, fits, [f.pose for f in fits], growth),
                            strict=True):
@@ -360,7 +366,10 @@ def refine_cluster(
     out = list(hyps)
     if not any(h.state == "lying" and h.inclination >= SLANT_MIN for h in hyps):
         rounds = 1  # flat pellets' silhouettes keep their shape: their points hardly change
-    for _ in range(rounds):
+    flattened = False
+    for round_ in range(rounds + 1):
+        if round_ == rounds and not flattened:
+            break  # one more round only for a slant laid flat in the last
         polys = silhouettes(cam, np.array([h.center for h in out]),
                             np.array([h.axis for h in out]), spec.diameter, spec.length)
         owner, sd = evidence(outline, polys)
@@ -381,7 +390,14 @@ def refine_cluster(
             fits.append(_Fit(pose, pts, support))
         if not fits:
             break
+        flattened = False
         for k, new in zip(index, fit_poses(cam, spec, fits, growth), strict=True):
+            if 0 < new.inclination <= SLANT_FLOOR + FLOOR_TOL:
+                # the outline pulled it below the slant boundary, where the fit stops it: it
+                # lies flat (its centre where the slant's was), fitted so in the next round
+                c, _ = new.center_axis(spec)
+                new = LyingPose(float(c[0]), float(c[1]), new.yaw, 0.0)
+                flattened = True
             c, a = new.center_axis(spec)
             slant = new.inclination > 0
             out[k] = replace(out[k], center=c, axis=a, inclination=new.inclination,

@@ -76,3 +76,28 @@ def test_a_standing_pellet_a_lying_one_straddled_is_stood_up(
     assert by_id[10].position_error_mm < 1.0, by_id[10]
     for i in (27, 36):
         assert by_id[i].position_error_mm < 3.0, by_id[i]
+
+
+def test_a_slant_fitted_down_to_the_slant_boundary_is_laid_flat(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """The perception bench's dense scene 0 (40 pellets, capture pose), sleeping pellet 22.
+
+    The search kept 22 as a slant; refined against the blob's outline, its inclination
+    fell to the lowest the fit allows a slant (half a degree above the slant boundary),
+    and it was reported a 10.5-degree slant 3.5 mm from where it lies. The outline wanted
+    it flat: laid flat and fitted again, it must be found sleeping within 0.5 mm and
+    1 deg of its axis.
+    """
+    world.reset(0, 40)
+    frame = world.render_debug(capture_pose(cfg), frame_index=0)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+    assert next(t for t in truth if int(t["id"]) == 22)["state"] == "sleeping"
+    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    matches, missed, _ = match(found.pellets, truth)
+    assert 22 not in missed
+    m = next(m for m in matches if m.truth_id == 22)
+    assert m.detected_state == "sleeping", m
+    assert m.position_error_mm < 0.5, m
+    assert m.yaw_error_deg is not None and m.yaw_error_deg < 1.0, m
