@@ -37,11 +37,13 @@ from trees.placement.insert import (
     ATTEMPTS,
     CONTACTS,
     INSERT_DEPTH,
+    RESTART_AT,
     contact_point,
     grip_to_foot,
     guarded_insertion,
     next_offset,
     provenance,
+    search_aim,
     spiral_point,
     start_aim,
 )
@@ -232,6 +234,29 @@ def test_an_insertion_starts_from_the_mean_of_the_aims_that_went_in() -> None:
     assert start_aim([[-0.0015, 0.0], [-0.0005, -0.001]]) == pytest.approx([-0.001, -0.0005])
 
 
+
+
+def test_a_search_begun_at_the_kept_aims_begins_again_at_the_opening() -> None:
+    lever = 0.027
+    weak = [0.1, 0.0, 0.5, 0.0, 0.0, 0.0]  # no guide in it: the spiral
+    kept = [-0.0017, -0.0041]  # a mean of aims one pellet held 3 mm off pulled wrong
+    offsets = [kept]
+    for _ in range(1, RESTART_AT):
+        offsets.append(search_aim(offsets, weak, lever))
+        # round the kept aim, until RESTART_AT contacts
+        assert math.dist(offsets[-1], kept) < 0.0025
+    assert search_aim(offsets, weak, lever) == [0.0, 0.0]
+    offsets.append([0.0, 0.0])
+    assert math.hypot(*search_aim(offsets, weak, lever)) < 0.0012  # round the opening now
+    # a search begun at the opening itself spirals round it all the way
+    at_opening = [[0.0, 0.0]]
+    for _ in range(ATTEMPTS - 1):
+        at_opening.append(search_aim(at_opening, weak, lever))
+    assert all(math.hypot(*o) <= 0.0008 * math.sqrt(ATTEMPTS) + 1e-9 for o in at_opening)
+    assert [0.0, 0.0] not in at_opening[1:]
+    # a guiding push re-centres from the last aim, as before
+    push = [0.0, 3.0, 6.0, 0.0, 0.0, 0.0]
+    assert search_aim([kept, kept], push, lever) == next_offset(kept, push, lever, 2)
 
 class _Board(dict[str, Any]):
     """A blackboard as `Key.get` reads it (KeyError while a key is not set)."""

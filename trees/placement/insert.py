@@ -14,7 +14,8 @@ no push up, the pellet's side leans on the rim's edge, and the way the rim pushe
 the way to go). Peg-in-hole practice, then: back off the rim, move RECENTRE_STEP away
 from the contact (where the push at rest is under GUIDING_PUSH, too weak to guide, to
 the next point of a spiral round the first aim), and go down again, guarded, at most
-ATTEMPTS times in all. A stop with the foot already ENTERED into the bore is the pellet
+ATTEMPTS times in all (a search begun at the aims kept, below, begins again at the opening
+after RESTART_AT). A stop with the foot already ENTERED into the bore is the pellet
 rubbing the wall on its way in: the bore guides it, and it goes on down to depth under a
 looser guard (IN_BORE_FORCE), which only a pellet wedged across the bore trips. The aim
 that went in is kept: the cell's aim errs the same way from one pipe to the next, so each
@@ -80,6 +81,8 @@ MIN_SIDE = 0.5  # N: a static push sideways weaker than this tells no direction 
 # m: a foot this far inside the bore when the guard stops it is in: the bore guides it
 ENTERED = 0.003
 IN_BORE_FORCE = 30.0  # N: the guard of the rest of the way down once it is in
+RESTART_AT = 5  # contacts from a kept aim before the search starts again at the opening
+RESTART_OFF = 0.001  # m: ... when that aim is this far from the opening
 GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # rad: the spiral's turn from one point to the next
 
 HoleFn = Callable[[Client], list[float]]  # the opening [x, y, z] aimed at
@@ -143,6 +146,29 @@ def next_offset(offset: Sequence[float], wrench: Sequence[float] | None, lever: 
     if r > MAX_OFFSET:
         dx, dy = dx * MAX_OFFSET / r, dy * MAX_OFFSET / r
     return [dx, dy]
+
+
+def search_aim(offsets: Sequence[Sequence[float]], wrench: Sequence[float] | None,
+               lever: float) -> list[float]:
+    """The next aim of a search whose descents, aimed at `offsets`, all met the rim, the
+    last with the static `wrench`.
+
+    Re-centred from the wrench where it guides (GUIDING_PUSH), else the next point of a
+    spiral round the search's centre. The centre is the first aim, the kept aims' mean;
+    after RESTART_AT contacts from a mean further than RESTART_OFF from the opening, the
+    search starts again at the opening (and spirals round it): one pellet held 3 mm off
+    the other way pulls the mean of two aims 1.5 mm wrong, and a bench run's next pellet,
+    searched 10 times round that mean, jammed.
+    """
+    k = len(offsets)
+    restarts = math.hypot(*offsets[0]) > RESTART_OFF
+    if restarts and k == RESTART_AT:
+        return [0.0, 0.0]
+    if wrench is not None and math.hypot(*wrench[:3]) >= GUIDING_PUSH:
+        return next_offset(offsets[-1], wrench, lever, k)
+    if restarts and k > RESTART_AT:
+        return spiral_point([0.0, 0.0], k - RESTART_AT)
+    return spiral_point(offsets[0], k)
 
 
 def start_aim(aims: Sequence[Sequence[float]]) -> list[float]:
@@ -237,10 +263,7 @@ class GuardedInsert(Moves):
             return self._next()
         contacts = [*contacts, {"tcp": tcp, "wrench": static, "offset": offset}]
         CONTACTS.write(self.bb, contacts)
-        if static is not None and math.hypot(*static[:3]) >= GUIDING_PUSH:
-            aim = next_offset(offset, static, lever, len(contacts))
-        else:  # no guide in the wrench: the next point round the first aim
-            aim = spiral_point(contacts[0]["offset"], len(contacts))
+        aim = search_aim([c["offset"] for c in contacts], static, lever)
         OFFSET.write(self.bb, aim)
         if self.ctx is not None:
             self.ctx.emit("insert.contact", hole=[x, y, top], attempt=len(contacts),
