@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,19 @@ from cell.vision.pose import PelletSpec
 from cell.workers.perception import load_model
 from sim.render import capture_pose
 from sim.world import World
+
+
+def detect_dense(world: World, cfg: CellConfig, spec: PelletSpec, seed: int
+                 ) -> tuple[dict[int, dict[str, Any]], list[Any], list[int]]:
+    """Dense scene `seed` (40 pellets) from the capture pose: its pick-area truth by id, and
+    the cell's detections matched to it (matches, missed ids)."""
+    world.reset(seed, 40)
+    frame = world.render_debug(capture_pose(cfg), frame_index=0)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    matches, missed, _ = match(found.pellets, truth)
+    return {int(t["id"]): t for t in truth}, list(matches), list(missed)
 
 
 def test_pellets_left_in_the_pieces_of_a_cut_up_blob_are_found(
@@ -30,15 +44,9 @@ def test_pellets_left_in_the_pieces_of_a_cut_up_blob_are_found(
     Each piece's own longest edges are now tried too: 16 must be found slant within 1 mm
     and 3 deg of its inclination, 17 slant within 3 mm, and 26 found.
     """
-    world.reset(7, 40)
-    frame = world.render_debug(capture_pose(cfg), frame_index=0)
-    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
-    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
-    by_truth = {int(t["id"]): t for t in truth}
+    by_truth, matches, missed = detect_dense(world, cfg, spec, 7)
     assert {i: by_truth[i]["state"] for i in (16, 17, 26)} == {
         16: "slant", 17: "slant", 26: "sleeping"}
-    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
-    matches, missed, _ = match(found.pellets, truth)
     assert not {16, 17, 26} & set(missed), missed
     by_id = {m.truth_id: m for m in matches}
     assert by_id[16].detected_state == "slant", by_id[16]
@@ -61,15 +69,9 @@ def test_a_standing_pellet_a_lying_one_straddled_is_stood_up(
     tried standing, with 36 found again beside it: 10 must be found standing within 1 mm,
     and 36 and 27 within 3 mm of where they are.
     """
-    world.reset(16, 40)
-    frame = world.render_debug(capture_pose(cfg), frame_index=0)
-    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
-    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
-    by_truth = {int(t["id"]): t for t in truth}
+    by_truth, matches, missed = detect_dense(world, cfg, spec, 16)
     assert {i: by_truth[i]["state"] for i in (10, 27, 36)} == {
         10: "standing", 27: "sleeping", 36: "slant"}
-    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
-    matches, missed, _ = match(found.pellets, truth)
     assert not {10, 27, 36} & set(missed), missed
     by_id = {m.truth_id: m for m in matches}
     assert by_id[10].detected_state == "standing", by_id[10]
@@ -89,13 +91,8 @@ def test_a_slant_fitted_down_to_the_slant_boundary_is_laid_flat(
     it flat: laid flat and fitted again, it must be found sleeping within 0.5 mm and
     1 deg of its axis.
     """
-    world.reset(0, 40)
-    frame = world.render_debug(capture_pose(cfg), frame_index=0)
-    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
-    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
-    assert next(t for t in truth if int(t["id"]) == 22)["state"] == "sleeping"
-    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
-    matches, missed, _ = match(found.pellets, truth)
+    by_truth, matches, missed = detect_dense(world, cfg, spec, 0)
+    assert by_truth[22]["state"] == "sleeping"
     assert 22 not in missed
     m = next(m for m in matches if m.truth_id == 22)
     assert m.detected_state == "sleeping", m
