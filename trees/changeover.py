@@ -211,7 +211,6 @@ def make_targets(cfg: CellConfig) -> dict[str, Any]:
         "regrasp": regrasp,
         "regrasp_standing": regrasp_standing,
         "lift": lift,
-        "quarter_turn": quarter_turn(cfg),
     }
 
 

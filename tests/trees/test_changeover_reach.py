@@ -187,15 +187,55 @@ def test_a_pellet_stood_up_on_the_pedestal_stays_there(
         gripper(robot, "close", force=cfg.robot.gripper_default_force)
         assert robot.gripper is not None and robot.gripper.holding
         follow(robot, targets["lift"](regrip))
-        T = robot.tcp_pose()
-        pos, _ = world.pellet_pose(body)
-        in_hand.append(float(np.hypot(*(T[:3, :3].T @ (np.asarray(pos) - T[:3, 3]))[:2])))
+        in_hand.append(float(np.hypot(*in_hand_offset(world, robot, body))))
     assert fallen == []
     assert float(np.median(in_hand)) < IN_HAND_MEDIAN_OFF, in_hand
     assert max(in_hand) < IN_HAND_MAX_OFF, in_hand
     # where it stands: the cell looks at the pedestal before the re-grasp, so any place on
     # its top does; near the centre is what the set-down aims at
     assert float(np.median(offsets)) < SET_DOWN_MEDIAN_OFF, offsets
+
+
+def grip_leaning(cfg: CellConfig, world: World, robot: SimKuka, incl: float, rise: float,
+                 yaw: float, size: float = 1.0, shift: float = 0.0) -> tuple[int, Grasp]:
+    """A slant pellet at `incl`, rising towards `rise`, gripped straight down at TCP yaw
+    `yaw`, `shift` towards its raised end (held still by a joint to the world while the
+    fingers close, then free): its body and the grasp."""
+    world.reset(pellets=0)
+    robot.on_reset()
+    axis = Rotation.from_euler("z", rise) * Rotation.from_euler("y", math.pi / 2 - incl)
+    centre = [0.0, 0.0, 0.05]
+    body = world.add_pellet(centre, axis.as_quat().tolist(), length=cfg.pellet.length * size,
+                            diameter=cfg.pellet.diameter * size)
+    hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                              centre, childFrameOrientation=axis.as_quat().tolist(),
+                              physicsClientId=world.client)
+    run = shift * math.cos(incl)
+    g = Grasp.down(run * math.cos(rise), run * math.sin(rise),
+                   centre[2] + shift * math.sin(incl), yaw)
+    gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
+    follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
+    gripper(robot, "close", force=cfg.robot.gripper_default_force)
+    p.removeConstraint(hold, physicsClientId=world.client)
+    return body, g
+
+
+def set_down(robot: SimKuka, targets: dict[str, Any], bb: Board) -> Any:
+    """The guarded line onto the pedestal (`set_down`), as robot/move runs it: the contact
+    that stopped it (None: it reached its end)."""
+    (down,) = targets["set_down"](bb)
+    robot.begin_move_path([MoveStep.model_validate(
+        {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
+    assert robot.run_until_idle(10.0)
+    return robot.contact
+
+
+def in_hand_offset(world: World, robot: SimKuka, body: int) -> tuple[float, float]:
+    """The pellet's centre off the TCP axis (along the pads, across them), m."""
+    T = robot.tcp_pose()
+    pos, _ = world.pellet_pose(body)
+    rel = T[:3, :3].T @ (np.asarray(pos) - T[:3, 3])
+    return float(rel[0]), float(rel[1])
 
 
 # a slant pellet's inclination as the worker estimates it (2.1 degrees off on average over
@@ -225,24 +265,9 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
     pedestal = world.sim_bodies()["changeover"]
     fallen, early = [], []
     for incl_deg, err_deg, sign, size, shift in SLANT_CASES:
-        world.reset(pellets=0)
-        robot.on_reset()
         incl, yaw = math.radians(incl_deg), 0.3
         rise = yaw if sign > 0 else yaw + math.pi
-        axis = Rotation.from_euler("z", rise) * Rotation.from_euler("y", math.pi / 2 - incl)
-        centre = [0.0, 0.0, 0.05]
-        body = world.add_pellet(centre, axis.as_quat().tolist(), length=length * size,
-                                diameter=cfg.pellet.diameter * size)
-        hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
-                                  centre, childFrameOrientation=axis.as_quat().tolist(),
-                                  physicsClientId=world.client)
-        run = shift * math.cos(incl)
-        g = Grasp.down(run * math.cos(rise), run * math.sin(rise),
-                       centre[2] + shift * math.sin(incl), yaw)
-        gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
-        follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
-        gripper(robot, "close", force=cfg.robot.gripper_default_force)
-        p.removeConstraint(hold, physicsClientId=world.client)
+        body, g = grip_leaning(cfg, world, robot, incl, rise, yaw, size, shift)
         held = HeldPellet(upright=False, inclination=incl + math.radians(err_deg), sign=sign,
                           shift=shift)
         bb = Board({board.HELD.path: held})
@@ -250,10 +275,7 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
         # the move there brings its foot down to just over the pedestal, not into it
         if p.getContactPoints(bodyA=body, bodyB=pedestal, physicsClientId=world.client):
             early.append((incl_deg, err_deg, sign, size, shift))
-        (down,) = targets["set_down"](bb)  # a guarded line onto the pedestal
-        robot.begin_move_path([MoveStep.model_validate(
-            {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
-        assert robot.run_until_idle(10.0) and robot.contact is not None
+        assert set_down(robot, targets, bb) is not None  # a guarded line onto the pedestal
         gripper(robot, "open", width=blind_open_width(cfg))
         follow(robot, targets["retreat"](bb))
         world.settle()
@@ -265,14 +287,6 @@ def test_a_slant_pellet_is_stood_up_at_its_first_set_down(
                            round(tilt, 1)))
     assert fallen == [], fallen
     assert early == [], early
-
-
-def in_hand_offset(world: World, robot: SimKuka, body: int) -> tuple[float, float]:
-    """The pellet's centre off the TCP axis (along the pads, across them), m."""
-    T = robot.tcp_pose()
-    pos, _ = world.pellet_pose(body)
-    rel = T[:3, :3].T @ (np.asarray(pos) - T[:3, 3])
-    return float(rel[0]), float(rel[1])
 
 
 def test_the_blind_grip_comes_down_round_a_pellet_standing_off_along_its_fingers(
@@ -318,30 +332,14 @@ def test_a_slant_pellet_let_go_leaning_is_centred_both_ways(
     joint (the TCP on its axis stays put) and a second close centre it both ways."""
     cfg, world, robot = cell
     targets = make_targets(cfg)
-    d, length = cfg.pellet.diameter * 1.04, cfg.pellet.length * 1.04
     results = []
     for incl_deg, err_deg, yaw in ((41.0, -8.0, 0.3), (35.0, -10.0, -2.85), (50.0, 10.0, 1.2)):
-        world.reset(pellets=0)
-        robot.on_reset()
         incl = math.radians(incl_deg)
-        axis = Rotation.from_euler("z", yaw) * Rotation.from_euler("y", math.pi / 2 - incl)
-        centre = [0.0, 0.0, 0.05]
-        body = world.add_pellet(centre, axis.as_quat().tolist(), length=length, diameter=d)
-        hold = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
-                                  centre, childFrameOrientation=axis.as_quat().tolist(),
-                                  physicsClientId=world.client)
-        g = Grasp.down(0.0, 0.0, centre[2], yaw)
-        gripper(robot, "open", width=cfg.robot.gripper_max_width / 2)
-        follow(robot, [{"pose": g.pose(z=0.12)}, {"pose": g.pose(), "linear": True}])
-        gripper(robot, "close", force=cfg.robot.gripper_default_force)
-        p.removeConstraint(hold, physicsClientId=world.client)
+        body, g = grip_leaning(cfg, world, robot, incl, yaw, yaw, size=1.04)
         bb = Board({board.HELD.path: HeldPellet(upright=False, sign=1.0,
                                                 inclination=incl + math.radians(err_deg))})
         follow(robot, [{"pose": g.pose(z=0.16), "linear": True}, *targets["to_pedestal"](bb)])
-        (down,) = targets["set_down"](bb)
-        robot.begin_move_path([MoveStep.model_validate(
-            {k: v for k, v in down.items() if k != "stop_force"})], stop_force=down["stop_force"])
-        assert robot.run_until_idle(10.0)
+        set_down(robot, targets, bb)
         gripper(robot, "open", width=blind_open_width(cfg))
         follow(robot, targets["retreat"](bb))
         stood_up(cfg)(bb)
