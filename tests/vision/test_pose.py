@@ -310,11 +310,11 @@ def test_silhouette_iou_on_a_crop_is_the_frames() -> None:
 
 
 def test_a_dense_blob_tries_more_edges_than_a_small_one() -> None:
-    from cell.vision.cluster_search import (
+    from cell.vision.cluster_propose import (
         EDGES_PER_PELLET,
         EDGES_TRIED,
         SMALL_BLOB,
-        _ClusterView,
+        ClusterView,
     )
     from cell.vision.segmentation import Region
 
@@ -329,7 +329,7 @@ def test_a_dense_blob_tries_more_edges_than_a_small_one() -> None:
         contour = np.array([[100, 100], [100 + side - 1, 100], [100 + side - 1, 100 + side - 1],
                             [100, 100 + side - 1]], np.int32)
         region = Region(contour, float(side * side), True, 0.0, (100, 100, side, side), mask)
-        view = _ClusterView(gray, region, cam, spec)
+        view = ClusterView(gray, region, cam, spec)
         got = view.tried(EDGES_TRIED, EDGES_PER_PELLET)
         area = np.count_nonzero(view.remaining) / single
         if area <= SMALL_BLOB:
