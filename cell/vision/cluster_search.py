@@ -31,6 +31,10 @@ size (the search again runs in small ones only). So a Hough circle whose standin
 silhouette runs mostly on the blob's outline, and which a lying pellet covers, is tried
 as a standing pellet, the rest of that pellet found again and the blob settled again;
 kept if it explains the blob better (`_stand_up`).
+In a blob of more pellets than the search again takes, the greedy order's mistakes are
+local, and each pair of neighbouring pellets is found again with the others fixed
+instead (`_regroup`): a straddler and the wrong pellet beside it give way to the two
+true ones, a swapped pair to the right order, when the blob is explained clearly better.
 Last, every lying pellet is refined against the blob's outline where that outline is
 its own (`cell.vision.refine`): one edge's side placed it, all its free sides and ends
 measure it.
@@ -41,11 +45,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
+from cell.pellet import SLANT_MIN  # below this inclination a lying pellet is sleeping
 from cell.vision.camera import CameraModel
 from cell.vision.cluster import PoseHypothesis
-from cell.vision.cluster_propose import UP, ClusterView
+from cell.vision.cluster_propose import SLANT_MARGIN, UP, ClusterView
 from cell.vision.cluster_settle import settle
 from cell.vision.cluster_view import MAX_OUTSIDE, Bookkeeping
 from cell.vision.geometry import wrap_pi
@@ -61,6 +67,11 @@ BRANCH_PELLETS = 4  # a blob the search found more pellets in is not searched ag
 STAND_COVER = 0.6  # × a standing silhouette: a lying pellet covering this much straddles it
 STAND_MARGIN = 0.05  # × one pellet's area: how much better a standing pellet must explain
 STAND_FREE = 0.6  # share of its outline on the blob's: a standing pellet, not a raised end
+REGROUP_FIRSTS = 3  # a pair found again: the search starts from each of its best this many
+REGROUP_STEPS = 3  # ... and keeps at most this many pellets there
+REGROUP_MARGIN = 0.05  # × one pellet's area: how much better the pair found again must explain
+REGROUP_HOPELESS = 0.1  # × one pellet's area: a pair found again this much worse is not settled
+REGROUP_TOUCH_PX = 2  # silhouettes closer than this are neighbours (a pair to find again)
 SAME_TURN_DEG = 10.0  # two hypotheses closer in axis, place and tilt are one pellet
 SAME_TILT_DEG = 20.0
 
@@ -146,6 +157,8 @@ def cluster_poses(
     if len(steps) <= BRANCH_PELLETS:
         settled = _search_again(view, steps, settled, max_pellets)
     settled = _stand_up(view, settled)
+    if len(steps) > BRANCH_PELLETS:
+        settled = _regroup(view, settled)
     if settled:
         settled = refine_cluster(cam, spec, view.frame_outline(), settled)
     return [view.detection(h) for h in settled]
@@ -216,3 +229,85 @@ def _stand_up(view: ClusterView, settled: list[PoseHypothesis]) -> list[PoseHypo
                     best, best_left = trial, trial_left
                     break
     return best
+
+
+def story_cost(view: ClusterView, hyps: list[PoseHypothesis]) -> float:
+    """What a set of pellets leaves unexplained of the blob, a slant counting `SLANT_MARGIN`.
+
+    The blob pixels no pellet covers + 2 × pellet pixels outside the blob (`unexplained`),
+    and for each slant the margin it must win by everywhere else: lying flat is the
+    simpler story.
+    """
+    slants = sum(1 for h in hyps if h.state == "lying" and h.inclination >= SLANT_MIN)
+    return view.unexplained(hyps) + SLANT_MARGIN * view.single * slants
+
+
+def _regroup(view: ClusterView, found: list[PoseHypothesis]) -> list[PoseHypothesis]:
+    """The found pellets, with pairs of neighbours found again where that explains the blob better.
+
+    In a blob of many pellets the search again does not run, and the greedy order's
+    mistakes are local: two touching pellets taken as one straddling both and a wrong
+    other, or which of them lies on the other swapped. The true pellets explain such a
+    blob better (on the perception bench's dense frames, in nine blobs of ten that were
+    found wrong), but a greedy search from its first choice does not reach them. So
+    each pair of neighbours is taken out, the others fixed, and the search run on what
+    they leave from each of its best first picks (`REGROUP_FIRSTS`); the pellets it finds
+    are settled with those they touch, and the result is kept when its `story_cost` is
+    clearly lower (`REGROUP_MARGIN`). Each pair is tried once, a kept result's new pairs
+    too.
+    """
+    cost = story_cost(view, found)
+    tried: set[bytes] = set()
+    for _ in range(len(found)):
+        better = _regroup_pair(view, found, cost, tried)
+        if better is None:
+            break
+        found, cost = better
+    return found
+
+
+def _regroup_pair(
+    view: ClusterView, found: list[PoseHypothesis], cost: float, tried: set[bytes]
+) -> tuple[list[PoseHypothesis], float] | None:
+    """The first untried pair of neighbours that, found again, explains the blob better."""
+    size = 2 * REGROUP_TOUCH_PX + 1
+    kernel = np.ones((size, size), np.uint8)
+    grown = [cv2.dilate(view.raster(h).view(np.uint8), kernel) > 0 for h in found]
+    for k in range(len(found)):
+        for j in range(k + 1, len(found)):
+            key = b"".join(h.center.tobytes() + h.axis.tobytes() for h in (found[k], found[j]))
+            if key in tried or not np.any(grown[k] & grown[j]):
+                continue
+            tried.add(key)
+            others = [h for i, h in enumerate(found) if i not in (k, j)]
+            fixed = np.zeros(view.mask.shape, bool)
+            for h in others:
+                fixed |= view.raster(h)
+            view.fix(fixed)
+            start = view.snapshot()
+            freed = cv2.dilate((view.raster(found[k]) | view.raster(found[j])).view(np.uint8),
+                               np.ones((9, 9), np.uint8)) > 0
+            best, best_cost = None, cost - REGROUP_MARGIN * view.single
+            for first in _firsts(view):
+                view.restore(start)
+                tail = others + [s.pick for s in search(view, REGROUP_STEPS, first=first)]
+                if story_cost(view, tail) > cost + REGROUP_HOPELESS * view.single:
+                    continue  # settling it hardly ever makes up for that much
+                trial = settle(view, tail, near=freed)
+                trial_cost = story_cost(view, trial)
+                if trial_cost < best_cost:
+                    best, best_cost = trial, trial_cost
+            if best is not None:
+                return best, best_cost
+    return None
+
+
+def _firsts(view: ClusterView) -> list[PoseHypothesis]:
+    """The best `REGROUP_FIRSTS` hypotheses of what is unexplained, each a different pellet."""
+    out: list[PoseHypothesis] = []
+    for h in view.ranked()[1]:
+        if len(out) >= REGROUP_FIRSTS or h.gain < MIN_GAIN * view.single:
+            break
+        if not any(_same(view, h, o) for o in out):
+            out.append(h)
+    return out

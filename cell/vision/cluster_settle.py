@@ -33,7 +33,9 @@ CLOSE_CALL = 0.1  # × one pellet's area: a slant and a flat offer this close ar
 CONFLICT = 0.1  # × one pellet's area: two flat pellets' silhouettes overlap no more
 
 
-def settle(view: ClusterView, hyps: list[PoseHypothesis]) -> list[PoseHypothesis]:
+def settle(
+    view: ClusterView, hyps: list[PoseHypothesis], near: np.ndarray | None = None
+) -> list[PoseHypothesis]:
     """Make the found pellets physically consistent, each against all the others.
 
     Two lying pellets whose silhouettes overlap cannot both lie flat: one leans on the
@@ -43,12 +45,16 @@ def settle(view: ClusterView, hyps: list[PoseHypothesis]) -> list[PoseHypothesis
     each flat pellet it overlaps (`contact`). The offer that best explains what the
     others leave of the blob is kept; lying flat wins unless a slant explains clearly
     more (`SLANT_MARGIN`). Uses the view's bookkeeping: `restore` it to search again.
+    With `near` (a crop mask), only the pellets reaching into it are found again: the
+    rest were settled among themselves already.
     """
     hyps = list(hyps)
     for _ in range(2):
         changed = False
         masks = [view.raster(h) for h in hyps]
         for k, h in enumerate(hyps):
+            if near is not None and not np.any(masks[k] & near):
+                continue
             top = _resettle(view, k, hyps, masks)
             if top is not None and (
                 top.state != h.state

@@ -98,3 +98,26 @@ def test_a_slant_fitted_down_to_the_slant_boundary_is_laid_flat(
     assert m.detected_state == "sleeping", m
     assert m.position_error_mm < 0.5, m
     assert m.yaw_error_deg is not None and m.yaw_error_deg < 1.0, m
+
+
+def test_two_pellets_a_straddling_pair_explained_are_found_again_together(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """Dense scene 17 (40 pellets, capture pose; not one of the bench's dense seeds).
+
+    Sleeping pellets 6 and 17 lie side by side in a blob of eight. The greedy search kept
+    a pellet across both (its side along 6's end, its end in 17's middle) and then
+    another across what that left: 6 was missed and 17 reported 89 degrees off its axis,
+    10 mm from where it lies. The true pair explains the blob better, but no search from
+    that first choice reaches it: in a blob this big the pair is taken out and found
+    again (`_regroup`). Both must be found sleeping within 1 mm and 2 deg of their axes.
+    """
+    by_truth, matches, missed = detect_dense(world, cfg, spec, 17)
+    assert {by_truth[i]["state"] for i in (6, 17)} == {"sleeping"}
+    assert not {6, 17} & set(missed), missed
+    by_id = {m.truth_id: m for m in matches}
+    for i in (6, 17):
+        m = by_id[i]
+        assert m.detected_state == "sleeping", m
+        assert m.position_error_mm < 1.0, m
+        assert m.yaw_error_deg is not None and m.yaw_error_deg < 2.0, m
