@@ -224,6 +224,9 @@ def main() -> None:
                                          and r["axis_deg"] is not None])),
         "slant_axis": float(np.mean(slant_axis)) if slant_axis else None,
         "pos_mm": float(np.mean([r["pos_mm"] for r in found])),
+        # found in the right state, the axis within AXIS_BAD_DEG and the place within POS_BAD_MM
+        "right": sum(1 for r in right if r["pos_mm"] <= POS_BAD_MM
+                     and (r["axis_deg"] is None or r["axis_deg"] <= AXIS_BAD_DEG)) / len(rows),
         "cpu_ms_median": float(np.median(cost)),
     }
     causes = Counter(cause_missed(r) for r in missed) + Counter(cause_state(r) for r in wrong)
