@@ -197,15 +197,22 @@ def _crowded(bb: Client) -> bool:
     return err is not None and err.code == "crowded_grasp"
 
 
-def _one_pellet_limit(cfg: CellConfig) -> Callable[[Client], float | None]:
-    """The widest close on one pellet of this pick; none for a slant one.
+# m: how much wider than across a diameter the fingers may stop on one slant pellet
+SLANT_GIVE = 0.002
+
+
+def _one_pellet_limit(cfg: CellConfig) -> Callable[[Client], float]:
+    """The widest close on one pellet of this pick, a slant one's `SLANT_GIVE` wider.
 
     The fingers close across a standing or sleeping pellet's diameter and stop there. A
     slant one (40 deg up) they meet at a slant, up to 1.2 mm wider than its diameter alone
-    (21.5 mm on a 20.4 mm pellet, grid seed 2): as wide as a lying one with another caught.
+    (21.5 mm on a 20.4 mm pellet, grid seed 2): as wide as a lying one with another caught,
+    so a slant pick allows that much more. Two pellets caught in a slant pick are wider
+    still: a standing pellet taken for a slant one, with the slant leaning on it, held the
+    fingers at 26.7 mm (dense seed 2), and both rode along to the bin and fell off on the way.
     """
     limit = one_pellet_width(cfg)
-    return lambda bb: None if board.PICK.read(bb).state == "slant" else limit
+    return lambda bb: limit + (SLANT_GIVE if board.PICK.read(bb).state == "slant" else 0.0)
 
 
 def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:

@@ -89,9 +89,23 @@ def test_a_size_spread_over_the_tolerance_is_refused_naming_the_field() -> None:
     assert load_config(sets=["sim.size_spread=0.08", "pellet.tolerance=0.1"])
 
 
-def test_a_slant_pick_has_no_width_limit(driver: FakeDriver, ctx: Context, cfg: CellConfig) -> None:
+def test_a_slant_pick_allows_a_slant_pellets_own_width(
+    driver: FakeDriver, ctx: Context, cfg: CellConfig
+) -> None:
     _plan("slant")
     driver.held_width = 0.0215  # measured: a lone slant pellet met at a slant
+    assert driver.held_width > one_pellet_width(cfg)
     tree = make_tree(pick.create(cfg), ctx)
     assert tick_until_done(tree) == Status.SUCCESS
     assert [g["command"] for g in driver.grips] == ["open", "close", "close"]
+
+
+def test_two_pellets_in_a_slant_pick_are_let_go(
+    driver: FakeDriver, ctx: Context, cfg: CellConfig
+) -> None:
+    _plan("slant")
+    driver.held_width = 0.0267  # measured: a standing pellet and the slant leaning on it
+    tree = make_tree(pick.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "crowded_grasp"
+    assert [g["command"] for g in driver.grips][-2:] == ["close", "open"]
