@@ -13,6 +13,7 @@ from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
 from cell.planning.nudge import NUDGE_GAP
 from trees import board
+from trees.bus_action import Failure
 from trees.common import (
     APPROACH_DZ,
     DESCENT_SPEED,
@@ -215,19 +216,37 @@ def _one_pellet_limit(cfg: CellConfig) -> Callable[[Client], float]:
     return lambda bb: limit + (SLANT_GIVE if board.PICK.read(bb).state == "slant" else 0.0)
 
 
+class _FirstClose(Gripper):
+    """The pick's first close: held wider than one pellet, the fingers close again (no error)."""
+
+    def reports(self, failure: Failure) -> bool:
+        """A crowded close is answered by the close again; it is reported if that one is too."""
+        return failure.code != "crowded_grasp" and super().reports(failure)
+
+
 def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """Close on the pellet; fingers held wider than one pellet let go there and back off.
+    """Close on the pellet; fingers held wider than one pellet twice let go there and back off.
 
     A pellet that leans on the target but was seen lying (a slant one taken for a sleeping
     one, so the planner did not make the target wait) is caught between a finger and the
     target: lifted, it rides along and falls off on the way, out of the tray. Let go where
     it lies, both stay in the tray; the cycle fails (a failed pick of the target, which
     goes after the others) and the next one looks again.
+    But a lone pellet the fingers meet 6 to 9 degrees off its axis (turned by the push
+    before the pick) holds them as wide (21.6 mm on a 20 mm pellet, in the sim) until it
+    turns between them: so the fingers open and close once more first. A lone pellet is
+    then met square (19.9 mm), a caught neighbour still holds them wide (21.8, 21.7 mm).
     """
     force = cfg.robot.gripper_default_force
     return py_trees.composites.Selector("CloseOnOne", memory=True, children=[
-        Gripper("Close", "close", force=force, expect_holding=True,
-                max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
+        _FirstClose("Close", "close", force=force, expect_holding=True,
+                    max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
+        py_trees.composites.Sequence("CloseAgain", memory=True, children=[
+            Condition("Crowded", _crowded, reads=(board.ERROR,)),
+            Gripper("Reopen", "open", width=grasp_width(cfg)),
+            Gripper("CloseAgain", "close", force=force, expect_holding=True,
+                    max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
+        ]),
         py_trees.composites.Sequence("LetGoOfTwo", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),
             Gripper("LetGo", "open", width=grasp_width(cfg)),

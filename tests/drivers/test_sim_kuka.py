@@ -420,12 +420,62 @@ def test_a_pellet_leaning_on_the_grasped_one_holds_the_fingers_wider_than_one(
     assert (width > one_pellet_width(cfg)) is leaning
 
 
+def _close_again(robot: SimKuka, cfg: CellConfig) -> float:
+    """Open to the grasp's width where the fingers are and close again: the opening held."""
+    from trees.common import grasp_width
+
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    return float(robot.state()["gripper"]["width"])
+
+
+def test_closing_again_squares_a_lone_pellet_met_off_its_axis(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    """Why the pick closes twice before it lets go of two (trees/pick.py, `_close_on_one`)."""
+    from cell.bus.messages import Grasp
+    from trees.common import grasp_width, one_pellet_width
+
+    yaw = 0.3  # the fingers close across the pellet at this yaw; it lies 8 deg off that
+    quat = p.getQuaternionFromEuler([math.pi / 2, 0.0, yaw + math.pi])
+    world.add_pellet([0.0, 0.0, 0.0101], list(quat), cfg.pellet.diameter, cfg.pellet.length)
+    world.settle()
+    grasp = Grasp.down(0.0, 0.0, 0.01, yaw + math.radians(8.0))
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.06)),
+                           MoveStep(pose=grasp.pose(), linear=True)])
+    assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    assert robot.state()["gripper"]["width"] > one_pellet_width(cfg)  # as if one were caught
+    assert _close_again(robot, cfg) == pytest.approx(cfg.pellet.diameter, abs=5e-4)  # square
+
+
+def test_closing_again_leaves_a_caught_pellet_caught(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    from cell.bus.messages import Grasp
+    from trees.common import one_pellet_width
+
+    for pos, quat in (SUPPORT, LEANING):
+        world.add_pellet(pos, quat, cfg.pellet.diameter, cfg.pellet.length)
+    world.settle()
+    first = _sweep_and_close(robot, cfg, Grasp.down(0.074513, -0.068145, 0.01, 2.750461),
+                             (0.104096, -0.080345))
+    assert first > one_pellet_width(cfg)
+    assert _close_again(robot, cfg) > one_pellet_width(cfg)
+
+
 def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
     robot: SimKuka, world: World, cfg: CellConfig
 ) -> None:
-    """Why a slant pick's close has no crowded-grasp limit (trees/pick.py)."""
+    """Why a slant pick's close may be wider than a lying pellet's (`trees.pick.SLANT_GIVE`)."""
     from cell.bus.messages import Grasp
     from trees.common import one_pellet_width
+    from trees.pick import SLANT_GIVE
 
     # grid seed 2: a slant pellet (42.5 deg, 20.37 mm) on a sleeping one, picked alone
     world.add_pellet([-0.04616, 0.02555, 0.0207], [0.26134, 0.30654, -0.57633, 0.71105],
@@ -434,7 +484,8 @@ def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
                      0.020144, 0.040559)
     world.settle()
     grasp = Grasp.down(-0.046204, 0.025148, 0.020696, -1.3969097)
-    assert _sweep_and_close(robot, cfg, grasp, (-0.052023, 0.058277)) > one_pellet_width(cfg)
+    width = _sweep_and_close(robot, cfg, grasp, (-0.052023, 0.058277))
+    assert one_pellet_width(cfg) < width < one_pellet_width(cfg) + SLANT_GIVE
     robot.begin_move_path([MoveStep(pose=grasp.pose(z=0.16), linear=True)])
     assert robot.run_until_idle(10.0)
     lifted = [i for i, info in enumerate(world.pellets) if world.pellet_pose(info.body)[0][2] > 0.1]

@@ -65,6 +65,7 @@ class FakeDriver:
     move_s: float = 0.25
     hold_on_close: bool = True
     held_width: float | None = None  # the width a close that holds reports (default: diameter)
+    close_widths: list[float] = field(default_factory=list)  # the next closes' widths, in turn
     moves: list[dict[str, Any]] = field(default_factory=list)  # every robot/move body received
     grips: list[dict[str, Any]] = field(default_factory=list)  # every robot/gripper body
     captures: int = 0
@@ -188,6 +189,8 @@ class FakeDriver:
         req = parse(GripperRequest, payload)
         self.holding = req.command == "close" and self.hold_on_close
         held = self.cfg.pellet.diameter if self.held_width is None else self.held_width
+        if req.command == "close" and self.close_widths:
+            held = self.close_widths.pop(0)
         width = held if self.holding else 0.0
         if req.command == "open":
             width = self.cfg.robot.gripper_max_width

@@ -65,11 +65,25 @@ def test_a_crowded_close_lets_go_there_backs_off_and_fails_the_pick(
     tree = make_tree(pick.create(cfg), ctx)
     assert tick_until_done(tree) == Status.FAILURE
     assert last_error("code") == "crowded_grasp"
-    # closed, then opened right there (no move between), then straight up
-    assert [g["command"] for g in driver.grips][-2:] == ["close", "open"]
+    # closed twice, then opened right there (no move between), then straight up
+    assert [g["command"] for g in driver.grips][-4:] == ["close", "open", "close", "open"]
     assert driver.grips[-1]["width"] == pytest.approx(grasp_width(cfg))
     assert driver.moves[-1]["pose"] == pick.lift_targets(plan)[0]["pose"]
     assert bb_get("/robot/holding") is False
+
+
+def test_a_close_wider_than_one_pellet_once_closes_again_and_picks(
+    driver: FakeDriver, ctx: Context, cfg: CellConfig, events: list[dict[str, Any]]
+) -> None:
+    _plan()
+    # measured: a lone pellet met 8 deg off its axis, then square once it has turned
+    driver.close_widths = [0.02156, 0.01993]
+    tree = make_tree(pick.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert [g["command"] for g in driver.grips] == ["open", "close", "open", "close", "close"]
+    assert driver.grips[2]["width"] == pytest.approx(grasp_width(cfg))  # no wider than before
+    assert bb_get("/robot/holding") is True
+    assert not [e for e in events if e["kind"] == "error"]  # nothing failed
 
 
 def test_a_close_on_nothing_fails_without_letting_go(
