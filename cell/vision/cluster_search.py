@@ -248,8 +248,8 @@ def _regroup(view: ClusterView, found: list[PoseHypothesis]) -> list[PoseHypothe
     In a blob of many pellets the search again does not run, and the greedy order's
     mistakes are local: two touching pellets taken as one straddling both and a wrong
     other, or which of them lies on the other swapped. The true pellets explain such a
-    blob better (on the perception bench's dense frames, in nine blobs of ten that were
-    found wrong), but a greedy search from its first choice does not reach them. So
+    blob better (19 of the 20 blobs found in the wrong states on the dense frames of
+    seeds 0–29), but a greedy search from its first choice does not reach them. So
     each pair of neighbours is taken out, the others fixed, and the search run on what
     they leave from each of its best first picks (`REGROUP_FIRSTS`); the pellets it finds
     are settled with those they touch, and the result is kept when its `story_cost` is
