@@ -237,15 +237,15 @@ def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     turns between them: so the fingers open and close once more first. A lone pellet is
     then met square (19.9 mm), a caught neighbour still holds them wide (21.8, 21.7 mm).
     """
-    force = cfg.robot.gripper_default_force
+    force, limit = cfg.robot.gripper_default_force, _one_pellet_limit(cfg)
     return py_trees.composites.Selector("CloseOnOne", memory=True, children=[
         _FirstClose("Close", "close", force=force, expect_holding=True,
-                    max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
+                    max_width=limit, reads=(board.PICK,)),
         py_trees.composites.Sequence("CloseAgain", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),
             Gripper("Reopen", "open", width=grasp_width(cfg)),
             Gripper("CloseAgain", "close", force=force, expect_holding=True,
-                    max_width=_one_pellet_limit(cfg), reads=(board.PICK,)),
+                    max_width=limit, reads=(board.PICK,)),
         ]),
         py_trees.composites.Sequence("LetGoOfTwo", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),

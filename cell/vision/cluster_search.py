@@ -163,6 +163,7 @@ def cluster_poses(
         settled = refine_cluster(cam, spec, view.frame_outline(), settled)
     return [view.detection(h) for h in settled]
 
+
 def _search_again(
     view: ClusterView, steps: list[_Step], settled: list[PoseHypothesis], max_pellets: int
 ) -> list[PoseHypothesis]:
@@ -280,10 +281,7 @@ def _regroup_pair(
                 continue
             tried.add(key)
             others = [h for i, h in enumerate(found) if i not in (k, j)]
-            fixed = np.zeros(view.mask.shape, bool)
-            for h in others:
-                fixed |= view.raster(h)
-            view.fix(fixed)
+            view.fix(view.covered(others))
             start = view.snapshot()
             freed = cv2.dilate((view.raster(found[k]) | view.raster(found[j])).view(np.uint8),
                                np.ones((9, 9), np.uint8)) > 0

@@ -213,11 +213,16 @@ class BlobView:
         label[~self.mask] = 0
         self._label = label
 
-    def unexplained(self, hyps: list[PoseHypothesis]) -> float:
-        """Blob pixels no pellet covers, + 2 × pellet pixels outside the blob."""
+    def covered(self, hyps: list[PoseHypothesis]) -> np.ndarray:
+        """The crop pixels the hypotheses' silhouettes cover (a new array)."""
         union = np.zeros(self.mask.shape, bool)
         for h in hyps:
             union |= self.raster(h)
+        return union
+
+    def unexplained(self, hyps: list[PoseHypothesis]) -> float:
+        """Blob pixels no pellet covers, + 2 × pellet pixels outside the blob."""
+        union = self.covered(hyps)
         return float(np.count_nonzero(self.mask & ~union)
                      + OUTSIDE_WEIGHT * np.count_nonzero(union & ~self.mask))
 
