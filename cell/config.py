@@ -371,6 +371,9 @@ class PlanningSection(_Model):
     min_grasp_z: PosFloat = 0.010  # lowest TCP z of a grasp
     standing_yaw_step_deg: Annotated[float, Field(gt=0, le=90)] = 15.0
     score_step: Annotated[float, Field(gt=0, le=1)] = 0.1  # scores this close rank equal
+    # a sleeping pellet whose long sides have no room for the fingers (along the rim, between
+    # two others) is gripped by its end faces, the fingers closing along its axis
+    end_grip: bool = True
 
 
 class TreeSection(_Model):

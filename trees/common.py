@@ -35,6 +35,31 @@ def grasp_width(cfg: CellConfig) -> float:
     return PlanParams.from_config(cfg).open_span
 
 
+def end_gripped(bb: Client) -> bool:
+    """The planned pick grips the pellet by its end faces (PICK's `end_grip`)."""
+    plan = board.PICK.get(bb, None)
+    return plan is not None and plan.end_grip
+
+
+def for_the_grip(across: float, ends: float) -> Callable[[Client], float]:
+    """A finger width of the planned grip: `across` a diameter, or over the `ends` of an
+    end grip (a function of the blackboard: reads PICK)."""
+    return lambda bb: ends if end_gripped(bb) else across
+
+
+def open_width(cfg: CellConfig) -> Callable[[Client], float]:
+    """Finger opening for the planned grasp: across the diameter, or over the end faces."""
+    from cell.planning.model import PlanParams
+
+    return for_the_grip(grasp_width(cfg), PlanParams.from_config(cfg).end_span)
+
+
+def let_go_width(cfg: CellConfig) -> Callable[[Client], float]:
+    """`release_width`, or as much wider than the pellet's length for an end grip."""
+    return for_the_grip(release_width(cfg), cfg.pellet.length * (1 + cfg.pellet.tolerance)
+                        + 2 * RELEASE_MARGIN)
+
+
 # m the fingers' pads and joints give under the grasp force, beyond the pellet's own size
 PAD_GIVE = 0.0003
 
@@ -42,6 +67,11 @@ PAD_GIVE = 0.0003
 def one_pellet_width(cfg: CellConfig) -> float:
     """The widest the fingers stop when they close on one pellet across its diameter."""
     return cfg.pellet.diameter * (1 + cfg.pellet.tolerance) + PAD_GIVE
+
+
+def one_pellet_length(cfg: CellConfig) -> float:
+    """The widest the fingers stop when they close on one pellet's end faces."""
+    return cfg.pellet.length * (1 + cfg.pellet.tolerance) + PAD_GIVE
 
 
 def base_yaw(cfg: CellConfig, x: float, y: float) -> float:

@@ -62,6 +62,19 @@ def _pick_planned(bb: Client) -> bool:
 def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """One pick cycle: look (capture → segment → pose, or the kept look) → plan → push → pick →
     change over → place."""
+    place: py_trees.behaviour.Behaviour = py_trees.composites.Sequence(
+        "ChangeOverAndPlace", memory=True, children=[
+            # only where the placement needs it upright (grid, hole; the bin takes any grasp)
+            *([changeover.create(cfg)] if placement.needs_upright(cfg) else []),
+            # named "Place" whatever the placement: the run report's stage of its time
+            py_trees.composites.Sequence("Place", memory=True, children=[placement.create(cfg)]),
+            plan.Verify("Verify", cfg),
+            look.KeepLook("KeepLook", cfg),
+        ])
+    if placement.needs_upright(cfg):
+        # a pellet gripped by its end faces cannot be stood up: set aside, picked again
+        place = py_trees.composites.Selector("PlaceOrSetAside", memory=True,
+                                             children=[setdown.aside(cfg), place])
     work = py_trees.composites.Sequence(
         "PickAndPlace",
         memory=True,
@@ -70,12 +83,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             # what the placement does with nothing in hand (the grid: a view of its tray)
             *([ready] if (ready := placement.ready(cfg)) is not None else []),
             pick.create(cfg),
-            # only where the placement needs it upright (grid, hole; the bin takes any grasp)
-            *([changeover.create(cfg)] if placement.needs_upright(cfg) else []),
-            # named "Place" whatever the placement: the run report's stage of its time
-            py_trees.composites.Sequence("Place", memory=True, children=[placement.create(cfg)]),
-            plan.Verify("Verify", cfg),
-            look.KeepLook("KeepLook", cfg),
+            place,
         ],
     )
     act = py_trees.composites.Selector(

@@ -90,6 +90,7 @@ class Gripper(BusAction):
     fingers that closed on one pellet across its diameter stop at that diameter, and a
     pellet caught with it (one leaning on it, seen lying) holds them further apart. It may
     be a function of the blackboard (keys in `reads`): the limit of this grasp, or None.
+    So may `width`, the opening of an open.
     """
 
     def __init__(
@@ -98,7 +99,7 @@ class Gripper(BusAction):
         command: str,
         force: float | None = None,
         expect_holding: bool | None = None,
-        width: float | None = None,
+        width: float | Callable[[Client], float] | None = None,
         max_width: float | Callable[[Client], float | None] | None = None,
         reads: Sequence[KeyLike] = (),
     ) -> None:
@@ -119,7 +120,7 @@ class Gripper(BusAction):
         if self.force is not None:
             body["force"] = self.force
         if self.width is not None:
-            body["width"] = self.width
+            body["width"] = self.width(self.bb) if callable(self.width) else self.width
         return Request.json(keys.ROBOT_GRIPPER, body, timeout=15.0)
 
     def on_reply(self, reply: Reply) -> Request | None:

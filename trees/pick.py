@@ -21,9 +21,10 @@ from trees.common import (
     Condition,
     Stage,
     blended,
-    grasp_width,
     move,
+    one_pellet_length,
     one_pellet_width,
+    open_width,
     pick_view,
 )
 from trees.motion import Gripper, Moves, TryMoves
@@ -161,7 +162,7 @@ def _tool_for_sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
                     Gripper(f"{name}Narrow", "open", width=NUDGE_GAP),
                 ],
             ),
-            Gripper(f"{name}Open", "open", width=grasp_width(cfg)),
+            Gripper(f"{name}Open", "open", width=open_width(cfg), reads=(board.PICK,)),
         ],
     )
 
@@ -208,12 +209,20 @@ def _one_pellet_limit(cfg: CellConfig) -> Callable[[Client], float]:
     The fingers close across a standing or sleeping pellet's diameter and stop there. A
     slant one (40 deg up) they meet at a slant, up to 1.2 mm wider than its diameter alone
     (21.5 mm on a 20.4 mm pellet, grid seed 2): as wide as a lying one with another caught,
-    so a slant pick allows that much more. Two pellets caught in a slant pick are wider
+    so a slant pick allows that much more. A grip on the end faces stops at the pellet's
+    length (`one_pellet_length`). Two pellets caught in a slant pick are wider
     still: a standing pellet taken for a slant one, with the slant leaning on it, held the
     fingers at 26.7 mm (dense seed 2), and both rode along to the bin and fell off on the way.
     """
-    limit = one_pellet_width(cfg)
-    return lambda bb: limit + (SLANT_GIVE if board.PICK.read(bb).state == "slant" else 0.0)
+    limit, ends = one_pellet_width(cfg), one_pellet_length(cfg)
+
+    def fn(bb: Client) -> float:
+        plan = board.PICK.read(bb)
+        if plan.end_grip:
+            return ends
+        return limit + (SLANT_GIVE if plan.state == "slant" else 0.0)
+
+    return fn
 
 
 class _FirstClose(Gripper):
@@ -243,13 +252,13 @@ def _close_on_one(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                     max_width=limit, reads=(board.PICK,)),
         py_trees.composites.Sequence("CloseAgain", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),
-            Gripper("Reopen", "open", width=grasp_width(cfg)),
+            Gripper("Reopen", "open", width=open_width(cfg), reads=(board.PICK,)),
             Gripper("CloseAgain", "close", force=force, expect_holding=True,
                     max_width=limit, reads=(board.PICK,)),
         ]),
         py_trees.composites.Sequence("LetGoOfTwo", memory=True, children=[
             Condition("Crowded", _crowded, reads=(board.ERROR,)),
-            Gripper("LetGo", "open", width=grasp_width(cfg)),
+            Gripper("LetGo", "open", width=open_width(cfg), reads=(board.PICK,)),
             Moves("BackOff", _planned(lift_targets), reads=(board.PICK,)),
             py_trees.behaviours.Failure("PickFailed"),
         ]),

@@ -32,9 +32,10 @@ from trees.common import (
     Emit,
     blended,
     down,
+    end_gripped,
     holding,
+    let_go_width,
     pick_view,
-    release_width,
 )
 from trees.motion import Gripper, Moves
 from trees.perceive import Capture, Detect
@@ -90,8 +91,8 @@ def choose_spot(cfg: CellConfig) -> Any:
     return fn
 
 
-def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
-    """SetDownIfHolding: nothing with an empty hand; else look, set it down, let go, go up."""
+def _set_down(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
+    """Look, set the held pellet down on the tray's freest spot, let go, go up."""
 
     def targets(bb: Client) -> list[dict[str, Any]]:
         x, y = SPOT.read(bb)
@@ -112,19 +113,41 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         tracks_of(bb).set_down(SPOT.read(bb))
         return None
 
+    return py_trees.composites.Sequence(name, memory=True, children=[
+        Moves(f"ViewTo{name}", lambda bb: [pick_view(cfg)]),
+        Capture(f"CaptureTo{name}"),
+        Detect(f"DetectTo{name}"),
+        Compute(f"ChooseSpotTo{name}", choose_spot(cfg), reads=(board.DETECTIONS,),
+                writes=(SPOT,)),
+        Moves(f"LowerTo{name}", targets, reads=(SPOT, board.HELD)),
+        Gripper(f"LetGoTo{name}", "open", width=let_go_width(cfg), reads=(board.PICK,)),
+        Moves(f"UpFrom{name}", up, reads=(board.ROBOT_STATE,)),
+        Emit(f"{name}Event", "set_down", event, reads=(SPOT, board.TRACKS)),
+        Compute(f"ForgetAfter{name}", forget, reads=(SPOT,), writes=(board.TRACKS,)),
+    ])
+
+
+def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """SetDownIfHolding: nothing with an empty hand; else look, set it down, let go, go up."""
     return py_trees.composites.Selector("SetDownIfHolding", memory=True, children=[
         Condition("HandEmpty", lambda bb: not holding(bb), reads=(board.ROBOT_STATE,)),
-        py_trees.composites.Sequence("SetDown", memory=True, children=[
-            Moves("ViewToSetDown", lambda bb: [pick_view(cfg)]),
-            Capture("CaptureToSetDown"),
-            Detect("DetectToSetDown"),
-            Compute("ChooseSpot", choose_spot(cfg), reads=(board.DETECTIONS,), writes=(SPOT,)),
-            Moves("LowerToSpot", targets, reads=(SPOT, board.HELD)),
-            Gripper("LetGo", "open", width=release_width(cfg)),
-            Moves("UpFromSpot", up, reads=(board.ROBOT_STATE,)),
-            Emit("SetDownEvent", "set_down", event, reads=(SPOT, board.TRACKS)),
-            Compute("Forget", forget, reads=(SPOT,), writes=(board.TRACKS,)),
-        ]),
+        _set_down(cfg, "SetDown"),
+    ])
+
+
+def aside(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    """A pellet picked by its end faces, where the placement needs it upright: set down
+    in the open and picked again across its diameter by the next cycle.
+
+    The change-over stands up a pellet held across its diameter by turning the tool about
+    the closing axis; one held by its end faces has its axis along the closing axis, and
+    no turn of a tool pointing down stands it up. Gripped by its ends, it came from the
+    rim or from between two others; set down on the tray's freest spot, it has room on
+    every side.
+    """
+    return py_trees.composites.Sequence("EndGripped", memory=True, children=[
+        Condition("ByItsEnds", end_gripped, reads=(board.PICK,)),
+        _set_down(cfg, "SetAside"),
     ])
 
 

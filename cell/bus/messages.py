@@ -335,6 +335,10 @@ class PickPlan(Message):
     reason: str = ""
     track: int | None = Field(None, description="the controller's track id of the target")
     push_only: bool = Field(False, description="sweep, back up and look again before picking")
+    end_grip: bool = Field(
+        False, description="the fingers close on the target's end faces, along its axis (a "
+        "sleeping pellet whose long sides have no room), open to `end_span`",
+    )
 
     @property
     def waypoints(self) -> list[Waypoint]:

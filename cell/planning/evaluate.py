@@ -26,6 +26,7 @@ from cell.planning.sections import (
     CENTRE,
     SectionFrame,
     candidate_axis_yaws,
+    end_grip_frame,
     gripper_footprint,
     section_frame,
 )
@@ -64,6 +65,7 @@ class Evaluation:
     blocked: str | None = None  # why it cannot be picked now
     shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
     over_lying: bool = False  # a slant pellet gripped straight down over the lying ones
+    end_grip: bool = False  # a sleeping pellet gripped by its end faces (`_end_grip`)
 
     @property
     def case(self) -> Case:
@@ -99,6 +101,8 @@ class Evaluation:
             text += f"; pushes pellets {list(self.hurdles)}"
         if self.over_lying:
             text += "; gripped straight down over the lying pellets round it"
+        if self.end_grip:
+            text += "; gripped by its end faces"
         if self.shift:
             text += f", {self.shift * 1e3:.0f} mm off centre towards its raised end"
         if self.blocked and self.case is not Case.C5:
@@ -182,14 +186,21 @@ def _yaw_key(ev: Evaluation) -> tuple[int, int, int, float]:
 
 
 def obstacles_of(index: int, observations: Sequence[Obs], params: PlanParams,
-                 shapes: Sequence[Shape], skip: Sequence[int] = ()) -> list[tuple[int, Shape]]:
-    """The other pellets (but `skip`) whose footprints can occupy the sections or sweeps."""
+                 shapes: Sequence[Shape], skip: Sequence[int] = (),
+                 frame: SectionFrame | None = None) -> list[tuple[int, Shape]]:
+    """The other pellets (but `skip`) whose footprints can occupy the sections or sweeps
+    (of any frame of an across grip, or of `frame`)."""
     obs = observations[index]
     # Everything the sections and sweeps can reach lies within this disc around the pellet.
-    fp = gripper_footprint(params)
-    reach = Disc(obs.position[0], obs.position[1], math.hypot(
-        math.hypot(params.length, params.diameter) / 2 + params.end_gap + fp.along,
-        params.diameter / 2 + fp.across))
+    if frame is None:
+        fp = gripper_footprint(params)
+        along = math.hypot(params.length, params.diameter) / 2 + params.end_gap + fp.along
+        across = params.diameter / 2 + fp.across
+    else:
+        fp = frame.footprint
+        along = frame.half_length + frame.end_gap + fp.along
+        across = frame.half_width + fp.across
+    reach = Disc(obs.position[0], obs.position[1], math.hypot(along, across))
     return [(i, s) for i, s in enumerate(shapes)
             if i != index and i not in skip and near(reach, s, params.safety_margin)]
 
@@ -246,13 +257,33 @@ def _over_lying(index: int, observations: Sequence[Obs], params: PlanParams,
     return best
 
 
+def _end_grip(index: int, observations: Sequence[Obs], params: PlanParams,
+              shapes: Sequence[Shape], reference: Point) -> Evaluation:
+    """A sleeping pellet gripped by its end faces: the fingers open to `end_span` and close
+    along its axis (`sections.end_grip_frame`).
+
+    A pellet lying along the tray's rim, or between two lying beside it, leaves no room
+    for a finger at its long sides, and a push can not move it off the rim (the pusher has
+    no room behind it either): the cell stirred such pellets and then left them (case 5,
+    1 to 11 of them in each dense bench run). Its ends are usually free, and its end faces
+    are flat: closed on them, the fingers hold it as well as across its diameter.
+    """
+    obs = observations[index]
+    frame = end_grip_frame(obs, params)
+    obstacles = obstacles_of(index, observations, params, shapes, frame=frame)
+    return replace(_evaluate_frame(index, obs, frame, obstacles, params, reference),
+                   end_grip=True)
+
+
 def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
                     reference: Point = (0.0, 0.0),
                     shapes: Sequence[Shape] | None = None,
                     under: Sequence[int] | None = None) -> Evaluation:
     """Evaluate picking pellet `index` among the others (standing: the best grasp yaw).
 
-    A slant pellet that cannot be picked so may yet be gripped straight down over the lying
+    A sleeping pellet that cannot be picked so may yet be gripped by its end faces
+    (`_end_grip`, when `params.end_grip`). A slant pellet that cannot be picked so may yet
+    be gripped straight down over the lying
     pellets round it (`_over_lying`; `under`: the pellets it leans on, `supporters`). Nor
     may its path push a pellet it leans on: swept at push height, its support stayed under
     it and the fingers closed on both (a quick bench's hole seed 2, in two runs: both came
@@ -266,7 +297,10 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
         ev = _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
                              reference)
         if obs.state != "slant":
-            return ev
+            if ev.pickable or not params.end_grip:
+                return ev
+            end = _end_grip(index, observations, params, shapes, reference)
+            return end if end.pickable else ev
         if under is None:
             under = supporters(observations, params, shapes).get(index, ())
         if pushed := sorted(set(ev.hurdles) & set(under)):

@@ -88,6 +88,7 @@ class PlanParams:
     standing_yaw_step: float = math.radians(15.0)
     score_step: float = 0.1
     tray_size: float = 0.26  # inner side of the square pick tray centred on the origin
+    end_grip: bool = True  # a sleeping pellet may be gripped by its end faces
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PlanParams:
@@ -100,12 +101,18 @@ class PlanParams:
             end_gap=pl.end_gap, safety_margin=pl.safety_margin, push_height=pl.push_height,
             min_grasp_z=pl.min_grasp_z, standing_yaw_step=math.radians(pl.standing_yaw_step_deg),
             score_step=pl.score_step, tray_size=cfg.layout.pick_area_size,
+            end_grip=pl.end_grip,
         )
 
     @property
     def open_span(self) -> float:
         """Inner distance between the open fingers for a grasp."""
         return min(self.diameter + 2 * self.grasp_clearance, self.max_open)
+
+    @property
+    def end_span(self) -> float:
+        """Inner distance between the open fingers for a grip on a pellet's end faces."""
+        return min(self.length + 2 * self.grasp_clearance, self.max_open)
 
     def projected_length(self, obs: Obs) -> float:
         """Length of the pellet's shadow on the table along its axis (diameter if standing)."""

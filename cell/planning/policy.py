@@ -116,7 +116,7 @@ def _plan(ev: Evaluation, params: PlanParams) -> PickPlan:
     return PickPlan(index=ev.index, state=o.state, case=str(ev.case), grasp=grasp,
                     push_z=params.push_height, path=path, hurdles=list(ev.hurdles),
                     pushed_sections=list(ev.path.pushed_sections), grip_shift=ev.shift,
-                    reason=reason)
+                    end_grip=ev.end_grip, reason=reason)
 
 
 def plan_next_pick(detections: Sequence[Detection] | Mapping[str, Any],

@@ -132,6 +132,19 @@ def section_frame(obs: Obs, params: PlanParams, axis_yaw: float | None = None) -
                         gripper_footprint(params), params.end_gap)
 
 
+def end_grip_frame(obs: Obs, params: PlanParams) -> SectionFrame:
+    """The sections of a sleeping pellet gripped by its end faces: the frame of a pellet
+    turned a quarter turn (`u` across its axis, `v` along it), the fingers open to
+    `end_span` and closing along the axis."""
+    assert obs.yaw is not None
+    span = params.end_span
+    return SectionFrame(obs.position[0], obs.position[1], (obs.yaw + math.pi / 2) % math.pi,
+                        params.diameter / 2, params.length / 2,
+                        Footprint(params.finger_depth, span + 2 * params.finger_width, span,
+                                  params.finger_width),
+                        params.end_gap)
+
+
 def candidate_axis_yaws(params: PlanParams) -> list[float]:
     """The axis directions tried for a standing pellet: every step over [0, pi)."""
     n = max(1, round(math.pi / params.standing_yaw_step))

@@ -490,3 +490,42 @@ def test_a_lone_slant_pellet_can_hold_the_fingers_wider_than_one_lying(
     assert robot.run_until_idle(10.0)
     lifted = [i for i, info in enumerate(world.pellets) if world.pellet_pose(info.body)[0][2] > 0.1]
     assert lifted == [0]  # one pellet in the fingers all the same
+
+
+@pytest.mark.parametrize("rim", ["+y", "-x"])
+def test_a_pellet_along_the_rim_is_gripped_by_its_end_faces_and_lifted(
+    robot: SimKuka, world: World, cfg: CellConfig, rim: str
+) -> None:
+    """The planner's end grip (cell/planning/evaluate.py, `_end_grip`), carried out."""
+    from cell.planning import Obs, plan_next_pick
+    from cell.planning.model import PlanParams
+    from trees.common import one_pellet_length
+    from trees.pick import push_targets
+
+    d, length = cfg.pellet.diameter, cfg.pellet.length
+    # lying along the rim, its side 3 mm from the rim's inner face
+    off = cfg.layout.pick_area_size / 2 - d / 2 - 0.003
+    x, y, yaw = (-0.03, off, 0.0) if rim == "+y" else (-off, 0.02, math.pi / 2)
+    quat = p.getQuaternionFromEuler([math.pi / 2, 0.0, yaw + math.pi / 2])
+    body = world.add_pellet([x, y, d / 2 + 0.0005], list(quat), d, length)
+    world.settle()
+    pos0, _ = world.pellet_pose(body)
+    params = PlanParams.from_config(cfg)
+    plan, _ = plan_next_pick([Obs("sleeping", (float(pos0[0]), float(pos0[1]), d / 2), yaw)],
+                             params)
+    assert plan is not None and plan.end_grip, "across its diameter a finger meets the rim"
+    robot.begin_gripper("open", width=params.end_span)
+    assert robot.run_until_idle(3.0)
+    first = plan.path[0] if plan.path else plan.grasp
+    moves = [MoveStep(pose=plan.grasp.pose(first.x, first.y, 0.06))]
+    moves += [MoveStep(**m) for m in push_targets(plan)]
+    robot.begin_move_path(moves)
+    assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    gripper = robot.state()["gripper"]
+    assert gripper["holding"]
+    assert length - 1e-3 < gripper["width"] <= one_pellet_length(cfg)
+    _go(robot, plan.grasp.pose(z=0.12), linear=True)
+    assert world.pellet_pose(body)[0][2] - pos0[2] >= 0.08
+    assert robot.state()["gripper"]["holding"]

@@ -137,3 +137,69 @@ def test_a_cell_on_mutual_tls_clears_its_scene(tmp_path: Path, calibration: Path
                              f"bus.tls_dir={json.dumps(str(tmp_path / 'certs'))}")
     assert [p["location"] for p in truth["pellets"]] == ["bin"] * 4
     check_report(report, "bin", 4)
+
+
+def test_a_pellet_along_the_rim_is_gripped_by_its_ends_set_aside_and_inserted(
+    tmp_path: Path, calibration: Path
+) -> None:
+    """A sleeping pellet lying along the rim has no room for a finger at its long side: it
+    is gripped by its end faces, set aside in the open (no change-over stands it up held
+    so), picked again across its diameter and inserted; a free one beside it too."""
+    import math
+
+    from scipy.spatial.transform import Rotation
+
+    from cell.bus.client import request_json
+    from cell.config import CellConfig
+    from tests.e2e.conftest import start_cell, start_peer, stop_cell
+
+    cfg = CellConfig()
+    d, length = cfg.pellet.diameter, cfg.pellet.length
+    along_x = Rotation.from_euler("xyz", [math.pi / 2, 0.0, math.pi / 2]).as_quat().tolist()
+    rim_y = cfg.layout.pick_area_size / 2 - d / 2 - 0.003  # its side 3 mm from the rim
+    world = {
+        "seed": 0, "sim_time": 0.0,
+        "pellets": [
+            {"position": [-0.03, rim_y, d / 2], "quat": along_x, "diameter": d, "length": length},
+            {"position": [0.04, -0.03, length / 2], "quat": [0.0, 0.0, 0.0, 1.0],
+             "diameter": d, "length": length},
+        ],
+        "robot": {"q": list(cfg.robot.home),
+                  "gripper": {"fingers": [0.004, 0.004], "command": "open", "force": 30.0,
+                              "open_width": 0.008}},
+    }
+    (tmp_path / "world.json").write_text(json.dumps(world))
+    cell = start_cell(tmp_path, "sim", f"sim.state_path={json.dumps(str(tmp_path / 'world.json'))}",
+                      "placement.mode=hole", "layout.hole_count=4",
+                      cell_id=f"endgrip-{os.getpid()}")
+    try:
+        cal = json.dumps(str(calibration))
+        start_peer(cell, tmp_path, "perception", "--set", f"perception.calibration_path={cal}")
+        control = start_peer(
+            cell, tmp_path, "control", "--set", f"perception.calibration_path={cal}",
+            "--set", "placement.mode=hole", "--set", "layout.hole_count=4",
+            "--report", str(tmp_path / "report.json"), "--events", str(tmp_path / "events.jsonl"))
+        try:
+            rc = control.wait(timeout=RUN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail("cell control still running\n"
+                        + (tmp_path / "control.log").read_text(errors="replace")[-3000:])
+        assert rc == 0, (tmp_path / "control.log").read_text(errors="replace")[-3000:]
+        truth = request_json(cell.session, cell.key("sim/truth"), {}, timeout=60)
+        assert [q["location"] for q in truth["pellets"]] == ["hole", "hole"], truth["pellets"]
+        events = [json.loads(line)
+                  for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+        starts = [i for i, e in enumerate(events) if e["kind"] == "pick.started"]
+        ends = [i for i in starts if events[i]["plan"]["end_grip"]]
+        assert len(ends) == 1, [events[i]["reason"] for i in starts]
+        track = events[ends[0]]["track"]
+        after = [e for e in events[ends[0] + 1:]
+                 if e.get("track") == track and e["kind"] != "push"]
+        # lifted by its ends, set down in the open under its track, then picked across
+        assert [e["kind"] for e in after[:3]] == ["pick.done", "set_down", "pick.started"], after
+        assert not after[2]["plan"]["end_grip"]
+        assert not any(e["kind"] == "changeover" for e in events[ends[0]:events.index(after[1])])
+        report = json.loads((tmp_path / "report.json").read_text())
+        assert report["totals"]["placed"] == 2, report["totals"]
+    finally:
+        stop_cell(cell)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping
+from dataclasses import replace
 
 import pytest
 
@@ -107,12 +108,21 @@ def test_wall_blocked_end_is_never_an_approach() -> None:
     assert path.case is Case.C2A and path.sections == (3, 0) and path.pushed_sections == ()
 
 
-def test_pellet_along_the_rim_is_refused() -> None:
-    """Its wall-side finger would come down in the rim: walls cannot be pushed."""
+def test_pellet_along_the_rim_is_refused_across_and_gripped_by_its_ends() -> None:
+    """Its wall-side finger would come down in the rim: walls cannot be pushed. Its end
+    faces have room: the fingers close on them, along its axis."""
     half = PARAMS.tray_size / 2
-    ev = evaluate_pellet(0, [sleeping(0.0, half - 0.02, 0.0)], PARAMS)
+    along_rim = [sleeping(0.0, half - 0.02, 0.0)]
+    ev = evaluate_pellet(0, along_rim, replace(PARAMS, end_grip=False))
     assert ev.occupancy.occupied_set() == {1, 2, 3}  # the wide end sections reach the rim too
     assert ev.case is Case.C4B and not ev.pickable and "rim" in (ev.blocked or "")
+    end = evaluate_pellet(0, along_rim, PARAMS)
+    assert end.pickable and end.end_grip and end.hurdles == ()
+    assert math.sin(end.frame.closing_yaw) == pytest.approx(0.0, abs=1e-9)  # along the axis
+    fingers = end.frame.fingers_at(0.0, 0.0)
+    assert sorted(abs(f.cx) for f in fingers) == pytest.approx(
+        [PARAMS.end_span / 2 + PARAMS.finger_width / 2] * 2)  # beyond the ends, not the sides
+    assert "end faces" in end.summary()
 
 
 def test_pellet_a_finger_width_from_the_rim_is_picked_without_pushes() -> None:

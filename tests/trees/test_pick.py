@@ -11,11 +11,12 @@ from py_trees.common import Status
 from cell.bus.messages import PickPlan
 from cell.config import CellConfig, ConfigError, load_config
 from cell.planning import plan_next_pick
+from cell.planning.model import PlanParams
 from tests.trees.conftest import FakeDriver, bb_get, last_error, make_tree, tick_until_done
 from tests.trees.test_plan import pellet
 from trees import board, pick
 from trees.bus_action import Context
-from trees.common import grasp_width, one_pellet_width
+from trees.common import grasp_width, one_pellet_length, one_pellet_width
 from trees.motion import Gripper
 
 
@@ -123,3 +124,39 @@ def test_two_pellets_in_a_slant_pick_are_let_go(
     assert tick_until_done(tree) == Status.FAILURE
     assert last_error("code") == "crowded_grasp"
     assert [g["command"] for g in driver.grips][-2:] == ["close", "open"]
+
+
+def _end_grip_plan() -> PickPlan:
+    """A sleeping pellet along the rim: the planner grips it by its end faces."""
+    half = CellConfig().layout.pick_area_size / 2
+    plan, _ = plan_next_pick([pellet(-0.03, half - 0.013)])
+    assert plan is not None and plan.end_grip
+    writer = py_trees.blackboard.Client(name="test-pick")
+    board.register(writer, writes=(board.PICK,))
+    board.PICK.write(writer, plan)
+    return plan
+
+
+def test_an_end_grip_opens_over_the_length_and_holds_one_pellet_there(
+    driver: FakeDriver, ctx: Context, cfg: CellConfig
+) -> None:
+    _end_grip_plan()
+    driver.held_width = cfg.pellet.length * 1.02  # the longest of a +-2 % spread
+    tree = make_tree(pick.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert [g["command"] for g in driver.grips] == ["open", "close", "close"]
+    span = PlanParams.from_config(cfg).end_span
+    assert driver.grips[0]["width"] == pytest.approx(span) and span > cfg.pellet.length + 0.01
+    assert one_pellet_length(cfg) < span
+
+
+def test_an_end_grip_closed_on_two_lets_go_over_the_length(
+    driver: FakeDriver, ctx: Context, cfg: CellConfig
+) -> None:
+    _end_grip_plan()
+    driver.held_width = cfg.pellet.length + cfg.pellet.diameter  # one caught at an end
+    tree = make_tree(pick.create(cfg), ctx)
+    assert tick_until_done(tree) == Status.FAILURE
+    assert last_error("code") == "crowded_grasp"
+    assert driver.grips[-1]["command"] == "open"
+    assert driver.grips[-1]["width"] == pytest.approx(PlanParams.from_config(cfg).end_span)

@@ -13,7 +13,7 @@ import py_trees
 from cell.config import CellConfig
 from cell.stations import Stations
 from trees import board
-from trees.common import Emit, StillHeld, base_yaw, down, release_width
+from trees.common import Emit, StillHeld, base_yaw, down, let_go_width
 from trees.motion import Gripper, Moves
 
 SPREAD = 0.035  # m from the bin centre: 9 drop points, a pellet length inside the walls
@@ -43,7 +43,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
             Moves("OverBin", over_bin, reads=(board.PLACED,)),
             # just wide enough to let go: the next pick opens only a little wider
             StillHeld("StillHeld"),  # a pellet that fell on the way is no placement
-            Gripper("Drop", "open", expect_holding=False, width=release_width(cfg)),
+            Gripper("Drop", "open", expect_holding=False, width=let_go_width(cfg),
+                    reads=(board.PICK,)),
             Emit("PlacedEvent", "place.done", lambda bb: {"mode": "bin"}),
         ],
     )
