@@ -71,7 +71,7 @@ class UntilClear(py_trees.decorators.Decorator):
         board.REFUSED.write(self.bb, code in REFUSALS)
         tracks = board.TRACKS.get(self.bb, None)
         if tracks is not None:
-            tracks.pick_failed()
+            tracks.pick_failed(dropped=code == "dropped")
         self.failures += 1
         board.RETRIES.write(self.bb, board.RETRIES.read(self.bb) + 1)
         if self.failures > self.retries:

@@ -11,7 +11,10 @@ hurdle, a pellet nudged off the wall): pellets do not appear from nowhere, and c
 it twice, once lost and once new, is the miscount to avoid. A track missed by two new
 looks in a row, and not the one in the gripper, has left the pick area (knocked out) or
 is no longer seen (a slant pellet lost in its cluster); seen again near where it was
-last, it is that pellet back in play, not a new one.
+last, it is that pellet back in play, not a new one. A pellet that fell from the gripper
+on the way (`dropped`) lands anywhere: the next look gives it the nearest detection the
+others left over, at any distance in the tray (dense seed 1: one fell 10 cm from where
+it was picked and was counted twice, once failed and once placed).
 
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
@@ -30,6 +33,7 @@ TRACK_GATE_M = 0.03
 # sweeps one from 4 cm behind it to 3 cm past, a pushed hurdle goes a pellet length
 TRACK_REGATE_M = 0.10
 MISSES_TO_LOSE = 2
+TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its diagonal)
 
 
 @dataclass
@@ -43,6 +47,7 @@ class Track:
     missing: int = 0  # looks in a row that did not see it
     in_play: bool = True  # False once placed or lost
     lost: bool = False  # left play unseen (it may be seen again)
+    dropped: bool = False  # fell from the gripper on the way: back on the table, somewhere
 
 
 def _claim(ids: list[int], xy: Sequence[tuple[float, float]], tracks: Sequence[Track],
@@ -87,6 +92,12 @@ class Tracks:
         matched = set(ids)
         _claim(ids, xy, [t for t in live if t.id not in matched and t.id != in_hand],
                TRACK_REGATE_M)
+        matched = set(ids)
+        _claim(ids, xy, [t for t in live if t.dropped and t.id not in matched],
+               TRACK_DROPPED_GATE_M)
+        if fresh:
+            for t in live:
+                t.dropped = False
         for t in _claim(ids, xy, [t for t in self.tracks if t.lost], TRACK_GATE_M):
             t.in_play, t.lost = True, False
         seen = set(ids)
@@ -125,10 +136,14 @@ class Tracks:
         if t := self.get(track):
             t.pushes += 1
 
-    def pick_failed(self) -> None:
-        """A cycle failed: a failed pick of the current pellet unless it was lifted."""
-        if not self.held and (t := self.get(self.current)):
+    def pick_failed(self, dropped: bool = False) -> None:
+        """A cycle failed: a failed pick of the current pellet unless it was lifted;
+        `dropped`, it was lifted and fell on the way (it is on the table again)."""
+        t = self.get(self.current)
+        if not self.held and t is not None:
             t.failed_picks += 1
+        elif dropped and t is not None:
+            t.dropped, self.held = True, False
 
     def set_down(self, xy: tuple[float, float]) -> None:
         """The pellet in hand was set down at `xy` in the pick area: in play there again."""

@@ -55,7 +55,7 @@ class Cell:
         elif kind == "push" and e.get("path"):
             self.tracks.pushed(e.get("track"))
         elif kind == "error" and e.get("code") != "estop":
-            self.tracks.pick_failed()
+            self.tracks.pick_failed(dropped=e.get("code") == "dropped")
         self.run.on_event(e)
 
     @property
@@ -94,6 +94,23 @@ def test_a_pellet_nudged_off_the_wall_is_still_the_same_pellet(tracker: Cell) ->
     # a nudge swept the one at the wall 8 cm towards the centre
     assert tracker.observe([det(0.0, 0.0), det(0.055, 0.05)]) == [0, 1]
     assert tracker.run.report()["totals"]["present"] == 2
+
+
+def test_a_pellet_dropped_on_the_way_is_the_same_pellet_where_it_fell(tracker: Cell) -> None:
+    # dense seed 1: lifted at (-0.07, 0.07), it fell from the gripper on the way to the bin
+    # and came to rest 10 cm off, counted twice (once failed, once placed)
+    assert tracker.observe([det(-0.07, 0.07), det(0.05, -0.02), det(0.08, 0.09)]) == [0, 1, 2]
+    tracker.on_event(event("pick.started", track=0, state="sleeping", case=1, pushes=0))
+    tracker.on_event(event("pick.done", track=0))
+    tracker.on_event(event("error", stage="StillHeld", code="dropped",
+                           message="the pellet left the gripper on the way"))
+    # the others where they were, and one pellet more, far from where any was
+    assert tracker.observe([det(0.05, -0.02), det(0.08, 0.09), det(-0.06, -0.06)]) == [1, 2, 0]
+    assert len(tracker.records) == 3 and tracker.records[0].result == "pending"
+    assert tracker.records[0].attempts == 1
+    # only the look after the drop reaches that far: a pellet far from every other is new
+    assert tracker.observe([det(0.05, -0.02), det(0.08, 0.09), det(-0.06, -0.06),
+                            det(0.0, 0.11)]) == [1, 2, 0, 3]
 
 
 def test_a_lost_pellet_seen_again_is_back_in_play(tracker: Cell) -> None:
