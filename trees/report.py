@@ -218,7 +218,16 @@ class RunReport:
                 rec.detail = (f"seen in {rec.seen} looks, then not in the pick area when it "
                               "was seen clear: it left the tray")
 
+    def _unconfirm_lost(self) -> None:
+        """The run ends (stuck, full, done) without a look that saw the tray clear: a pellet
+        lost from view, never acted on and seen in fewer than CONFIRMED looks was a false
+        detection too (as `_on_clear` rules), not a pellet that failed."""
+        for rec in self.pellets.values():
+            if rec.lost and not (rec.attempts or rec.pushes) and rec.seen < CONFIRMED:
+                rec.result = "unconfirmed"
+
     def _on_stuck(self, event: dict[str, Any]) -> None:
+        self._unconfirm_lost()
         given_up = {int(t) for t in event.get("given_up", [])}
         why = f": {event['why']}" if event.get("why") else ""
         for rec in self.pellets.values():
@@ -229,11 +238,13 @@ class RunReport:
                 rec.detail = f"surrounded on all sides (Algorithm 3, case 5){why}"
 
     def _on_full(self, event: dict[str, Any]) -> None:
+        self._unconfirm_lost()
         for rec in self.pellets.values():
             if rec.result == "pending" and rec.id != (self.current if self.held else None):
                 rec.result, rec.detail = "skipped", "placement full"
 
     def _on_done(self, event: dict[str, Any]) -> None:
+        self._unconfirm_lost()
         for rec in self.pellets.values():
             if rec.result == "pending":
                 rec.result = "failed"

@@ -335,6 +335,23 @@ def test_tracks_never_acted_on_are_dropped_when_the_area_is_seen_clear(tracker: 
     assert report["totals"]["failed"] == 0 and report["totals"]["unconfirmed"] == 1
 
 
+@pytest.mark.parametrize("end", ["stuck", "done"])
+def test_a_false_detection_lost_before_a_stuck_or_done_end_is_unconfirmed(
+    tracker: Cell, end: str
+) -> None:
+    """Dense seed 0 ended stuck: a detection seen in 2 looks and then not again had been
+    counted a failed pellet (the tray was never seen clear, where the rule was applied)."""
+    for _ in range(2):
+        tracker.observe([det(0.0, 0.0), det(0.05, 0.05), det(-0.05, -0.05)])
+    for _ in range(3):
+        tracker.observe([det(0.0, 0.0), det(-0.05, -0.05)])  # the one at 0.05 is lost
+    tracker.on_event(event(end, left=2, given_up=[], why="", status="SUCCESS"))
+    report = tracker.run.report()
+    assert [p["id"] for p in report["pellets"]] == [0, 2]
+    assert report["totals"]["unconfirmed"] == 1 and report["totals"]["failed"] == (
+        2 if end == "done" else 0)
+
+
 def test_a_pellet_seen_in_many_looks_that_left_the_tray_unacted_is_failed(tracker: Cell) -> None:
     """A soak's standing pellet, nudged off the tray's rim onto the table, was seen in 15
     looks and never picked: it was a pellet, lost, not a false detection."""
