@@ -130,6 +130,23 @@ def start_peer(cell: Cell, tmp: Path, command: str, *args: str,
     return proc
 
 
+def run_control(cell: Cell, tmp: Path, calibration: Path, *sets: str,
+                timeout: float) -> list[dict[str, Any]]:
+    """`cell control` beside the cell's peers, with the shared calibration, until it ends
+    (its exit code 0); the events it wrote."""
+    args = ["--set", f"perception.calibration_path={json.dumps(str(calibration))}",
+            *[a for s in sets for a in ("--set", s)],
+            "--report", str(tmp / "report.json"), "--events", str(tmp / "events.jsonl")]
+    control = start_peer(cell, tmp, "control", *args)
+    try:
+        rc = control.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail("cell control still running\n"
+                    + (tmp / "control.log").read_text(errors="replace")[-3000:])
+    assert rc == 0, (tmp / "control.log").read_text(errors="replace")[-3000:]
+    return [json.loads(line) for line in (tmp / "events.jsonl").read_text().splitlines()]
+
+
 def stop_cell(cell: Cell) -> None:
     """Stop the process and its helpers (SIGTERM, then kill) and close the session."""
     cell.session.close()

@@ -151,7 +151,7 @@ def test_a_pellet_along_the_rim_is_gripped_by_its_ends_set_aside_and_inserted(
 
     from cell.bus.client import request_json
     from cell.config import CellConfig
-    from tests.e2e.conftest import start_cell, start_peer, stop_cell
+    from tests.e2e.conftest import run_control, start_cell, start_peer, stop_cell
 
     cfg = CellConfig()
     d, length = cfg.pellet.diameter, cfg.pellet.length
@@ -175,20 +175,10 @@ def test_a_pellet_along_the_rim_is_gripped_by_its_ends_set_aside_and_inserted(
     try:
         cal = json.dumps(str(calibration))
         start_peer(cell, tmp_path, "perception", "--set", f"perception.calibration_path={cal}")
-        control = start_peer(
-            cell, tmp_path, "control", "--set", f"perception.calibration_path={cal}",
-            "--set", "placement.mode=hole", "--set", "layout.hole_count=4",
-            "--report", str(tmp_path / "report.json"), "--events", str(tmp_path / "events.jsonl"))
-        try:
-            rc = control.wait(timeout=RUN_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            pytest.fail("cell control still running\n"
-                        + (tmp_path / "control.log").read_text(errors="replace")[-3000:])
-        assert rc == 0, (tmp_path / "control.log").read_text(errors="replace")[-3000:]
+        events = run_control(cell, tmp_path, calibration, "placement.mode=hole",
+                             "layout.hole_count=4", timeout=RUN_TIMEOUT_S)
         truth = request_json(cell.session, cell.key("sim/truth"), {}, timeout=60)
         assert [q["location"] for q in truth["pellets"]] == ["hole", "hole"], truth["pellets"]
-        events = [json.loads(line)
-                  for line in (tmp_path / "events.jsonl").read_text().splitlines()]
         starts = [i for i, e in enumerate(events) if e["kind"] == "pick.started"]
         ends = [i for i in starts if events[i]["plan"]["end_grip"]]
         assert len(ends) == 1, [events[i]["reason"] for i in starts]

@@ -509,7 +509,7 @@ def test_a_pellet_in_hand_at_start_is_set_down_not_dropped(
     """A controller that starts with a pellet in the gripper sets it down, then clears all."""
     from cell.bus.client import request_json
     from cell.vision.evaluate import true_yaw
-    from tests.e2e.conftest import start_cell, start_peer, stop_cell
+    from tests.e2e.conftest import run_control, start_cell, start_peer, stop_cell
 
     cell = start_cell(tmp_path, "sim", f"sim.pellets={PELLETS}", f"sim.seed={SEED}",
                       cell_id=f"setdown-{os.getpid()}")
@@ -535,19 +535,8 @@ def test_a_pellet_in_hand_at_start_is_set_down_not_dropped(
 
         start_peer(cell, tmp_path, "perception",
                    "--set", f"perception.calibration_path={json.dumps(str(calibration))}")
-        control = start_peer(
-            cell, tmp_path, "control",
-            "--set", f"perception.calibration_path={json.dumps(str(calibration))}",
-            "--set", "placement.mode=bin",
-            "--report", str(tmp_path / "report.json"), "--events", str(tmp_path / "events.jsonl"))
-        try:
-            rc = control.wait(timeout=RUN_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            pytest.fail("cell control still running\n"
-                        + (tmp_path / "control.log").read_text(errors="replace")[-3000:])
-        log = (tmp_path / "control.log").read_text(errors="replace")[-3000:]
-        assert rc == 0, log
-        events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+        events = run_control(cell, tmp_path, calibration, "placement.mode=bin",
+                             timeout=RUN_TIMEOUT_S)
         kinds = [e["kind"] for e in events]
         assert kinds.count("set_down") == 1, kinds
         # set down before any pick, and never dropped: every pellet ends in the bin
