@@ -25,13 +25,12 @@ room beside it for the pusher to come down.
 
 Where no push apart frees a pellet, the clutter is stirred (`plan_stir`): one pellet is
 swept from its rim side towards the tray centre, the pellets farthest out first (the rim
-is what boxes them in). The stir comes down in the clutter and pushes what is there,
-but never on the top of the pellet it aims at: aimed at a pellet lying along the rim,
-its pusher, clipped inside the rim, came down on that pellet's top line and pressed it
-into the table, and it was then seen where it was not (dense seed 0: three picks closed
-on nothing, and it was left; 3 such pellets in 24 dense scenes). Kept clear of every
-pellet's footprint, or of every pellet's top line, the stir found no room in the dense
-bench's packed trays, and 8 to 20 pellets were left.
+is what boxes them in). The stir meets what lies in its way, and it may come down at the
+side of a lying pellet (that pushes it aside), but never on one: its pusher once came
+down clipped inside the rim, on the top of a pellet lying along the rim, pressed it into
+the table, and the pellet was then seen where it was not (dense seed 0: three picks
+closed on nothing, and it was left). Kept clear of whole footprints instead, the stir
+found no room in the dense bench's packed corners, and 11 to 13 pellets were left.
 """
 
 from __future__ import annotations
@@ -261,25 +260,28 @@ def _pressed(shape: Shape, obs: Obs) -> Shape:
 def plan_stir(observations: Sequence[Obs], params: PlanParams, attempt: int) -> Stir | None:
     """The stir of attempt `attempt` (1, 2, ...); None when no pellet has room behind it.
 
-    Attempt k aims at the k-th pellet counted from the one farthest from the centre (of
-    those the pusher has room behind, round again past the last). The
+    Attempt k aims at the k-th pellet counted from the one farthest from the centre. The
     pusher comes down behind it on its outer side (the first of `STIR_BEHIND`, kept
     `STIR_RIM_KEEP` inside the tray, the fingers side by side or one behind the other, that
-    does not press that pellet down, `_pressed`) and sweeps `STIR_PAST` past it towards the
+    is clear of the rim and of where it would press a pellet down, `_pressed`) and sweeps
+    `STIR_PAST` past it towards the
     centre; a pellet at the centre is swept in a direction that turns with each attempt.
+    Where the pusher has no room behind a pellet, the next one in that order is tried.
     """
     if not observations:
         return None
-    shapes = footprints(observations, params)
+    tops = [_pressed(shape, obs) for shape, obs in zip(footprints(observations, params),
+                                                        observations, strict=True)]
     order = sorted(range(len(observations)),
                    key=lambda i: -math.hypot(*observations[i].position[:2]))
     half = params.tray_size / 2 - STIR_RIM_KEEP
+    others = list(enumerate(tops))
 
     def clip(v: float) -> float:
         return min(max(v, -half), half)
 
-    stirs = []
-    for index in order:
+    for k in range(len(order)):
+        index = order[(attempt - 1 + k) % len(order)]
         x, y = observations[index].position[:2]
         r = math.hypot(x, y)
         if r > 0.02:
@@ -287,14 +289,11 @@ def plan_stir(observations: Sequence[Obs], params: PlanParams, attempt: int) -> 
         else:
             ux, uy = math.cos(attempt * 2.1), math.sin(attempt * 2.1)
         end = (clip(x + ux * STIR_PAST), clip(y + uy * STIR_PAST))
-        top = _pressed(shapes[index], observations[index])
-        stirs.append(next((
-            Stir(index, start, end, heading, in_line)
-            for behind in STIR_BEHIND
-            for start in [(clip(x - ux * behind), clip(y - uy * behind))]
-            for heading in [math.atan2(end[1] - start[1], end[0] - start[0])]
-            for in_line in (False, True)
-            if not overlaps(pusher(params, heading, start, in_line), top, params.safety_margin)),
-            None))
-    room = [stir for stir in stirs if stir is not None]
-    return room[(attempt - 1) % len(room)] if room else None
+        for behind in STIR_BEHIND:
+            start = (clip(x - ux * behind), clip(y - uy * behind))
+            heading = math.atan2(end[1] - start[1], end[0] - start[0])
+            for in_line in (False, True):
+                down = pusher(params, heading, start, in_line)
+                if not hits_wall(down, params) and _clear_of(down, others, params.safety_margin):
+                    return Stir(index, start, end, heading, in_line)
+    return None

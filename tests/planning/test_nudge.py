@@ -162,15 +162,14 @@ def test_a_stir_never_comes_down_on_a_pellet_by_the_rim() -> None:
     assert not hits_wall(down, PARAMS)
 
 
-def test_a_stir_comes_down_among_the_others_but_never_on_its_own_pellets_top() -> None:
-    # B lies along the rim: a stir aimed at it would come down on its top. A's stir comes
-    # down over B's side: it pushes B aside, as a stir of a packed tray must (kept clear of
-    # every footprint, the dense bench's stirs found no room and left 8 to 20 pellets)
+def test_a_stir_may_come_down_at_a_lying_pellets_side_but_not_over_its_top() -> None:
+    # B lies along the sweep, beside where A's stir comes down: the pusher reaches over
+    # B's side (it would push B aside) but not within STIR_RIDGE of its top line; B's own
+    # stir would come down over its top, so A's is taken
     a, b = sleeping(0.0, 0.085, 0.0), sleeping(0.024, 0.105, math.pi / 2)
     stir = plan_stir([a, b], PARAMS, 1)
     assert stir is not None and stir.index == 0
-    assert plan_stir([a, b], PARAMS, 2) == stir  # the only one: round again
     down = pusher(PARAMS, stir.heading, stir.start, stir.in_line)
-    assert overlaps(down, footprints([b], PARAMS)[0], PARAMS.safety_margin)
-    own = replace(footprints([a], PARAMS)[0], hy=STIR_RIDGE)
-    assert not overlaps(down, own, PARAMS.safety_margin)
+    side, top = footprints([b], PARAMS)[0], replace(footprints([b], PARAMS)[0], hy=STIR_RIDGE)
+    assert overlaps(down, side, PARAMS.safety_margin)
+    assert not overlaps(down, top, PARAMS.safety_margin)
