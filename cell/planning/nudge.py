@@ -25,12 +25,10 @@ room beside it for the pusher to come down.
 
 Where no push apart frees a pellet, the clutter is stirred (`plan_stir`): one pellet is
 swept from its rim side towards the tray centre, the pellets farthest out first (the rim
-is what boxes them in). The stir meets what lies in its way, and it may come down at the
-side of a lying pellet (that pushes it aside), but never on one: its pusher once came
-down clipped inside the rim, on the top of a pellet lying along the rim, pressed it into
-the table, and the pellet was then seen where it was not (dense seed 0: three picks
-closed on nothing, and it was left). Kept clear of whole footprints instead, the stir
-found no room in the dense bench's packed corners, and 11 to 13 pellets were left.
+is what boxes them in). The stir meets what lies in its way, but it too comes down clear
+of every pellet: its pusher once came down clipped inside the rim, on a pellet lying
+along the rim, pressed it into the table, and the pellet was then seen where it was not
+(dense seed 0: three picks closed on nothing, and it was left).
 """
 
 from __future__ import annotations
@@ -56,9 +54,6 @@ MAX_CARRIED = 2  # pellets a pushed pellet may carry ahead of it
 STIR_BEHIND = (0.04, 0.035, 0.03, 0.025)
 STIR_PAST = 0.03  # m: and sweeps this far past it towards the centre
 STIR_RIM_KEEP = 0.015  # m: a stir's TCP stays this far inside the tray's rim
-# m each side of a sleeping pellet's top line where a finger coming down meets it less than
-# 30 deg off vertical (a 20 mm pellet) and presses it into the table, not aside
-STIR_RIDGE = 0.005
 
 
 def pusher_yaw(heading: float, in_line: bool) -> float:
@@ -249,33 +244,23 @@ class Stir:
         return pusher_yaw(self.heading, self.in_line)
 
 
-def _pressed(shape: Shape, obs: Obs) -> Shape:
-    """Where a finger coming down presses a pellet into the table rather than aside: a
-    sleeping pellet's top line +- `STIR_RIDGE`; all of a standing or slant one."""
-    if isinstance(shape, Rect) and obs.state == "sleeping":
-        return replace(shape, hy=min(shape.hy, STIR_RIDGE))
-    return shape
-
-
 def plan_stir(observations: Sequence[Obs], params: PlanParams, attempt: int) -> Stir | None:
     """The stir of attempt `attempt` (1, 2, ...); None when no pellet has room behind it.
 
     Attempt k aims at the k-th pellet counted from the one farthest from the centre. The
     pusher comes down behind it on its outer side (the first of `STIR_BEHIND`, kept
     `STIR_RIM_KEEP` inside the tray, the fingers side by side or one behind the other, that
-    is clear of the rim and of where it would press a pellet down, `_pressed`) and sweeps
-    `STIR_PAST` past it towards the
+    is clear of the rim and of every pellet) and sweeps `STIR_PAST` past it towards the
     centre; a pellet at the centre is swept in a direction that turns with each attempt.
     Where the pusher has no room behind a pellet, the next one in that order is tried.
     """
     if not observations:
         return None
-    tops = [_pressed(shape, obs) for shape, obs in zip(footprints(observations, params),
-                                                        observations, strict=True)]
+    shapes = footprints(observations, params)
     order = sorted(range(len(observations)),
                    key=lambda i: -math.hypot(*observations[i].position[:2]))
     half = params.tray_size / 2 - STIR_RIM_KEEP
-    others = list(enumerate(tops))
+    others = list(enumerate(shapes))
 
     def clip(v: float) -> float:
         return min(max(v, -half), half)

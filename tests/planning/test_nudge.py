@@ -8,15 +8,7 @@ from dataclasses import replace
 import pytest
 
 from cell.planning import Obs, evaluate_all, plan_next_pick
-from cell.planning.nudge import (
-    BEHIND,
-    LENGTHS,
-    STIR_RIDGE,
-    plan_nudge,
-    plan_push,
-    plan_stir,
-    pusher,
-)
+from cell.planning.nudge import BEHIND, LENGTHS, plan_nudge, plan_push, plan_stir, pusher
 from cell.planning.occupancy import footprints
 from cell.planning.shapes import hits_wall, overlaps
 from tests.planning.scene import PARAMS, slant, sleeping, standing
@@ -160,16 +152,3 @@ def test_a_stir_never_comes_down_on_a_pellet_by_the_rim() -> None:
     shapes = footprints([along_rim, inner], PARAMS)
     assert not any(overlaps(down, s, PARAMS.safety_margin) for s in shapes)
     assert not hits_wall(down, PARAMS)
-
-
-def test_a_stir_may_come_down_at_a_lying_pellets_side_but_not_over_its_top() -> None:
-    # B lies along the sweep, beside where A's stir comes down: the pusher reaches over
-    # B's side (it would push B aside) but not within STIR_RIDGE of its top line; B's own
-    # stir would come down over its top, so A's is taken
-    a, b = sleeping(0.0, 0.085, 0.0), sleeping(0.024, 0.105, math.pi / 2)
-    stir = plan_stir([a, b], PARAMS, 1)
-    assert stir is not None and stir.index == 0
-    down = pusher(PARAMS, stir.heading, stir.start, stir.in_line)
-    side, top = footprints([b], PARAMS)[0], replace(footprints([b], PARAMS)[0], hy=STIR_RIDGE)
-    assert overlaps(down, side, PARAMS.safety_margin)
-    assert not overlaps(down, top, PARAMS.safety_margin)
