@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 
+import numpy as np
 import py_trees
 from py_trees.common import Status
 from scipy.spatial.transform import Rotation
@@ -28,7 +29,7 @@ from cell.config import CellConfig
 from cell.geometry import fold_yaw
 from cell.planning import evaluate_all, policy
 from cell.planning.model import PlanParams
-from cell.planning.nudge import plan_nudge, plan_stir
+from cell.planning.nudge import plan_nudge
 from trees import board
 from trees.common import Stage
 from trees.tracks import Tracks
@@ -36,6 +37,9 @@ from trees.tracks import Tracks
 logger = logging.getLogger(__name__)
 
 MAX_NUDGES = 4
+NUDGE_BEHIND = 0.04  # m: a nudge comes down this far behind the pellet (rim side)
+NUDGE_PAST = 0.03  # m: and sweeps this far past it towards the centre
+RIM_KEEP = 0.015  # m: nudge points stay this far inside the tray's rim
 
 LOOK: board.Key[list[Pellet]] = board.Key("/plan/look")  # the pick-area pellets of the look
 LOOK_IDS: board.Key[list[int]] = board.Key("/plan/look_ids")  # their track ids
@@ -222,6 +226,7 @@ class Nudge(Stage):
         attempt = board.NUDGES.get(self.bb, 0) + 1
         if attempt > MAX_NUDGES:
             return Status.FAILURE
+        board.NUDGES.write(self.bb, attempt)
         look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
         observations = policy.observations_from(look)
         failed = tracks_of(self.bb).failed_picks(ids)
@@ -232,14 +237,7 @@ class Nudge(Stage):
         # centre, which comes down on the rim side: pellets boxed in by the rim have no room
         # there for a safe push (seed 3 of the e2e pool test: 4 such pushes, 3 left stuck,
         # where the stir had cleared them)
-        stir = None if apart is not None and apart.frees else nudge_plan(self.cfg, look, attempt)
-        if stir is not None:
-            plan = stir
-            why = ("no pellet can be pushed into free space" if apart is None
-                   else "no push into free space frees a pellet")
-            extra: dict[str, object] = {"method": "stir",
-                                        "reason": f"{why}: a sweep towards the tray centre"}
-        elif apart is not None:  # it frees some, or none by the model and no stir is safe
+        if apart is not None and apart.frees:
             z = self.cfg.planning.push_height
             plan = PickPlan(index=-1, case="nudge", push_only=True, push_z=z,
                             reason=apart.reason(ids),
@@ -249,9 +247,10 @@ class Nudge(Stage):
                      "carried": [ids[i] for i in apart.carried],
                      "frees": [ids[i] for i in apart.frees], "reason": apart.reason(ids)}
         else:
-            self.feedback_message = "all blocked, and no pellet has room for the pusher"
-            return Status.FAILURE
-        board.NUDGES.write(self.bb, attempt)
+            plan = nudge_plan(self.cfg, look, attempt)
+            why = ("no pellet can be pushed into free space" if apart is None
+                   else "no push into free space frees a pellet")
+            extra = {"method": "stir", "reason": f"{why}: a sweep towards the tray centre"}
         board.PICK.write(self.bb, plan)
         self.feedback_message = f"all blocked: nudge {attempt}/{MAX_NUDGES}, then look again"
         logger.info("nudge %d/%d: %s", attempt, MAX_NUDGES, extra["reason"])
@@ -294,16 +293,28 @@ class MarkFull(Stage):
         return Status.SUCCESS
 
 
-def nudge_plan(cfg: CellConfig, pellets: list[Pellet], attempt: int) -> PickPlan | None:
-    """The stir of attempt `attempt` as a push-only plan (`cell.planning.nudge.plan_stir`);
-    None when no pellet has room behind it for the pusher."""
-    stir = plan_stir(policy.observations_from(pellets), PlanParams.from_config(cfg), attempt)
-    if stir is None:
-        return None
+def nudge_plan(cfg: CellConfig, pellets: list[Pellet], attempt: int) -> PickPlan:
+    """A sweep that pushes one blocked pellet towards the tray centre (push only, no pick).
+
+    Attempt k takes the k-th pellet counted from the one farthest from the centre (the
+    rim is what boxes pellets in), comes down `NUDGE_BEHIND` behind it on its outer side
+    (kept inside the tray) and sweeps `NUDGE_PAST` past it towards the centre, pushing it
+    and what lies before it away from the rim. A pellet at the centre is swept in a
+    direction that turns with each attempt.
+    """
+    xy = sorted((np.array(p.position[:2], dtype=float) for p in pellets),
+                key=lambda q: -float(np.linalg.norm(q)))
+    target = xy[(attempt - 1) % len(xy)]
+    r = float(np.linalg.norm(target))
+    u = -target / r if r > 0.02 else np.array([math.cos(attempt * 2.1), math.sin(attempt * 2.1)])
+    half = cfg.layout.pick_area_size / 2 - RIM_KEEP
+    start = np.clip(target - u * NUDGE_BEHIND, -half, half)
+    end = np.clip(target + u * NUDGE_PAST, -half, half)
+    yaw = math.atan2(u[1], u[0])  # the fingers side by side across the sweep
     z = cfg.planning.push_height
     return PickPlan(index=-1, case="nudge", push_only=True, push_z=z, reason="nudge",
-                    grasp=Grasp.down(*stir.end, z, fold_yaw(stir.pusher_yaw)),
-                    path=[Waypoint(section=-1, x=stir.start[0], y=stir.start[1])])
+                    grasp=Grasp.down(float(end[0]), float(end[1]), z, fold_yaw(yaw)),
+                    path=[Waypoint(section=-1, x=float(start[0]), y=float(start[1]))])
 
 
 class Verify(Stage):

@@ -22,13 +22,6 @@ can change from blocked to pickable, so only those are evaluated again.
 
 No safe nudge means the clutter is truly stuck for a single-layer cell: no pellet has
 room beside it for the pusher to come down.
-
-Where no push apart frees a pellet, the clutter is stirred (`plan_stir`): one pellet is
-swept from its rim side towards the tray centre, the pellets farthest out first (the rim
-is what boxes them in). The stir meets what lies in its way, but it too comes down clear
-of every pellet: its pusher once came down clipped inside the rim, on a pellet lying
-along the rim, pressed it into the table, and the pellet was then seen where it was not
-(dense seed 0: three picks closed on nothing, and it was left).
 """
 
 from __future__ import annotations
@@ -49,17 +42,6 @@ BEHIND = 0.005  # m between the pusher and the pellet where the pusher comes dow
 RIM_KEEP = 0.005  # m a pushed pellet ends clear of the rim, beyond the safety margin
 NEAR = 0.15  # m: pellets farther than this from the pushed one cannot meet the push
 MAX_CARRIED = 2  # pellets a pushed pellet may carry ahead of it
-# m behind its pellet's centre (rim side) that a stir comes down: the first clear of the rim
-# and of every pellet
-STIR_BEHIND = (0.04, 0.035, 0.03, 0.025)
-STIR_PAST = 0.03  # m: and sweeps this far past it towards the centre
-STIR_RIM_KEEP = 0.015  # m: a stir's TCP stays this far inside the tray's rim
-
-
-def pusher_yaw(heading: float, in_line: bool) -> float:
-    """The tool's yaw for a sweep along `heading`: the grasp yaw with the fingers side by
-    side across the sweep, or one behind the other along it."""
-    return (heading + (math.pi / 2 if in_line else 0.0)) % math.pi
 
 
 @dataclass(frozen=True)
@@ -77,8 +59,8 @@ class Nudge:
 
     @property
     def pusher_yaw(self) -> float:
-        """The tool's yaw for the sweep (the grasp yaw)."""
-        return pusher_yaw(self.heading, self.in_line)
+        """The tool's yaw for the sweep (the grasp yaw: the fingers side by side across it)."""
+        return (self.heading + (math.pi / 2 if self.in_line else 0.0)) % math.pi
 
     def reason(self, names: Sequence[int] | None = None) -> str:
         """One line for the events and the log; pellets by index, or by `names[index]` (the
@@ -226,59 +208,3 @@ def plan_nudge(observations: Sequence[Obs], evaluations: Sequence[Evaluation],
                     best = (key, Nudge(index, push.start, push.end, heading, length, in_line,
                                        carried, frees))
     return None if best is None else best[1]
-
-
-@dataclass(frozen=True)
-class Stir:
-    """A sweep of one blocked pellet towards the tray centre: where it comes down and ends."""
-
-    index: int  # the pellet it is aimed at
-    start: Point
-    end: Point
-    heading: float  # direction of the sweep, rad about +z
-    in_line: bool = False  # the fingers one behind the other along the sweep
-
-    @property
-    def pusher_yaw(self) -> float:
-        """The tool's yaw for the sweep (the grasp yaw)."""
-        return pusher_yaw(self.heading, self.in_line)
-
-
-def plan_stir(observations: Sequence[Obs], params: PlanParams, attempt: int) -> Stir | None:
-    """The stir of attempt `attempt` (1, 2, ...); None when no pellet has room behind it.
-
-    Attempt k aims at the k-th pellet counted from the one farthest from the centre. The
-    pusher comes down behind it on its outer side (the first of `STIR_BEHIND`, kept
-    `STIR_RIM_KEEP` inside the tray, the fingers side by side or one behind the other, that
-    is clear of the rim and of every pellet) and sweeps `STIR_PAST` past it towards the
-    centre; a pellet at the centre is swept in a direction that turns with each attempt.
-    Where the pusher has no room behind a pellet, the next one in that order is tried.
-    """
-    if not observations:
-        return None
-    shapes = footprints(observations, params)
-    order = sorted(range(len(observations)),
-                   key=lambda i: -math.hypot(*observations[i].position[:2]))
-    half = params.tray_size / 2 - STIR_RIM_KEEP
-    others = list(enumerate(shapes))
-
-    def clip(v: float) -> float:
-        return min(max(v, -half), half)
-
-    for k in range(len(order)):
-        index = order[(attempt - 1 + k) % len(order)]
-        x, y = observations[index].position[:2]
-        r = math.hypot(x, y)
-        if r > 0.02:
-            ux, uy = -x / r, -y / r
-        else:
-            ux, uy = math.cos(attempt * 2.1), math.sin(attempt * 2.1)
-        end = (clip(x + ux * STIR_PAST), clip(y + uy * STIR_PAST))
-        for behind in STIR_BEHIND:
-            start = (clip(x - ux * behind), clip(y - uy * behind))
-            heading = math.atan2(end[1] - start[1], end[0] - start[0])
-            for in_line in (False, True):
-                down = pusher(params, heading, start, in_line)
-                if not hits_wall(down, params) and _clear_of(down, others, params.safety_margin):
-                    return Stir(index, start, end, heading, in_line)
-    return None

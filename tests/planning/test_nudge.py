@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from cell.planning import Obs, evaluate_all, plan_next_pick
-from cell.planning.nudge import BEHIND, LENGTHS, plan_nudge, plan_push, plan_stir, pusher
+from cell.planning.nudge import BEHIND, LENGTHS, plan_nudge, plan_push, pusher
 from cell.planning.occupancy import footprints
 from cell.planning.shapes import hits_wall, overlaps
 from tests.planning.scene import PARAMS, slant, sleeping, standing
@@ -125,30 +125,3 @@ def test_no_slant_pellet_and_none_it_leans_on_is_pushed() -> None:
     obs.append(standing(0.08, 0.08))
     nudge = plan_nudge(obs, evaluate_all(obs, PARAMS), PARAMS)
     assert nudge is not None and nudge.index == 2 and not nudge.carried
-
-
-def test_a_stir_sweeps_the_outermost_pellet_towards_the_centre_from_its_rim_side() -> None:
-    scene = [sleeping(0.02, 0.01, 0.3), sleeping(0.09, 0.0, math.pi / 2),
-             sleeping(-0.03, 0.05, 0.0)]
-    stir = plan_stir(scene, PARAMS, 1)
-    assert stir is not None and stir.index == 1
-    assert stir.start[0] > 0.09 > stir.end[0]  # down on its rim side, swept past it inwards
-    assert abs(stir.start[1]) < 1e-9 and abs(stir.end[1]) < 1e-9
-    assert plan_stir(scene, PARAMS, 2).index == 2  # type: ignore[union-attr]  # the next one out
-
-
-def test_a_stir_never_comes_down_on_a_pellet_by_the_rim() -> None:
-    # dense seed 0: a pellet lying along the rim (its side 4 mm from it); the pusher, clipped
-    # inside the tray, came down on it and pressed it into the table
-    half = PARAMS.tray_size / 2
-    along_rim = sleeping(-0.046, half - 0.014, 0.0)
-    stir = plan_stir([along_rim], PARAMS, 1)
-    assert stir is None
-    # with a pellet further in, the stir goes to that one, and comes down clear of both
-    inner = sleeping(0.03, -0.02, 0.0)
-    stir = plan_stir([along_rim, inner], PARAMS, 1)
-    assert stir is not None and stir.index == 1
-    down = pusher(PARAMS, stir.heading, stir.start)
-    shapes = footprints([along_rim, inner], PARAMS)
-    assert not any(overlaps(down, s, PARAMS.safety_margin) for s in shapes)
-    assert not hits_wall(down, PARAMS)

@@ -184,12 +184,11 @@ def test_a_blocked_clutter_is_nudged_apart_where_a_push_frees_pellets(
 
 def test_each_nudge_pushes_one_pellet_towards_the_centre() -> None:
     cfg = CellConfig()
-    dets = [pellet(0.08, 0.05), pellet(-0.085, 0.05, yaw=math.pi / 2), pellet(0.0, -0.09)]
+    dets = [pellet(0.08, 0.05), pellet(-0.10, 0.06), pellet(0.0, -0.11)]
     by_distance = sorted((np.array(d.position[:2]) for d in dets),
                          key=lambda q: -float(np.linalg.norm(q)))
     for attempt in range(1, MAX_NUDGES + 1):
         nudge = nudge_plan(cfg, dets, attempt)
-        assert nudge is not None
         target = by_distance[(attempt - 1) % len(dets)]
         start = np.array([nudge.path[0].x, nudge.path[0].y])
         end = np.array([nudge.grasp.x, nudge.grasp.y])
