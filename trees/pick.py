@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Any
 
@@ -13,7 +14,7 @@ from cell.bus.messages import PickPlan, Waypoint
 from cell.config import CellConfig
 from cell.planning.nudge import NUDGE_GAP
 from trees import board
-from trees.bus_action import Failure
+from trees.bus_action import Failure, Reply, Request
 from trees.common import (
     APPROACH_DZ,
     DESCENT_SPEED,
@@ -30,6 +31,7 @@ from trees.common import (
 from trees.motion import Gripper, Moves, TryMoves
 from trees.plan import tracks_of
 
+logger = logging.getLogger(__name__)
 MIN_APPROACH_Z = 0.08  # m: the TCP comes down to at least this before the straight descent
 
 
@@ -86,8 +88,22 @@ def sweep_z(plan: PickPlan) -> float:
     return plan.push_z if pushes(plan) else plan.grasp.z
 
 
+# A nudge's pusher comes down STIR_HOVER over its first point and then slowly, guarded at
+# STIR_GUARD: it stops on a pellet it meets, and sweeps from there, STIR_DIP lower
+STIR_HOVER = 0.03  # m
+STIR_GUARD = 10.0  # N
+STIR_DIP = 0.004  # m
+
+
 def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
     """Descend at the first point, sweep the path, end at the grasp.
+
+    A nudge (`plan.is_nudge`) comes down over its first point, then slowly and guarded
+    (`StirSweep`): a stir comes down behind the pellet farthest out, clipped inside the
+    rim, and so often on a pellet. Pressed into at push height, a pellet standing or
+    lying against the rim went into the table or the rim (2 of the 4 dense scenes of one
+    run, each then 3 picks closing on nothing and the pellet left). Stopped on it, the
+    sweep pushes it at its top instead, towards the centre.
 
     A sweep that pushes pellets (hurdles, a nudge) runs at the plan's push height and at
     the descent speed, so that they slide rather than fly, and then goes down to the
@@ -99,6 +115,12 @@ def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
     g = plan.grasp
     sweep_speed = DESCENT_SPEED if pushes(plan) else 1.0
     z = sweep_z(plan)
+    if plan.is_nudge and plan.path:
+        first = plan.path[0]
+        return [move(g.pose(first.x, first.y, z + STIR_HOVER), linear=True),
+                {**move(g.pose(first.x, first.y, z), linear=True, speed=DESCENT_SPEED),
+                 "stop_force": STIR_GUARD},
+                move(g.pose(z=z), linear=True, speed=DESCENT_SPEED)]
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
     moves = [move(g.pose(w.x, w.y, z), linear=True, speed=sweep_speed if i else 1.0)
              for i, w in enumerate(sweep)]
@@ -115,6 +137,25 @@ def lift_targets(plan: PickPlan) -> list[dict[str, Any]]:
 def _planned(fn: Callable[[PickPlan], list[dict[str, Any]]]) -> Callable[[Client], Any]:
     """A target function of the plan on the blackboard."""
     return lambda bb: fn(board.PICK.read(bb))
+
+
+class StirSweep(Moves):
+    """A nudge's guarded descent and its sweep: stopped on a pellet, it sweeps from there.
+
+    The sweep runs `STIR_DIP` below where the pusher touched (never below push height):
+    at a lying pellet's top it rolls it, at a standing one's it tips it over.
+    """
+
+    def on_reply(self, reply: Reply) -> Request | None:
+        contact = (reply.body or {}).get("contact")
+        if contact is not None and self._queue:
+            plan = board.PICK.read(self.bb)
+            z = max(plan.push_z, float(contact["tcp"][2]) - STIR_DIP)
+            self._queue = [move(plan.grasp.pose(z=z), linear=True, speed=DESCENT_SPEED)]
+            logger.info("nudge: the pusher met a pellet %.1f mm over push height; swept at "
+                        "%.1f mm", 1e3 * (float(contact["tcp"][2]) - plan.push_z),
+                        1e3 * (z - plan.push_z))
+        return super().on_reply(reply)
 
 
 class PushEvent(Stage):
@@ -175,8 +216,8 @@ def _sweep(cfg: CellConfig, name: str) -> py_trees.behaviour.Behaviour:
             _tool_for_sweep(cfg, name),
             _approach(cfg, name),
             PushEvent(f"{name}Event", cfg),
-            Moves(f"{name}Path", _planned(lambda plan: push_targets(plan)[1:]),
-                  reads=(board.PICK,)),
+            StirSweep(f"{name}Path", _planned(lambda plan: push_targets(plan)[1:]),
+                      reads=(board.PICK,)),
         ],
     )
 

@@ -529,3 +529,45 @@ def test_a_pellet_along_the_rim_is_gripped_by_its_end_faces_and_lifted(
     _go(robot, plan.grasp.pose(z=0.12), linear=True)
     assert world.pellet_pose(body)[0][2] - pos0[2] >= 0.08
     assert robot.state()["gripper"]["holding"]
+
+
+@pytest.mark.parametrize("standing", [True, False], ids=["standing", "lying"])
+def test_a_stir_meeting_a_pellet_by_the_rim_stops_on_it_and_pushes_it_inwards(
+    robot: SimKuka, world: World, cfg: CellConfig, standing: bool
+) -> None:
+    """The stir of trees/plan.py comes down on the rim side of the pellet farthest out,
+    clipped inside the rim: on the pellet. Pressed down to push height there, one standing
+    against the rim went into the table (dense seed 1, replayed: z -9 mm). Guarded
+    (trees/pick.py `StirSweep`), the pusher stops on it and sweeps from there."""
+    from cell.bus.messages import Pellet
+    from trees.pick import STIR_DIP, push_targets
+    from trees.plan import nudge_plan
+
+    d, length = cfg.pellet.diameter, cfg.pellet.length
+    if standing:  # its side 1 mm from the -x rim
+        x, y, yaw, quat = -0.119, 0.011, None, [0.0, 0.0, 0.0, 1.0]
+    else:  # lying along the +y rim, 13 deg off it, its side 4 mm from it
+        x, y, yaw = -0.046, 0.116, 0.23
+        quat = list(p.getQuaternionFromEuler([math.pi / 2, 0.0, yaw + math.pi / 2]))
+    body = world.add_pellet([x, y, (length if standing else d) / 2 + 0.0005], quat, d, length)
+    world.settle()
+    pos0, _ = world.pellet_pose(body)
+    seen = Pellet(state="standing" if standing else "sleeping", pixel=[0.0, 0.0],
+                  position=[float(pos0[0]), float(pos0[1]), float(pos0[2])], yaw=yaw)
+    plan = nudge_plan(cfg, [seen], 1)
+    hover, descent, _ = push_targets(plan)
+    robot.begin_gripper("open", width=0.008)
+    assert robot.run_until_idle(3.0)
+    _go(robot, hover["pose"], linear=False)
+    robot.begin_move_path([MoveStep(pose=descent["pose"], linear=True, speed=descent["speed"])],
+                          stop_force=descent["stop_force"])
+    assert robot.run_until_idle(10.0)
+    assert robot.contact is not None, "the pusher comes down on the pellet"
+    z = max(plan.push_z, float(robot.contact["tcp"][2]) - STIR_DIP)
+    _go(robot, plan.grasp.pose(z=z), linear=True, speed=0.5)
+    _go(robot, plan.grasp.pose(z=0.1), linear=True)
+    world.settle()
+    pos1, _ = world.pellet_pose(body)
+    assert pos1[2] == pytest.approx(d / 2, abs=0.002), "lying on the tray floor, not in it"
+    half = cfg.layout.pick_area_size / 2
+    assert half - max(abs(pos1[0]), abs(pos1[1])) > half - max(abs(pos0[0]), abs(pos0[1])) + 0.005

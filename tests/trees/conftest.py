@@ -54,6 +54,7 @@ class Answer:
     message: str = "scripted failure"
     duration: float | None = None  # robot/move: the reply's duration (default move_s)
     silent: bool = False  # hold the query: answered (as scripted) by `release()`, else dropped
+    contact_z: float | None = None  # robot/move: a guarded motion stopped on contact at this TCP z
 
 
 @dataclass
@@ -183,7 +184,11 @@ class FakeDriver:
             if not all(lo <= v <= hi for lo, v, hi in inside):
                 raise BusError("outside_workspace", f"pose: {req.pose[:3]} is outside the box")
         duration = self.move_s if answer.duration is None else answer.duration
-        return {"ok": True, "duration": duration, "state": self._state()}
+        out = {"ok": True, "duration": duration, "state": self._state()}
+        if answer.contact_z is not None and req.pose is not None:
+            out["contact"] = {"wrench": [0.0, 0.0, 12.0, 0.0, 0.0, 0.0],
+                              "tcp": [*req.pose[:2], answer.contact_z, *req.pose[3:]]}
+        return out
 
     def _on_gripper(self, payload: bytes | None, answer: Answer) -> dict[str, Any]:
         req = parse(GripperRequest, payload)

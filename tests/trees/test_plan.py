@@ -15,7 +15,7 @@ from cell.bus.messages import HeldPellet, Pellet, PickPlan
 from cell.config import CellConfig
 from cell.planning import PlanParams, plan_next_pick
 from cell.stations import Stations
-from tests.trees.conftest import FakeDriver, make_tree, tick_until_done
+from tests.trees.conftest import Answer, FakeDriver, make_tree, tick_until_done
 from trees import board, plan
 from trees.bus_action import Context
 from trees.changeover import LAY_DOWN_ABOVE, place_orientation, place_point
@@ -228,6 +228,30 @@ def test_a_nudge_sweeps_with_nearly_closed_fingers_a_push_with_open_ones(
         assert len(driver.moves) >= 3  # approach, the sweep, back up
         assert {m["pose"][2] for m in driver.moves[1:-1]} <= {board.PICK.read(writer).push_z,
                                                              board.PICK.read(writer).grasp.z}
+
+
+@pytest.mark.parametrize("contact_z", [None, 0.0278])
+def test_a_nudge_comes_down_guarded_and_sweeps_from_the_pellet_it_meets(
+    driver: FakeDriver, ctx: Context, contact_z: float | None
+) -> None:
+    """The stir's pusher pressed pellets standing or lying against the rim into the table
+    (dense seeds 0 and 1): it comes down guarded, and sweeps from where it stopped."""
+    from trees.pick import STIR_DIP, STIR_GUARD, create_push_only
+
+    writer = py_trees.blackboard.Client(name="test-plan")
+    board.register(writer, writes=(board.PICK,))
+    plan = nudge_plan(ctx.cfg, [pellet(-0.046, 0.116, yaw=0.23), pellet(0.0, 0.0)], 1)
+    assert plan is not None
+    board.PICK.write(writer, plan)
+    driver.script("robot/move", Answer(), Answer(contact_z=contact_z))
+    tree = make_tree(create_push_only(ctx.cfg), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    _, descent, sweep, _ = driver.moves
+    assert descent["stop_force"] == STIR_GUARD and descent["pose"][2] == plan.push_z
+    assert descent["pose"][:2] == [plan.path[0].x, plan.path[0].y]
+    assert sweep["pose"][:2] == [plan.grasp.x, plan.grasp.y] and "stop_force" not in sweep
+    z = plan.push_z if contact_z is None else contact_z - STIR_DIP
+    assert sweep["pose"][2] == pytest.approx(z)
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
