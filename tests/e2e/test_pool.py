@@ -94,7 +94,10 @@ def test_the_pool_spreads_frames_and_survives_a_stalled_a_dead_and_a_new_worker(
     a, b = worker("a"), worker("b")
     watch = Watch(cell.session)
     report = tmp_path / "report.json"
-    control = start_peer(cell, tmp_path, "control", *flags, "--report", str(report))
+    # a look before every pick: frames enough after the stall for one to be sent to b (with
+    # five picks to a look, a scene cleared with no nudge needed 5 frames in all)
+    control = start_peer(cell, tmp_path, "control", *flags, "--set", "tree.picks_per_look=1",
+                         "--report", str(report))
     c = worker("c")  # joins while the cell runs
 
     # all three serve: the frames go in turn among the live ones
