@@ -47,7 +47,6 @@ class Track:
     missing: int = 0  # looks in a row that did not see it
     in_play: bool = True  # False once placed or lost
     lost: bool = False  # left play unseen (it may be seen again)
-    dropped: bool = False  # fell from the gripper on the way: back on the table, somewhere
 
 
 def _claim(ids: list[int], xy: Sequence[tuple[float, float]], tracks: Sequence[Track],
@@ -72,6 +71,7 @@ class Tracks:
     current: int | None = None
     held: bool = False  # the current pellet was lifted (a later failure is no failed pick)
     last_placed: int | None = None  # the pellet let go last over its pipe or pocket
+    dropped: int | None = None  # fell from the gripper on the way: on the table, somewhere
 
     def observe(
         self, pellets: Sequence[Pellet], fresh: bool = True
@@ -93,11 +93,10 @@ class Tracks:
         _claim(ids, xy, [t for t in live if t.id not in matched and t.id != in_hand],
                TRACK_REGATE_M)
         matched = set(ids)
-        _claim(ids, xy, [t for t in live if t.dropped and t.id not in matched],
+        _claim(ids, xy, [t for t in live if t.id == self.dropped and t.id not in matched],
                TRACK_DROPPED_GATE_M)
         if fresh:
-            for t in live:
-                t.dropped = False
+            self.dropped = None
         for t in _claim(ids, xy, [t for t in self.tracks if t.lost], TRACK_GATE_M):
             t.in_play, t.lost = True, False
         seen = set(ids)
@@ -143,7 +142,7 @@ class Tracks:
         if not self.held and t is not None:
             t.failed_picks += 1
         elif dropped and t is not None:
-            t.dropped, self.held = True, False
+            self.dropped, self.held = t.id, False
 
     def set_down(self, xy: tuple[float, float]) -> None:
         """The pellet in hand was set down at `xy` in the pick area: in play there again."""

@@ -337,7 +337,8 @@ class PickPlan(Message):
     push_only: bool = Field(False, description="sweep, back up and look again before picking")
     end_grip: bool = Field(
         False, description="the fingers close on the target's end faces, along its axis (a "
-        "sleeping pellet whose long sides have no room), open to `end_span`",
+        "sleeping pellet whose long sides have no room), open to its length + 2 x "
+        "planning.grasp_clearance",
     )
 
     @property

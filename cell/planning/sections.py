@@ -60,9 +60,10 @@ class Footprint:
     finger_width: float
 
 
-def gripper_footprint(params: PlanParams) -> Footprint:
-    """The footprint of the open gripper for a pellet grasp (see the module docstring)."""
-    span = params.open_span
+def gripper_footprint(params: PlanParams, span: float | None = None) -> Footprint:
+    """The footprint of the open gripper for a pellet grasp (see the module docstring),
+    open to `span` (default: `open_span`, across a diameter)."""
+    span = params.open_span if span is None else span
     return Footprint(params.finger_depth, span + 2 * params.finger_width, span,
                      params.finger_width)
 
@@ -137,12 +138,9 @@ def end_grip_frame(obs: Obs, params: PlanParams) -> SectionFrame:
     turned a quarter turn (`u` across its axis, `v` along it), the fingers open to
     `end_span` and closing along the axis."""
     assert obs.yaw is not None
-    span = params.end_span
     return SectionFrame(obs.position[0], obs.position[1], (obs.yaw + math.pi / 2) % math.pi,
                         params.diameter / 2, params.length / 2,
-                        Footprint(params.finger_depth, span + 2 * params.finger_width, span,
-                                  params.finger_width),
-                        params.end_gap)
+                        gripper_footprint(params, params.end_span), params.end_gap)
 
 
 def candidate_axis_yaws(params: PlanParams) -> list[float]:
