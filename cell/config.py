@@ -266,6 +266,9 @@ class CameraSection(_Model):
     mount_xyz: Vec3 = [-0.075, 0.0, 0.035]
     mount_rpy: Vec3 = [0.0, 0.03, 1.5708]
     capture_height: PosFloat = 0.40
+    # m along +x from the pick view to the side view, the second look that confirms a
+    # clustered pellet before its pick (`tree.confirm_clustered`)
+    side_view_offset: Annotated[float, Field(gt=0, le=0.1)] = 0.03
     # sim only: render at supersample x the size and area-average down (anti-aliasing)
     supersample: Annotated[int, Field(ge=1, le=4)] = 2
     # sim only, on the wall clock: the sim time a capture takes (exposure and read-out of a
@@ -389,6 +392,10 @@ class TreeSection(_Model):
     # picks one look serves while they touch no other pellet (trees/look.py); 1: a look
     # before every pick (the paper's way)
     picks_per_look: Annotated[int, Field(ge=1, le=10)] = 5
+    # a pellet in a cluster is picked once two views agree on it (the pick view and the
+    # side view): when the next pick's target has not been seen alike from both, the
+    # cell looks from the side first and plans again (trees/confirm.py)
+    confirm_clustered: bool = True
 
 
 class CellConfig(_Model):

@@ -121,9 +121,10 @@ def down(
     return move(tool_down(x, y, z, yaw), linear, speed, free_yaw)
 
 
-def pick_view(cfg: CellConfig) -> dict[str, Any]:
-    """A robot/move body to the view of the whole pick area."""
-    return view(view_tcp(cfg, 0.0, 0.0))
+def pick_view(cfg: CellConfig, side: bool = False) -> dict[str, Any]:
+    """A robot/move body to the view of the whole pick area (`side`: the side view,
+    `camera.side_view_offset` along +x)."""
+    return view(view_tcp(cfg, cfg.camera.side_view_offset if side else 0.0, 0.0))
 
 
 def view(pose: list[float]) -> dict[str, Any]:

@@ -119,6 +119,9 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                 py_trees.composites.Sequence("LookPlanAct", memory=True, children=[
                     look.create(cfg),
                     plan.create(cfg),
+                    # a doubtful target in a cluster: a look from the side view, plan again
+                    *([look.confirm(cfg, plan.create(cfg))] if cfg.tree.confirm_clustered
+                      else []),
                     act,
                 ]),
             ]),

@@ -12,6 +12,16 @@ second and a half of every such cycle.
 the paper's way). Anything else — a push, a nudge, a failed stage, a retry, a look that
 would be empty (only a new look may say the tray is clear) — ends the kept look, and the
 next cycle looks again.
+
+A second view, for the pellets of a cluster (`tree.confirm_clustered`): in a dense tray
+the cluster search explains a blob of touching pellets in ways that change with the
+viewpoint, and a wrong explanation (a slant pellet where two lie crossed) sends the
+fingers down on nothing. When the next pick's target is doubtful (`Tracks.doubtful`: no
+look from the side view saw it alike), the cycle looks again from the side view, 3 cm
+away, and plans again from that look; the planner then takes a confirmed pellet where it
+has one, and the doubtful one only when nothing else is left. One side look per cycle at
+most: it costs a short move, a capture and perception (about a second on a dense tray),
+a wrong pick a whole cycle.
 """
 
 from __future__ import annotations
@@ -24,10 +34,11 @@ from py_trees.common import Status
 from cell.bus.messages import Pellet, PickPlan
 from cell.config import CellConfig
 from trees import board
-from trees.common import Stage, pick_view
+from trees.common import Condition, Emit, Stage, pick_view
 from trees.motion import Moves
 from trees.perceive import Capture, Detect
-from trees.plan import LOOK
+from trees.plan import CANDIDATE, LOOK, SIDE_LOOK
+from trees.tracks import PICK_VIEW, SIDE_VIEW, VIEW_NAMES
 
 
 @dataclass(frozen=True)
@@ -98,13 +109,39 @@ class ForgetKeptLook(Stage):
         return Status.SUCCESS
 
 
+def fresh_look(cfg: CellConfig, side: bool = False) -> py_trees.behaviour.Behaviour:
+    """To the pick view (or the side view), a capture and perception."""
+    return py_trees.composites.Sequence("LookAgain", memory=True, children=[
+        Moves("ToSideView" if side else "ToPickView", lambda bb: [pick_view(cfg, side)]),
+        Capture("Capture", view=VIEW_NAMES[SIDE_VIEW if side else PICK_VIEW]),
+        Detect("Detect"),
+    ])
+
+
 def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     """The look of a cycle: the kept one, or the pick view, a capture and perception."""
     return py_trees.composites.Selector("Look", memory=True, children=[
         UseKeptLook("UseKeptLook", cfg),
-        py_trees.composites.Sequence("LookAgain", memory=True, children=[
-            Moves("ToPickView", lambda bb: [pick_view(cfg)]),
-            Capture("Capture", view="pick_area"),
-            Detect("Detect"),
+        fresh_look(cfg),
+    ])
+
+
+def confirm(cfg: CellConfig, plan: py_trees.behaviour.Behaviour
+            ) -> py_trees.behaviour.Behaviour:
+    """After the plan: a doubtful target first gets a look from the side view and `plan`
+    again (see the module docstring)."""
+    def why(bb: py_trees.blackboard.Client) -> dict[str, object]:
+        p = CANDIDATE.read(bb)
+        return {"track": None, "state": None} if p is None else {"track": p.track,
+                                                                  "state": p.state}
+
+    return py_trees.composites.Selector("ConfirmedOrLookFromTheSide", memory=True, children=[
+        Condition("NothingToConfirm", lambda bb: not SIDE_LOOK.get(bb, False),
+                  reads=(SIDE_LOOK,)),
+        py_trees.composites.Sequence("LookFromTheSide", memory=True, children=[
+            Emit("SayWhy", "look.side", why, reads=(CANDIDATE,)),
+            ForgetKeptLook("NewLook", cfg),
+            fresh_look(cfg, side=True),
+            plan,
         ]),
     ])

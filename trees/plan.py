@@ -32,7 +32,7 @@ from cell.planning.model import PlanParams
 from cell.planning.nudge import plan_nudge
 from trees import board
 from trees.common import Stage
-from trees.tracks import Tracks
+from trees.tracks import PICK_VIEW, SIDE_VIEW, VIEW_NAMES, Tracks
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,8 @@ LOOK: board.Key[list[Pellet]] = board.Key("/plan/look")  # the pick-area pellets
 LOOK_IDS: board.Key[list[int]] = board.Key("/plan/look_ids")  # their track ids
 CANDIDATE: board.Key[PickPlan | None] = board.Key("/plan/candidate")  # the planner's choice
 REASONS: board.Key[list[str]] = board.Key("/plan/reasons")  # why the others are not picked
+# the candidate is doubtful and the look was not from the side: look from there first
+SIDE_LOOK: board.Key[bool] = board.Key("/plan/side_look")
 
 
 def in_pick_area(cfg: CellConfig, pellet: Pellet) -> bool:
@@ -86,7 +88,7 @@ def out_of_play(bb: py_trees.blackboard.Client) -> str | None:
 class TrackPellets(Stage):
     """The look's pick-area pellets, matched to the tracks; emits `perceived` and `lost`."""
 
-    reads = (board.DETECTIONS, board.LOOK_PICKS)
+    reads = (board.DETECTIONS, board.LOOK_PICKS, board.VIEW)
     writes = (LOOK, LOOK_IDS, board.TRACKS, board.CLEAR, board.STUCK)
 
     def run(self) -> Status:
@@ -94,7 +96,9 @@ class TrackPellets(Stage):
         look = [p for p in seen if in_pick_area(self.cfg, p)]
         logger.info("plan: %d detections, %d in the pick area", len(seen), len(look))
         fresh = board.LOOK_PICKS.get(self.bb, 0) == 0
-        ids, lost = tracks_of(self.bb).observe(look, fresh=fresh)
+        name = board.VIEW.get(self.bb, VIEW_NAMES[PICK_VIEW])
+        view = VIEW_NAMES.index(name) if name in VIEW_NAMES else PICK_VIEW
+        ids, lost = tracks_of(self.bb).observe(look, fresh=fresh, view=view)
         LOOK.write(self.bb, look)
         LOOK_IDS.write(self.bb, ids)
         board.CLEAR.write(self.bb, False)
@@ -110,7 +114,7 @@ class RunPlanner(Stage):
     """Algorithm 3 and the pick policy over the look: the candidate pick and the reasons."""
 
     reads = (LOOK, LOOK_IDS)
-    writes = (board.TRACKS, CANDIDATE, REASONS)
+    writes = (board.TRACKS, CANDIDATE, REASONS, SIDE_LOOK)
 
     def __init__(self, name: str, cfg: CellConfig) -> None:
         super().__init__(name, cfg)
@@ -118,22 +122,26 @@ class RunPlanner(Stage):
 
     def run(self) -> Status:
         look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
-        failed = tracks_of(self.bb).failed_picks(ids)
+        tracks = tracks_of(self.bb)
+        failed = tracks.failed_picks(ids)
         # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
         exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
+        doubtful = tracks.doubtful(ids, look) if self.cfg.tree.confirm_clustered else set()
         try:
             plan, reasons = policy.plan_next_pick(look, self.params, failed=failed,
-                                                  exclude=exclude)
+                                                  exclude=exclude, doubtful=doubtful)
         except ValueError as exc:
             return self.fail("bad_detections", str(exc))
         if plan is not None:
-            plan = plan.model_copy(update={"target": look[plan.index], "track": ids[plan.index]})
+            plan = plan.model_copy(update={"target": look[plan.index], "track": ids[plan.index],
+                                           "doubtful": plan.index in doubtful})
             if failed.get(plan.index, 0) % 2:
                 # the last pick of this pellet failed: come in with the wrist turned half a
                 # turn (the same grasp for a symmetric gripper, another arm configuration)
                 plan = plan.model_copy(update={"grasp": plan.grasp.turned_half()})
         CANDIDATE.write(self.bb, plan)
         REASONS.write(self.bb, reasons)
+        SIDE_LOOK.write(self.bb, False)
         return Status.SUCCESS
 
 
@@ -169,6 +177,23 @@ class MarkClear(Stage):
         board.CLEAR.write(self.bb, True)
         self.feedback_message = "pick area clear"
         self.emit("clear")
+        return Status.SUCCESS
+
+
+class WantSideLook(Stage):
+    """The candidate is doubtful and no side look came before this plan: SUCCESS, and the
+    cycle looks from the side view and plans again before any pick (trees/look.py)."""
+
+    reads = (CANDIDATE, board.VIEW)
+    writes = (SIDE_LOOK,)
+
+    def run(self) -> Status:
+        plan = CANDIDATE.read(self.bb)
+        side = board.VIEW.get(self.bb, "") == VIEW_NAMES[SIDE_VIEW]
+        if plan is None or not plan.doubtful or side:
+            return Status.FAILURE
+        SIDE_LOOK.write(self.bb, True)
+        self.feedback_message = f"track {plan.track} is doubtful: a look from the side first"
         return Status.SUCCESS
 
 
@@ -338,6 +363,8 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         RunPlanner("RunPlanner", cfg),
         py_trees.composites.Selector("Decide", memory=True, children=[
             MarkClear("MarkClear", cfg),
+            # a doubtful candidate: a look from the side view and a plan again come first
+            *([WantSideLook("WantSideLook", cfg)] if cfg.tree.confirm_clustered else []),
             TakePick("TakePick", cfg),
             Nudge("Nudge", cfg),
             MarkStuck("MarkStuck", cfg),

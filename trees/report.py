@@ -17,7 +17,8 @@ from trees.motion import Gripper
 STAGES = ("view_move", "capture", "perception", "planning", "push", "pick", "changeover",
           "place", "gripper", "waiting")
 STAGE_OF = {  # a behaviour (or its first ancestor named here) -> its stage
-    "ToPickView": "view_move", "Capture": "capture", "Detect": "perception",
+    "ToPickView": "view_move", "ToSideView": "view_move", "Capture": "capture",
+    "Detect": "perception",
     "Plan": "planning", "PushThenLook": "push", "Pick": "pick", "ChangeOver": "changeover",
     "Place": "place", "Verify": "place", "UntilClear": "waiting",
 }

@@ -16,12 +16,21 @@ on the way (`dropped`) lands anywhere: the next look gives it the nearest detect
 others left over, at any distance in the tray (dense seed 1: one fell 10 cm from where
 it was picked and was counted twice, once failed and once placed).
 
+A pellet in a cluster is confirmed when two views agree on it: the look from the pick
+view and the latest from the side view (`camera.side_view_offset` away) found it in the
+same state, within `CONFIRM_GATE_M` and `CONFIRM_AXIS_DEG` of each other. The cluster
+search's mistakes in a dense tray depend on the view: on 20 dense frames, a second view
+3 cm to the side disagreed with 76 % of the clustered detections that were wrong (a
+wrong state, the place 4 mm or the axis 10° off) and with 5 % of the right ones. Until it
+is confirmed, it is doubtful (`doubtful`), and the planner picks it after the others.
+
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -34,6 +43,34 @@ TRACK_GATE_M = 0.03
 TRACK_REGATE_M = 0.10
 MISSES_TO_LOSE = 2
 TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its diagonal)
+# two views agree on a pellet: the same state, this near, the axes this close
+CONFIRM_GATE_M = 0.005
+CONFIRM_AXIS_DEG = 10.0
+PICK_VIEW, SIDE_VIEW = 0, 1  # the looks a track remembers a sighting from
+VIEW_NAMES = ("pick_area", "pick_area_side")  # their captures' board.VIEW, by view
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """What one look saw of a pellet."""
+
+    state: str
+    xy: tuple[float, float]
+    yaw: float | None
+
+    @classmethod
+    def of(cls, p: Pellet) -> Sighting:
+        """The sighting of a detection."""
+        return cls(p.state, (p.position[0], p.position[1]), p.yaw)
+
+    def agrees(self, other: Sighting) -> bool:
+        """Whether two looks saw the same pellet alike (state, place, axis)."""
+        if self.state != other.state or math.dist(self.xy, other.xy) > CONFIRM_GATE_M:
+            return False
+        if self.yaw is None or other.yaw is None:
+            return self.yaw is None and other.yaw is None
+        d = abs(self.yaw - other.yaw) % math.pi
+        return math.degrees(min(d, math.pi - d)) <= CONFIRM_AXIS_DEG
 
 
 @dataclass
@@ -47,6 +84,8 @@ class Track:
     missing: int = 0  # looks in a row that did not see it
     in_play: bool = True  # False once placed or lost
     lost: bool = False  # left play unseen (it may be seen again)
+    seen: dict[int, Sighting] = field(default_factory=dict)  # the latest sighting per view
+    confirmed: bool = False  # the latest look agreed with the latest from the other view
 
 
 def _claim(ids: list[int], xy: Sequence[tuple[float, float]], tracks: Sequence[Track],
@@ -74,7 +113,7 @@ class Tracks:
     dropped: int | None = None  # fell from the gripper on the way: on the table, somewhere
 
     def observe(
-        self, pellets: Sequence[Pellet], fresh: bool = True
+        self, pellets: Sequence[Pellet], fresh: bool = True, view: int = PICK_VIEW
     ) -> tuple[list[int], list[int]]:
         """Track ids of a look's pellets (new pellets get new tracks), and the tracks lost.
 
@@ -82,7 +121,8 @@ class Tracks:
         play under its id.
 
         A look kept from an earlier cycle (`fresh` False) is no new sighting: it counts no
-        track missing again.
+        track missing again and confirms none. A fresh look from `view` confirms the
+        tracks it saw as the other view's latest look did.
         """
         live = [t for t in self.tracks if t.in_play]
         xy = [(p.position[0], p.position[1]) for p in pellets]
@@ -112,7 +152,22 @@ class Tracks:
             if ids[i] < 0:
                 self.tracks.append(Track(len(self.tracks), p))
                 ids[i] = len(self.tracks) - 1
+        if fresh:
+            for tid, pellet in zip(ids, pellets, strict=True):
+                t, now = self.tracks[tid], Sighting.of(pellet)
+                t.confirmed = any(now.agrees(s) for v, s in t.seen.items() if v != view)
+                t.seen[view] = now
         return ids, lost
+
+    def doubtful(self, ids: Sequence[int], pellets: Sequence[Pellet]) -> set[int]:
+        """Indices of a look's pellets to pick after the others: not confirmed, and in a
+        cluster or never seen from the pick view."""
+        out = set()
+        for i, (tid, p) in enumerate(zip(ids, pellets, strict=True)):
+            t = self.get(tid)
+            if t is not None and not t.confirmed and (p.in_cluster or PICK_VIEW not in t.seen):
+                out.add(i)
+        return out
 
     def get(self, track: int | None) -> Track | None:
         """A track by id (None for a nudge or an unknown id)."""
@@ -148,6 +203,7 @@ class Tracks:
         """The pellet in hand was set down at `xy` in the pick area: in play there again."""
         if self.held and (t := self.get(self.current)):
             t.position, t.in_play, t.lost, t.missing = xy, True, False, 0
+            t.seen, t.confirmed = {}, False  # it lies somewhere new
         self.current, self.held = None, False
 
     def placed(self) -> None:

@@ -340,6 +340,11 @@ class PickPlan(Message):
         "sleeping pellet whose long sides have no room), open to its length + 2 x "
         "planning.grasp_clearance",
     )
+    doubtful: bool = Field(
+        False, description="the target is in a cluster and the pick view and the side view "
+        "did not see it alike (tree.confirm_clustered); a doubtful pellet is picked only after "
+        "a look from the side, when no pellet both views agree on is pickable",
+    )
 
     @property
     def waypoints(self) -> list[Waypoint]:

@@ -18,6 +18,10 @@ Policy, applied in this order:
 6. Fewer moves at push height (straight down first).
 7. Nearer the tray centre: the capture view is centred there, so the pose is best.
 8. Lower index (deterministic).
+
+Over all of these, the controller's memory of earlier looks: a pellet whose pick failed
+goes after every pellet with fewer failures, and a doubtful one (a clustered pellet two
+views did not see alike, `trees.tracks`) after the others with as many.
 """
 
 from __future__ import annotations
@@ -123,21 +127,23 @@ def plan_next_pick(detections: Sequence[Detection] | Mapping[str, Any],
                    params: PlanParams | None = None,
                    reference: Point = (0.0, 0.0),
                    failed: Mapping[int, int] | None = None,
-                   exclude: Collection[int] = ()) -> tuple[PickPlan | None, list[str]]:
+                   exclude: Collection[int] = (),
+                   doubtful: Collection[int] = ()) -> tuple[PickPlan | None, list[str]]:
     """The next pick and why the others are not picked now; (None, reasons) if none can be.
 
     (None, []) means there was nothing to pick. `reference` is the point "nearer" is
     measured from (the tray centre unless the controller passes the gripper's xy).
     `failed` counts earlier failed picks per detection index: a pellet whose pick failed
     goes after every pellet with fewer failures (a retry tries another pellet first, and
-    the scene may change under it); `exclude` are never chosen (they still occupy sections).
+    the scene may change under it); `doubtful` go after the others with as many failures;
+    `exclude` are never chosen (they still occupy sections).
     """
     params = PlanParams() if params is None else params
     observations = observations_from(detections)
     ranked = _rank(observations, params, reference)
     fails = failed or {}
     order = sorted((ev for ev in ranked.order if ev.index not in exclude),
-                   key=lambda ev: fails.get(ev.index, 0))  # stable: the rank within a count
+                   key=lambda ev: (fails.get(ev.index, 0), ev.index in doubtful))  # stable
     ready = {ev.index for ev in order}
     reasons = [_why_not(ev, ranked.waiting) if ev.index not in exclude
                else f"pellet {ev.index} ({ev.obs.state}): given up after failed picks"

@@ -104,6 +104,17 @@ def test_a_pellet_whose_pick_failed_goes_after_the_others_and_can_be_given_up() 
     assert plan is not None and plan.index == 2 and plan.case == "2b" and plan.hurdles == [3]
 
 
+def test_a_doubtful_pellet_goes_after_the_others_with_as_many_failed_picks() -> None:
+    # order without either: [1, 0, 5, 3, 2]
+    plan, _ = plan_next_pick(_scene(), PARAMS, doubtful={1, 0})
+    assert plan is not None and plan.index == 5
+    plan, _ = plan_next_pick(_scene(), PARAMS, doubtful={1, 0, 5, 3, 2})
+    assert plan is not None and plan.index == 1  # all doubtful: the rank decides
+    # a failed pick weighs more than a doubt
+    plan, _ = plan_next_pick(_scene(), PARAMS, failed={5: 1, 3: 1, 2: 1}, doubtful={1, 0})
+    assert plan is not None and plan.index == 1
+
+
 def test_pellet_is_picked_once_the_slant_one_is_gone() -> None:
     scene = _scene()[4:5]  # the pellet that was under the slant one, alone
     plan, _ = plan_next_pick(scene, PARAMS)

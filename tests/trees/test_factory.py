@@ -125,3 +125,18 @@ def test_a_custom_placement_that_cannot_load_is_a_config_error(spec: str, says: 
     out = cell_tree("--set", f"placement.custom={json.dumps(spec)}")
     assert out.returncode == 2
     assert "invalid configuration: placement.custom" in out.stderr and says in out.stderr
+
+
+@pytest.mark.parametrize("confirm", [True, False])
+def test_a_doubtful_target_is_looked_at_from_the_side_before_the_pick(confirm: bool) -> None:
+    cfg = CellConfig.model_validate({"tree": {"confirm_clustered": confirm}})
+    cycle = next(b for b in create_root(cfg).iterate() if b.name == "LookPlanAct")
+    names = [c.name for c in cycle.children]
+    side = ["ConfirmedOrLookFromTheSide"] if confirm else []
+    assert names == ["Look", "Plan", *side, "PickOrDone"]
+    decides = [[c.name for c in b.children] for b in cycle.iterate() if b.name == "Decide"]
+    want = ["WantSideLook"] if confirm else []
+    # the first plan asks for the side look; the plan after it never asks again (the view
+    # is the side view then), but it is the same subtree
+    assert decides == [["MarkClear", *want, "TakePick", "Nudge", "MarkStuck"]] * (
+        2 if confirm else 1)

@@ -12,14 +12,15 @@ from py_trees.common import Status
 from cell.bus.messages import Pellet, PickPlan
 from cell.config import CellConfig
 from cell.planning import PlanParams, plan_next_pick
-from tests.trees.conftest import FakeDriver, make_tree, tick_until, tick_until_done
+from tests.trees.conftest import FakeDriver, bb_get, make_tree, tick_until, tick_until_done
 from tests.trees.test_plan import hurdle_scene, pellet
 from trees import board, look
 from trees.bus_action import Context
-from trees.common import SAFE_Z
+from trees.common import SAFE_Z, Compute, pick_view
 from trees.look import KEPT, KeptLook, kept_after, untouched_by
 from trees.pick import approach_targets
-from trees.tracks import MISSES_TO_LOSE, Tracks
+from trees.plan import CANDIDATE, SIDE_LOOK, WantSideLook
+from trees.tracks import MISSES_TO_LOSE, PICK_VIEW, SIDE_VIEW, Tracks
 
 
 def apart() -> list[Pellet]:
@@ -66,6 +67,99 @@ def test_a_kept_look_counts_no_track_missing_again() -> None:
     for _ in range(MISSES_TO_LOSE - 1):
         assert tracks.observe(apart()[1:])[1] == []
     assert tracks.observe(apart()[1:])[1] == [ids[0]]
+
+
+def clustered() -> list[Pellet]:
+    """Two touching sleeping pellets and one apart."""
+    pair = [pellet(0.0, 0.0, yaw=0.0), pellet(0.0, 0.022, yaw=0.0)]
+    return [p.model_copy(update={"in_cluster": True}) for p in pair] + [pellet(0.08, -0.05)]
+
+
+def moved(p: Pellet, dx: float = 0.0, dyaw: float = 0.0, state: str | None = None) -> Pellet:
+    return p.model_copy(update={"position": (p.position[0] + dx, *p.position[1:]),
+                                "yaw": (p.yaw or 0.0) + dyaw, "state": state or p.state})
+
+
+def test_a_clustered_pellet_is_confirmed_when_the_side_view_sees_it_alike() -> None:
+    tracks = Tracks()
+    scene = clustered()
+    ids, _ = tracks.observe(scene, view=PICK_VIEW)
+    # one view: the pair is doubtful, the lone pellet is not (isolated, seen from the pick view)
+    assert tracks.doubtful(ids, scene) == {0, 1}
+    # the side view sees pellet 0 alike (within the gates), pellet 1 crosswise (20° off)
+    side = [moved(scene[0], dx=0.003, dyaw=math.radians(8)),
+            moved(scene[1], dyaw=math.radians(20)), scene[2]]
+    ids2, _ = tracks.observe(side, view=SIDE_VIEW)
+    assert ids2 == ids and tracks.doubtful(ids2, side) == {1}
+    # a kept look is no sighting: nothing changes
+    assert tracks.observe(side, fresh=False)[0] == ids and tracks.doubtful(ids, side) == {1}
+    # the pick view again: compared with the side view's latest look
+    again = [scene[0], moved(scene[1], dyaw=math.radians(20)), scene[2]]
+    tracks.observe(again, view=PICK_VIEW)
+    assert tracks.doubtful(ids, again) == set()
+
+
+@pytest.mark.parametrize("change", ["state", "place", "axis"])
+def test_two_views_that_disagree_leave_the_pellet_doubtful(change: str) -> None:
+    tracks = Tracks()
+    scene = clustered()
+    ids, _ = tracks.observe(scene)
+    other = {"state": moved(scene[0], state="slant"), "place": moved(scene[0], dx=0.007),
+             "axis": moved(scene[0], dyaw=math.radians(12))}[change]
+    side = [other, *scene[1:]]
+    tracks.observe(side, view=SIDE_VIEW)
+    assert tracks.doubtful(ids, side) == {0}
+
+
+def test_a_pellet_only_the_side_view_saw_is_doubtful_even_alone() -> None:
+    tracks = Tracks()
+    scene = clustered()
+    tracks.observe(scene[:2])
+    ids, _ = tracks.observe(scene, view=SIDE_VIEW)  # pellet 2 is new in the side look
+    assert 2 in tracks.doubtful(ids, scene)
+
+
+def test_a_doubtful_target_gets_a_look_from_the_side_view_first(
+    cfg: CellConfig, ctx: Context, driver: FakeDriver, events: list[dict[str, Any]]
+) -> None:
+    writer = py_trees.blackboard.Client(name="test-confirm")
+    board.register(writer, writes=(CANDIDATE, SIDE_LOOK))
+    replanned: list[int] = []
+
+    def replan() -> Compute:
+        return Compute("Replan", lambda bb: replanned.append(1))
+
+    CANDIDATE.write(writer, first_pick(clustered()).model_copy(
+        update={"doubtful": True, "track": 7}))
+    SIDE_LOOK.write(writer, False)
+    tree = make_tree(look.confirm(cfg, replan()), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS  # nothing to confirm
+    assert driver.moves == [] and driver.captures == 0 and not replanned
+    SIDE_LOOK.write(writer, True)
+    tree = make_tree(look.confirm(cfg, replan()), ctx)
+    tick_until(tree, lambda: bb_get(board.VIEW.path) == "pick_area_side")
+    assert driver.captures == 1
+    main, side = pick_view(cfg)["pose"], pick_view(cfg, side=True)["pose"]
+    assert driver.moves[-1]["pose"] == pytest.approx(side)
+    assert side[0] - main[0] == pytest.approx(cfg.camera.side_view_offset)
+    assert side[1:] == pytest.approx(main[1:])
+    assert [e["kind"] for e in events] == ["look.side"]
+    assert events[0]["track"] == 7 and events[0]["state"] == "sleeping"
+
+
+@pytest.mark.parametrize(("doubtful", "view", "wants"), [
+    (True, "pick_area", True), (True, "pick_area_side", False), (False, "pick_area", False)])
+def test_the_plan_wants_a_side_look_for_a_doubtful_target_once(
+    cfg: CellConfig, ctx: Context, doubtful: bool, view: str, wants: bool
+) -> None:
+    writer = py_trees.blackboard.Client(name="test-want")
+    board.register(writer, writes=(CANDIDATE, board.VIEW, SIDE_LOOK))
+    CANDIDATE.write(writer, first_pick(clustered()).model_copy(update={"doubtful": doubtful}))
+    board.VIEW.write(writer, view)
+    SIDE_LOOK.write(writer, False)
+    tree = make_tree(WantSideLook("WantSideLook", cfg), ctx)
+    assert tick_until_done(tree) == (Status.SUCCESS if wants else Status.FAILURE)
+    assert bb_get(SIDE_LOOK.path) is wants
 
 
 def test_from_a_station_the_approach_ends_at_transit_height() -> None:
