@@ -49,6 +49,12 @@ def fold_yaw(yaw: float, reference: float = 0.0) -> float:
     return reference + d
 
 
+def axis_mean(a: float, b: float) -> float:
+    """The mean of two axis directions (angles modulo π, a pellet is symmetric), in [0, π)."""
+    twice = math.atan2(math.sin(2 * a) + math.sin(2 * b), math.cos(2 * a) + math.cos(2 * b))
+    return (twice / 2) % math.pi
+
+
 def nominal_mount(cfg: CellConfig) -> np.ndarray:
     """The camera mount from the drawing (config), OpenCV camera in the flange frame."""
     T = np.eye(4)

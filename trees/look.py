@@ -100,12 +100,17 @@ class KeepLook(Stage):
 
 
 class ForgetKeptLook(Stage):
-    """The next look is a new one (a kept look would be no new sighting)."""
+    """The look that follows is a new one: no kept look, and no picks served by it.
 
-    writes = (KEPT,)
+    A side look after a kept one is a new capture: it is a sighting (it confirms, it
+    counts tracks missing), and the arm comes to the pick from the view, not a station.
+    """
+
+    writes = (KEPT, board.LOOK_PICKS)
 
     def run(self) -> Status:
-        KEPT.write(self.bb, None)  # UseKeptLook then finds none and counts a new look
+        KEPT.write(self.bb, None)
+        board.LOOK_PICKS.write(self.bb, 0)
         return Status.SUCCESS
 
 

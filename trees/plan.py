@@ -104,7 +104,7 @@ class TrackPellets(Stage):
         board.CLEAR.write(self.bb, False)
         board.STUCK.write(self.bb, False)
         self.emit("perceived", pellets=[p.model_dump(mode="json") for p in look], tracks=ids,
-                  kept=not fresh)
+                  kept=not fresh, view=VIEW_NAMES[view])
         for track in lost:
             self.emit("lost", track=track, detail="no longer seen in the pick area")
         return Status.SUCCESS

@@ -31,21 +31,24 @@ import numpy as np
 
 from cell.bench.perception_report import format_report
 from cell.config import CellConfig
+from cell.geometry import axis_mean, match_gated
 from cell.vision.camera import CameraModel
-from cell.vision.evaluate import Match, match
+from cell.vision.evaluate import Match, axis_diff_deg, match, true_yaw
 from cell.vision.holes import detect_holes
 from cell.vision.learned import OrientationModel
 from cell.vision.pipeline import FrameResult, pose_regions, segment_frame, single_area_px
 from cell.vision.pose import Detection, PelletSpec
 from cell.vision.segmentation import iou, segment
+from trees.tracks import TRACK_GATE_M, Sighting
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["CONFIGS", "GATES", "TARGETS", "format_report", "run_perception_bench", "summary"]
 
 # pipeline configurations: name -> (isolated method, cluster method)
+DEFAULT_CONFIG = "pca_svr+heuristic"  # the cell's default (perception.*)
 CONFIGS: dict[str, tuple[str, str]] = {
-    "pca_svr+heuristic": ("pca_svr", "heuristic"),  # the cell's default (perception.*)
+    DEFAULT_CONFIG: ("pca_svr", "heuristic"),
     "svd+fit": ("svd", "fit"),
     "pca_svr+fit": ("pca_svr", "fit"),
     "svd+heuristic": ("svd", "heuristic"),
@@ -55,6 +58,8 @@ GROUPS = ("isolated", "clustered")
 TARGETS = {"axis_deg": 0.5, "position_mm": 1.0, "iou": 0.97, "frame_ms": 10.0}
 GATES = {"iou": 0.9, "axis_deg": 1.67, "position_mm": 3.0}
 REGION_PELLET_MIN_PX = 30  # a true pellet counts as inside a region with this many pixels
+# a clustered detection this far off the truth is wrong: the pick fails on it or takes two
+WRONG_MM, WRONG_AXIS_DEG = 4.0, 10.0
 WORST = 12
 
 
@@ -112,6 +117,8 @@ class _Run:
     true_pellets: list[int] = field(default_factory=list)
     true_clustered: list[int] = field(default_factory=list)
     configs: dict[str, _Tally] = field(default_factory=lambda: defaultdict(_Tally))
+    side_offset: float | None = None  # m along +x of a second view (None: no second view)
+    side: list[dict[str, Any]] = field(default_factory=list)  # clustered detections, judged
 
 
 def _fresh(seg: FrameResult) -> FrameResult:
@@ -192,6 +199,112 @@ def _scene(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec,
         tally.frame_ms.append(ms + run.seg_ms["nayar"][-1])
         matches, missed, _false = match(dets, truth)
         _record(tally, seed, dets, truth, matches, missed)
+        if name == DEFAULT_CONFIG and run.side_offset is not None:
+            _side_view(run, world, seed, T, spec, model, dets, matches, truth)
+
+
+def _sighting(d: Detection) -> Sighting:
+    return Sighting(d.state, (d.position[0], d.position[1]), d.yaw)
+
+
+def side_view_agreement(main: Sequence[Detection], side: Sequence[Detection]) -> list[bool]:
+    """Per detection of the main view: whether the side view saw it alike.
+
+    The controller's test (`trees.tracks`): the detections of the two views are paired as
+    a track pairs two looks (within `TRACK_GATE_M`), and a pair agrees when
+    `Sighting.agrees` (the same state, place and axis). A detection the side view did not
+    see at all does not agree.
+    """
+    pairs = _side_pairs(main, side)
+    return [i in pairs and _sighting(d).agrees(_sighting(side[pairs[i]]))
+            for i, d in enumerate(main)]
+
+
+def _side_pairs(main: Sequence[Detection], side: Sequence[Detection]) -> dict[int, int]:
+    """The side view's detection of each main-view one it saw (main index -> side index)."""
+    return dict(match_gated([d.position for d in main], [d.position for d in side],
+                            TRACK_GATE_M))
+
+
+def _errors(d: Detection, yaw: float | None, position: Sequence[float] | np.ndarray,
+            t: dict[str, Any]) -> tuple[float | None, float]:
+    """Axis (deg) and position (mm) error of a pose against its true pellet."""
+    axis = None if yaw is None or d.state == "standing" else axis_diff_deg(yaw, true_yaw(t["quat"]))
+    return axis, float(np.linalg.norm(np.subtract(position, t["position"])) * 1000)
+
+
+def _judged(m: Match | None) -> str:
+    """A detection against the truth: right, wrong (state, place or axis off) or false."""
+    if m is None:
+        return "false"
+    axis_off = m.yaw_error_deg is not None and m.yaw_error_deg > WRONG_AXIS_DEG
+    if m.detected_state != m.true_state or m.position_error_mm > WRONG_MM or axis_off:
+        return "wrong"
+    return "right"
+
+
+def _side_view(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec,
+               model: OrientationModel | None, dets: list[Detection], matches: list[Match],
+               truth: list[dict[str, Any]]) -> None:
+    """Look again from `run.side_offset` along +x; judge the main view's clustered detections."""
+    T_side = T.copy()
+    T_side[0, 3] += run.side_offset
+    frame = world.render_debug(T_side, frame_index=1)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    isolated, cluster = CONFIGS[DEFAULT_CONFIG]
+    side = pose_regions(frame.rgb, segment_frame(frame.rgb, cam, spec, "nayar"), cam, spec,
+                        isolated, model, cluster)
+    agreed = side_view_agreement(dets, side)
+    pairs = _side_pairs(dets, side)
+    by_det = {m.detection: m for m in matches}
+    by_id = {int(t["id"]): t for t in truth}
+    for i, d in enumerate(dets):
+        if not d.in_cluster:
+            continue
+        m = by_det.get(i)
+        rec: dict[str, Any] = {"seed": seed, "judged": _judged(m), "confirmed": agreed[i],
+                               "state_right": m is not None and m.detected_state == m.true_state}
+        if agreed[i] and m is not None and m.detected_state == m.true_state:
+            # what each view, and the two averaged, make of a pellet both saw alike
+            o, t = side[pairs[i]], by_id[m.truth_id]
+            both_yaw = None if d.yaw is None or o.yaw is None else axis_mean(d.yaw, o.yaw)
+            rec["errors"] = {"state": m.true_state, **{
+                view: _errors(d, yaw, pos, t) for view, yaw, pos in (
+                    ("main", d.yaw, d.position), ("side", o.yaw, o.position),
+                    ("both", both_yaw, np.add(d.position, o.position) / 2))}}
+        run.side.append(rec)
+
+
+def _side_stats(run: _Run) -> dict[str, Any] | None:
+    """How the second view sorts the clustered detections: the share of each kind it doubts."""
+    if run.side_offset is None:
+        return None
+    kinds = ("right", "wrong", "false")
+    n = Counter(r["judged"] for r in run.side)
+    doubted = Counter(r["judged"] for r in run.side if not r["confirmed"])
+
+    def state_accuracy(rs: list[dict[str, Any]]) -> float | None:
+        posed = [r for r in rs if r["judged"] != "false"]
+        return sum(r["state_right"] for r in posed) / len(posed) if posed else None
+
+    return {
+        "offset_m": run.side_offset, "config": DEFAULT_CONFIG,
+        "wrong_if": {"position_mm": WRONG_MM, "axis_deg": WRONG_AXIS_DEG},
+        "detections": {k: n[k] for k in kinds}, "doubted": {k: doubted[k] for k in kinds},
+        "doubted_share": {k: doubted[k] / n[k] if n[k] else None for k in kinds},
+        "state_accuracy": {"all": state_accuracy(run.side),
+                           "confirmed": state_accuracy([r for r in run.side if r["confirmed"]])},
+        "confirmed_share": (sum(r["confirmed"] for r in run.side) / len(run.side)
+                            if run.side else None),
+        "confirmed_errors": {
+            state: {view: {"axis_deg": summary([e[view][0] for e in errs
+                                                if e[view][0] is not None]),
+                           "position_mm": summary([e[view][1] for e in errs])}
+                    for view in ("main", "side", "both")}
+            for state in ("sleeping", "slant")
+            for errs in [[r["errors"] for r in run.side
+                          if "errors" in r and r["errors"]["state"] == state]]},
+    }
 
 
 def _group_stats(matches: list[dict[str, Any]], truth: list[dict[str, Any]]) -> dict[str, Any]:
@@ -265,13 +378,15 @@ def _run_stats(run: _Run) -> dict[str, Any]:
         "true_clustered_per_frame": statistics.fmean(run.true_clustered),
         "segmentation": seg, "regions_by_truth": dict(run.region_truth),
         "pose": {name: _config_stats(t) for name, t in run.configs.items()},
+        "side_view": _side_stats(run),
     }
 
 
 def _batch(world: Any, seeds: Sequence[int], pellets: int, T: np.ndarray, spec: PelletSpec,
-           model: OrientationModel | None) -> dict[str, Any]:
-    """Measure a batch of seeded scenes with one pellet count."""
-    run = _Run(pellets, list(seeds))
+           model: OrientationModel | None, side_offset: float | None = None) -> dict[str, Any]:
+    """Measure a batch of seeded scenes with one pellet count (`side_offset`: and a second
+    view of each, that far along +x, on the clustered detections)."""
+    run = _Run(pellets, list(seeds), side_offset=side_offset)
     for k, seed in enumerate(seeds):
         _scene(run, world, seed, T, spec, model)
         if k % 10 == 9:
@@ -364,8 +479,8 @@ def run_perception_bench(cfg: CellConfig, scenes: int = 50, seed: int = 0, pelle
     with single_threaded() as threads, World(cfg) as world:
         t0 = time.perf_counter()
         main = _batch(world, range(seed, seed + scenes), pellets, T, spec, model)
-        dense = (_batch(world, range(seed, seed + dense_scenes), dense_pellets, T, spec, model)
-                 if dense_scenes > 0 else None)
+        dense = (_batch(world, range(seed, seed + dense_scenes), dense_pellets, T, spec, model,
+                        cfg.camera.side_view_offset) if dense_scenes > 0 else None)
         hole_stats = bench_holes(world, cfg, range(seed, seed + 10)) if holes else None
         wall = time.perf_counter() - t0
     gates, targets = _gates_and_targets(main)

@@ -139,6 +139,31 @@ def _dense(run: dict[str, Any]) -> list[str]:
                    "slant axis ° mean", "slant inclination ° mean", "position mm mean"], rows)
 
 
+def _side_view(sv: dict[str, Any]) -> list[str]:
+    n, doubted, acc = sv["detections"], sv["doubted"], sv["state_accuracy"]
+    w = sv["wrong_if"]
+    kinds = ("right", "wrong", "false")
+    return [
+        f"A second view {sv['offset_m'] * 1000:.0f} mm along +x (`camera.side_view_offset`), "
+        f"{sv['config']}: the cell picks a clustered pellet once both views agree on it "
+        f"(`tree.confirm_clustered`). Wrong: the state, or the place {w['position_mm']:.0f} mm "
+        f"or the axis {w['axis_deg']:.0f}° off; false: no true pellet there.", "",
+        *_table(["clustered detections", *kinds, *(f"{k} doubted" for k in kinds),
+                 "state acc, all", "state acc, confirmed", "confirmed"],
+                [[str(sum(n.values())), *(str(n[k]) for k in kinds),
+                  *(f"{doubted[k]} ({_pct(sv['doubted_share'][k])})" for k in kinds),
+                  _pct(acc["all"]), _pct(acc["confirmed"]), _pct(sv["confirmed_share"])]]),
+        "", "Clustered pellets both views saw alike and right, posed by each view and by the "
+        "two averaged (the axis modulo π, the place):", "",
+        *_table(["true state", "n", "axis ° mean: pick view / side view / both",
+                 "position mm mean: pick view / side view / both"],
+                [[state, str(e["main"]["position_mm"]["n"]),
+                  " / ".join(_f(e[v]["axis_deg"]["mean"]) for v in ("main", "side", "both")),
+                  " / ".join(_f(e[v]["position_mm"]["mean"]) for v in ("main", "side", "both"))]
+                 for state, e in sv["confirmed_errors"].items()]),
+    ]
+
+
 def _worst(run: dict[str, Any], config: str) -> list[str]:
     st = run["pose"][config]
     rows = [[str(m["seed"]), str(m["id"]), m["group"], m["true_state"], m["state"], m["method"],
@@ -174,6 +199,8 @@ def format_report(result: dict[str, Any]) -> str:
         d = result["dense"]
         lines += ["", f"### Dense clutter: {d['scenes']} scenes × {d['pellets']} pellets", "",
                   *_dense(d)]
+        if d.get("side_view") is not None:
+            lines += ["", *_side_view(d["side_view"])]
     h = result["holes"]
     if h is not None:
         e = h["error_mm"]

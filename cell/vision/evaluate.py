@@ -31,6 +31,7 @@ class Match:
     position_error_mm: float
     yaw_error_deg: float | None
     inclination_error_deg: float = 0.0  # |detected − true| axis angle above the table
+    detection: int = -1  # its index in the detections matched
 
 
 def true_yaw(quat: Sequence[float]) -> float:
@@ -80,6 +81,7 @@ def match(
                 err,
                 yaw_err,
                 incl_err,
+                r,
             )
         )
     missed = [int(truth[i]["id"]) for i in range(len(truth)) if i not in used_t]

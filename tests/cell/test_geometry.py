@@ -1,8 +1,25 @@
-"""Gated matching of two point sets (tracking and scoring share it)."""
+"""Gated matching of two point sets (tracking and scoring share it), the mean of two axes."""
 
 from __future__ import annotations
 
-from cell.geometry import match_gated
+import math
+
+import pytest
+
+from cell.geometry import axis_mean, match_gated
+
+
+@pytest.mark.parametrize(("a", "b", "mean"), [
+    (0.2, 0.4, 0.3),
+    (0.05, math.pi - 0.05, 0.0),  # either side of 0 (and of π): the same direction
+    (math.pi - 0.1, math.pi - 0.3, math.pi - 0.2),
+    (0.1, 0.1 + math.pi, 0.1),  # a pellet is symmetric: yaw and yaw + π are one axis
+])
+def test_the_mean_of_two_axes_is_taken_modulo_a_half_turn(a: float, b: float,
+                                                           mean: float) -> None:
+    got = axis_mean(a, b)
+    assert 0.0 <= got < math.pi
+    assert min(abs(got - mean), math.pi - abs(got - mean)) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_nearest_pairs_within_the_gate() -> None:

@@ -123,7 +123,7 @@ def test_a_doubtful_target_gets_a_look_from_the_side_view_first(
     cfg: CellConfig, ctx: Context, driver: FakeDriver, events: list[dict[str, Any]]
 ) -> None:
     writer = py_trees.blackboard.Client(name="test-confirm")
-    board.register(writer, writes=(CANDIDATE, SIDE_LOOK))
+    board.register(writer, writes=(CANDIDATE, SIDE_LOOK, board.LOOK_PICKS))
     replanned: list[int] = []
 
     def replan() -> Compute:
@@ -136,9 +136,12 @@ def test_a_doubtful_target_gets_a_look_from_the_side_view_first(
     assert tick_until_done(tree) == Status.SUCCESS  # nothing to confirm
     assert driver.moves == [] and driver.captures == 0 and not replanned
     SIDE_LOOK.write(writer, True)
+    board.LOOK_PICKS.write(writer, 2)  # the plan came from a look kept for two picks
     tree = make_tree(look.confirm(cfg, replan()), ctx)
     tick_until(tree, lambda: bb_get(board.VIEW.path) == "pick_area_side")
     assert driver.captures == 1
+    # the side look is a new one: a sighting, and the pick comes from the view
+    assert bb_get(board.LOOK_PICKS.path) == 0
     main, side = pick_view(cfg)["pose"], pick_view(cfg, side=True)["pose"]
     assert driver.moves[-1]["pose"] == pytest.approx(side)
     assert side[0] - main[0] == pytest.approx(cfg.camera.side_view_offset)

@@ -102,6 +102,7 @@ def test_plan_takes_a_pick_and_its_event_counts_the_hurdles(
     assert PickPlan.model_validate(started[0]["plan"]).grasp == pick.grasp
     perceived = [e for e in events if e["kind"] == "perceived"]
     assert perceived[0]["tracks"] == [0, 1]
+    assert perceived[0]["view"] == "pick_area"  # the view it was captured from
 
 
 def test_tracks_follow_pellets_and_a_failed_pick_turns_the_wrist(
