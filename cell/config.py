@@ -394,7 +394,7 @@ class TreeSection(_Model):
     picks_per_look: Annotated[int, Field(ge=1, le=10)] = 5
     # a pellet in a cluster is picked once two views agree on it (the pick view and the
     # side view): when the next pick's target has not been seen alike from both, the
-    # cell looks from the side first and plans again (trees/confirm.py)
+    # cell looks from the side first and plans again (trees/look.py)
     confirm_clustered: bool = True
 
 

@@ -49,6 +49,12 @@ def fold_yaw(yaw: float, reference: float = 0.0) -> float:
     return reference + d
 
 
+def axis_diff_deg(a: float, b: float) -> float:
+    """Difference of two axis angles modulo π, in degrees."""
+    d = abs(a - b) % math.pi
+    return math.degrees(min(d, math.pi - d))
+
+
 def axis_mean(a: float, b: float) -> float:
     """The mean of two axis directions (angles modulo π, a pellet is symmetric), in [0, π)."""
     twice = math.atan2(math.sin(2 * a) + math.sin(2 * b), math.cos(2 * a) + math.cos(2 * b))

@@ -33,9 +33,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from cell.bus.messages import Pellet
-from cell.geometry import match_gated
+from cell.geometry import axis_diff_deg, match_gated
 
 TRACK_GATE_M = 0.03
 # a track and a detection both left over, this near, are a pellet the cell moved: a nudge
@@ -50,6 +51,17 @@ PICK_VIEW, SIDE_VIEW = 0, 1  # the looks a track remembers a sighting from
 VIEW_NAMES = ("pick_area", "pick_area_side")  # their captures' board.VIEW, by view
 
 
+class _Seen(Protocol):
+    """A detection as a look reports it: a bus `Pellet`, or perception's `Detection`."""
+
+    @property
+    def state(self) -> str: ...
+    @property
+    def position(self) -> Sequence[float]: ...
+    @property
+    def yaw(self) -> float | None: ...
+
+
 @dataclass(frozen=True)
 class Sighting:
     """What one look saw of a pellet."""
@@ -59,7 +71,7 @@ class Sighting:
     yaw: float | None
 
     @classmethod
-    def of(cls, p: Pellet) -> Sighting:
+    def of(cls, p: _Seen) -> Sighting:
         """The sighting of a detection."""
         return cls(p.state, (p.position[0], p.position[1]), p.yaw)
 
@@ -69,8 +81,7 @@ class Sighting:
             return False
         if self.yaw is None or other.yaw is None:
             return self.yaw is None and other.yaw is None
-        d = abs(self.yaw - other.yaw) % math.pi
-        return math.degrees(min(d, math.pi - d)) <= CONFIRM_AXIS_DEG
+        return axis_diff_deg(self.yaw, other.yaw) <= CONFIRM_AXIS_DEG
 
 
 @dataclass

@@ -203,10 +203,6 @@ def _scene(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec,
             _side_view(run, world, seed, T, spec, model, dets, matches, truth)
 
 
-def _sighting(d: Detection) -> Sighting:
-    return Sighting(d.state, (d.position[0], d.position[1]), d.yaw)
-
-
 def side_view_agreement(main: Sequence[Detection], side: Sequence[Detection]) -> list[bool]:
     """Per detection of the main view: whether the side view saw it alike.
 
@@ -216,7 +212,7 @@ def side_view_agreement(main: Sequence[Detection], side: Sequence[Detection]) ->
     see at all does not agree.
     """
     pairs = _side_pairs(main, side)
-    return [i in pairs and _sighting(d).agrees(_sighting(side[pairs[i]]))
+    return [i in pairs and Sighting.of(d).agrees(Sighting.of(side[pairs[i]]))
             for i, d in enumerate(main)]
 
 

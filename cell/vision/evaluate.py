@@ -9,8 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from cell.geometry import match_gated
+from cell.geometry import axis_diff_deg, match_gated
 from cell.vision.pose import Detection
+
+__all__ = ["MATCH_GATE_M", "Match", "axis_diff_deg", "match", "true_yaw"]
 
 # How far (xy) a detection may lie from a true pellet and still be that pellet: the
 # evaluation gate of every perception score. Not the controller's tracking gate
@@ -40,12 +42,6 @@ def true_yaw(quat: Sequence[float]) -> float:
     ax = 2 * (x * z + w * y)
     ay = 2 * (y * z - w * x)
     return math.atan2(ay, ax) % math.pi
-
-
-def axis_diff_deg(a: float, b: float) -> float:
-    """Difference of two axis angles modulo π, in degrees."""
-    d = abs(a - b) % math.pi
-    return math.degrees(min(d, math.pi - d))
 
 
 def match(
