@@ -148,7 +148,7 @@ def run_cell_bench(cfg: CellConfig, preset: str = "quick", seed: int = 0,
         by_mode[r["mode"]] = by_mode.get(r["mode"], 0) + r["present"]
     result.update({
         "preset": preset, "seed": seed, "scenes": len(plan), "pellets_by_mode": by_mode,
-        "runs": [{k: v for k, v in r.items() if k not in ("pairs",)} for r in per_run],
+        "runs": [{k: v for k, v in r.items() if k not in ("pairs", "aimed")} for r in per_run],
         "timed_out": sum(bool(r["timed_out"]) for r in runs),
     })
     result["baselines"] = (perception_baselines(cfg, p.baseline_scenes, seed)

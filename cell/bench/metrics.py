@@ -12,7 +12,10 @@ Definitions (ground truth = the simulator's `sim/truth`):
   `place.done` of the hole placement, or a failure in its Insert or Release stage).
 - perception: every pick-area capture's detections against the truth of that moment
   (Hungarian on xy, 15 mm gate): axis error of sleeping and slant pellets (modulo π),
-  position error, state classification accuracy; also the aimed pellet of every pick.
+  position error, state classification accuracy. Apart, the same figures of the aimed
+  pellets: the pellet of every pick as its plan saw it (the look it was planned from,
+  the truth when the pick began), which is the perception the cell acts on; a doubtful
+  detection the cell never picks counts in the first figures, not in these.
   A look kept for a later pick (`perceived` with `kept`) is no capture: its detections
   were counted when they were made.
 - cycle time per mode: simulated seconds of the runs / pellets placed; motion share:
@@ -287,6 +290,8 @@ def run_metrics(run: dict[str, Any], length: float = 0.04) -> dict[str, Any]:
         "pairs": pairs_all, "missed": missed, "false": false,
         "pick_yaw_err_deg": [a["pair"]["yaw_err_deg"] for a in attempts
                              if a["pair"] and a["pair"]["yaw_err_deg"] is not None],
+        "aimed": [a["pair"] for a in attempts if a["pair"]],
+        "aimed_unmatched": sum(a["pair"] is None for a in attempts),
         "sim_time_s": float(totals.get("sim_time_s") or 0.0),
         "motion_s": float(totals.get("motion_s") or 0.0),
         "min_motion_s": float(totals.get("min_motion_s") or 0.0),
@@ -324,15 +329,26 @@ def mean_breakdown(parts: list[dict[str, float]]) -> dict[str, float] | None:
     return {k: sum(b.get(k, 0.0) for b in parts) / len(parts) for k in stages}
 
 
+def perception_figures(pairs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Axis error (all lying pellets, and by true state), position error and state accuracy
+    of scored detections."""
+    yaw = [p["yaw_err_deg"] for p in pairs if p["yaw_err_deg"] is not None]
+    return {
+        "orientation_error_deg": {**stats(yaw), "by_state": {
+            s: stats([p["yaw_err_deg"] for p in pairs
+                      if p["true_state"] == s and p["yaw_err_deg"] is not None])
+            for s in ("sleeping", "slant")}},
+        "position_error_mm": stats([p["position_mm"] for p in pairs]),
+        "classification_accuracy": ratio(sum(p["state"] == p["true_state"] for p in pairs),
+                                         len(pairs)),
+    }
+
+
 # -- the whole bench --------------------------------------------------------------------
 def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
     """The bench's figures over per-run metrics (see the module docstring)."""
     runs = list(runs)
     pairs = [p for r in runs for p in r["pairs"]]
-    yaw = [p["yaw_err_deg"] for p in pairs if p["yaw_err_deg"] is not None]
-    by_state = {s: stats([p["yaw_err_deg"] for p in pairs
-                          if p["true_state"] == s and p["yaw_err_deg"] is not None])
-                for s in ("sleeping", "slant")}
     failures: Counter[str] = Counter()
     for r in runs:
         failures.update(r["failures"])
@@ -376,10 +392,9 @@ def aggregate(runs: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "changeover_pellets": sum(len(r.get("changeover_first", [])) for r in runs),
         "set_downs": sum(r.get("set_downs", 0) for r in runs),
         "set_downs_lying": sum(r.get("set_downs_lying", 0) for r in runs),
-        "orientation_error_deg": {**stats(yaw), "by_state": by_state},
-        "position_error_mm": stats([p["position_mm"] for p in pairs]),
-        "classification_accuracy": ratio(sum(p["state"] == p["true_state"] for p in pairs),
-                                         len(pairs)),
+        **perception_figures(pairs),
+        "aimed": {**perception_figures([p for r in runs for p in r.get("aimed", [])]),
+                  "unmatched": sum(r.get("aimed_unmatched", 0) for r in runs)},
         "classification_confusion": {
             s: dict(Counter(p["state"] for p in pairs if p["true_state"] == s))
             for s in ("standing", "sleeping", "slant")},

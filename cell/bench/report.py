@@ -46,11 +46,13 @@ def format_markdown(result: dict[str, Any]) -> str:
         f"| – | ≥ 95 % |",
         f"| insertion: guarded descents stopped on contact / pellets taken out jammed | "
         f"{r.get('insert_contacts', 0)} / {r.get('jams', 0)} | – | – |",
-        f"| orientation error, sleeping + slant (mean / p95) | {_num(o['mean'])}° / "
-        f"{_num(o['p95'])}° (n {o['n']}) | 1.67° | ≤ 0.5° |",
-        f"| position error (mean / p95) | {_num(p['mean'])} mm / {_num(p['p95'])} mm "
-        "| – | ≤ 1 mm |",
-        f"| state classification accuracy | {_pct(r['classification_accuracy'])} | – | – |",
+        "| orientation error, sleeping + slant, every detection of every look (mean / p95) "
+        f"| {_num(o['mean'])}° / {_num(o['p95'])}° (n {o['n']}) | 1.67° | ≤ 0.5° |",
+        "| position error, every detection (mean / p95) "
+        f"| {_num(p['mean'])} mm / {_num(p['p95'])} mm | – | ≤ 1 mm |",
+        f"| state classification accuracy, every detection | "
+        f"{_pct(r['classification_accuracy'])} | – | – |",
+        *_aimed_rows(r.get("aimed")),
         "",
         "| placement | cycle time per placed pellet (sim s) | picks per hour |",
         "|---|---|---|",
@@ -120,6 +122,20 @@ def format_markdown(result: dict[str, Any]) -> str:
         if base.get("database_table"):
             lines += ["", str(base["database_table"])]
     return "\n".join(lines) + "\n"
+
+
+def _aimed_rows(a: dict[str, Any] | None) -> list[str]:
+    """The figures rows of the picked pellets as their plans saw them."""
+    if not a:
+        return []
+    by = a["orientation_error_deg"]["by_state"]
+    return [
+        f"| the picked pellets as planned: state / sleeping axis / slant axis / position "
+        f"(means) | {_pct(a['classification_accuracy'])} / {_num(by['sleeping']['mean'])}° "
+        f"(n {by['sleeping']['n']}) / {_num(by['slant']['mean'])}° (n {by['slant']['n']}) / "
+        f"{_num(a['position_error_mm']['mean'])} mm"
+        + (f"; {a['unmatched']} aimed at no pellet" if a.get("unmatched") else "")
+        + " | – | ≥ 98 % / ≤ 1° / ≤ 1° / ≤ 1 mm (dense) |"]
 
 
 def _breakdown_table(by_mode: dict[str, dict[str, float] | None]) -> list[str]:

@@ -111,6 +111,21 @@ def test_a_look_kept_for_the_next_pick_is_not_scored_again() -> None:
     assert len(m["pairs"]) == 3 and m["missed"] == 0 and m["false"] == 0
 
 
+def test_the_aimed_pellets_are_scored_apart_from_the_captures() -> None:
+    run = _run()
+    look = run["records"][0]["event"]["pellets"]
+    look[2] = det(-0.05, 0.0, state="slant")  # a detection no pick acted on, wrong state
+    out = aggregate([run_metrics(run)])
+    assert out["classification_accuracy"] == pytest.approx(2 / 3)
+    aimed = out["aimed"]
+    assert aimed["classification_accuracy"] == 1.0 and aimed["unmatched"] == 0
+    # the three picks: planned at the pellet's axis, 0.1 rad off it, at it again
+    sleeping = aimed["orientation_error_deg"]["by_state"]["sleeping"]
+    assert sleeping["n"] == 3
+    assert sleeping["mean"] == pytest.approx(math.degrees(0.1) / 3, abs=1e-6)
+    assert aimed["orientation_error_deg"]["by_state"]["slant"]["n"] == 0
+
+
 def test_placed_ids_are_the_pellets_at_their_target() -> None:
     assert placed_ids(_run()) == {0, 1}
 
