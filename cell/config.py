@@ -267,7 +267,8 @@ class CameraSection(_Model):
     mount_rpy: Vec3 = [0.0, 0.03, 1.5708]
     capture_height: PosFloat = 0.40
     # m along +x from the pick view to the side view, the second look that confirms a
-    # clustered pellet before its pick (`tree.confirm_clustered`)
+    # clustered pellet before its pick (`tree.confirm_clustered`); as far along +y to the
+    # second side view (`tree.side_looks`)
     side_view_offset: Annotated[float, Field(gt=0, le=0.1)] = 0.03
     # sim only: render at supersample x the size and area-average down (anti-aliasing)
     supersample: Annotated[int, Field(ge=1, le=4)] = 2
@@ -396,6 +397,10 @@ class TreeSection(_Model):
     # side view): when the next pick's target has not been seen alike from both, the
     # cell looks from the side first and plans again (trees/look.py)
     confirm_clustered: bool = True
+    # looks from the side a doubtful target may get in one cycle: the side view (along +x
+    # of the pick view), then the second side view (along +y), which decides where the
+    # first two disagreed
+    side_looks: Annotated[int, Field(ge=1, le=2)] = 2
 
 
 class CellConfig(_Model):

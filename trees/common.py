@@ -121,10 +121,11 @@ def down(
     return move(tool_down(x, y, z, yaw), linear, speed, free_yaw)
 
 
-def pick_view(cfg: CellConfig, side: bool = False) -> dict[str, Any]:
-    """A robot/move body to the view of the whole pick area (`side`: the side view,
-    `camera.side_view_offset` along +x)."""
-    return view(view_tcp(cfg, cfg.camera.side_view_offset if side else 0.0, 0.0))
+def pick_view(cfg: CellConfig, side: tuple[float, float] = (0.0, 0.0)) -> dict[str, Any]:
+    """A robot/move body to the view of the whole pick area (`side`: a side view's
+    direction, `camera.side_view_offset` along it)."""
+    d = cfg.camera.side_view_offset
+    return view(view_tcp(cfg, side[0] * d, side[1] * d))
 
 
 def view(pose: list[float]) -> dict[str, Any]:

@@ -120,7 +120,7 @@ def create_cycle(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
                     look.create(cfg),
                     plan.create(cfg),
                     # a doubtful target in a cluster: a look from the side view, plan again
-                    *([look.confirm(cfg, plan.create(cfg))] if cfg.tree.confirm_clustered
+                    *([look.confirm(cfg, lambda: plan.create(cfg))] if cfg.tree.confirm_clustered
                       else []),
                     act,
                 ]),

@@ -17,15 +17,18 @@ A second view, for the pellets of a cluster (`tree.confirm_clustered`): in a den
 the cluster search explains a blob of touching pellets in ways that change with the
 viewpoint, and a wrong explanation (a slant pellet where two lie crossed) sends the
 fingers down on nothing. When the next pick's target is doubtful (`Tracks.doubtful`: no
-look from the side view saw it alike), the cycle looks again from the side view, 3 cm
-away, and plans again from that look; the planner then takes a confirmed pellet where it
-has one, and the doubtful one only when nothing else is left. One side look per cycle at
-most: it costs a short move, a capture and perception (about a second on a dense tray),
-a wrong pick a whole cycle.
+look from another view saw it alike), the cycle looks again from the side view, 3 cm
+away along +x, and plans again from that look; the planner then takes a confirmed pellet
+where it has one. Where the target is doubtful still (the two views disagreed on it), a
+look from the second side view (3 cm along +y) decides, and the plan is made again; the
+doubtful one is picked only when nothing else is left. At most `tree.side_looks` side
+looks per cycle: each costs a short move, a capture and perception (about a second on a
+dense tray), a wrong pick a whole cycle.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import py_trees
@@ -38,7 +41,7 @@ from trees.common import Condition, Emit, Stage, pick_view
 from trees.motion import Moves
 from trees.perceive import Capture, Detect
 from trees.plan import CANDIDATE, LOOK, SIDE_LOOK
-from trees.tracks import PICK_VIEW, SIDE_VIEW, VIEW_NAMES
+from trees.tracks import PICK_VIEW, SIDE_AXES, SIDE_VIEW, VIEW_NAMES
 
 
 @dataclass(frozen=True)
@@ -114,11 +117,14 @@ class ForgetKeptLook(Stage):
         return Status.SUCCESS
 
 
-def fresh_look(cfg: CellConfig, side: bool = False) -> py_trees.behaviour.Behaviour:
-    """To the pick view (or the side view), a capture and perception."""
+def fresh_look(cfg: CellConfig, view: int = PICK_VIEW) -> py_trees.behaviour.Behaviour:
+    """To the pick view (or a side view, `trees.tracks.VIEW_NAMES`), a capture and
+    perception."""
+    side = SIDE_AXES.get(view, (0.0, 0.0))
     return py_trees.composites.Sequence("LookAgain", memory=True, children=[
-        Moves("ToSideView" if side else "ToPickView", lambda bb: [pick_view(cfg, side)]),
-        Capture("Capture", view=VIEW_NAMES[SIDE_VIEW if side else PICK_VIEW]),
+        Moves("ToPickView" if view == PICK_VIEW else "ToSideView",
+              lambda bb: [pick_view(cfg, side)]),
+        Capture("Capture", view=VIEW_NAMES[view]),
         Detect("Detect"),
     ])
 
@@ -131,22 +137,29 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
     ])
 
 
-def confirm(cfg: CellConfig, plan: py_trees.behaviour.Behaviour
-            ) -> py_trees.behaviour.Behaviour:
-    """After the plan: a doubtful target first gets a look from the side view and `plan`
-    again (see the module docstring)."""
+def confirm(cfg: CellConfig, plan: Callable[[], py_trees.behaviour.Behaviour],
+            view: int = SIDE_VIEW) -> py_trees.behaviour.Behaviour:
+    """After the plan: a doubtful target first gets a look from the side `view` and a new
+    `plan()`; still doubtful, one from the next side view, up to `tree.side_looks` (see the
+    module docstring)."""
     def why(bb: py_trees.blackboard.Client) -> dict[str, object]:
         p = CANDIDATE.read(bb)
-        return {"track": None, "state": None} if p is None else {"track": p.track,
-                                                                  "state": p.state}
+        return {"track": None if p is None else p.track,
+                "state": None if p is None else p.state, "view": VIEW_NAMES[view]}
 
-    return py_trees.composites.Selector("ConfirmedOrLookFromTheSide", memory=True, children=[
+    again = [confirm(cfg, plan, view + 1)] if view < cfg.tree.side_looks else []
+    suffix = "" if view == SIDE_VIEW else "Again"
+    look_and_plan = py_trees.composites.Sequence(f"LookFromTheSide{suffix}", memory=True,
+                                                 children=[
+        Emit("SayWhy", "look.side", why, reads=(CANDIDATE,)),
+        ForgetKeptLook("NewLook", cfg),
+        fresh_look(cfg, view),
+        plan(),
+        *again,
+    ])
+    return py_trees.composites.Selector(f"ConfirmedOrLookFromTheSide{suffix}", memory=True,
+                                        children=[
         Condition("NothingToConfirm", lambda bb: not SIDE_LOOK.get(bb, False),
                   reads=(SIDE_LOOK,)),
-        py_trees.composites.Sequence("LookFromTheSide", memory=True, children=[
-            Emit("SayWhy", "look.side", why, reads=(CANDIDATE,)),
-            ForgetKeptLook("NewLook", cfg),
-            fresh_look(cfg, side=True),
-            plan,
-        ]),
+        look_and_plan,
     ])

@@ -32,7 +32,7 @@ from cell.planning.model import PlanParams
 from cell.planning.nudge import plan_nudge
 from trees import board
 from trees.common import Stage
-from trees.tracks import PICK_VIEW, SIDE_VIEW, VIEW_NAMES, Tracks
+from trees.tracks import PICK_VIEW, VIEW_NAMES, Tracks
 
 logger = logging.getLogger(__name__)
 
@@ -45,7 +45,7 @@ LOOK: board.Key[list[Pellet]] = board.Key("/plan/look")  # the pick-area pellets
 LOOK_IDS: board.Key[list[int]] = board.Key("/plan/look_ids")  # their track ids
 CANDIDATE: board.Key[PickPlan | None] = board.Key("/plan/candidate")  # the planner's choice
 REASONS: board.Key[list[str]] = board.Key("/plan/reasons")  # why the others are not picked
-# the candidate is doubtful and the look was not from the side: look from there first
+# the candidate is doubtful and a side look is left this cycle: look from there first
 SIDE_LOOK: board.Key[bool] = board.Key("/plan/side_look")
 
 
@@ -181,16 +181,18 @@ class MarkClear(Stage):
 
 
 class WantSideLook(Stage):
-    """The candidate is doubtful and no side look came before this plan: SUCCESS, and the
-    cycle looks from the side view and plans again before any pick (trees/look.py)."""
+    """The candidate is doubtful and this plan's look came before the last side look of a
+    cycle (`tree.side_looks`): SUCCESS, and the cycle looks from the next side view and
+    plans again before any pick (trees/look.py)."""
 
     reads = (CANDIDATE, board.VIEW)
     writes = (SIDE_LOOK,)
 
     def run(self) -> Status:
         plan = CANDIDATE.read(self.bb)
-        side = board.VIEW.get(self.bb, "") == VIEW_NAMES[SIDE_VIEW]
-        if plan is None or not plan.doubtful or side:
+        name = board.VIEW.get(self.bb, VIEW_NAMES[PICK_VIEW])
+        view = VIEW_NAMES.index(name) if name in VIEW_NAMES else PICK_VIEW
+        if plan is None or not plan.doubtful or view >= self.cfg.tree.side_looks:
             return Status.FAILURE
         SIDE_LOOK.write(self.bb, True)
         self.feedback_message = f"track {plan.track} is doubtful: a look from the side first"

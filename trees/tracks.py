@@ -16,13 +16,16 @@ on the way (`dropped`) lands anywhere: the next look gives it the nearest detect
 others left over, at any distance in the tray (dense seed 1: one fell 10 cm from where
 it was picked and was counted twice, once failed and once placed).
 
-A pellet in a cluster is confirmed when two views agree on it: the look from the pick
-view and the latest from the side view (`camera.side_view_offset` away) found it in the
-same state, within `CONFIRM_GATE_M` and `CONFIRM_AXIS_DEG` of each other. The cluster
-search's mistakes in a dense tray depend on the view: on 20 dense frames, a second view
-3 cm to the side disagreed with 76 % of the clustered detections that were wrong (a
-wrong state, the place 4 mm or the axis 10° off) and with 5 % of the right ones. Until it
-is confirmed, it is doubtful (`doubtful`), and the planner picks it after the others.
+A pellet in a cluster is confirmed when two views agree on it: the latest look and the
+latest from another view (the pick view, the side views `camera.side_view_offset` along
++x and along +y) found it in the same state, within `CONFIRM_GATE_M` and
+`CONFIRM_AXIS_DEG` of each other. The cluster search's mistakes in a dense tray depend on
+the view: on 20 dense frames, a second view 3 cm to the side disagreed with 76 % of the
+clustered detections that were wrong (a wrong state, the place 4 mm or the axis 10° off)
+and with 5 % of the right ones. Until it is confirmed, it is doubtful (`doubtful`), and
+the planner picks it after the others. Where the pick view and the first side view
+disagree, the second side view decides: of those it agreed with one of them on, 74 % were
+right (the first side view's own detection, which the pick took before: 22 %).
 
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
@@ -47,8 +50,10 @@ TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its d
 # two views agree on a pellet: the same state, this near, the axes this close
 CONFIRM_GATE_M = 0.005
 CONFIRM_AXIS_DEG = 10.0
-PICK_VIEW, SIDE_VIEW = 0, 1  # the looks a track remembers a sighting from
-VIEW_NAMES = ("pick_area", "pick_area_side")  # their captures' board.VIEW, by view
+# the looks a track remembers a sighting from: the pick view, the side views along +x, +y
+PICK_VIEW, SIDE_VIEW, SIDE_VIEW_Y = 0, 1, 2
+VIEW_NAMES = ("pick_area", "pick_area_side", "pick_area_side_y")  # their board.VIEW, by view
+SIDE_AXES = {SIDE_VIEW: (1.0, 0.0), SIDE_VIEW_Y: (0.0, 1.0)}  # × camera.side_view_offset
 
 
 class _Seen(Protocol):

@@ -239,19 +239,38 @@ def _judged(m: Match | None) -> str:
     return "right"
 
 
+def _look_from(world: Any, T: np.ndarray, dx: float, dy: float, frame_index: int,
+               spec: PelletSpec, model: OrientationModel | None) -> list[Detection]:
+    """The detections of a view moved (dx, dy) from the pose `T`, posed as the cell does."""
+    T_view = T.copy()
+    T_view[0, 3] += dx
+    T_view[1, 3] += dy
+    frame = world.render_debug(T_view, frame_index=frame_index)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    isolated, cluster = CONFIGS[DEFAULT_CONFIG]
+    return pose_regions(frame.rgb, segment_frame(frame.rgb, cam, spec, "nayar"), cam, spec,
+                        isolated, model, cluster)
+
+
+def _judged_all(dets: list[Detection], truth: list[dict[str, Any]]) -> list[str]:
+    """Each detection of a view against the truth: right, wrong or false (`_judged`)."""
+    by_det = {m.detection: m for m in match(dets, truth)[0]}
+    return [_judged(by_det.get(i)) for i in range(len(dets))]
+
+
 def _side_view(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec,
                model: OrientationModel | None, dets: list[Detection], matches: list[Match],
                truth: list[dict[str, Any]]) -> None:
-    """Look again from `run.side_offset` along +x; judge the main view's clustered detections."""
-    T_side = T.copy()
-    T_side[0, 3] += run.side_offset
-    frame = world.render_debug(T_side, frame_index=1)
-    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
-    isolated, cluster = CONFIGS[DEFAULT_CONFIG]
-    side = pose_regions(frame.rgb, segment_frame(frame.rgb, cam, spec, "nayar"), cam, spec,
-                        isolated, model, cluster)
+    """Look again from `run.side_offset` along +x; judge the main view's clustered detections.
+
+    Those the side view doubts are looked at once more from as far along +y (the second
+    side view of `tree.side_looks`)."""
+    offset = float(run.side_offset or 0.0)
+    side = _look_from(world, T, offset, 0.0, 1, spec, model)
+    second = _look_from(world, T, 0.0, offset, 2, spec, model)
     agreed = side_view_agreement(dets, side)
-    pairs = _side_pairs(dets, side)
+    pairs, pairs2 = _side_pairs(dets, side), _side_pairs(dets, second)
+    judged_side, judged_second = _judged_all(side, truth), _judged_all(second, truth)
     by_det = {m.detection: m for m in matches}
     by_id = {int(t["id"]): t for t in truth}
     for i, d in enumerate(dets):
@@ -260,6 +279,18 @@ def _side_view(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec
         m = by_det.get(i)
         rec: dict[str, Any] = {"seed": seed, "judged": _judged(m), "confirmed": agreed[i],
                                "state_right": m is not None and m.detected_state == m.true_state}
+        if not agreed[i]:
+            # doubted, as the cell takes it on: the side view's own detection of it (what
+            # the pick took with one side look), and the second side view's, which confirms
+            # it when it agrees with either look, or doubts it
+            how, judged = "unseen", "unseen"
+            if i in pairs2:
+                seen = Sighting.of(second[pairs2[i]])
+                looks = [d, *([side[pairs[i]]] if i in pairs else [])]
+                how = "confirms" if any(seen.agrees(Sighting.of(x)) for x in looks) else "doubts"
+                judged = judged_second[pairs2[i]]
+            rec["second_side"] = {"side": judged_side[pairs[i]] if i in pairs else "unseen",
+                                  "second": how, "judged": judged}
         if agreed[i] and m is not None and m.detected_state == m.true_state:
             # what each view, and the two averaged, make of a pellet both saw alike
             o, t = side[pairs[i]], by_id[m.truth_id]
@@ -278,6 +309,7 @@ def _side_stats(run: _Run) -> dict[str, Any] | None:
     kinds = ("right", "wrong", "false")
     n = Counter(r["judged"] for r in run.side)
     doubted = Counter(r["judged"] for r in run.side if not r["confirmed"])
+    doubts = [r for r in run.side if "second_side" in r]
 
     def state_accuracy(rs: list[dict[str, Any]]) -> float | None:
         posed = [r for r in rs if r["judged"] != "false"]
@@ -292,6 +324,13 @@ def _side_stats(run: _Run) -> dict[str, Any] | None:
                            "confirmed": state_accuracy([r for r in run.side if r["confirmed"]])},
         "confirmed_share": (sum(r["confirmed"] for r in run.side) / len(run.side)
                             if run.side else None),
+        # the doubted ones: the side view's own detection of each (picked with one side
+        # look), and the second side view's, by whether it confirms or doubts
+        "second_side": {
+            "side": dict(Counter(r["second_side"]["side"] for r in doubts)),
+            **{how: dict(Counter(r["second_side"]["judged"] for r in doubts
+                                 if r["second_side"]["second"] == how))
+               for how in ("confirms", "doubts", "unseen")}},
         "confirmed_errors": {
             state: {view: {"axis_deg": summary([e[view][0] for e in errs
                                                 if e[view][0] is not None]),

@@ -153,6 +153,7 @@ def _side_view(sv: dict[str, Any]) -> list[str]:
                 [[str(sum(n.values())), *(str(n[k]) for k in kinds),
                   *(f"{doubted[k]} ({_pct(sv['doubted_share'][k])})" for k in kinds),
                   _pct(acc["all"]), _pct(acc["confirmed"]), _pct(sv["confirmed_share"])]]),
+        "", *_second_side(sv.get("second_side")),
         "", "Clustered pellets both views saw alike and right, posed by each view and by the "
         "two averaged (the axis modulo π, the place):", "",
         *_table(["true state", "n", "axis ° mean: pick view / side view / both",
@@ -161,6 +162,27 @@ def _side_view(sv: dict[str, Any]) -> list[str]:
                   " / ".join(_f(e[v]["axis_deg"]["mean"]) for v in ("main", "side", "both")),
                   " / ".join(_f(e[v]["position_mm"]["mean"]) for v in ("main", "side", "both"))]
                  for state, e in sv["confirmed_errors"].items()]),
+    ]
+
+
+def _second_side(ss: dict[str, Any] | None) -> list[str]:
+    """The detections the side view doubted, as one side look and as two take them on."""
+    if not ss:
+        return []
+    kinds = ("right", "wrong", "false", "unseen")
+    rows: list[tuple[str, dict[str, int]]] = [
+        ("the side view's detection (one side look: the pick takes it)", ss["side"]),
+        ("the second side view's, where it agrees with either look (confirmed)",
+         ss["confirms"]),
+        ("the second side view's, where it agrees with neither (doubtful still)", ss["doubts"]),
+        ("not seen from the second side view", ss["unseen"])]
+    return [
+        "The doubted detections, looked at once more from as far along +y (the second side "
+        "view, `tree.side_looks` 2): which detection of each the cell would go on, judged "
+        "against the truth:", "",
+        *_table(["detection", "n", *kinds],
+                [[name, str(sum(c.values())), *(str(c.get(k, 0)) for k in kinds)]
+                 for name, c in rows]),
     ]
 
 

@@ -341,9 +341,9 @@ class PickPlan(Message):
         "planning.grasp_clearance",
     )
     doubtful: bool = Field(
-        False, description="the target is in a cluster and the pick view and the side view "
-        "did not see it alike (tree.confirm_clustered); a doubtful pellet is picked only after "
-        "a look from the side, when no pellet both views agree on is pickable",
+        False, description="the target is in a cluster and no two of the pick view and the "
+        "side views saw it alike (tree.confirm_clustered); a doubtful pellet is picked only "
+        "after the last look from the side, when no pellet two views agree on is pickable",
     )
 
     @property

@@ -69,14 +69,15 @@ def check_events(tmp: Path, report: dict[str, Any]) -> list[dict[str, Any]]:
         assert started["pushes"] == len(started["hurdles"]) == len(push["hurdles"])
         assert push["hurdles"] == started["hurdles"] == started["plan"]["hurdles"]
         assert bool(push["path"]) == bool(started["plan"]["path"])
-    # a doubtful target (the views did not agree on it) is picked only on a side look
+    # a doubtful target (the views did not agree on it) is picked only on the last side look
+    # of a cycle (the second side view's, tree.side_looks 2)
     view = None
     for e in events:
         if e["kind"] == "perceived":
             view = e["view"]
-            assert not (view == "pick_area_side" and e["kept"])  # a side look is a new one
+            assert not (view != "pick_area" and e["kept"])  # a side look is a new one
         elif e["kind"] == "pick.started":
-            assert view == "pick_area_side" or not e["plan"]["doubtful"], e["reason"]
+            assert view == "pick_area_side_y" or not e["plan"]["doubtful"], e["reason"]
     return [events[i] for i in starts]
 
 

@@ -127,16 +127,21 @@ def test_a_custom_placement_that_cannot_load_is_a_config_error(spec: str, says: 
     assert "invalid configuration: placement.custom" in out.stderr and says in out.stderr
 
 
-@pytest.mark.parametrize("confirm", [True, False])
-def test_a_doubtful_target_is_looked_at_from_the_side_before_the_pick(confirm: bool) -> None:
-    cfg = CellConfig.model_validate({"tree": {"confirm_clustered": confirm}})
+@pytest.mark.parametrize(("confirm", "side_looks"), [(True, 2), (True, 1), (False, 2)])
+def test_a_doubtful_target_is_looked_at_from_the_side_before_the_pick(
+    confirm: bool, side_looks: int
+) -> None:
+    cfg = CellConfig.model_validate({"tree": {"confirm_clustered": confirm,
+                                              "side_looks": side_looks}})
     cycle = next(b for b in create_root(cfg).iterate() if b.name == "LookPlanAct")
     names = [c.name for c in cycle.children]
     side = ["ConfirmedOrLookFromTheSide"] if confirm else []
     assert names == ["Look", "Plan", *side, "PickOrDone"]
     decides = [[c.name for c in b.children] for b in cycle.iterate() if b.name == "Decide"]
     want = ["WantSideLook"] if confirm else []
-    # the first plan asks for the side look; the plan after it never asks again (the view
-    # is the side view then), but it is the same subtree
+    # each plan may ask for the next side look; the plan after the last never does (the
+    # view is the last side view then), but it is the same subtree
     assert decides == [["MarkClear", *want, "TakePick", "Nudge", "MarkStuck"]] * (
-        2 if confirm else 1)
+        1 + side_looks if confirm else 1)
+    again = [b.name for b in cycle.iterate() if b.name == "ConfirmedOrLookFromTheSideAgain"]
+    assert len(again) == (1 if confirm and side_looks == 2 else 0)

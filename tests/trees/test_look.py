@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import py_trees
 import pytest
+import zenoh
 from py_trees.common import Status
 
+from cell.bus import keys
+from cell.bus.codec import JSON, encode
 from cell.bus.messages import Pellet, PickPlan
 from cell.config import CellConfig
 from cell.planning import PlanParams, plan_next_pick
-from tests.trees.conftest import FakeDriver, bb_get, make_tree, tick_until, tick_until_done
+from tests.trees.conftest import Bus, FakeDriver, bb_get, make_tree, tick_until, tick_until_done
 from tests.trees.test_plan import hurdle_scene, pellet
 from trees import board, look
 from trees.bus_action import Context
@@ -20,7 +24,15 @@ from trees.common import SAFE_Z, Compute, pick_view
 from trees.look import KEPT, KeptLook, kept_after, untouched_by
 from trees.pick import approach_targets
 from trees.plan import CANDIDATE, SIDE_LOOK, WantSideLook
-from trees.tracks import MISSES_TO_LOSE, PICK_VIEW, SIDE_VIEW, Tracks
+from trees.tracks import (
+    MISSES_TO_LOSE,
+    PICK_VIEW,
+    SIDE_AXES,
+    SIDE_VIEW,
+    SIDE_VIEW_Y,
+    VIEW_NAMES,
+    Tracks,
+)
 
 
 def apart() -> list[Pellet]:
@@ -111,6 +123,23 @@ def test_two_views_that_disagree_leave_the_pellet_doubtful(change: str) -> None:
     assert tracks.doubtful(ids, side) == {0}
 
 
+@pytest.mark.parametrize(("third", "doubtful"), [("pick", False), ("side", False),
+                                                 ("neither", True)])
+def test_the_second_side_view_decides_where_two_views_disagree(third: str,
+                                                              doubtful: bool) -> None:
+    tracks = Tracks()
+    scene = clustered()
+    ids, _ = tracks.observe(scene, view=PICK_VIEW)
+    side = [moved(scene[0], state="slant"), *scene[1:]]
+    tracks.observe(side, view=SIDE_VIEW)
+    assert 0 in tracks.doubtful(ids, side)
+    seen = {"pick": scene[0], "side": side[0],
+            "neither": moved(scene[0], dyaw=math.radians(30))}[third]
+    look = [moved(seen, dx=0.002), *scene[1:]]
+    assert tracks.observe(look, view=SIDE_VIEW_Y)[0] == ids
+    assert (0 in tracks.doubtful(ids, look)) is doubtful
+
+
 def test_a_pellet_only_the_side_view_saw_is_doubtful_even_alone() -> None:
     tracks = Tracks()
     scene = clustered()
@@ -132,27 +161,90 @@ def test_a_doubtful_target_gets_a_look_from_the_side_view_first(
     CANDIDATE.write(writer, first_pick(clustered()).model_copy(
         update={"doubtful": True, "track": 7}))
     SIDE_LOOK.write(writer, False)
-    tree = make_tree(look.confirm(cfg, replan()), ctx)
+    tree = make_tree(look.confirm(cfg, replan), ctx)
     assert tick_until_done(tree) == Status.SUCCESS  # nothing to confirm
     assert driver.moves == [] and driver.captures == 0 and not replanned
     SIDE_LOOK.write(writer, True)
     board.LOOK_PICKS.write(writer, 2)  # the plan came from a look kept for two picks
-    tree = make_tree(look.confirm(cfg, replan()), ctx)
+    tree = make_tree(look.confirm(cfg, replan), ctx)
     tick_until(tree, lambda: bb_get(board.VIEW.path) == "pick_area_side")
     assert driver.captures == 1
     # the side look is a new one: a sighting, and the pick comes from the view
     assert bb_get(board.LOOK_PICKS.path) == 0
-    main, side = pick_view(cfg)["pose"], pick_view(cfg, side=True)["pose"]
+    main, side = pick_view(cfg)["pose"], pick_view(cfg, SIDE_AXES[SIDE_VIEW])["pose"]
     assert driver.moves[-1]["pose"] == pytest.approx(side)
     assert side[0] - main[0] == pytest.approx(cfg.camera.side_view_offset)
     assert side[1:] == pytest.approx(main[1:])
     assert [e["kind"] for e in events] == ["look.side"]
     assert events[0]["track"] == 7 and events[0]["state"] == "sleeping"
+    assert events[0]["view"] == "pick_area_side"
+
+
+@pytest.fixture
+def perception(bus: Bus, cfg: CellConfig) -> Iterator[None]:
+    """perception/detect answered at once: no pellets (the plan after a look is the test's)."""
+    def serve(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, encode({"frame_id": 0, "pellets": [], "timing_ms": 1.0}),
+                    encoding=JSON)
+        query.drop()
+
+    q = bus.driver.declare_queryable(keys.key(cfg.cell.id, keys.PERCEPTION_DETECT), serve)
+    yield
+    q.undeclare()
+
+
+@pytest.mark.usefixtures("perception")
+@pytest.mark.parametrize("still_doubtful", [True, False])
+def test_a_target_the_two_views_disagree_on_gets_the_second_side_view(
+    cfg: CellConfig, ctx: Context, driver: FakeDriver, events: list[dict[str, Any]],
+    still_doubtful: bool
+) -> None:
+    writer = py_trees.blackboard.Client(name="test-second-side")
+    board.register(writer, writes=(CANDIDATE, SIDE_LOOK))
+    plans: list[str] = []
+
+    def replan() -> Compute:
+        # the plan again from the look just taken: after the first side look the target is
+        # still doubtful (the views disagreed) or not; after the second it is decided
+        def fn(bb: py_trees.blackboard.Client) -> None:
+            plans.append(bb_get(board.VIEW.path))
+            SIDE_LOOK.write(writer, still_doubtful and len(plans) == 1)
+        return Compute("Replan", fn)
+
+    CANDIDATE.write(writer, first_pick(clustered()).model_copy(
+        update={"doubtful": True, "track": 3}))
+    SIDE_LOOK.write(writer, True)
+    tree = make_tree(look.confirm(cfg, replan), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    looked = ["pick_area_side", "pick_area_side_y"] if still_doubtful else ["pick_area_side"]
+    assert plans == looked and driver.captures == len(looked)
+    assert [e["view"] for e in events if e["kind"] == "look.side"] == looked
+    main, last = pick_view(cfg)["pose"], driver.moves[-1]["pose"]
+    dx, dy = SIDE_AXES[VIEW_NAMES.index(looked[-1])]
+    d = cfg.camera.side_view_offset
+    assert [last[0] - main[0], last[1] - main[1]] == pytest.approx([dx * d, dy * d], abs=1e-6)
+    assert last[2:] == pytest.approx(main[2:], abs=1e-6)
+
+
+@pytest.mark.usefixtures("perception")
+def test_one_side_look_per_cycle_when_the_config_says_so(
+    ctx: Context, driver: FakeDriver, events: list[dict[str, Any]]
+) -> None:
+    cfg = CellConfig.model_validate({"tree": {"side_looks": 1}})
+    writer = py_trees.blackboard.Client(name="test-one-side")
+    board.register(writer, writes=(CANDIDATE, SIDE_LOOK))
+    CANDIDATE.write(writer, first_pick(clustered()).model_copy(update={"doubtful": True}))
+    SIDE_LOOK.write(writer, True)
+    # the plan after the side look would ask again: there is no second side look to take
+    tree = make_tree(look.confirm(cfg, lambda: Compute("Replan", lambda bb: None)), ctx)
+    assert tick_until_done(tree) == Status.SUCCESS
+    assert driver.captures == 1 and [e["view"] for e in events] == ["pick_area_side"]
 
 
 @pytest.mark.parametrize(("doubtful", "view", "wants"), [
-    (True, "pick_area", True), (True, "pick_area_side", False), (False, "pick_area", False)])
-def test_the_plan_wants_a_side_look_for_a_doubtful_target_once(
+    (True, "pick_area", True), (True, "pick_area_side", True), (True, "pick_area_side_y", False),
+    (False, "pick_area", False), (False, "pick_area_side", False)])
+def test_the_plan_wants_a_look_from_each_side_view_for_a_doubtful_target_once(
     cfg: CellConfig, ctx: Context, doubtful: bool, view: str, wants: bool
 ) -> None:
     writer = py_trees.blackboard.Client(name="test-want")

@@ -63,3 +63,20 @@ def test_the_side_view_doubts_the_wrong_clustered_detections_more_than_the_right
     assert n["right"] > 20 and n["wrong"] >= 1
     assert share["wrong"] > 2 * share["right"]
     assert sv["state_accuracy"]["confirmed"] >= sv["state_accuracy"]["all"]
+
+
+def test_the_second_side_view_sorts_what_the_two_views_disagree_on(
+    dense: dict[str, Any],
+) -> None:
+    sv = dense["side_view"]
+    ss = sv["second_side"]
+    doubted = sum(sv["doubted"].values())
+    # every doubted detection is taken on once, as one side look and as two do
+    assert sum(ss["side"].values()) == doubted
+    assert sum(sum(ss[how].values()) for how in ("confirms", "doubts", "unseen")) == doubted
+    # the second side view sees them: it confirms some and judges each detection it went on
+    assert sum(ss["confirms"].values()) >= 1
+    assert set(ss["confirms"]) | set(ss["doubts"]) <= {"right", "wrong", "false"}
+    assert set(ss["unseen"]) <= {"unseen"}
+    # (whether it picks the right ones more often than one side look takes more frames
+    # than a test renders: BENCHMARKS.md, the perception bench's dense section)
