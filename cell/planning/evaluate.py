@@ -6,7 +6,10 @@ pellet whose footprint comes within the safety margin of a swept finger is pushe
 selected pellet passes between the fingers. A path whose fingers would reach into the rim
 is refused (walls cannot be pushed), and so is one that would drive a hurdle into the rim
 (a pellet pushed against a wall this low rides over it): a hurdle a leg meets ends just ahead
-of the fingers' leading edge at the end of that leg.
+of the fingers' leading edge at the end of that leg. A pellet in the way of a hurdle is
+pushed on ahead of it in turn, and it must not reach the rim either: in the dense bench,
+three of the four pellets knocked off the tray were such pellets, pushed over the rim by
+a hurdle that itself stayed in.
 
 A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
 and the best kept: a path first, then fewest hurdles, then fewest legs, then the largest
@@ -33,6 +36,7 @@ from cell.planning.sections import (
 from cell.planning.shapes import (
     Disc,
     Point,
+    Rect,
     Shape,
     distance,
     half_along,
@@ -49,6 +53,9 @@ ABOVE_LYING = 0.9
 # m along such a slant pellet's axis, towards its raised end, that its grip may move to
 # clear a neighbour (see `_over_lying`)
 GRIP_SHIFTS = (0.0, 0.003, 0.006, 0.009)
+# m: a pellet a pushed hurdle only grazes, its footprint this far into the hurdle's way (one
+# lying beside it, or the detections' error), is not pushed on ahead of it
+GRAZE_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -126,9 +133,32 @@ def _sweeps(path: Path, frame: SectionFrame) -> list[Shape]:
     return shapes
 
 
+def _swept(shape: Shape, ex: float, ey: float, run: float) -> Rect:
+    """The area a pellet's footprint covers pushed `run` along the unit (ex, ey), less
+    `GRAZE_M` all round."""
+    if isinstance(shape, Disc):  # a box as long as the run, as wide as the disc
+        way = Rect(shape.cx + ex * run / 2, shape.cy + ey * run / 2, math.atan2(ey, ex),
+                   shape.r + run / 2, shape.r)
+    else:
+        way = shape.swept(ex * run, ey * run)
+    return way.grown(-GRAZE_M)
+
+
+def _pushed_ahead(shape: Shape, x0: float, y0: float, ex: float, ey: float,
+                  front: float) -> tuple[Shape, float]:
+    """A pellet pushed along (ex, ey) until it is ahead of `front` (m along the leg from
+    (x0, y0)): where it ends, and its own front there."""
+    along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
+    half = half_along(shape, ex, ey)
+    run = max(0.0, front + half - along)
+    return moved(shape, ex * run, ey * run), along + run + half
+
+
 def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
-                    params: PlanParams) -> list[int]:
-    """Hurdles a leg of the path would carry into the tray's rim."""
+                    params: PlanParams, others: Sequence[tuple[int, Shape]] = ()
+                    ) -> list[int]:
+    """Pellets a leg of the path would carry into the tray's rim: its hurdles, and those of
+    `others` (every other pellet) a hurdle meets on its way and pushes on ahead of it."""
     out: list[int] = []
     for (u0, v0), (u1, v1) in _legs(path, frame):
         x0, y0 = frame.to_world(u0, v0)
@@ -138,15 +168,22 @@ def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[i
             continue
         ex, ey = (x1 - x0) / length, (y1 - y0) / length
         sweep = [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
+        # a hurdle ends just ahead of the fingers' leading edge at the end of the leg
+        lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
         for i, shape in obstacles:
-            if i in out or not any(overlaps(s, shape, params.safety_margin) for s in sweep):
+            if not any(overlaps(s, shape, params.safety_margin) for s in sweep):
                 continue
-            # it ends just ahead of the fingers' leading edge at the end of the leg
-            lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
-            along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
-            rest = max(0.0, lead + half_along(shape, ex, ey) - along)
-            if wall_clearance(moved(shape, ex * rest, ey * rest), params.tray_size) < 0:
+            rest, front = _pushed_ahead(shape, x0, y0, ex, ey, lead)
+            if wall_clearance(rest, params.tray_size) < 0 and i not in out:
                 out.append(i)
+            run = math.hypot(rest.cx - shape.cx, rest.cy - shape.cy)
+            way = _swept(shape, ex, ey, run)
+            for j, other in others:
+                if j == i or j in out or not overlaps(way, other):
+                    continue
+                if wall_clearance(_pushed_ahead(other, x0, y0, ex, ey, front)[0],
+                                  params.tray_size) < 0:
+                    out.append(j)
     return out
 
 
@@ -162,8 +199,9 @@ def _clearance(frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
 
 def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
                     obstacles: Sequence[tuple[int, Shape]], params: PlanParams,
-                    reference: Point) -> Evaluation:
-    """Evaluate one pellet for one section frame."""
+                    reference: Point, others: Sequence[tuple[int, Shape]] = ()) -> Evaluation:
+    """Evaluate one pellet for one section frame (`others`: every other pellet, which a
+    hurdle may push on)."""
     occ = occupancy(frame, obstacles, params)
     path = plan_path(occ, frame, reference)
     clearance = _clearance(frame, obstacles, params)
@@ -175,7 +213,7 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
     blocked = None
     if any(hits_wall(s, params) for s in sweeps):
         blocked = "the fingers would hit the tray rim"
-    elif over := pushed_into_rim(path, frame, obstacles, params):
+    elif over := pushed_into_rim(path, frame, obstacles, params, others):
         blocked = f"the path would push pellets {over} into the tray rim"
     return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked)
 
@@ -271,8 +309,13 @@ def _end_grip(index: int, observations: Sequence[Obs], params: PlanParams,
     obs = observations[index]
     frame = end_grip_frame(obs, params)
     obstacles = obstacles_of(index, observations, params, shapes, frame=frame)
-    return replace(_evaluate_frame(index, obs, frame, obstacles, params, reference),
-                   end_grip=True)
+    return replace(_evaluate_frame(index, obs, frame, obstacles, params, reference,
+                                   _others(index, shapes)), end_grip=True)
+
+
+def _others(index: int, shapes: Sequence[Shape]) -> list[tuple[int, Shape]]:
+    """Every pellet's footprint but pellet `index`'s."""
+    return [(i, s) for i, s in enumerate(shapes) if i != index]
 
 
 def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
@@ -293,9 +336,10 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     obs = observations[index]
     shapes = footprints(observations, params) if shapes is None else shapes
     obstacles = obstacles_of(index, observations, params, shapes)
+    others = _others(index, shapes)
     if obs.lying:
         ev = _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
-                             reference)
+                             reference, others)
         if obs.state != "slant":
             if ev.pickable or not params.end_grip:
                 return ev
@@ -311,7 +355,7 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     best: Evaluation | None = None
     for yaw in candidate_axis_yaws(params):
         ev = _evaluate_frame(index, obs, section_frame(obs, params, yaw), obstacles, params,
-                             reference)
+                             reference, others)
         if best is None or _yaw_key(ev) < _yaw_key(best):
             best = ev
     assert best is not None

@@ -203,6 +203,20 @@ def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) ->
     assert "into the tray rim" in near.summary()
 
 
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_a_path_whose_hurdle_would_push_another_into_the_rim_is_refused(side: float) -> None:
+    # the hurdle swept along stays in, 4 cm from the rim; a pellet in its way 2 cm ahead
+    # would be pushed on ahead of it, over the rim; one beside its way would not
+    target, hurdle = sleeping(side * 0.09, 0.0, 0.0), standing(side * 0.09, 0.032)
+    alone = evaluate_pellet(0, [target, hurdle], PARAMS)
+    assert alone.pickable and alone.hurdles == (1,)
+    ahead = evaluate_pellet(0, [target, hurdle, standing(side * 0.11, 0.032)], PARAMS)
+    assert ahead.hurdles == (1,)  # the fingers do not reach it: the hurdle does
+    assert ahead.blocked == "the path would push pellets [2] into the tray rim"
+    beside = evaluate_pellet(0, [target, hurdle, standing(side * 0.11, 0.06)], PARAMS)
+    assert beside.pickable and beside.hurdles == (1,)
+
+
 def test_the_pellet_a_lying_one_rests_on_waits_for_it() -> None:
     from tests.planning.test_occupancy import SEEN_LYING, SUPPORT
 
