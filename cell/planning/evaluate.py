@@ -7,12 +7,15 @@ selected pellet passes between the fingers. A path whose fingers would reach int
 is refused (walls cannot be pushed), and so is one that would drive a hurdle into the rim
 (a pellet pushed against a wall this low rides over it): a hurdle a leg meets ends just ahead
 of the fingers' leading edge at the end of that leg. A pellet in the way of a hurdle is
-pushed on ahead of it in turn, and it must not reach the rim either: in the dense bench,
-three of the four pellets knocked off the tray were such pellets, pushed over the rim by
-a hurdle that itself stayed in.
+pushed on ahead of it in turn, and may reach the rim (`risks`): in the dense bench, three
+of the four pellets knocked off the tray were such pellets, pushed over the rim by a
+hurdle that itself stayed in. Refusing such paths left a packed tray stuck (15 pellets
+of 35, where a pushed hurdle slides aside rather than shoving a row of pellets ahead), so
+they are only picked after the others (the policy's rank, `_yaw_key`).
 
 A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
-and the best kept: a path first, then fewest hurdles, then fewest legs, then the largest
+and the best kept: a path first, then the fewest `risks`, then fewest hurdles, then fewest
+legs, then the largest
 clearance between the grasping fingers and anything else (capped), then the first tried.
 """
 
@@ -73,6 +76,7 @@ class Evaluation:
     shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
     over_lying: bool = False  # a slant pellet gripped straight down over the lying ones
     end_grip: bool = False  # a sleeping pellet gripped by its end faces (`_end_grip`)
+    risks: tuple[int, ...] = ()  # pellets a hurdle may push on over the rim (`pushed_on`)
 
     @property
     def case(self) -> Case:
@@ -112,6 +116,8 @@ class Evaluation:
             text += "; gripped by its end faces"
         if self.shift:
             text += f", {self.shift * 1e3:.0f} mm off centre towards its raised end"
+        if self.risks:
+            text += f"; a hurdle may push pellets {list(self.risks)} on over the rim"
         if self.blocked and self.case is not Case.C5:
             text += f"; not pickable: {self.blocked}"
         return text
@@ -154,12 +160,11 @@ def _pushed_ahead(shape: Shape, x0: float, y0: float, ex: float, ey: float,
     return moved(shape, ex * run, ey * run), along + run + half
 
 
-def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
-                    params: PlanParams, others: Sequence[tuple[int, Shape]] = ()
-                    ) -> list[int]:
-    """Pellets a leg of the path would carry into the tray's rim: its hurdles, and those of
-    `others` (every other pellet) a hurdle meets on its way and pushes on ahead of it."""
-    out: list[int] = []
+def _legs_world(path: Path, frame: SectionFrame
+                ) -> list[tuple[float, float, float, float, float, list[Rect]]]:
+    """Each leg of the path with a length: start (x0, y0), unit direction (ex, ey), the
+    fingers' lead (how far ahead of the start a hurdle ends), and the swept fingers."""
+    out = []
     for (u0, v0), (u1, v1) in _legs(path, frame):
         x0, y0 = frame.to_world(u0, v0)
         x1, y1 = frame.to_world(u1, v1)
@@ -167,17 +172,38 @@ def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[i
         if length < 1e-9:
             continue
         ex, ey = (x1 - x0) / length, (y1 - y0) / length
-        sweep = [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
-        # a hurdle ends just ahead of the fingers' leading edge at the end of the leg
-        lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
+        fingers = frame.fingers_at(u0, v0)
+        lead = length + max(half_along(f, ex, ey) for f in fingers)
+        out.append((x0, y0, ex, ey, lead, [f.swept(x1 - x0, y1 - y0) for f in fingers]))
+    return out
+
+
+def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+                    params: PlanParams) -> list[int]:
+    """Hurdles a leg of the path would carry into the tray's rim."""
+    out: list[int] = []
+    for x0, y0, ex, ey, lead, sweep in _legs_world(path, frame):
+        for i, shape in obstacles:
+            if i in out or not any(overlaps(s, shape, params.safety_margin) for s in sweep):
+                continue
+            # it ends just ahead of the fingers' leading edge at the end of the leg
+            if wall_clearance(_pushed_ahead(shape, x0, y0, ex, ey, lead)[0],
+                              params.tray_size) < 0:
+                out.append(i)
+    return out
+
+
+def pushed_on(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+              params: PlanParams, others: Sequence[tuple[int, Shape]]) -> list[int]:
+    """Pellets of `others` a hurdle meets on its way and may push on ahead of it into the
+    tray's rim (rigid pushes: a packed tray gives way sideways more often than not)."""
+    out: list[int] = []
+    for x0, y0, ex, ey, lead, sweep in _legs_world(path, frame):
         for i, shape in obstacles:
             if not any(overlaps(s, shape, params.safety_margin) for s in sweep):
                 continue
             rest, front = _pushed_ahead(shape, x0, y0, ex, ey, lead)
-            if wall_clearance(rest, params.tray_size) < 0 and i not in out:
-                out.append(i)
-            run = math.hypot(rest.cx - shape.cx, rest.cy - shape.cy)
-            way = _swept(shape, ex, ey, run)
+            way = _swept(shape, ex, ey, math.hypot(rest.cx - shape.cx, rest.cy - shape.cy))
             for j, other in others:
                 if j == i or j in out or not overlaps(way, other):
                     continue
@@ -213,14 +239,16 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
     blocked = None
     if any(hits_wall(s, params) for s in sweeps):
         blocked = "the fingers would hit the tray rim"
-    elif over := pushed_into_rim(path, frame, obstacles, params, others):
+    elif over := pushed_into_rim(path, frame, obstacles, params):
         blocked = f"the path would push pellets {over} into the tray rim"
-    return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked)
+    risks = tuple(pushed_on(path, frame, obstacles, params, others)) if blocked is None else ()
+    return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked, risks=risks)
 
 
-def _yaw_key(ev: Evaluation) -> tuple[int, int, int, float]:
+def _yaw_key(ev: Evaluation) -> tuple[int, int, int, int, float]:
     """Sort key of a standing pellet's candidate grasps, best first."""
-    return (0 if ev.pickable else 1, len(ev.hurdles), ev.legs, -round(ev.clearance, 4))
+    return (0 if ev.pickable else 1, len(ev.risks), len(ev.hurdles), ev.legs,
+            -round(ev.clearance, 4))
 
 
 def obstacles_of(index: int, observations: Sequence[Obs], params: PlanParams,
