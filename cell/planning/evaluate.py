@@ -6,12 +6,15 @@ pellet whose footprint comes within the safety margin of a swept finger is pushe
 selected pellet passes between the fingers. A path whose fingers would reach into the rim
 is refused (walls cannot be pushed), and so is one that would drive a hurdle into the rim
 (a pellet pushed against a wall this low rides over it): a hurdle a leg meets ends just ahead
-of the fingers' leading edge at the end of that leg. A pellet in the way of a hurdle is
-pushed on ahead of it in turn, and may reach the rim (`risks`): in the dense bench, three
-of the four pellets knocked off the tray were such pellets, pushed over the rim by a
-hurdle that itself stayed in. Refusing such paths left a packed tray stuck (15 pellets
-of 35, where a pushed hurdle slides aside rather than shoving a row of pellets ahead), so
-they are only picked after the others (the policy's rank, `_yaw_key`).
+of the fingers' leading edge at the end of that leg. A hurdle that ends that close to
+the rim (within `RIM_KEEP` beyond the safety margin, as near as a nudge may leave a
+pellet), and a pellet in a hurdle's way, pushed on ahead of it in turn, that ends so
+near, may ride over the rim (`risks`): in the dense bench, three of the four pellets
+knocked off the tray were pushed on by a hurdle that itself stayed in, and one more was
+a hurdle swept along 5 mm from the rim that turned onto it. Refusing such paths left a
+packed tray stuck (15 pellets of 35: there a pushed hurdle slides aside rather than
+shoving a row of pellets ahead), so they are only picked after the others (the policy's
+rank, `_yaw_key`).
 
 A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
 and the best kept: a path first, then the fewest `risks`, then fewest hurdles, then fewest
@@ -56,6 +59,7 @@ ABOVE_LYING = 0.9
 # m along such a slant pellet's axis, towards its raised end, that its grip may move to
 # clear a neighbour (see `_over_lying`)
 GRIP_SHIFTS = (0.0, 0.003, 0.006, 0.009)
+RIM_KEEP = 0.005  # m a pushed pellet ends clear of the rim, beyond the safety margin
 # m: a pellet a pushed hurdle only grazes, its footprint this far into the hurdle's way (one
 # lying beside it, or the detections' error), is not pushed on ahead of it
 GRAZE_M = 0.002
@@ -76,7 +80,7 @@ class Evaluation:
     shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
     over_lying: bool = False  # a slant pellet gripped straight down over the lying ones
     end_grip: bool = False  # a sleeping pellet gripped by its end faces (`_end_grip`)
-    risks: tuple[int, ...] = ()  # pellets a hurdle may push on over the rim (`pushed_on`)
+    risks: tuple[int, ...] = ()  # pellets the path may push over the rim (`rim_risks`)
 
     @property
     def case(self) -> Case:
@@ -117,7 +121,7 @@ class Evaluation:
         if self.shift:
             text += f", {self.shift * 1e3:.0f} mm off centre towards its raised end"
         if self.risks:
-            text += f"; a hurdle may push pellets {list(self.risks)} on over the rim"
+            text += f"; may push pellets {list(self.risks)} over the rim"
         if self.blocked and self.case is not Case.C5:
             text += f"; not pickable: {self.blocked}"
         return text
@@ -193,22 +197,27 @@ def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[i
     return out
 
 
-def pushed_on(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+def rim_risks(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
               params: PlanParams, others: Sequence[tuple[int, Shape]]) -> list[int]:
-    """Pellets of `others` a hurdle meets on its way and may push on ahead of it into the
-    tray's rim (rigid pushes: a packed tray gives way sideways more often than not)."""
+    """Pellets a leg of the path may push over the rim: hurdles that end within `RIM_KEEP`
+    beyond the safety margin of it, and pellets of `others` a hurdle meets on its way and
+    pushes on ahead of it that end so near (rigid pushes: a packed tray gives way sideways
+    more often than not)."""
+    keep = params.safety_margin + RIM_KEEP
     out: list[int] = []
     for x0, y0, ex, ey, lead, sweep in _legs_world(path, frame):
         for i, shape in obstacles:
             if not any(overlaps(s, shape, params.safety_margin) for s in sweep):
                 continue
             rest, front = _pushed_ahead(shape, x0, y0, ex, ey, lead)
+            if wall_clearance(rest, params.tray_size) < keep and i not in out:
+                out.append(i)
             way = _swept(shape, ex, ey, math.hypot(rest.cx - shape.cx, rest.cy - shape.cy))
             for j, other in others:
                 if j == i or j in out or not overlaps(way, other):
                     continue
                 if wall_clearance(_pushed_ahead(other, x0, y0, ex, ey, front)[0],
-                                  params.tray_size) < 0:
+                                  params.tray_size) < keep:
                     out.append(j)
     return out
 
@@ -241,7 +250,7 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
         blocked = "the fingers would hit the tray rim"
     elif over := pushed_into_rim(path, frame, obstacles, params):
         blocked = f"the path would push pellets {over} into the tray rim"
-    risks = tuple(pushed_on(path, frame, obstacles, params, others)) if blocked is None else ()
+    risks = tuple(rim_risks(path, frame, obstacles, params, others)) if blocked is None else ()
     return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked, risks=risks)
 
 

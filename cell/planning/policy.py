@@ -10,8 +10,9 @@ Policy, applied in this order:
    it), nor one that a pellet seen sleeping rests on (a corner of it deep inside this
    one's footprint: a slant pellet seen lying, `occupancy.supporters`): it waits until
    the other is gone, or the other would fall into the grasp or be lifted with it.
-3. Fewest pellets a pushed hurdle may push on over the rim (`Evaluation.risks`): such a
-   pellet is lost from the tray, so a path that risks it waits for the others.
+3. Fewest pellets the path may push over the rim (`Evaluation.risks`: hurdles swept to
+   the rim, pellets a hurdle pushes on): such a pellet is lost from the tray, so a path
+   that risks it waits for the others.
 4. Fewest hurdle pellets pushed (0 = cases 1, 2a, 3b, and pushing cases whose occupant
    sits outside the fingers' sweep); pushes disturb the scene and every one may fail.
 5. Higher detection score, in steps of `score_step` (scores closer than that are noise,

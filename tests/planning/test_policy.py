@@ -197,7 +197,11 @@ def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) ->
     # pellet beside it along: 6 cm from the rim that is fine, 2.6 cm from it is not
     free = evaluate_pellet(0, [sleeping(side * 0.07, 0.0, 0.0), standing(side * 0.07, 0.032)],
                            PARAMS)
-    assert free.pickable and free.hurdles == (1,)
+    assert free.pickable and free.hurdles == (1,) and free.risks == ()
+    # 3 cm from the rim it ends a few mm from it: picked, after any that risk nothing
+    close = evaluate_pellet(0, [sleeping(side * 0.1, 0.0, 0.0), standing(side * 0.1, 0.032)],
+                            PARAMS)
+    assert close.pickable and close.hurdles == (1,) and close.risks == (1,)
     near = evaluate_pellet(0, [sleeping(side * 0.104, 0.0, 0.0),
                                standing(side * 0.104, 0.032)], PARAMS)
     assert not near.pickable and near.blocked == "the path would push pellets [1] into the tray rim"
@@ -216,7 +220,7 @@ def test_a_path_whose_hurdle_may_push_another_over_the_rim_goes_after_the_others
     scene = [target, hurdle, standing(side * 0.11, 0.032)]
     ahead = evaluate_pellet(0, scene, PARAMS)
     assert ahead.hurdles == (1,) and ahead.risks == (2,)  # the hurdle reaches it, not the fingers
-    assert ahead.pickable and "may push pellets [2] on over the rim" in ahead.summary()
+    assert ahead.pickable and "may push pellets [2] over the rim" in ahead.summary()
     beside = evaluate_pellet(0, [target, hurdle, standing(side * 0.11, 0.06)], PARAMS)
     assert beside.pickable and beside.hurdles == (1,) and beside.risks == ()
     # a pick that risks none ranks first, even with more hurdles; the risky one still has
