@@ -9,9 +9,10 @@ is refused (walls cannot be pushed), and so is one that would drive a hurdle int
 of the fingers' leading edge at the end of that leg. A hurdle that ends that close to
 the rim (within `RIM_KEEP` beyond the safety margin, as near as a nudge may leave a
 pellet), and a pellet in a hurdle's way, pushed on ahead of it in turn, that ends so
-near, may ride over the rim (`risks`): in the dense bench, three of the four pellets
-knocked off the tray were pushed on by a hurdle that itself stayed in, and one more was
-a hurdle swept along 5 mm from the rim that turned onto it. Refusing such paths left a
+near, may ride over the rim (`risks`): of the four pellets dense-bench runs knocked off
+the tray, two were pushed on by a hurdle that itself stayed in, one was a hurdle swept
+along 5 mm from the rim, which turned onto it (the fourth went under a misjudged pick).
+Refusing such paths left a
 packed tray stuck (15 pellets of 35: there a pushed hurdle slides aside rather than
 shoving a row of pellets ahead), so they are only picked after the others (the policy's
 rank, `_yaw_key`).
