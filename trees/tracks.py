@@ -24,8 +24,10 @@ the view: on 20 dense frames, a second view 3 cm to the side disagreed with 76 %
 clustered detections that were wrong (a wrong state, the place 4 mm or the axis 10° off)
 and with 5 % of the right ones. Until it is confirmed, it is doubtful (`doubtful`), and
 the planner picks it after the others. Where the pick view and the first side view
-disagree, the second side view decides: of those it agreed with one of them on, 74 % were
-right (the first side view's own detection, which the pick took before: 22 %).
+disagree, the second side view decides: of the 56 detections the side view doubted on
+those frames, the second side view saw 38 as one of the two views did, and 28 of those
+were right (74 %); the side view's own detections of the 56, which the pick took before,
+were right for 10 (18 %).
 
 This is controller state (it lives on the blackboard); the run report does not read it,
 it follows the events the stages emit.
