@@ -6,20 +6,10 @@ pellet whose footprint comes within the safety margin of a swept finger is pushe
 selected pellet passes between the fingers. A path whose fingers would reach into the rim
 is refused (walls cannot be pushed), and so is one that would drive a hurdle into the rim
 (a pellet pushed against a wall this low rides over it): a hurdle a leg meets ends just ahead
-of the fingers' leading edge at the end of that leg. A hurdle that ends that close to
-the rim (within `RIM_KEEP` beyond the safety margin, as near as a nudge may leave a
-pellet), and a pellet in a hurdle's way, pushed on ahead of it in turn, that ends so
-near, may ride over the rim (`risks`): of the four pellets dense-bench runs knocked off
-the tray, two were pushed on by a hurdle that itself stayed in, one was a hurdle swept
-along 5 mm from the rim, which turned onto it (the fourth went under a misjudged pick).
-Refusing such paths left a
-packed tray stuck (15 pellets of 35: there a pushed hurdle slides aside rather than
-shoving a row of pellets ahead), so they are only picked after the others (the policy's
-rank, `_yaw_key`).
+of the fingers' leading edge at the end of that leg.
 
 A standing pellet has no axis: every candidate axis (`candidate_axis_yaws`) is evaluated
-and the best kept: a path first, then the fewest `risks`, then fewest hurdles, then fewest
-legs, then the largest
+and the best kept: a path first, then fewest hurdles, then fewest legs, then the largest
 clearance between the grasping fingers and anything else (capped), then the first tried.
 """
 
@@ -43,7 +33,6 @@ from cell.planning.sections import (
 from cell.planning.shapes import (
     Disc,
     Point,
-    Rect,
     Shape,
     distance,
     half_along,
@@ -60,10 +49,6 @@ ABOVE_LYING = 0.9
 # m along such a slant pellet's axis, towards its raised end, that its grip may move to
 # clear a neighbour (see `_over_lying`)
 GRIP_SHIFTS = (0.0, 0.003, 0.006, 0.009)
-RIM_KEEP = 0.005  # m a pushed pellet ends clear of the rim, beyond the safety margin
-# m: a pellet a pushed hurdle only grazes, its footprint this far into the hurdle's way (one
-# lying beside it, or the detections' error), is not pushed on ahead of it
-GRAZE_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -81,7 +66,6 @@ class Evaluation:
     shift: float = 0.0  # m from the pellet's centre to the grip, along its axis to its raised end
     over_lying: bool = False  # a slant pellet gripped straight down over the lying ones
     end_grip: bool = False  # a sleeping pellet gripped by its end faces (`_end_grip`)
-    risks: tuple[int, ...] = ()  # pellets the path may push over the rim (`rim_risks`)
 
     @property
     def case(self) -> Case:
@@ -121,8 +105,6 @@ class Evaluation:
             text += "; gripped by its end faces"
         if self.shift:
             text += f", {self.shift * 1e3:.0f} mm off centre towards its raised end"
-        if self.risks:
-            text += f"; may push pellets {list(self.risks)} over the rim"
         if self.blocked and self.case is not Case.C5:
             text += f"; not pickable: {self.blocked}"
         return text
@@ -144,32 +126,10 @@ def _sweeps(path: Path, frame: SectionFrame) -> list[Shape]:
     return shapes
 
 
-def _swept(shape: Shape, ex: float, ey: float, run: float) -> Rect:
-    """The area a pellet's footprint covers pushed `run` along the unit (ex, ey), less
-    `GRAZE_M` all round."""
-    if isinstance(shape, Disc):  # a box as long as the run, as wide as the disc
-        way = Rect(shape.cx + ex * run / 2, shape.cy + ey * run / 2, math.atan2(ey, ex),
-                   shape.r + run / 2, shape.r)
-    else:
-        way = shape.swept(ex * run, ey * run)
-    return way.grown(-GRAZE_M)
-
-
-def _pushed_ahead(shape: Shape, x0: float, y0: float, ex: float, ey: float,
-                  front: float) -> tuple[Shape, float]:
-    """A pellet pushed along (ex, ey) until it is ahead of `front` (m along the leg from
-    (x0, y0)): where it ends, and its own front there."""
-    along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
-    half = half_along(shape, ex, ey)
-    run = max(0.0, front + half - along)
-    return moved(shape, ex * run, ey * run), along + run + half
-
-
-def _legs_world(path: Path, frame: SectionFrame
-                ) -> list[tuple[float, float, float, float, float, list[Rect]]]:
-    """Each leg of the path with a length: start (x0, y0), unit direction (ex, ey), the
-    fingers' lead (how far ahead of the start a hurdle ends), and the swept fingers."""
-    out = []
+def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
+                    params: PlanParams) -> list[int]:
+    """Hurdles a leg of the path would carry into the tray's rim."""
+    out: list[int] = []
     for (u0, v0), (u1, v1) in _legs(path, frame):
         x0, y0 = frame.to_world(u0, v0)
         x1, y1 = frame.to_world(u1, v1)
@@ -177,49 +137,16 @@ def _legs_world(path: Path, frame: SectionFrame
         if length < 1e-9:
             continue
         ex, ey = (x1 - x0) / length, (y1 - y0) / length
-        fingers = frame.fingers_at(u0, v0)
-        lead = length + max(half_along(f, ex, ey) for f in fingers)
-        out.append((x0, y0, ex, ey, lead, [f.swept(x1 - x0, y1 - y0) for f in fingers]))
-    return out
-
-
-def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
-                    params: PlanParams) -> list[int]:
-    """Hurdles a leg of the path would carry into the tray's rim."""
-    out: list[int] = []
-    for x0, y0, ex, ey, lead, sweep in _legs_world(path, frame):
+        sweep = [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
         for i, shape in obstacles:
             if i in out or not any(overlaps(s, shape, params.safety_margin) for s in sweep):
                 continue
             # it ends just ahead of the fingers' leading edge at the end of the leg
-            if wall_clearance(_pushed_ahead(shape, x0, y0, ex, ey, lead)[0],
-                              params.tray_size) < 0:
+            lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
+            along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
+            rest = max(0.0, lead + half_along(shape, ex, ey) - along)
+            if wall_clearance(moved(shape, ex * rest, ey * rest), params.tray_size) < 0:
                 out.append(i)
-    return out
-
-
-def rim_risks(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
-              params: PlanParams, others: Sequence[tuple[int, Shape]]) -> list[int]:
-    """Pellets a leg of the path may push over the rim: hurdles that end within `RIM_KEEP`
-    beyond the safety margin of it, and pellets of `others` a hurdle meets on its way and
-    pushes on ahead of it that end so near (rigid pushes: a packed tray gives way sideways
-    more often than not)."""
-    keep = params.safety_margin + RIM_KEEP
-    out: list[int] = []
-    for x0, y0, ex, ey, lead, sweep in _legs_world(path, frame):
-        for i, shape in obstacles:
-            if not any(overlaps(s, shape, params.safety_margin) for s in sweep):
-                continue
-            rest, front = _pushed_ahead(shape, x0, y0, ex, ey, lead)
-            if wall_clearance(rest, params.tray_size) < keep and i not in out:
-                out.append(i)
-            way = _swept(shape, ex, ey, math.hypot(rest.cx - shape.cx, rest.cy - shape.cy))
-            for j, other in others:
-                if j == i or j in out or not overlaps(way, other):
-                    continue
-                if wall_clearance(_pushed_ahead(other, x0, y0, ex, ey, front)[0],
-                                  params.tray_size) < keep:
-                    out.append(j)
     return out
 
 
@@ -235,9 +162,8 @@ def _clearance(frame: SectionFrame, obstacles: Sequence[tuple[int, Shape]],
 
 def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
                     obstacles: Sequence[tuple[int, Shape]], params: PlanParams,
-                    reference: Point, others: Sequence[tuple[int, Shape]] = ()) -> Evaluation:
-    """Evaluate one pellet for one section frame (`others`: every other pellet, which a
-    hurdle may push on)."""
+                    reference: Point) -> Evaluation:
+    """Evaluate one pellet for one section frame."""
     occ = occupancy(frame, obstacles, params)
     path = plan_path(occ, frame, reference)
     clearance = _clearance(frame, obstacles, params)
@@ -251,14 +177,12 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
         blocked = "the fingers would hit the tray rim"
     elif over := pushed_into_rim(path, frame, obstacles, params):
         blocked = f"the path would push pellets {over} into the tray rim"
-    risks = tuple(rim_risks(path, frame, obstacles, params, others)) if blocked is None else ()
-    return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked, risks=risks)
+    return Evaluation(index, obs, frame, occ, path, hurdles, clearance, blocked)
 
 
-def _yaw_key(ev: Evaluation) -> tuple[int, int, int, int, float]:
+def _yaw_key(ev: Evaluation) -> tuple[int, int, int, float]:
     """Sort key of a standing pellet's candidate grasps, best first."""
-    return (0 if ev.pickable else 1, len(ev.risks), len(ev.hurdles), ev.legs,
-            -round(ev.clearance, 4))
+    return (0 if ev.pickable else 1, len(ev.hurdles), ev.legs, -round(ev.clearance, 4))
 
 
 def obstacles_of(index: int, observations: Sequence[Obs], params: PlanParams,
@@ -347,13 +271,8 @@ def _end_grip(index: int, observations: Sequence[Obs], params: PlanParams,
     obs = observations[index]
     frame = end_grip_frame(obs, params)
     obstacles = obstacles_of(index, observations, params, shapes, frame=frame)
-    return replace(_evaluate_frame(index, obs, frame, obstacles, params, reference,
-                                   _others(index, shapes)), end_grip=True)
-
-
-def _others(index: int, shapes: Sequence[Shape]) -> list[tuple[int, Shape]]:
-    """Every pellet's footprint but pellet `index`'s."""
-    return [(i, s) for i, s in enumerate(shapes) if i != index]
+    return replace(_evaluate_frame(index, obs, frame, obstacles, params, reference),
+                   end_grip=True)
 
 
 def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
@@ -374,10 +293,9 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     obs = observations[index]
     shapes = footprints(observations, params) if shapes is None else shapes
     obstacles = obstacles_of(index, observations, params, shapes)
-    others = _others(index, shapes)
     if obs.lying:
         ev = _evaluate_frame(index, obs, section_frame(obs, params), obstacles, params,
-                             reference, others)
+                             reference)
         if obs.state != "slant":
             if ev.pickable or not params.end_grip:
                 return ev
@@ -393,7 +311,7 @@ def evaluate_pellet(index: int, observations: Sequence[Obs], params: PlanParams,
     best: Evaluation | None = None
     for yaw in candidate_axis_yaws(params):
         ev = _evaluate_frame(index, obs, section_frame(obs, params, yaw), obstacles, params,
-                             reference, others)
+                             reference)
         if best is None or _yaw_key(ev) < _yaw_key(best):
             best = ev
     assert best is not None

@@ -30,7 +30,7 @@ import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, replace
 
-from cell.planning.evaluate import RIM_KEEP, Evaluation, evaluate_pellet
+from cell.planning.evaluate import Evaluation, evaluate_pellet
 from cell.planning.model import Obs, PlanParams
 from cell.planning.occupancy import footprints, leaned_on_by
 from cell.planning.shapes import Point, Rect, Shape, half_along, hits_wall, moved, overlaps
@@ -39,6 +39,7 @@ NUDGE_GAP = 0.008  # m between the fingers for a nudge: a pusher no pellet can w
 DIRECTIONS = 12  # sweep directions tried per pellet, evenly over the full turn
 LENGTHS = (0.04, 0.03, 0.02)  # m a pushed pellet travels, the longest clean one is kept
 BEHIND = 0.005  # m between the pusher and the pellet where the pusher comes down
+RIM_KEEP = 0.005  # m a pushed pellet ends clear of the rim, beyond the safety margin
 NEAR = 0.15  # m: pellets farther than this from the pushed one cannot meet the push
 MAX_CARRIED = 2  # pellets a pushed pellet may carry ahead of it
 

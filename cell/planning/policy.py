@@ -10,17 +10,14 @@ Policy, applied in this order:
    it), nor one that a pellet seen sleeping rests on (a corner of it deep inside this
    one's footprint: a slant pellet seen lying, `occupancy.supporters`): it waits until
    the other is gone, or the other would fall into the grasp or be lifted with it.
-3. Fewest pellets the path may push over the rim (`Evaluation.risks`: hurdles swept to
-   the rim, pellets a hurdle pushes on): such a pellet is lost from the tray, so a path
-   that risks it waits for the others.
-4. Fewest hurdle pellets pushed (0 = cases 1, 2a, 3b, and pushing cases whose occupant
+3. Fewest hurdle pellets pushed (0 = cases 1, 2a, 3b, and pushing cases whose occupant
    sits outside the fingers' sweep); pushes disturb the scene and every one may fail.
-5. Higher detection score, in steps of `score_step` (scores closer than that are noise,
+4. Higher detection score, in steps of `score_step` (scores closer than that are noise,
    so the tie-breaks below still decide).
-6. Standing before lying: no change-over needed.
-7. Fewer moves at push height (straight down first).
-8. Nearer the tray centre: the capture view is centred there, so the pose is best.
-9. Lower index (deterministic).
+5. Standing before lying: no change-over needed.
+6. Fewer moves at push height (straight down first).
+7. Nearer the tray centre: the capture view is centred there, so the pose is best.
+8. Lower index (deterministic).
 
 Over all of these, the controller's memory of earlier looks: a pellet whose pick failed
 goes after every pellet with fewer failures, and a doubtful one (a clustered pellet two
@@ -77,8 +74,8 @@ def _rank_key(ev: Evaluation, params: PlanParams) -> tuple[float, ...]:
     """Sort key of the pickable pellets, best first (see the module docstring)."""
     o = ev.obs
     score_bucket = math.floor(o.score / params.score_step + 1e-9)
-    return (len(ev.risks), len(ev.hurdles), -score_bucket, 0 if o.state == "standing" else 1,
-            ev.legs, round(math.hypot(o.position[0], o.position[1]), 4), ev.index)
+    return (len(ev.hurdles), -score_bucket, 0 if o.state == "standing" else 1, ev.legs,
+            round(math.hypot(o.position[0], o.position[1]), 4), ev.index)
 
 
 @dataclass(frozen=True)

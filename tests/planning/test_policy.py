@@ -20,7 +20,6 @@ from cell.planning import (
     pick_order_report,
     plan_next_pick,
 )
-from cell.planning.policy import _rank_key
 from tests.planning.scene import CU, CV, PARAMS, at, slant, sleeping, standing
 
 
@@ -197,37 +196,11 @@ def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) ->
     # pellet beside it along: 6 cm from the rim that is fine, 2.6 cm from it is not
     free = evaluate_pellet(0, [sleeping(side * 0.07, 0.0, 0.0), standing(side * 0.07, 0.032)],
                            PARAMS)
-    assert free.pickable and free.hurdles == (1,) and free.risks == ()
-    # 3 cm from the rim it ends a few mm from it: picked, after any that risk nothing
-    close = evaluate_pellet(0, [sleeping(side * 0.1, 0.0, 0.0), standing(side * 0.1, 0.032)],
-                            PARAMS)
-    assert close.pickable and close.hurdles == (1,) and close.risks == (1,)
+    assert free.pickable and free.hurdles == (1,)
     near = evaluate_pellet(0, [sleeping(side * 0.104, 0.0, 0.0),
                                standing(side * 0.104, 0.032)], PARAMS)
     assert not near.pickable and near.blocked == "the path would push pellets [1] into the tray rim"
     assert "into the tray rim" in near.summary()
-
-
-@pytest.mark.parametrize("side", [1.0, -1.0])
-def test_a_path_whose_hurdle_may_push_another_over_the_rim_goes_after_the_others(
-    side: float
-) -> None:
-    # the hurdle swept along stays in, 4 cm from the rim; a pellet in its way 2 cm ahead
-    # may be pushed on ahead of it, over the rim; one beside its way is not
-    target, hurdle = sleeping(side * 0.09, 0.0, 0.0), standing(side * 0.09, 0.032)
-    alone = evaluate_pellet(0, [target, hurdle], PARAMS)
-    assert alone.pickable and alone.hurdles == (1,) and alone.risks == ()
-    scene = [target, hurdle, standing(side * 0.11, 0.032)]
-    ahead = evaluate_pellet(0, scene, PARAMS)
-    assert ahead.hurdles == (1,) and ahead.risks == (2,)  # the hurdle reaches it, not the fingers
-    assert ahead.pickable and "may push pellets [2] over the rim" in ahead.summary()
-    beside = evaluate_pellet(0, [target, hurdle, standing(side * 0.11, 0.06)], PARAMS)
-    assert beside.pickable and beside.hurdles == (1,) and beside.risks == ()
-    # a pick that risks none ranks first, even with more hurdles; the risky one still has
-    # its place in the pick order (refused, a packed tray was left stuck)
-    assert _rank_key(ahead, PARAMS) > _rank_key(replace(alone, hurdles=(1, 2)), PARAMS)
-    order = {r.index: r.rank for r in pick_order_report(scene, PARAMS)}
-    assert order[0] is not None
 
 
 def test_the_pellet_a_lying_one_rests_on_waits_for_it() -> None:
