@@ -32,7 +32,7 @@ from cell.planning.model import PlanParams
 from cell.planning.nudge import plan_nudge
 from trees import board
 from trees.common import Stage
-from trees.tracks import PICK_VIEW, VIEW_NAMES, Tracks
+from trees.tracks import VIEW_NAMES, Tracks, view_index
 
 logger = logging.getLogger(__name__)
 
@@ -96,8 +96,7 @@ class TrackPellets(Stage):
         look = [p for p in seen if in_pick_area(self.cfg, p)]
         logger.info("plan: %d detections, %d in the pick area", len(seen), len(look))
         fresh = board.LOOK_PICKS.get(self.bb, 0) == 0
-        name = board.VIEW.get(self.bb, VIEW_NAMES[PICK_VIEW])
-        view = VIEW_NAMES.index(name) if name in VIEW_NAMES else PICK_VIEW
+        view = view_index(board.VIEW.get(self.bb, ""))
         ids, lost = tracks_of(self.bb).observe(look, fresh=fresh, view=view)
         LOOK.write(self.bb, look)
         LOOK_IDS.write(self.bb, ids)
@@ -190,8 +189,7 @@ class WantSideLook(Stage):
 
     def run(self) -> Status:
         plan = CANDIDATE.read(self.bb)
-        name = board.VIEW.get(self.bb, VIEW_NAMES[PICK_VIEW])
-        view = VIEW_NAMES.index(name) if name in VIEW_NAMES else PICK_VIEW
+        view = view_index(board.VIEW.get(self.bb, ""))
         if plan is None or not plan.doubtful or view >= self.cfg.tree.side_looks:
             return Status.FAILURE
         SIDE_LOOK.write(self.bb, True)

@@ -58,6 +58,11 @@ VIEW_NAMES = ("pick_area", "pick_area_side", "pick_area_side_y")  # their board.
 SIDE_AXES = {SIDE_VIEW: (1.0, 0.0), SIDE_VIEW_Y: (0.0, 1.0)}  # × camera.side_view_offset
 
 
+def view_index(name: str) -> int:
+    """The view of a capture's board.VIEW name (anything else: the pick view)."""
+    return VIEW_NAMES.index(name) if name in VIEW_NAMES else PICK_VIEW
+
+
 class _Seen(Protocol):
     """A detection as a look reports it: a bus `Pellet`, or perception's `Detection`."""
 

@@ -39,7 +39,7 @@ from cell.vision.learned import OrientationModel
 from cell.vision.pipeline import FrameResult, pose_regions, segment_frame, single_area_px
 from cell.vision.pose import Detection, PelletSpec
 from cell.vision.segmentation import iou, segment
-from trees.tracks import TRACK_GATE_M, Sighting
+from trees.tracks import SIDE_AXES, SIDE_VIEW, SIDE_VIEW_Y, TRACK_GATE_M, Sighting
 
 logger = logging.getLogger(__name__)
 
@@ -239,13 +239,13 @@ def _judged(m: Match | None) -> str:
     return "right"
 
 
-def _look_from(world: Any, T: np.ndarray, dx: float, dy: float, frame_index: int,
-               spec: PelletSpec, model: OrientationModel | None) -> list[Detection]:
-    """The detections of a view moved (dx, dy) from the pose `T`, posed as the cell does."""
+def _look_from(world: Any, T: np.ndarray, offset: float, view: int, spec: PelletSpec,
+               model: OrientationModel | None) -> list[Detection]:
+    """The detections of a side view (`trees.tracks.SIDE_AXES`) `offset` from the pose
+    `T`, posed as the cell does."""
     T_view = T.copy()
-    T_view[0, 3] += dx
-    T_view[1, 3] += dy
-    frame = world.render_debug(T_view, frame_index=frame_index)
+    T_view[:2, 3] += np.multiply(SIDE_AXES[view], offset)
+    frame = world.render_debug(T_view, frame_index=view)
     cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
     isolated, cluster = CONFIGS[DEFAULT_CONFIG]
     return pose_regions(frame.rgb, segment_frame(frame.rgb, cam, spec, "nayar"), cam, spec,
@@ -266,8 +266,8 @@ def _side_view(run: _Run, world: Any, seed: int, T: np.ndarray, spec: PelletSpec
     Those the side view doubts are looked at once more from as far along +y (the second
     side view of `tree.side_looks`)."""
     offset = float(run.side_offset or 0.0)
-    side = _look_from(world, T, offset, 0.0, 1, spec, model)
-    second = _look_from(world, T, 0.0, offset, 2, spec, model)
+    side = _look_from(world, T, offset, SIDE_VIEW, spec, model)
+    second = _look_from(world, T, offset, SIDE_VIEW_Y, spec, model)
     agreed = side_view_agreement(dets, side)
     pairs, pairs2 = _side_pairs(dets, side), _side_pairs(dets, second)
     judged_side, judged_second = _judged_all(side, truth), _judged_all(second, truth)
