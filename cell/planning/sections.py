@@ -24,10 +24,18 @@ Layout (`Lp` = the pellet's projected length, `d` its diameter, `a` x `b` the fo
       |   6 | 4 | 8            let the U-path of case 4b end at 1 as well as at 3)
       +----------------> u  (the pellet's axis; every section is a x b, a along u)
 
-Sections 2 and 4 start right at the pellet's long sides, so the fingers of a grasp at the
-centre lie inside them; sections 1 and 3 start `end_gap` past the ends, so a neighbour lying
-parallel and touching a long side occupies 2 (or 4) but not 1 or 3. Section 0 is the
+Sections 2 and 4 start right at a lying pellet's long sides, so the fingers of a grasp at
+the centre lie inside them; sections 1 and 3 start `end_gap` past the ends, so a neighbour
+lying parallel and touching a long side occupies 2 (or 4) but not 1 or 3. Section 0 is the
 gripper at the grasp (the centre).
+
+A standing pellet's sections 2 and 4 (and so the corners) start `end_gap` out from its
+sides too (`side_gap`). Case 4b comes down in section 2 or 4: at push height the fingertips
+pass over a lying pellet's round side, but the near finger came down on a standing one's
+rim wherever it stood a millimetre off where it was seen, and toppled it or drove it into
+the tray (3 of the 5 standing 4b picks that failed in the dense runs of two sessions, each
+replayed from its recorded start: the fingers then closed on nothing; come down 4 mm
+farther out, each closed on its pellet).
 """
 
 from __future__ import annotations
@@ -79,6 +87,7 @@ class SectionFrame:
     half_width: float  # half its diameter
     footprint: Footprint
     end_gap: float
+    side_gap: float = 0.0  # sections 2, 4 (and the corners) start this far out from the sides
 
     @property
     def closing_yaw(self) -> float:
@@ -89,7 +98,7 @@ class SectionFrame:
         """Centre of a section in the pellet frame (u, v)."""
         su, sv = _GRID[section]
         cu = self.half_length + self.end_gap + self.footprint.along / 2
-        cv = self.half_width + self.footprint.across / 2
+        cv = self.half_width + self.side_gap + self.footprint.across / 2
         return su * cu, sv * cv
 
     def to_world(self, u: float, v: float) -> Point:
@@ -130,7 +139,8 @@ def section_frame(obs: Obs, params: PlanParams, axis_yaw: float | None = None) -
         yaw = axis_yaw
     return SectionFrame(obs.position[0], obs.position[1], yaw % math.pi,
                         params.projected_length(obs) / 2, params.diameter / 2,
-                        gripper_footprint(params), params.end_gap)
+                        gripper_footprint(params), params.end_gap,
+                        0.0 if obs.lying else params.end_gap)
 
 
 def end_grip_frame(obs: Obs, params: PlanParams) -> SectionFrame:

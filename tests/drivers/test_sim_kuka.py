@@ -571,3 +571,61 @@ def test_a_stir_meeting_a_pellet_by_the_rim_stops_on_it_and_pushes_it_inwards(
     assert pos1[2] == pytest.approx(d / 2, abs=0.002), "lying on the tray floor, not in it"
     half = cfg.layout.pick_area_size / 2
     assert half - max(abs(pos1[0]), abs(pos1[1])) > half - max(abs(pos0[0]), abs(pos0[1])) + 0.005
+
+
+# dense seed 3 (a bin run), at a standing pellet's pick: (state, position, quat, diameter,
+# length) of the pellets within 9 cm of it, the target first; the look saw it 1.3 mm off
+CROWD_4B = [
+    ("standing", (0.00224, -0.07978, 0.02028), (5e-05, 0.0, 0.2898, 0.95709), 0.01977, 0.04057),
+    ("standing", (-0.05682, -0.08432, 0.01977), (3e-05, -0.00014, -0.60826, 0.79374), 0.02018,
+     0.03955),
+    ("sleeping", (0.06699, -0.11527, 0.00996), (-0.02976, 0.70648, 0.03165, 0.7064), 0.01994,
+     0.04041),
+    ("sleeping", (0.00414, -0.11084, 0.00986), (-0.11417, 0.69783, 0.11798, 0.69719), 0.01974,
+     0.04039),
+    ("standing", (0.02649, -0.06199, 0.02037), (0.0, 0.0, 0.72482, 0.68893), 0.02009, 0.04075),
+    ("sleeping", (0.03666, -0.04154, 0.00981), (0.37896, 0.59699, 0.41149, 0.57504), 0.01964,
+     0.03979),
+    ("sleeping", (0.04349, -0.07317, 0.01018), (0.03683, 0.70615, 0.63619, 0.30866), 0.02037,
+     0.04033),
+    ("standing", (-0.04514, -0.10072, 0.02001), (0.00011, 0.00013, 0.39466, 0.91883), 0.02014,
+     0.04004),
+    ("standing", (-0.02801, -0.08754, 0.02002), (2e-05, -5e-05, 0.9915, 0.13007), 0.01998,
+     0.04006),
+    ("sleeping", (-0.0682, -0.06076, 0.00993), (-0.45182, -0.54393, 0.30331, 0.63875), 0.01988,
+     0.03976),
+]
+CROWD_4B_SEEN = (0.002467, -0.080976)
+
+
+def test_a_standing_pellet_hemmed_in_is_picked_after_the_sweep_round_it(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    """Case 4b comes down beside the pellet (cell/planning/sections.py, `side_gap`): at the
+    section's old place the near finger came down on the standing pellet's rim, 1.3 mm off
+    where the look saw it, and toppled it; the fingers closed on nothing."""
+    from cell.planning import Obs, plan_next_pick
+    from cell.planning.model import PlanParams
+    from cell.vision.evaluate import true_yaw
+    from trees.common import grasp_width, one_pellet_width
+    from trees.pick import approach_targets, push_targets
+
+    bodies = [world.add_pellet(pos, quat, d, length) for _, pos, quat, d, length in CROWD_4B]
+    world.settle()
+    seen = [Obs(state, (*(CROWD_4B_SEEN if i == 0 else pos[:2]), pos[2]),
+                None if state == "standing" else true_yaw(quat))
+            for i, (state, pos, quat, _, _) in enumerate(CROWD_4B)]
+    plan, _ = plan_next_pick(seen, PlanParams.from_config(cfg), exclude=range(1, len(seen)))
+    assert plan is not None and plan.index == 0 and plan.case == "4b"
+    robot.begin_gripper("open", width=grasp_width(cfg))
+    assert robot.run_until_idle(3.0)
+    sweep = push_targets(plan)  # as trees/pick.py moves: blended down to the sweep, then stops
+    for group in ([*approach_targets(plan), sweep[0]], *([m] for m in sweep[1:])):
+        robot.begin_move_path([MoveStep(**m) for m in group])
+        assert robot.run_until_idle(15.0)
+    robot.begin_gripper("close")
+    assert robot.run_until_idle(3.0)
+    gripper = robot.state()["gripper"]
+    assert gripper["holding"] and gripper["width"] <= one_pellet_width(cfg)
+    _go(robot, plan.grasp.pose(z=0.12), linear=True)
+    assert world.pellet_pose(bodies[0])[0][2] > 0.08, "the standing pellet is in the fingers"
