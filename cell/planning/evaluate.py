@@ -24,6 +24,7 @@ from cell.planning.model import Obs, PlanParams
 from cell.planning.occupancy import Occupancy, footprints, near, occupancy, supporters
 from cell.planning.sections import (
     CENTRE,
+    LONG_EDGES,
     SectionFrame,
     candidate_axis_yaws,
     end_grip_frame,
@@ -169,6 +170,41 @@ def _evaluate_frame(index: int, obs: Obs, frame: SectionFrame,
     clearance = _clearance(frame, obstacles, params)
     if path.blocked:
         return Evaluation(index, obs, frame, occ, path, (), clearance, path.blocked)
+    ev = _swept(index, obs, frame, occ, path, clearance, obstacles, params)
+    if not obs.lying and path.sections and path.sections[0] in LONG_EDGES:
+        clear = _clear_descent(ev, obstacles, params)
+        return clear if clear is not None and clear.pickable else ev
+    return ev
+
+
+def _clear_descent(ev: Evaluation, obstacles: Sequence[tuple[int, Shape]],
+                   params: PlanParams) -> Evaluation | None:
+    """The path of a standing pellet that comes down beside it (case 4b, in section 2 or
+    4), coming down `end_gap` farther out, as a path down beyond an end does: None if the
+    gripper has no room there.
+
+    At push height the fingertips pass over a lying pellet's round side, but the near
+    finger came down on a standing pellet's rim wherever it stood a millimetre or more off
+    where it was seen (1.2 to 4.9 mm), and toppled it or drove it into the tray: the
+    five standing 4b picks that closed on nothing in seven dense runs, each replayed from
+    its recorded start. Come down 4 mm farther out, all five closed on their pellet; of
+    the 65 standing 4b picks of those runs replayed so, none closed on nothing.
+    The sections that decide the case stay where they are: made 4 mm wider round every
+    standing pellet, they left more of those by the rim blocked on all sides.
+    """
+    frame = replace(ev.frame, side_gap=params.end_gap)
+    down = frame.rect(ev.path.sections[0])
+    if hits_wall(down, params) or any(overlaps(down, shape, params.safety_margin)
+                                      for _, shape in obstacles):
+        return None
+    return _swept(ev.index, ev.obs, frame, ev.occupancy, ev.path, ev.clearance, obstacles,
+                  params)
+
+
+def _swept(index: int, obs: Obs, frame: SectionFrame, occ: Occupancy, path: Path,
+           clearance: float, obstacles: Sequence[tuple[int, Shape]],
+           params: PlanParams) -> Evaluation:
+    """The evaluation of a path: the hurdles its fingers sweep, and whether it is blocked."""
     sweeps = _sweeps(path, frame)
     hurdles = tuple(i for i, shape in obstacles
                     if any(overlaps(s, shape, params.safety_margin) for s in sweeps))

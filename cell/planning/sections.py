@@ -29,13 +29,9 @@ the centre lie inside them; sections 1 and 3 start `end_gap` past the ends, so a
 lying parallel and touching a long side occupies 2 (or 4) but not 1 or 3. Section 0 is the
 gripper at the grasp (the centre).
 
-A standing pellet's sections 2 and 4 (and so the corners) start `end_gap` out from its
-sides too (`side_gap`). Case 4b comes down in section 2 or 4: at push height the fingertips
-pass over a lying pellet's round side, but the near finger came down on a standing one's
-rim wherever it stood a millimetre off where it was seen, and toppled it or drove it into
-the tray (3 of the 5 standing 4b picks that failed in the dense runs of two sessions, each
-replayed from its recorded start: the fingers then closed on nothing; come down 4 mm
-farther out, each closed on its pellet).
+A frame with a `side_gap` has its sections 2 and 4 (and so the corners) that much farther
+out from the sides: where a path comes down beside a standing pellet
+(cell/planning/evaluate.py, `_clear_descent`).
 """
 
 from __future__ import annotations
@@ -139,8 +135,7 @@ def section_frame(obs: Obs, params: PlanParams, axis_yaw: float | None = None) -
         yaw = axis_yaw
     return SectionFrame(obs.position[0], obs.position[1], yaw % math.pi,
                         params.projected_length(obs) / 2, params.diameter / 2,
-                        gripper_footprint(params), params.end_gap,
-                        0.0 if obs.lying else params.end_gap)
+                        gripper_footprint(params), params.end_gap)
 
 
 def end_grip_frame(obs: Obs, params: PlanParams) -> SectionFrame:

@@ -291,3 +291,20 @@ def test_a_slant_pellet_path_never_pushes_the_pellet_it_leans_on() -> None:
     blocked = evaluate_pellet(1, [*LEANS_ON_ITS_HURDLE, standing(sx, sy)], PARAMS)
     assert not blocked.pickable
     assert blocked.blocked == "the path would push pellets [0] it leans on"
+
+
+@pytest.mark.parametrize("room", [True, False], ids=["room", "no-room"])
+def test_a_standing_pellet_in_case_4b_is_come_down_beside_clear_of_its_rim(room: bool) -> None:
+    """Case 4b comes down beside the pellet: `end_gap` farther out than the section that
+    decides its case, where the gripper has room there (evaluate.py, `_clear_descent`)."""
+    scene = [standing(0.0, 0.0), sleeping(0.031, 0.0, math.pi / 2),
+             sleeping(-0.031, 0.0, math.pi / 2), sleeping(0.0, -0.021, 0.0)]
+    if not room:  # just beyond the section: in the gripper's way 4 mm farther out
+        scene.append(standing(0.0, 0.081))
+    ev = evaluate_pellet(0, scene, PARAMS)
+    assert ev.case == "4b" and ev.pickable and ev.occupancy.occupied_set() == {1, 3, 4}
+    side = PARAMS.diameter / 2 + (PARAMS.open_span + 2 * PARAMS.finger_width) / 2
+    down = side + (PARAMS.end_gap if room else 0.0)
+    (first, (x, y)), (corner, (_, cy)) = ev.waypoints()[:2]
+    assert (first, corner) == (2, 7)
+    assert (x, y) == pytest.approx((0.0, down), abs=1e-9) and cy == pytest.approx(down)
