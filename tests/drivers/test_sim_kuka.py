@@ -598,34 +598,83 @@ CROWD_4B = [
 CROWD_4B_SEEN = (0.002467, -0.080976)
 
 
-def test_a_standing_pellet_hemmed_in_is_picked_after_the_sweep_round_it(
-    robot: SimKuka, world: World, cfg: CellConfig
-) -> None:
-    """Case 4b comes down beside the pellet (cell/planning/sections.py, `side_gap`): at the
-    section's old place the near finger came down on the standing pellet's rim, 1.3 mm off
-    where the look saw it, and toppled it; the fingers closed on nothing."""
+def _recorded_pick(robot: SimKuka, world: World, cfg: CellConfig,
+                   scene: list[tuple[Any, ...]], seen: tuple[float, float]) -> Any:
+    """A recorded pick replayed: the pellets where they lay, the first one's pick planned
+    from where the look saw it (the others where they are), moved as trees/pick.py moves
+    (blended down to the sweep, then a stop at every point) and closed; its plan."""
     from cell.planning import Obs, plan_next_pick
     from cell.planning.model import PlanParams
     from cell.vision.evaluate import true_yaw
-    from trees.common import grasp_width, one_pellet_width
+    from trees.common import grasp_width
     from trees.pick import approach_targets, push_targets
 
-    bodies = [world.add_pellet(pos, quat, d, length) for _, pos, quat, d, length in CROWD_4B]
+    for _, pos, quat, d, length in scene:
+        world.add_pellet(pos, quat, d, length)
     world.settle()
-    seen = [Obs(state, (*(CROWD_4B_SEEN if i == 0 else pos[:2]), pos[2]),
-                None if state == "standing" else true_yaw(quat))
-            for i, (state, pos, quat, _, _) in enumerate(CROWD_4B)]
-    plan, _ = plan_next_pick(seen, PlanParams.from_config(cfg), exclude=range(1, len(seen)))
-    assert plan is not None and plan.index == 0 and plan.case == "4b"
+    obs = [Obs(state, (*(seen if i == 0 else pos[:2]), pos[2]),
+               None if state == "standing" else true_yaw(quat))
+           for i, (state, pos, quat, _, _) in enumerate(scene)]
+    plan, _ = plan_next_pick(obs, PlanParams.from_config(cfg), exclude=range(1, len(obs)))
+    assert plan is not None and plan.index == 0
     robot.begin_gripper("open", width=grasp_width(cfg))
     assert robot.run_until_idle(3.0)
-    sweep = push_targets(plan)  # as trees/pick.py moves: blended down to the sweep, then stops
+    sweep = push_targets(plan)
     for group in ([*approach_targets(plan), sweep[0]], *([m] for m in sweep[1:])):
         robot.begin_move_path([MoveStep(**m) for m in group])
         assert robot.run_until_idle(15.0)
     robot.begin_gripper("close")
     assert robot.run_until_idle(3.0)
+    return plan
+
+
+def test_a_standing_pellet_hemmed_in_is_picked_after_the_sweep_round_it(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    """Case 4b comes down beside the pellet `end_gap` farther out than its section
+    (cell/planning/evaluate.py, `_clear_descent`): at the section's place the near finger
+    came down on the standing pellet's rim, 1.3 mm off where the look saw it, and toppled
+    it; the fingers closed on nothing."""
+    from trees.common import one_pellet_width
+
+    plan = _recorded_pick(robot, world, cfg, CROWD_4B, CROWD_4B_SEEN)
+    assert plan.case == "4b"
     gripper = robot.state()["gripper"]
     assert gripper["holding"] and gripper["width"] <= one_pellet_width(cfg)
     _go(robot, plan.grasp.pose(z=0.12), linear=True)
-    assert world.pellet_pose(bodies[0])[0][2] > 0.08, "the standing pellet is in the fingers"
+    assert world.pellet_pose(world.pellets[0].body)[0][2] > 0.08, "in the fingers"
+
+
+# dense seed 2 (a bin run), at a standing pellet's pick (case 3a, one hurdle): the pellets
+# within 9 cm of it, the target first; the look saw it 0.3 mm off
+CROWD_3A = [
+    ("standing", (-0.03570, 0.07690, 0.02007), (-0.00001, 0.00001, 0.38911, 0.92119), 0.01974,
+     0.04017),
+    ("standing", (0.01168, 0.11705, 0.02001), (0.00002, -0.00006, 0.03270, 0.99947), 0.01987,
+     0.04004),
+    ("sleeping", (-0.05297, 0.11315, 0.00981), (-0.14432, 0.69222, 0.02445, 0.70668), 0.01963,
+     0.04032),
+    ("sleeping", (-0.01017, 0.10484, 0.00991), (0.57232, -0.41528, -0.56787, -0.42133), 0.01984,
+     0.04068),
+    ("sleeping", (-0.03973, 0.09618, 0.00981), (-0.11599, 0.69753, 0.05293, 0.70512), 0.01964,
+     0.03982),
+    ("sleeping", (0.03735, 0.10853, 0.00987), (-0.11599, 0.69753, 0.28850, 0.64558), 0.01977,
+     0.04010),
+    ("sleeping", (-0.09886, 0.10334, 0.00986), (-0.01923, 0.70685, 0.01805, 0.70688), 0.01975,
+     0.03993),
+]
+CROWD_3A_SEEN = (-0.035926, 0.077006)
+
+
+def test_after_a_sweep_the_fingers_back_off_the_hurdle_before_they_close(
+    robot: SimKuka, world: World, cfg: CellConfig
+) -> None:
+    """The sweep goes on `SWEEP_OVERSHOOT` past the grasp and back (trees/pick.py): ended
+    against the fingers' leading edge, the hurdle it pushed was dragged in by the closing
+    finger and held the fingers wider than one pellet (22.9 mm), twice."""
+    from trees.common import one_pellet_width
+
+    plan = _recorded_pick(robot, world, cfg, CROWD_3A, CROWD_3A_SEEN)
+    assert plan.case == "3a" and plan.hurdles
+    gripper = robot.state()["gripper"]
+    assert gripper["holding"] and gripper["width"] <= one_pellet_width(cfg)

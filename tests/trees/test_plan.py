@@ -20,7 +20,13 @@ from trees import board, plan
 from trees.bus_action import Context
 from trees.changeover import LAY_DOWN_ABOVE, place_orientation, place_point
 from trees.common import APPROACH_DZ, SAFE_Z
-from trees.pick import MIN_APPROACH_Z, approach_targets, lift_targets, push_targets
+from trees.pick import (
+    MIN_APPROACH_Z,
+    SWEEP_OVERSHOOT,
+    approach_targets,
+    lift_targets,
+    push_targets,
+)
 from trees.plan import MAX_NUDGES, nudge_plan
 
 DIAM = 0.020
@@ -60,7 +66,13 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     moves = push_targets(pick)
     # every sweep move at push height, then the grasp itself; one orientation throughout
     assert [m["pose"][2] for m in moves[:-1]] == [push_height] * (len(moves) - 1)
-    assert [m["pose"][:2] for m in moves[:-1]] == [[w.x, w.y] for w in pick.waypoints]
+    # the last leg goes on SWEEP_OVERSHOOT past the grasp and comes back over it
+    *path, past, back = [m["pose"][:2] for m in moves[:-1]]
+    assert [*path, back] == [[w.x, w.y] for w in pick.waypoints]
+    (x0, y0), (x1, y1) = path[-1], back
+    leg = math.hypot(x1 - x0, y1 - y0)
+    assert past == pytest.approx([x1 + (x1 - x0) / leg * SWEEP_OVERSHOOT,
+                                  y1 + (y1 - y0) / leg * SWEEP_OVERSHOOT])
     assert moves[-1]["pose"] == pick.grasp.pose()
     assert all(m["pose"][3:] == pick.grasp.quat for m in moves)
     assert all(m["linear"] for m in moves)
@@ -68,10 +80,10 @@ def test_the_sweep_runs_at_the_planned_push_height_with_the_planned_grasp(
     # last step to the grasp push nothing: full speed; with no hurdles, all at full speed
     assert pick.hurdles and all(m["speed"] == 0.5 for m in moves[1:-1])
     assert "speed" not in moves[0] and "speed" not in moves[-1]
-    # with none to push, the same path at the grasp's height and no last step down
+    # with none to push, the same path at the grasp's height, no overshoot, no last step down
     free_plan = pick.model_copy(update={"hurdles": []})
     free = push_targets(free_plan)
-    assert [m["pose"][:2] for m in free] == [m["pose"][:2] for m in moves[:-1]]
+    assert [m["pose"][:2] for m in free] == [*path, back]
     assert all(m["pose"][2] == pick.grasp.z for m in free) and free[-1]["pose"] == moves[-1]["pose"]
     assert all("speed" not in m for m in free)
     assert approach_targets(free_plan)[0]["pose"][2] == max(pick.grasp.z + APPROACH_DZ,
