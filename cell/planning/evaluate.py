@@ -138,12 +138,18 @@ def pushed_into_rim(path: Path, frame: SectionFrame, obstacles: Sequence[tuple[i
         if length < 1e-9:
             continue
         ex, ey = (x1 - x0) / length, (y1 - y0) / length
-        sweep = [f.swept(x1 - x0, y1 - y0) for f in frame.fingers_at(u0, v0)]
+        fingers = frame.fingers_at(u0, v0)
+        sweep = [f.swept(x1 - x0, y1 - y0) for f in fingers]
         for i, shape in obstacles:
-            if i in out or not any(overlaps(s, shape, params.safety_margin) for s in sweep):
+            met = [f for f, s in zip(fingers, sweep, strict=True)
+                   if overlaps(s, shape, params.safety_margin)]
+            if i in out or not met:
                 continue
-            # it ends just ahead of the fingers' leading edge at the end of the leg
-            lead = length + max(half_along(f, ex, ey) for f in frame.fingers_at(u0, v0))
+            # it ends just ahead of the leading edge, at the end of the leg, of the finger
+            # that meets it: a leg across the pellet's axis (case 4b's corner to its end)
+            # carries the fingers side by side, the leading one a finger's offset ahead
+            lead = length + max((f.cx - x0) * ex + (f.cy - y0) * ey + half_along(f, ex, ey)
+                                for f in met)
             along = (shape.cx - x0) * ex + (shape.cy - y0) * ey
             rest = max(0.0, lead + half_along(shape, ex, ey) - along)
             if wall_clearance(moved(shape, ex * rest, ey * rest), params.tray_size) < 0:

@@ -203,6 +203,26 @@ def test_a_path_that_would_push_a_hurdle_into_the_rim_is_refused(side: float) ->
     assert "into the tray rim" in near.summary()
 
 
+@pytest.mark.parametrize("x", [0.075, 0.085])
+def test_a_leg_across_the_axis_pushes_a_hurdle_as_far_as_its_leading_finger(x: float) -> None:
+    """Case 4b's leg from the corner to the end runs across the pellet's axis: its leading
+    finger, not the gripper's centre, ends a finger's offset ahead (dense seed 0: a
+    sleeping pellet between a standing one and the rim went over it in three runs)."""
+    from cell.planning.algorithm3 import Case, Path
+    from cell.planning.evaluate import pushed_into_rim
+    from cell.planning.occupancy import footprints
+    from cell.planning.sections import section_frame
+
+    scene = [standing(x, 0.0), sleeping(x + 0.023, 0.022, math.pi / 2)]
+    frame = section_frame(scene[0], PARAMS, axis_yaw=math.pi / 2)  # -v is +x: the rim
+    path = Path(Case.C4B, (2, 7, 1, 0))
+    obstacles = [(1, footprints(scene, PARAMS)[1])]
+    # the leading finger ends 29.5 mm out from the pellet, the hurdle 20 mm wide beyond it
+    edge = x + PARAMS.open_span / 2 + PARAMS.finger_width + PARAMS.diameter
+    assert (edge > PARAMS.tray_size / 2) == (x == 0.085)
+    assert pushed_into_rim(path, frame, obstacles, PARAMS) == ([1] if x == 0.085 else [])
+
+
 def test_the_pellet_a_lying_one_rests_on_waits_for_it() -> None:
     from tests.planning.test_occupancy import SEEN_LYING, SUPPORT
 
