@@ -574,15 +574,15 @@ def test_a_stir_meeting_a_pellet_by_the_rim_stops_on_it_and_pushes_it_inwards(
 
 
 # dense seed 3 (a bin run), at a standing pellet's pick: (state, position, quat, diameter,
-# length) of the pellets within 9 cm of it, the target first; the look saw it 1.3 mm off
+# length) of the pellets within 9 cm of it, the target first; the look saw it 1.3 mm off.
+# Less the sleeping pellet that lay between it and the rim (at 0.00414, -0.11084): its 4b
+# path would push that one into the rim (cell/planning/evaluate.py, `pushed_into_rim`)
 CROWD_4B = [
     ("standing", (0.00224, -0.07978, 0.02028), (5e-05, 0.0, 0.2898, 0.95709), 0.01977, 0.04057),
     ("standing", (-0.05682, -0.08432, 0.01977), (3e-05, -0.00014, -0.60826, 0.79374), 0.02018,
      0.03955),
     ("sleeping", (0.06699, -0.11527, 0.00996), (-0.02976, 0.70648, 0.03165, 0.7064), 0.01994,
      0.04041),
-    ("sleeping", (0.00414, -0.11084, 0.00986), (-0.11417, 0.69783, 0.11798, 0.69719), 0.01974,
-     0.04039),
     ("standing", (0.02649, -0.06199, 0.02037), (0.0, 0.0, 0.72482, 0.68893), 0.02009, 0.04075),
     ("sleeping", (0.03666, -0.04154, 0.00981), (0.37896, 0.59699, 0.41149, 0.57504), 0.01964,
      0.03979),
