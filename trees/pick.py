@@ -127,15 +127,15 @@ def push_targets(plan: PickPlan) -> list[dict[str, Any]]:
     sweep = [*plan.path, Waypoint(section=0, x=g.x, y=g.y)] if plan.path else []
     moves = [move(g.pose(w.x, w.y, z), linear=True, speed=sweep_speed if i else 1.0)
              for i, w in enumerate(sweep)]
-    if plan.hurdles and len(sweep) > 1:
-        moves[-1:] = _overshoot(plan, sweep[-2], z)
+    if plan.hurdles and len(sweep) > 1 and (past := _past_grasp(plan, sweep[-2], z)):
+        moves[-1:] = [past, moves[-1]]  # on past the grasp, and back over it
     if z != g.z or not moves:
         moves.append(move(g.pose(), linear=True))
     return moves
 
 
-def _overshoot(plan: PickPlan, last: Waypoint, z: float) -> list[dict[str, Any]]:
-    """The sweep's last leg, `SWEEP_OVERSHOOT` on past the grasp, and back over it.
+def _past_grasp(plan: PickPlan, last: Waypoint, z: float) -> dict[str, Any] | None:
+    """The sweep's last leg carried on `SWEEP_OVERSHOOT` past the grasp (None: no leg).
 
     The hurdles a sweep pushes end against the fingers' leading edges; a finger closing
     from there can drag the one it touches in with it, between the finger and the pellet.
@@ -147,10 +147,9 @@ def _overshoot(plan: PickPlan, last: Waypoint, z: float) -> list[dict[str, Any]]
     dx, dy = g.x - last.x, g.y - last.y
     n = math.hypot(dx, dy)
     if n < 1e-9:
-        return [move(g.pose(z=z), linear=True, speed=DESCENT_SPEED)]
+        return None
     k = SWEEP_OVERSHOOT / n
-    return [move(g.pose(g.x + k * dx, g.y + k * dy, z), linear=True, speed=DESCENT_SPEED),
-            move(g.pose(z=z), linear=True, speed=DESCENT_SPEED)]
+    return move(g.pose(g.x + k * dx, g.y + k * dy, z), linear=True, speed=DESCENT_SPEED)
 
 
 def lift_targets(plan: PickPlan) -> list[dict[str, Any]]:
