@@ -106,21 +106,25 @@ def view_tcp(cfg: CellConfig, x: float, y: float, height: float | None = None) -
 
 
 def match_gated(
-    a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], gate: float
+    a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], gate: float,
+    extra: np.ndarray | None = None,
 ) -> list[tuple[int, int]]:
     """Pairs (i, j) of points of `a` and `b` (xy, metres) that are one and the same.
 
     The most pairs closer than `gate`, and of those the assignment with the least
     summed distance (Hungarian); each point is in at most one pair. The gate is the caller's fact
     (how far the same thing may move between two looks, or a detection may lie from the
-    truth).
+    truth). `extra` (len(a) × len(b), metres, ≥ 0) adds to a pair's distance in the sum,
+    not to the gate: what else makes the pair less likely.
     """
     if not len(a) or not len(b):
         return []
     A = np.asarray(a, dtype=float)[:, :2]
     B = np.asarray(b, dtype=float)[:, :2]
     D = np.linalg.norm(A[:, None, :] - B[None, :, :], axis=2)
+    cost = D if extra is None else D + np.asarray(extra, dtype=float)
     # pairs beyond the gate cost more than any set of pairs within it: a far pair never
     # takes a point from a near one
-    rows, cols = linear_sum_assignment(np.where(gate >= D, D, gate * (len(a) + len(b) + 1)))
+    far = (gate + float(cost.max(initial=0.0))) * (len(a) + len(b) + 1)
+    rows, cols = linear_sum_assignment(np.where(gate >= D, cost, far))
     return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if D[i, j] <= gate]

@@ -5,7 +5,8 @@ after `tree.retries` failed picks, and a pellet whose hurdles were pushed gets i
 fresh look only so many times. Each look's detections are matched to the tracks that
 are still in play (Hungarian assignment on the table-plane distance, gated at
 `TRACK_GATE_M`: a pellet seen again within that of where it was is the same pellet; a
-larger gate would swap neighbours that touch). Then a track and a detection that are
+larger gate would swap neighbours that touch; a standing pellet seen lying, or a lying
+one standing, counts `STATE_CHANGE_M` farther off). Then a track and a detection that are
 both left over, within `TRACK_REGATE_M`, are one pellet that moved further (a pushed
 hurdle, a pellet nudged off the wall): pellets do not appear from nowhere, and counting
 it twice, once lost and once new, is the miscount to avoid. A track missed by two new
@@ -40,6 +41,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import numpy as np
+
 from cell.bus.messages import Pellet
 from cell.geometry import axis_diff_deg, match_gated
 
@@ -48,6 +51,12 @@ TRACK_GATE_M = 0.03
 # sweeps one from 4 cm behind it to 3 cm past, a pushed hurdle goes a pellet length
 TRACK_REGATE_M = 0.10
 MISSES_TO_LOSE = 2
+# a standing pellet seen lying, or a lying one standing, is this much farther off: a push
+# topples one now and then, but a track taking a neighbour of the other state is the
+# commoner mistake (24 recorded dense runs, their looks tracked again: the pellets
+# tracks swapped fell from 210 to 173, the tracks lost for a pellet picked under
+# another from 28 to 22)
+STATE_CHANGE_M = 0.02
 TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its diagonal)
 # two views agree on a pellet: the same state, this near, the axes this close
 CONFIRM_GATE_M = 0.005
@@ -108,16 +117,28 @@ class Track:
     in_play: bool = True  # False once placed or lost
     lost: bool = False  # left play unseen (it may be seen again)
     seen: dict[int, Sighting] = field(default_factory=dict)  # the latest sighting per view
+    state: str | None = None  # as the latest fresh look saw it
     confirmed: bool = False  # the latest look agreed with the latest from the other view
 
 
-def _claim(ids: list[int], xy: Sequence[tuple[float, float]], tracks: Sequence[Track],
-           gate: float) -> list[Track]:
+def _upright(state: str | None) -> bool | None:
+    return None if state is None else state == "standing"
+
+
+def _claim(ids: list[int], xy: Sequence[tuple[float, float]], states: Sequence[str],
+           tracks: Sequence[Track], gate: float) -> list[Track]:
     """Give the detections still without a track (id -1) the nearest of `tracks` within
-    `gate`; those tracks move there. Returns the tracks claimed."""
+    `gate` (a standing pellet seen lying, or a lying one standing, `STATE_CHANGE_M`
+    farther); those tracks move there. Returns the tracks claimed."""
     left = [i for i in range(len(xy)) if ids[i] < 0]
+    if not left or not tracks:
+        return []
+    was = [_upright(t.state) for t in tracks]
+    extra = [[STATE_CHANGE_M if w is not None and w != (states[i] == "standing") else 0.0
+              for w in was] for i in left]
     claimed = []
-    for a, b in match_gated([xy[i] for i in left], [t.position for t in tracks], gate):
+    for a, b in match_gated([xy[i] for i in left], [t.position for t in tracks], gate,
+                            np.array(extra)):
         t = tracks[b]
         ids[left[a]] = t.id
         t.position, t.missing = xy[left[a]], 0
@@ -149,18 +170,20 @@ class Tracks:
         """
         live = [t for t in self.tracks if t.in_play]
         xy = [(p.position[0], p.position[1]) for p in pellets]
+        states = [p.state for p in pellets]
         ids = [-1] * len(pellets)
-        _claim(ids, xy, live, TRACK_GATE_M)
+        _claim(ids, xy, states, live, TRACK_GATE_M)
         in_hand = self.current if self.held else None  # it is not on the table
         matched = set(ids)
-        _claim(ids, xy, [t for t in live if t.id not in matched and t.id != in_hand],
+        _claim(ids, xy, states, [t for t in live if t.id not in matched and t.id != in_hand],
                TRACK_REGATE_M)
         matched = set(ids)
-        _claim(ids, xy, [t for t in live if t.id == self.dropped and t.id not in matched],
+        _claim(ids, xy, states,
+               [t for t in live if t.id == self.dropped and t.id not in matched],
                TRACK_DROPPED_GATE_M)
         if fresh:
             self.dropped = None
-        for t in _claim(ids, xy, [t for t in self.tracks if t.lost], TRACK_GATE_M):
+        for t in _claim(ids, xy, states, [t for t in self.tracks if t.lost], TRACK_GATE_M):
             t.in_play, t.lost = True, False
         seen = set(ids)
         lost = []
@@ -180,6 +203,7 @@ class Tracks:
                 t, now = self.tracks[tid], Sighting.of(pellet)
                 t.confirmed = any(now.agrees(s) for v, s in t.seen.items() if v != view)
                 t.seen[view] = now
+                t.state = pellet.state
         return ids, lost
 
     def doubtful(self, ids: Sequence[int], pellets: Sequence[Pellet]) -> set[int]:
@@ -226,7 +250,7 @@ class Tracks:
         """The pellet in hand was set down at `xy` in the pick area: in play there again."""
         if self.held and (t := self.get(self.current)):
             t.position, t.in_play, t.lost, t.missing = xy, True, False, 0
-            t.seen, t.confirmed = {}, False  # it lies somewhere new
+            t.seen, t.confirmed, t.state = {}, False, None  # it lies somewhere new
         self.current, self.held = None, False
 
     def placed(self) -> None:

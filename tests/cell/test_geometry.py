@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from cell.geometry import axis_mean, match_gated
@@ -48,3 +49,17 @@ def test_each_point_in_one_pair_at_most() -> None:
     b = [[0.002, 0.0]]
     pairs = match_gated(a, b, 0.015)
     assert len(pairs) == 1 and pairs[0][1] == 0
+
+
+def test_an_extra_cost_decides_between_pairs_but_never_widens_the_gate() -> None:
+    a = [[0.0, 0.0]]
+    b = [[0.005, 0.0], [0.012, 0.0]]
+    assert match_gated(a, b, 0.015) == [(0, 0)]
+    # the nearer point costs 2 cm more: the farther one is taken
+    assert match_gated(a, b, 0.015, np.array([[0.02, 0.0]])) == [(0, 1)]
+    # alone, a costly pair within the gate is still a pair; beyond it, none
+    assert match_gated(a, b[:1], 0.015, np.array([[0.02]])) == [(0, 0)]
+    assert match_gated(a, [[0.02, 0.0]], 0.015, np.array([[0.0]])) == []
+    # the most pairs first: the extra cost never leaves a point out
+    assert sorted(match_gated([[0.0, 0.0], [0.01, 0.0]], b, 0.015,
+                              np.array([[0.0, 0.05], [0.0, 0.0]]))) == [(0, 0), (1, 1)]

@@ -30,6 +30,8 @@ from trees.tracks import (
     SIDE_AXES,
     SIDE_VIEW,
     SIDE_VIEW_Y,
+    STATE_CHANGE_M,
+    TRACK_GATE_M,
     VIEW_NAMES,
     Tracks,
 )
@@ -321,3 +323,20 @@ def test_from_a_station_the_grasp_turns_to_within_a_quarter_turn_of_the_tool(
     assert chosen.pose()[:3] == grasp.pose()[:3]
     assert math.isclose(math.cos(2 * chosen.yaw), math.cos(2 * grasp.yaw), abs_tol=1e-9)
     assert nearer_turn(grasp, None) == grasp
+
+
+def test_a_track_keeps_to_a_pellet_of_its_state() -> None:
+    # a standing pellet and a sleeping one 24 mm apart; the sleeping one is pushed 15 mm
+    # towards where the standing one stood, and the standing one is not seen: the nearer
+    # track (the standing one's, 9 mm) must not take the sleeping detection from its own
+    # (15 mm)
+    stand, lie = pellet(0.0, 0.0, state="standing"), pellet(0.024, 0.0)
+    tracks = Tracks()
+    ids, _ = tracks.observe([stand, lie])
+    pushed = moved(lie, dx=-0.015)
+    assert STATE_CHANGE_M > 0.015 - 0.009 and TRACK_GATE_M > 0.015
+    assert tracks.observe([pushed])[0] == [ids[1]]
+    # a standing pellet toppled by a push is still itself when nothing else is near
+    tracks = Tracks()
+    ids, _ = tracks.observe([stand])
+    assert tracks.observe([moved(pellet(0.0, 0.0), dx=0.008)])[0] == ids
