@@ -53,9 +53,9 @@ TRACK_REGATE_M = 0.10
 MISSES_TO_LOSE = 2
 # a standing pellet seen lying, or a lying one standing, is this much farther off: a push
 # topples one now and then, but a track taking a neighbour of the other state is the
-# commoner mistake (24 recorded dense runs, their looks tracked again: the pellets
-# tracks swapped fell from 210 to 173, the tracks lost for a pellet picked under
-# another from 28 to 22)
+# commoner mistake (the looks of 24 recorded dense runs tracked again,
+# tests/trees/track_replay.py: tracks that swapped pellets 210 -> 173, tracks lost for a
+# pellet picked under another 28 -> 22)
 STATE_CHANGE_M = 0.02
 TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its diagonal)
 # two views agree on a pellet: the same state, this near, the axes this close
