@@ -15,7 +15,9 @@ is no longer seen (a slant pellet lost in its cluster); seen again near where it
 last, it is that pellet back in play, not a new one. A pellet that fell from the gripper
 on the way (`dropped`) lands anywhere: the next look gives it the nearest detection the
 others left over, at any distance in the tray (dense seed 1: one fell 10 cm from where
-it was picked and was counted twice, once failed and once placed).
+it was picked and was counted twice, once failed and once placed). So may a neighbour
+that came up with the lifted pellet unseen (`TRACK_LIFTED_WITH_M`; quick hole seed 2:
+one lifted with a slant pellet fell back 12 cm away).
 
 A pellet in a cluster is confirmed when two views agree on it: the latest look and the
 latest from another view (the pick view, the side views `camera.side_view_offset` along
@@ -58,6 +60,8 @@ MISSES_TO_LOSE = 2
 # pellet picked under another 28 -> 22)
 STATE_CHANGE_M = 0.02
 TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its diagonal)
+# a neighbour this near a lifted pellet may have come up with it and fallen anywhere
+TRACK_LIFTED_WITH_M = 0.04
 # two views agree on a pellet: the same state, this near, the axes this close
 CONFIRM_GATE_M = 0.005
 CONFIRM_AXIS_DEG = 10.0
@@ -155,6 +159,7 @@ class Tracks:
     held: bool = False  # the current pellet was lifted (a later failure is no failed pick)
     last_placed: int | None = None  # the pellet let go last over its pipe or pocket
     dropped: int | None = None  # fell from the gripper on the way: on the table, somewhere
+    lifted_at: tuple[float, float] | None = None  # where the last pellet lifted lay
 
     def observe(
         self, pellets: Sequence[Pellet], fresh: bool = True, view: int = PICK_VIEW
@@ -179,10 +184,12 @@ class Tracks:
                TRACK_REGATE_M)
         matched = set(ids)
         _claim(ids, xy, states,
-               [t for t in live if t.id == self.dropped and t.id not in matched],
+               [t for t in live if t.id not in matched and (t.id == self.dropped or (
+                   self.lifted_at is not None and t.id != in_hand
+                   and math.dist(t.position, self.lifted_at) < TRACK_LIFTED_WITH_M))],
                TRACK_DROPPED_GATE_M)
         if fresh:
-            self.dropped = None
+            self.dropped = self.lifted_at = None
         for t in _claim(ids, xy, states, [t for t in self.tracks if t.lost], TRACK_GATE_M):
             t.in_play, t.lost = True, False
         seen = set(ids)
@@ -229,8 +236,10 @@ class Tracks:
         self.current, self.held = track, False
 
     def lifted(self) -> None:
-        """The current pellet is in the gripper."""
+        """The current pellet is in the gripper (a neighbour may have come up with it)."""
         self.held = True
+        if t := self.get(self.current):
+            self.lifted_at = t.position
 
     def pushed(self, track: int | None) -> None:
         """Hurdles of this track were pushed aside."""

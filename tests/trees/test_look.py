@@ -340,3 +340,20 @@ def test_a_track_keeps_to_a_pellet_of_its_state() -> None:
     tracks = Tracks()
     ids, _ = tracks.observe([stand])
     assert tracks.observe([moved(pellet(0.0, 0.0), dx=0.008)])[0] == ids
+
+
+@pytest.mark.parametrize(("beside", "same"), [(0.022, True), (0.08, False)])
+def test_a_neighbour_lifted_with_a_pellet_is_itself_where_it_fell(beside: float,
+                                                                  same: bool) -> None:
+    # a pellet is picked; a neighbour touching it came up with it unseen and fell back
+    # 12 cm away: the next look finds it there, and it is the neighbour's track still.
+    # A pellet that was not beside the pick and is seen nowhere near is not that one.
+    target, other = pellet(0.0, 0.0), pellet(0.0, beside)
+    tracks = Tracks()
+    ids, _ = tracks.observe([target, other])
+    tracks.start(ids[0])
+    tracks.lifted()
+    tracks.placed()
+    fell = pellet(0.0, beside + 0.12)
+    got, _ = tracks.observe([fell])
+    assert (got == [ids[1]]) is same
