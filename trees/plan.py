@@ -10,8 +10,9 @@ A nudge moves a clutter in which every pellet is blocked (the paper's case 5) ap
 before the cell gives up on it: the pellet whose push into free space frees the most
 others is pushed (`cell.planning.nudge`), then the cell looks again. Where no pellet can
 be pushed safely, or no such push frees one, the clutter is stirred instead (one blocked
-pellet swept towards the tray centre). At most `MAX_NUDGES` in a row: after that the
-pellets left are truly stuck and reported skipped, with the reason.
+pellet swept towards the tray centre). At most `MAX_NUDGES` in a row, or one for each
+pellet left where more are left (`nudge_limit`): after that the pellets left are truly
+stuck and reported skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -249,10 +250,11 @@ class Nudge(Stage):
 
     def run(self) -> Status:
         attempt = board.NUDGES.get(self.bb, 0) + 1
-        if attempt > MAX_NUDGES:
+        look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
+        limit = nudge_limit(look)
+        if attempt > limit:
             return Status.FAILURE
         board.NUDGES.write(self.bb, attempt)
-        look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
         observations = policy.observations_from(look)
         failed = tracks_of(self.bb).failed_picks(ids)
         given_up = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
@@ -277,8 +279,8 @@ class Nudge(Stage):
                    else "no push into free space frees a pellet")
             extra = {"method": "stir", "reason": f"{why}: a sweep towards the tray centre"}
         board.PICK.write(self.bb, plan)
-        self.feedback_message = f"all blocked: nudge {attempt}/{MAX_NUDGES}, then look again"
-        logger.info("nudge %d/%d: %s", attempt, MAX_NUDGES, extra["reason"])
+        self.feedback_message = f"all blocked: nudge {attempt}/{limit}, then look again"
+        logger.info("nudge %d/%d: %s", attempt, limit, extra["reason"])
         self.emit("nudge", attempt=attempt, path=[[w.x, w.y] for w in plan.path],
                   reasons=REASONS.read(self.bb), end=[plan.grasp.x, plan.grasp.y], **extra)
         return Status.SUCCESS
@@ -316,6 +318,17 @@ class MarkFull(Stage):
         self.feedback_message = "placement full: the pellets left stay in the pick area"
         self.emit("full", detail="placement full")
         return Status.SUCCESS
+
+
+def nudge_limit(pellets: list[Pellet]) -> int:
+    """Nudges in a row before the pellets left are stuck: `MAX_NUDGES`, or one for each
+    pellet left where more are left, so that the stir (`nudge_plan`) has come to each.
+
+    Dense seed 2 ended stuck with 11 pellets along the rim after 4 nudges; the fifth
+    pellet out, a sleeping one alone 19 mm from the rim, had no room for the fingers and
+    was never stirred off the rim.
+    """
+    return max(MAX_NUDGES, len(pellets))
 
 
 def nudge_plan(cfg: CellConfig, pellets: list[Pellet], attempt: int) -> PickPlan:

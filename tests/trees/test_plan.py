@@ -168,6 +168,29 @@ def test_given_up_pellets_are_nudged_then_reported_stuck(
     assert events[-1]["kind"] == "stuck" and events[-1]["given_up"] == [0]
 
 
+@pytest.mark.parametrize("left", [2, 7])
+def test_every_pellet_left_is_nudged_once_before_the_clutter_is_stuck(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]], left: int
+) -> None:
+    # pellets far apart, every one given up: at least MAX_NUDGES nudges in a row, and
+    # one for each pellet where more are left, before they are reported stuck
+    look = [pellet(0.1 * math.cos(k * 0.9), 0.1 * math.sin(k * 0.9), yaw=0.3)
+            for k in range(left)]
+    run_plan(cfg, ctx, look)
+    reader = py_trees.blackboard.Client(name="test-tracks")
+    board.register(reader, reads=(board.TRACKS, board.STUCK))
+    tracks = board.TRACKS.read(reader)
+    for t in tracks.tracks:
+        t.failed_picks = cfg.tree.retries
+    for attempt in range(1, max(MAX_NUDGES, left) + 1):
+        nudge = run_plan(cfg, ctx, look)
+        assert nudge is not None and nudge.is_nudge
+        assert events[-1]["kind"] == "nudge" and events[-1]["attempt"] == attempt
+    run_plan(cfg, ctx, look)
+    assert board.STUCK.read(reader) and events[-1]["kind"] == "stuck"
+    assert events[-1]["nudges"] == max(MAX_NUDGES, left)
+
+
 def test_an_empty_pick_area_is_clear(
     cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
 ) -> None:
