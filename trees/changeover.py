@@ -36,7 +36,9 @@ Closing at the height of its top either holds it (it stands) or meets nothing (i
 over: a lying pellet is below the fingers). Only then, and after a slant pellet was laid flat, a
 capture of the pedestal tells (Hough circles of the top face) whether it stands or
 lies; a standing one is gripped upright (and centred both ways), a lying one as it
-lies, and the change-over is tried again (bounded).
+lies, and the change-over is tried again (bounded). A grip there that closed on nothing,
+or a look that found nothing, ends it at once: the fingers hold no pellet to set down
+again (a bench run set down nothing twice more, 12 s, after a pellet fell off).
 """
 
 from __future__ import annotations
@@ -416,6 +418,10 @@ def create(cfg: CellConfig) -> py_trees.behaviour.Behaviour:
         "ChangeOverAttempt",
         memory=True,
         children=[
+            # a try again sets down what the fingers hold: after a grip that closed on
+            # nothing there is none (the pellet fell off the pedestal, or was not where
+            # the look saw it), and the failure that said so stands
+            Condition("InHand", lambda bb: board.HOLDING.get(bb, True), reads=(board.HOLDING,)),
             Moves("ToPedestal", t["to_pedestal"], reads=(board.HELD,)),
             Moves("SetDownOnContact", t["set_down"], reads=(board.HELD,)),
             Gripper("Release", "open", width=blind_open_width(cfg)),
