@@ -123,6 +123,9 @@ class RunPlanner(Stage):
     def run(self) -> Status:
         look, ids = LOOK.read(self.bb), LOOK_IDS.read(self.bb)
         tracks = tracks_of(self.bb)
+        for track in tracks.readmit(ids, self.cfg.tree.retries):
+            self.emit("readmitted", track=track,
+                      detail="given up where it lay; moved since, it gets one pick more")
         failed = tracks.failed_picks(ids)
         # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
         exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}

@@ -2,22 +2,28 @@
 
 The planner needs it: a pellet whose pick failed goes after the others and is given up
 after `tree.retries` failed picks, and a pellet whose hurdles were pushed gets its
-fresh look only so many times. Each look's detections are matched to the tracks that
-are still in play (Hungarian assignment on the table-plane distance, gated at
-`TRACK_GATE_M`: a pellet seen again within that of where it was is the same pellet; a
-larger gate would swap neighbours that touch; a standing pellet seen lying, or a lying
-one standing, counts `STATE_CHANGE_M` farther off). Then a track and a detection that are
-both left over, within `TRACK_REGATE_M`, are one pellet that moved further (a pushed
-hurdle, a pellet nudged off the wall): pellets do not appear from nowhere, and counting
-it twice, once lost and once new, is the miscount to avoid. A track missed by two new
-looks in a row, and not the one in the gripper, has left the pick area (knocked out) or
-is no longer seen (a slant pellet lost in its cluster); seen again near where it was
-last, it is that pellet back in play, not a new one. A pellet that fell from the gripper
-on the way (`dropped`) lands anywhere: the next look gives it the nearest detection the
-others left over, at any distance in the tray (dense seed 1: one fell 10 cm from where
-it was picked and was counted twice, once failed and once placed). So may a neighbour
-that came up with the lifted pellet unseen (`TRACK_LIFTED_WITH_M`; quick hole seed 2:
-one lifted with a slant pellet fell back 12 cm away).
+fresh look only so many times. A pellet given up where it lay is not given up where a
+push or a nudge has since moved it (`READMIT_MOVED_M`, or seen in another state): it gets
+one pick more there, `READMITS` times at most (dense seed 3: a pellet leaning on
+another failed three times, was stirred to the tray centre and stood up there, alone,
+and the run ended stuck on it after four nudges).
+
+Each look's detections are matched to the tracks that are still in play (Hungarian
+assignment on the table-plane distance, gated at `TRACK_GATE_M`: a pellet seen again
+within that of where it was is the same pellet; a larger gate would swap neighbours that
+touch; a standing pellet seen lying, or a lying one standing, counts `STATE_CHANGE_M`
+farther off). Then a track and a detection that are both left over, within
+`TRACK_REGATE_M`, are one pellet that moved further (a pushed hurdle, a pellet nudged off
+the wall): pellets do not appear from nowhere, and counting it twice, once lost and once
+new, is the miscount to avoid. A track missed by two new looks in a row, and not the one
+in the gripper, has left the pick area (knocked out) or is no longer seen (a slant pellet
+lost in its cluster); seen again near where it was last, it is that pellet back in play,
+not a new one. A pellet that fell from the gripper on the way (`dropped`) lands anywhere:
+the next look gives it the nearest detection the others left over, at any distance in the
+tray (dense seed 1: one fell 10 cm from where it was picked and was counted twice, once
+failed and once placed). So may a neighbour that came up with the lifted pellet unseen
+(`TRACK_LIFTED_WITH_M`; quick hole seed 2: one lifted with a slant pellet fell back 12 cm
+away).
 
 A pellet in a cluster is confirmed when two views agree on it: the latest look and the
 latest from another view (the pick view, the side views `camera.side_view_offset` along
@@ -63,6 +69,8 @@ TRACK_DROPPED_GATE_M = 0.4  # m: a dropped pellet is anywhere in the tray (its d
 # a neighbour this near a lifted pellet may have come up with it and fallen anywhere
 TRACK_LIFTED_WITH_M = 0.04
 # two views agree on a pellet: the same state, this near, the axes this close
+READMIT_MOVED_M = 0.01  # m from where its last pick failed: a given-up pellet is in play again
+READMITS = 2  # times a track may be given up and taken back so
 CONFIRM_GATE_M = 0.005
 CONFIRM_AXIS_DEG = 10.0
 # the looks a track remembers a sighting from: the pick view, the side views along +x, +y
@@ -123,6 +131,8 @@ class Track:
     seen: dict[int, Sighting] = field(default_factory=dict)  # the latest sighting per view
     state: str | None = None  # as the latest fresh look saw it
     confirmed: bool = False  # the latest look agreed with the latest from the other view
+    failed_at: tuple[tuple[float, float], str | None] | None = None  # place, state: last failure
+    readmits: int = 0  # times it was given up and taken back (`Tracks.readmit`)
 
 
 def _upright(state: str | None) -> bool | None:
@@ -231,6 +241,23 @@ class Tracks:
         """Failed picks per detection index of a look."""
         return {i: t.failed_picks for i, tid in enumerate(ids) if (t := self.get(tid))}
 
+    def readmit(self, ids: Sequence[int], retries: int) -> list[int]:
+        """Tracks of a look given up (`retries` failed picks) whose pellet is no longer as
+        its last pick failed on it: `READMIT_MOVED_M` from there, or seen in another state.
+        Each gets one pick more, `READMITS` times at most. Returns their ids."""
+        out = []
+        for tid in ids:
+            t = self.get(tid)
+            if (t is None or retries < 1 or t.failed_picks < retries or t.failed_at is None
+                    or t.readmits >= READMITS):
+                continue
+            where, state = t.failed_at
+            if math.dist(t.position, where) >= READMIT_MOVED_M or (
+                    None not in (state, t.state) and state != t.state):
+                t.failed_picks, t.readmits = retries - 1, t.readmits + 1
+                out.append(t.id)
+        return out
+
     def start(self, track: int | None) -> None:
         """A pick of this track begins."""
         self.current, self.held = track, False
@@ -252,6 +279,7 @@ class Tracks:
         t = self.get(self.current)
         if not self.held and t is not None:
             t.failed_picks += 1
+            t.failed_at = (t.position, t.state)
         elif dropped and t is not None:
             self.dropped, self.held = t.id, False
 

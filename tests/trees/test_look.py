@@ -27,6 +27,7 @@ from trees.plan import CANDIDATE, SIDE_LOOK, WantSideLook
 from trees.tracks import (
     MISSES_TO_LOSE,
     PICK_VIEW,
+    READMITS,
     SIDE_AXES,
     SIDE_VIEW,
     SIDE_VIEW_Y,
@@ -357,3 +358,28 @@ def test_a_neighbour_lifted_with_a_pellet_is_itself_where_it_fell(beside: float,
     fell = pellet(0.0, beside + 0.12)
     got, _ = tracks.observe([fell])
     assert (got == [ids[1]]) is same
+
+
+def test_a_pellet_given_up_where_it_lay_is_in_play_again_where_it_was_moved() -> None:
+    retries = 3
+    tracks = Tracks()
+    leaning = pellet(0.0, -0.075)
+    ids, _ = tracks.observe([leaning])
+    for _ in range(retries):
+        tracks.start(ids[0])
+        tracks.pick_failed()
+    # still where its picks failed (a millimetre off): given up
+    assert tracks.observe([moved(leaning, dx=0.001)])[0] == ids
+    assert tracks.readmit(ids, retries) == []
+    # stood up 8 mm from there, or stirred 2 cm along: one pick more each time
+    for seen in (pellet(0.0, -0.067, state="standing"), pellet(0.02, -0.067, state="standing")):
+        assert tracks.observe([seen])[0] == ids
+        assert tracks.readmit(ids, retries) == ids
+        assert tracks.failed_picks(ids) == {0: retries - 1}
+        assert tracks.readmit(ids, retries) == []  # not given up now
+        tracks.start(ids[0])
+        tracks.pick_failed()
+    # READMITS times at most
+    assert READMITS == 2
+    assert tracks.observe([pellet(0.06, -0.06)])[0] == ids
+    assert tracks.readmit(ids, retries) == [] and tracks.failed_picks(ids) == {0: retries}

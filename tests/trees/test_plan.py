@@ -168,6 +168,24 @@ def test_given_up_pellets_are_nudged_then_reported_stuck(
     assert events[-1]["kind"] == "stuck" and events[-1]["given_up"] == [0]
 
 
+def test_a_given_up_pellet_the_nudge_moved_is_picked_again(
+    cfg: CellConfig, ctx: Context, events: list[dict[str, Any]]
+) -> None:
+    # three failed picks where it leaned; nudged, it is seen standing at the tray centre
+    run_plan(cfg, ctx, [pellet(-0.005, -0.075, yaw=2.4)])
+    reader = py_trees.blackboard.Client(name="test-tracks")
+    board.register(reader, reads=(board.TRACKS,))
+    tracks = board.TRACKS.read(reader)
+    for _ in range(cfg.tree.retries):
+        tracks.pick_failed()
+    nudge = run_plan(cfg, ctx, [pellet(-0.005, -0.074, yaw=2.4)])
+    assert nudge is not None and nudge.is_nudge
+    again = run_plan(cfg, ctx, [pellet(-0.004, 0.001, "standing")])
+    assert again is not None and not again.is_nudge and again.track == 0
+    assert [e["track"] for e in events if e["kind"] == "readmitted"] == [0]
+    assert events[-1]["kind"] == "pick.started"
+
+
 @pytest.mark.parametrize("left", [2, 7])
 def test_every_pellet_left_is_nudged_once_before_the_clutter_is_stuck(
     cfg: CellConfig, ctx: Context, events: list[dict[str, Any]], left: int
