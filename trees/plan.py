@@ -127,8 +127,7 @@ class RunPlanner(Stage):
             self.emit("readmitted", track=track,
                       detail="given up where it lay; moved since, it gets one pick more")
         failed = tracks.failed_picks(ids)
-        # a pellet whose picks failed `tree.retries` times is given up (it still occupies)
-        exclude = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
+        exclude = set(tracks.given_up(ids, self.cfg.tree.retries))
         doubtful = tracks.doubtful(ids, look) if self.cfg.tree.confirm_clustered else set()
         try:
             plan, reasons = policy.plan_next_pick(look, self.params, failed=failed,
@@ -259,8 +258,7 @@ class Nudge(Stage):
             return Status.FAILURE
         board.NUDGES.write(self.bb, attempt)
         observations = policy.observations_from(look)
-        failed = tracks_of(self.bb).failed_picks(ids)
-        given_up = {i for i, n in failed.items() if n >= self.cfg.tree.retries}
+        given_up = set(tracks_of(self.bb).given_up(ids, self.cfg.tree.retries))
         apart = plan_nudge(observations, evaluate_all(observations, self.params), self.params,
                            exclude=given_up)
         # a push apart that frees none by the model gives way to the stir towards the
@@ -300,9 +298,8 @@ class MarkStuck(Stage):
         nudges = board.NUDGES.get(self.bb, 0)
         why = (f"{nudges} nudges in a row left none of them pickable" if nudges
                else "none of them can be picked")
-        failed = tracks_of(self.bb).failed_picks(LOOK_IDS.read(self.bb))
-        given_up = [LOOK_IDS.read(self.bb)[i] for i, n in failed.items()
-                    if n >= self.cfg.tree.retries]
+        ids = LOOK_IDS.read(self.bb)
+        given_up = [ids[i] for i in tracks_of(self.bb).given_up(ids, self.cfg.tree.retries)]
         board.STUCK.write(self.bb, True)
         board.STUCK_REASONS.write(self.bb, reasons)
         self.feedback_message = f"{len(look)} pellets left, none can be picked (case 5)"

@@ -241,15 +241,19 @@ class Tracks:
         """Failed picks per detection index of a look."""
         return {i: t.failed_picks for i, tid in enumerate(ids) if (t := self.get(tid))}
 
+    def given_up(self, ids: Sequence[int], retries: int) -> list[int]:
+        """Detection indices of a look whose pellet's picks failed `retries` times: given
+        up (it still occupies its place)."""
+        return [i for i, n in self.failed_picks(ids).items() if n >= retries]
+
     def readmit(self, ids: Sequence[int], retries: int) -> list[int]:
         """Tracks of a look given up (`retries` failed picks) whose pellet is no longer as
         its last pick failed on it: `READMIT_MOVED_M` from there, or seen in another state.
         Each gets one pick more, `READMITS` times at most. Returns their ids."""
         out = []
-        for tid in ids:
-            t = self.get(tid)
-            if (t is None or retries < 1 or t.failed_picks < retries or t.failed_at is None
-                    or t.readmits >= READMITS):
+        for i in self.given_up(ids, retries) if retries >= 1 else []:
+            t = self.tracks[ids[i]]
+            if t.failed_at is None or t.readmits >= READMITS:
                 continue
             where, state = t.failed_at
             if math.dist(t.position, where) >= READMIT_MOVED_M or (
