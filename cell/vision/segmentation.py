@@ -52,6 +52,7 @@ class RatioParams:
     ring_px: int = 4
     surround_quantile: float = 0.8
     min_area_px: int = 60
+    max_hole_px: int = 40  # a hole in a blob this small is a highlight; a larger one is table
 
 
 @dataclass
@@ -321,13 +322,26 @@ def _refine(
         keep[0] = False
         mask[y0:y1, x0:x1][keep[glabels]] = 255
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    return _fill_holes(closed)
+    return fill_small_holes(closed, params.max_hole_px)
 
 
-def _fill_holes(mask: np.ndarray) -> np.ndarray:
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    out = np.zeros_like(mask)
-    cv2.drawContours(out, contours, -1, 255, thickness=cv2.FILLED)
+def fill_small_holes(mask: np.ndarray, max_hole_px: int) -> np.ndarray:
+    """Fill the holes of a mask up to `max_hole_px` pixels; larger holes stay open.
+
+    A small hole in a pellet blob is a highlight on the pellet. A larger one is the table
+    seen between touching pellets: filled, the cluster search would explain it with a
+    pellet lying across the gap.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(
+        cv2.bitwise_not(mask), connectivity=4, ltype=cv2.CV_32S
+    )
+    h, w = mask.shape
+    x, y, bw, bh, area = (stats[:, k] for k in range(5))
+    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)  # not the surround
+    fill = inner & (area <= max_hole_px)
+    fill[0] = False  # label 0 is the mask itself
+    out = mask.copy()
+    out[fill[labels]] = 255
     return out
 
 
@@ -341,16 +355,31 @@ def otsu_mask(gray: np.ndarray) -> np.ndarray:
 def regions_from_mask(
     mask: np.ndarray, single_area_px: float, min_area_px: int = 60
 ) -> list[Region]:
-    """Contours of a binary mask as Regions; blobs larger than ~1.5 pellets are clusters."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    """Connected blobs of a binary mask as Regions; blobs larger than ~1.5 pellets are clusters.
+
+    A region's contour is its outer boundary; its mask leaves out the holes the mask has
+    (the table seen between pellets) and the blobs inside them, which are regions of their
+    own.
+    """
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return []
+    parent = hierarchy[0][:, 3]
+    holes = np.zeros(len(contours))
+    for k in np.flatnonzero(parent >= 0):
+        holes[parent[k]] += cv2.contourArea(contours[k])
     out: list[Region] = []
-    for c in contours:
-        area = float(cv2.contourArea(c))
+    for k in np.flatnonzero(parent < 0):
+        c = contours[k]
+        area = float(cv2.contourArea(c)) - holes[k]
         if area < min_area_px:
             continue
         x, y, w, h = cv2.boundingRect(c)
         sub = np.zeros((h, w), np.uint8)
         cv2.drawContours(sub, [c - [x, y]], -1, 255, thickness=cv2.FILLED)
+        for j in np.flatnonzero(parent == k):  # its holes, without their outlines (the blob's)
+            cv2.drawContours(sub, [contours[j] - [x, y]], -1, 0, thickness=cv2.FILLED)
+            cv2.drawContours(sub, [contours[j] - [x, y]], -1, 255, thickness=1)
         hull_area = float(cv2.contourArea(cv2.convexHull(c))) or 1.0
         cluster = area > 1.5 * single_area_px or (
             area / hull_area < 0.85 and area > 0.8 * single_area_px
