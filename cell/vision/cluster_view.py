@@ -60,7 +60,7 @@ class BlobView:
         self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
         self.single = single_area_px(cam, spec)
         contours, _ = cv2.findContours(
-            self.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+            self.mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE
         )
         self.outline = np.vstack([np.zeros((0, 2))] + [c.reshape(-1, 2) for c in contours])
         grid = np.indices(self.mask.shape, np.float32)
