@@ -78,7 +78,7 @@ class ClusterView(BlobView):
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
 
     def edges(
-        self, contours: Sequence[np.ndarray] | None = None
+        self, contours: Sequence[np.ndarray] | None = None, holes: Sequence[np.ndarray] = ()
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """The longest edges of the unexplained blob's polygon(s), as (a, b, p0, u, n) lines.
 
@@ -90,7 +90,8 @@ class ClusterView(BlobView):
         edges span the gaps between pieces and are the longest, so once the search has cut
         a blob into pieces they would crowd out the sides of the pellets left in the
         pieces. `contours` are the unexplained blob's outer contours when the caller has
-        them already.
+        them already; `holes` its holes' (the table seen between pellets), whose edges are
+        pellets' sides too, with n pointing out of the hole.
         """
         if contours is None:
             contours, _ = cv2.findContours(
@@ -105,6 +106,8 @@ class ClusterView(BlobView):
                 if gap < self.length_px:
                     hull = cv2.convexHull(np.vstack([pieces[i], pieces[j]])).reshape(-1, 2)
                     shapes.append(densify(hull).round().astype(np.int32))
+        n_outer = len(shapes)  # shapes[n_outer:] are holes
+        shapes += [c.reshape(-1, 2) for c in holes if cv2.contourArea(c) >= 0.08 * self.single]
         found = []
         for shape, contour in enumerate(shapes):
             eps = max(2.0, 0.12 * self.radius_px)
@@ -114,6 +117,8 @@ class ClusterView(BlobView):
                 continue
             x, y = poly[:, 0], poly[:, 1]
             sign = 1.0 if float(x @ np.roll(y, -1) - np.roll(x, -1) @ y) > 0 else -1.0
+            if shape >= n_outer:
+                sign = -sign
             pts = contour.reshape(-1, 2).astype(np.float64)
             for i in range(len(poly)):
                 a, b = poly[i], poly[(i + 1) % len(poly)]
@@ -250,9 +255,13 @@ class ClusterView(BlobView):
         contours, _ = cv2.findContours(
             self.remaining.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
         )
-        edges = self.edges(contours)
         if not contours:
             return None, []
+        found, tree = cv2.findContours(
+            self.mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
+        )
+        holes = [c for c, t in zip(found, tree[0]) if t[3] >= 0]
+        edges = self.edges(contours, holes)
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
         ends = [self.edge_end(tip, d, n) for tip, d, n in self.tips(pts, edges)]
         mid = SLANT_GRID[len(SLANT_GRID) // 2]
