@@ -76,6 +76,12 @@ class ClusterView(BlobView):
         self._contacts: dict[tuple[object, ...], float | None] = {}
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
+        outlines, tree = cv2.findContours(
+            self.mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
+        )
+        # the table seen between the blob's pellets: its sides are pellets' sides
+        self.holes: list[np.ndarray] = [] if tree is None else [
+            c for c, t in zip(outlines, tree[0], strict=True) if t[3] >= 0]
 
     def edges(
         self, contours: Sequence[np.ndarray] | None = None, holes: Sequence[np.ndarray] = ()
@@ -257,11 +263,7 @@ class ClusterView(BlobView):
         )
         if not contours:
             return None, []
-        found, tree = cv2.findContours(
-            self.mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
-        )
-        holes = [c for c, t in zip(found, tree[0]) if t[3] >= 0]
-        edges = self.edges(contours, holes)
+        edges = self.edges(contours, self.holes)
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
         ends = [self.edge_end(tip, d, n) for tip, d, n in self.tips(pts, edges)]
         mid = SLANT_GRID[len(SLANT_GRID) // 2]

@@ -365,21 +365,24 @@ def regions_from_mask(
     if hierarchy is None:
         return []
     parent = hierarchy[0][:, 3]
-    holes = np.zeros(len(contours))
-    for k in np.flatnonzero(parent >= 0):
-        holes[parent[k]] += cv2.contourArea(contours[k])
     out: list[Region] = []
-    for k in np.flatnonzero(parent < 0):
+    for k in map(int, np.flatnonzero(parent < 0)):
         c = contours[k]
-        area = float(cv2.contourArea(c)) - holes[k]
+        area = float(cv2.contourArea(c))
         if area < min_area_px:
             continue
         x, y, w, h = cv2.boundingRect(c)
         sub = np.zeros((h, w), np.uint8)
         cv2.drawContours(sub, [c - [x, y]], -1, 255, thickness=cv2.FILLED)
-        for j in np.flatnonzero(parent == k):  # its holes, without their outlines (the blob's)
-            cv2.drawContours(sub, [contours[j] - [x, y]], -1, 0, thickness=cv2.FILLED)
-            cv2.drawContours(sub, [contours[j] - [x, y]], -1, 255, thickness=1)
+        holes = np.flatnonzero(parent == k)
+        if len(holes):
+            filled = np.count_nonzero(sub)
+            for j in map(int, holes):  # its holes, without their outlines (the blob's)
+                cv2.drawContours(sub, [contours[j] - [x, y]], -1, 0, thickness=cv2.FILLED)
+                cv2.drawContours(sub, [contours[j] - [x, y]], -1, 255, thickness=1)
+            area -= filled - np.count_nonzero(sub)
+            if area < min_area_px:
+                continue
         hull_area = float(cv2.contourArea(cv2.convexHull(c))) or 1.0
         cluster = area > 1.5 * single_area_px or (
             area / hull_area < 0.85 and area > 0.8 * single_area_px

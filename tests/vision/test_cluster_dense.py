@@ -57,6 +57,27 @@ def test_pellets_left_in_the_pieces_of_a_cut_up_blob_are_found(
     assert math.isfinite(by_id[26].position_error_mm)
 
 
+def test_the_table_seen_between_touching_pellets_is_no_pellet(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """The perception bench's dense scene 4 (40 pellets, capture pose), its blob of 19.
+
+    Sleeping 11, slant 6, sleeping 15, slant 21 and sleeping 4 touch in a ring around a
+    patch of table about 1000 px large, three quarters of a pellet's image. The
+    segmentation filled every hole of a blob, so the patch was blob: the search explained
+    it and 11 with two sleeping pellets side by side across them, 90 degrees off 11's
+    axis and 15 mm from its centre. The patch now stays a hole. 11 must be found sleeping
+    within 1 mm and 1 degree, and no pellet found may lie on the patch.
+    """
+    by_truth, matches, missed = detect_dense(world, cfg, spec, 4)
+    assert by_truth[11]["state"] == "sleeping"
+    assert 11 not in missed
+    by_id = {m.truth_id: m for m in matches}
+    assert by_id[11].detected_state == "sleeping", by_id[11]
+    assert by_id[11].position_error_mm < 1.0, by_id[11]
+    assert by_id[11].yaw_error_deg is not None and by_id[11].yaw_error_deg < 1.0, by_id[11]
+
+
 def test_a_standing_pellet_a_lying_one_straddled_is_stood_up(
     world: World, cfg: CellConfig, spec: PelletSpec
 ) -> None:

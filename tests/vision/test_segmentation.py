@@ -7,7 +7,14 @@ import pytest
 
 from cell.vision.pipeline import single_area_px
 from cell.vision.pose import PelletSpec
-from cell.vision.segmentation import iou, quantile, segment
+from cell.vision.segmentation import (
+    fill_small_holes,
+    iou,
+    quantile,
+    ratio_image_mask,
+    regions_from_mask,
+    segment,
+)
 from tests.vision.conftest import Scene
 
 
@@ -134,3 +141,45 @@ def test_dark_regions_are_every_region_darker_than_its_ring(scenes: list[Scene])
                     want.add(lab)
         got = _dark_regions(img, labels, stats, ref, params)
         assert want and set(got) == want, f"seed {scene.seed}"
+
+
+def _ring_of_bars() -> np.ndarray:
+    """A grey frame: four dark bars touching in a ring round a 30 px patch of table, a 2 px
+    highlight on one bar, and a dark square alone inside the patch."""
+    img = np.full((160, 160), 180, np.uint8)
+    img[40:60, 40:120] = 20  # top bar
+    img[100:120, 40:120] = 20  # bottom bar
+    img[60:100, 40:60] = 20  # left
+    img[60:100, 100:120] = 20  # right
+    img[49:51, 80:82] = 120  # a highlight on the top bar
+    img[74:86, 74:86] = 20  # alone in the patch (not touching the ring)
+    return np.dstack([img] * 3)
+
+
+def test_table_seen_between_touching_pellets_stays_a_hole_and_a_highlight_is_filled() -> None:
+    mask = ratio_image_mask(_ring_of_bars()[..., 0].astype(np.float32))
+    assert mask[50, 80] and mask[50, 81]  # the highlight: filled
+    assert not mask[65:72, 65:95].any()  # the table between the bars: open
+    assert mask[80, 80]  # the square inside it
+    regions = regions_from_mask(mask, single_area_px=400.0)
+    assert len(regions) == 2
+    ring, alone = sorted(regions, key=lambda r: -r.area_px)
+    x, y, w, h = ring.bbox
+    full = np.zeros(mask.shape, bool)
+    full[y:y + h, x:x + w] = ring.mask > 0
+    assert not full[62:98, 62:98].any()  # neither the patch nor the square is the ring's
+    assert full[45, 45] and full[110, 110]
+    assert abs(ring.area_px - np.count_nonzero(full)) < 0.05 * ring.area_px
+    assert 100 < alone.area_px < 160 and not alone.cluster
+
+
+def test_fill_small_holes_fills_only_holes_up_to_its_size() -> None:
+    mask = np.full((40, 40), 255, np.uint8)
+    mask[5:8, 5:8] = 0  # 9 px
+    mask[20:30, 20:30] = 0  # 100 px
+    mask[0:3, 30:35] = 0  # open to the surround: no hole
+    out = fill_small_holes(mask, 40)
+    assert out[5:8, 5:8].all()
+    assert not out[20:30, 20:30].any()
+    assert not out[0:3, 30:35].any()
+    assert np.array_equal(fill_small_holes(mask, 100)[20:30, 20:30], np.full((10, 10), 255))
