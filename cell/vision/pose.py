@@ -102,12 +102,14 @@ def top_radius_px(cam: CameraModel, spec: PelletSpec, pixel: np.ndarray) -> floa
 
 
 def hough_circles(
-    gray: np.ndarray, mask: np.ndarray, radius_px: float, origin: tuple[int, int] = (0, 0)
+    gray: np.ndarray, mask: np.ndarray, radius_px: float, origin: tuple[int, int] = (0, 0),
+    votes: float = 0.7,
 ) -> list[tuple[float, float, float]]:
     """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient).
 
     `mask` is a crop of `gray`'s frame whose top-left pixel is `origin` (the whole frame
-    by default); circles are in `gray`'s pixels.
+    by default); circles are in `gray`'s pixels. A circle needs `votes` × `radius_px`
+    votes of the outline (8 at least).
     """
     bx, by, bw, bh = cv2.boundingRect((mask > 0).astype(np.uint8))
     if bw == 0 or bh == 0:
@@ -126,7 +128,7 @@ def hough_circles(
         dp=1,
         minDist=max(radius_px * 1.5, 4),
         param1=60,
-        param2=max(8.0, radius_px * 0.7),
+        param2=max(8.0, radius_px * votes),
         minRadius=int(radius_px * 0.8),
         maxRadius=int(math.ceil(radius_px * 1.2)),
     )

@@ -78,6 +78,65 @@ def test_the_table_seen_between_touching_pellets_is_no_pellet(
     assert by_id[11].yaw_error_deg is not None and by_id[11].yaw_error_deg < 1.0, by_id[11]
 
 
+# The dense cell bench's bin run (seed 0) at sim time 9.0 s: the pellets within 6 cm of
+# standing pellet 20 as the sim had them (id: state, position, quaternion, true diameter and
+# length), unrounded: 20's top face is a near thing for the Hough votes. 20 stands by the
+# tray's side, touching sleeping 33. (Recorded in the nineteenth session.)
+BY_THE_RIM = {
+    3: ("standing", (0.06521763987072071, -0.042105628905769674, 0.019771399154606607),
+        (2.576839561275127e-05, -6.218064870709267e-05, 0.1978993044434883, 0.980222352719188),
+        0.020312219481603836, 0.03956345214965341),
+    11: ("standing", (0.10279207471199195, -0.07115513305293533, 0.01966228133012244),
+        (4.0602894386628976e-05, -5.470790890209587e-05, 0.05114156393133899, 0.9986914116968797),
+        0.019758810435607402, 0.03934520487299059),
+    14: ("sleeping", (0.06345564194522849, -0.08391331141241247, 0.010166844518650324),
+        (-0.4050291750233046, 0.5796130944395576, 0.40483010433187866, 0.5797522011694152),
+        0.0203536904884052, 0.03978417626919172),
+    15: ("standing", (0.05350563236663461, -0.01516950001555607, 0.020093012441708098),
+        (1.2008069245468633e-05, -6.637930076297111e-05, 0.3289417571908234, 0.9443502082521125),
+        0.019684396223656184, 0.040206573042463535),
+    18: ("standing", (0.04622546178558042, -0.034107838048776304, 0.0200858585860379),
+        (-2.221917886879213e-05, -6.160103537962987e-05, 0.7860175569585881, 0.6182041700477873),
+        0.01994018289987926, 0.0401923415232246),
+    20: ("standing", (0.08401862352133489, -0.033627478125544945, 0.020195910939378846),
+        (6.683950930816051e-05, -1.0238045083939219e-06, -0.8238589294369587, 0.5667949011048176),
+        0.019968036111447277, 0.040412366152493266),
+    33: ("sleeping", (0.1100707433979339, -0.02880491876751362, 0.010005573589367964),
+        (-0.47616248730543115, 0.5227516546961497, 0.47755070089617013, 0.5214837689412005),
+        0.02003114752609775, 0.03990840452635925),
+}
+
+
+def test_a_standing_pellet_whose_top_face_the_hough_votes_barely_show_is_found(
+    world: World, cfg: CellConfig, spec: PelletSpec
+) -> None:
+    """Standing pellet 20 beside sleeping 33, seen from the capture pose (BY_THE_RIM).
+
+    Far from the image centre a standing pellet's side shows and its top face's outline
+    is half hidden by its neighbours: the Hough circle of 20's top face got 8 votes of
+    the outline, and a circle needed 10 (0.7 × the face's radius in pixels). With no
+    standing pellet proposed there, the search explained 20 and a part of 33 as a
+    44-degree slant 8.5 mm from 20. In a cluster a circle now needs 0.55 × the radius
+    (`CIRCLE_VOTES`): 20 must be found standing within 2 mm, and every pellet here in its
+    state.
+    """
+    world.reset(0, 0)
+    world.restore(0, 0.0, [{"position": p, "quat": q, "diameter": d, "length": n}
+                           for _, p, q, d, n in BY_THE_RIM.values()])
+    frame = world.render_debug(capture_pose(cfg), frame_index=0)
+    cam = CameraModel(frame.K, np.zeros(5), frame.T_world_camera)
+    truth = [t for t in world.truth_pellets() if t["location"] == "pick_area"]
+    assert [t["state"] for t in truth] == [v[0] for v in BY_THE_RIM.values()]
+    found = detect_frame(frame.rgb, cam, spec, "nayar", "pca_svr", load_model(cfg), "heuristic")
+    matches, missed, _ = match(found.pellets, truth)
+    assert not missed, missed
+    ids = list(BY_THE_RIM)
+    by_id = {ids[m.truth_id]: m for m in matches}
+    for i, (state, *_rest) in BY_THE_RIM.items():
+        assert by_id[i].detected_state == state, (i, by_id[i])
+    assert by_id[20].position_error_mm < 2.0, by_id[20]
+
+
 def test_a_standing_pellet_a_lying_one_straddled_is_stood_up(
     world: World, cfg: CellConfig, spec: PelletSpec
 ) -> None:
