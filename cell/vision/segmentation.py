@@ -52,7 +52,7 @@ class RatioParams:
     ring_px: int = 4
     surround_quantile: float = 0.8
     min_area_px: int = 60
-    max_hole_px: int = 40  # a hole in a blob this small is a highlight; a larger one is table
+    max_hole_px: int = 40  # a hole whose outline encloses this little is a highlight, not table
 
 
 @dataclass
@@ -326,22 +326,22 @@ def _refine(
 
 
 def fill_small_holes(mask: np.ndarray, max_hole_px: int) -> np.ndarray:
-    """Fill the holes of a mask up to `max_hole_px` pixels; larger holes stay open.
+    """Fill the holes of a mask whose outline encloses up to `max_hole_px`; larger stay open.
 
     A small hole in a pellet blob is a highlight on the pellet. A larger one is the table
     seen between touching pellets: filled, the cluster search would explain it with a
-    pellet lying across the gap.
+    pellet lying across the gap. (The outline is the blob's pixels round the hole: its
+    area is the hole's and half its rim.)
     """
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(
-        cv2.bitwise_not(mask), connectivity=4, ltype=cv2.CV_32S
-    )
-    h, w = mask.shape
-    x, y, bw, bh, area = (stats[:, k] for k in range(5))
-    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)  # not the surround
-    fill = inner & (area <= max_hole_px)
-    fill[0] = False  # label 0 is the mask itself
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return mask
+    small = [c for c, h in zip(contours, hierarchy[0], strict=True)
+             if h[3] >= 0 and cv2.contourArea(c) <= max_hole_px]
+    if not small:
+        return mask
     out = mask.copy()
-    out[fill[labels]] = 255
+    cv2.drawContours(out, small, -1, 255, thickness=cv2.FILLED)
     return out
 
 
