@@ -49,7 +49,7 @@ from cell.vision.cluster import (
 )
 from cell.vision.cluster_view import MAX_OUTSIDE, BlobView
 from cell.vision.geometry import silhouette, silhouettes
-from cell.vision.pose import PelletSpec, blob_axis, hough_circles, top_radius_px
+from cell.vision.pose import HOUGH_VOTES, PelletSpec, blob_axis, hough_circles, top_radius_px
 from cell.vision.segmentation import Region
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -60,7 +60,7 @@ PIECE_EDGES = 3  # longest edges of each piece of the unexplained blob, tried be
 EDGES_PER_PELLET = 2.0  # more edges tried per pellet area beyond SMALL_BLOB (dense trays)
 PAIRS_PER_PELLET = 0.5  # more edge ends refined per pellet area beyond SMALL_BLOB
 SLANT_GRID = tuple(math.radians(a) for a in (30.0, 45.0, 60.0))
-CIRCLE_VOTES = 0.55  # × the top face's radius: outline votes a circle needs (Hough)
+CIRCLE_VOTES = 0.55  # × the top face's radius: outline votes a circle needs beyond SMALL_BLOB
 SLANT_MARGIN = 0.03  # × one pellet's area: what a slant must explain beyond lying flat
 
 
@@ -72,7 +72,10 @@ class ClusterView(BlobView):
         x, y = region.bbox[:2]
         centroid = blob_axis(region.mask)[0] + [x, y]
         self.r_top = top_radius_px(cam, spec, centroid)
-        found = hough_circles(gray, region.mask, self.r_top, (x, y), CIRCLE_VOTES)
+        # in a dense tray neighbours hide half a top face's outline: fewer votes make a circle
+        dense = np.count_nonzero(self.mask) > SMALL_BLOB * self.single
+        found = hough_circles(gray, region.mask, self.r_top, (x, y),
+                              CIRCLE_VOTES if dense else HOUGH_VOTES)
         self.circles = [(u - self.off[0], v - self.off[1], rr) for u, v, rr in found]
         self._contacts: dict[tuple[object, ...], float | None] = {}
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle

@@ -101,9 +101,12 @@ def top_radius_px(cam: CameraModel, spec: PelletSpec, pixel: np.ndarray) -> floa
     return spec.diameter / 2 * cam.focal() / max(cam.depth_of(top), 1e-6)
 
 
+HOUGH_VOTES = 0.7  # × the radius: outline votes a Hough circle needs (8 at least)
+
+
 def hough_circles(
     gray: np.ndarray, mask: np.ndarray, radius_px: float, origin: tuple[int, int] = (0, 0),
-    votes: float = 0.7,
+    votes: float = HOUGH_VOTES,
 ) -> list[tuple[float, float, float]]:
     """Circles (u, v, r) of about `radius_px` inside a masked region (Hough gradient).
 
