@@ -178,9 +178,12 @@ def test_a_doubtful_target_gets_a_look_from_the_side_view_first(
     assert driver.moves[-1]["pose"] == pytest.approx(side)
     assert side[0] - main[0] == pytest.approx(cfg.camera.side_view_offset)
     assert side[1:] == pytest.approx(main[1:])
-    assert [e["kind"] for e in events] == ["look.side"]
-    assert events[0]["track"] == 7 and events[0]["state"] == "sleeping"
-    assert events[0]["view"] == "pick_area_side"
+    # the tree may already have asked perception/detect, which nobody answers here: an
+    # error event after the look's, on a slow machine; the look events are the test's
+    looks = [e for e in events if e["kind"].startswith("look.")]
+    assert [e["kind"] for e in looks] == ["look.side"]
+    assert looks[0]["track"] == 7 and looks[0]["state"] == "sleeping"
+    assert looks[0]["view"] == "pick_area_side"
 
 
 @pytest.fixture
