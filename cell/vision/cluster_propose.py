@@ -80,12 +80,6 @@ class ClusterView(BlobView):
         self._contacts: dict[tuple[object, ...], float | None] = {}
         self._standing: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # per circle
         self._registered: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
-        outlines, tree = cv2.findContours(
-            self.mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
-        )
-        # the table seen between the blob's pellets: its sides are pellets' sides
-        self.holes: list[np.ndarray] = [] if tree is None else [
-            c for c, t in zip(outlines, tree[0], strict=True) if t[3] >= 0]
 
     def edges(
         self, contours: Sequence[np.ndarray] | None = None, holes: Sequence[np.ndarray] = ()

@@ -59,10 +59,13 @@ class BlobView:
         f_px = cam.focal() / max(cam.center[2] - spec.diameter / 2, 1e-6)
         self.length_px, self.radius_px = spec.length * f_px, spec.diameter / 2 * f_px
         self.single = single_area_px(cam, spec)
-        contours, _ = cv2.findContours(
-            self.mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE
+        contours, tree = cv2.findContours(
+            self.mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
         )
         self.outline = np.vstack([np.zeros((0, 2))] + [c.reshape(-1, 2) for c in contours])
+        # the table seen between the blob's pellets: its sides are pellets' sides
+        self.holes: list[np.ndarray] = [] if tree is None else [
+            c for c, t in zip(contours, tree[0], strict=True) if t[3] >= 0]
         grid = np.indices(self.mask.shape, np.float32)
         self._xx: np.ndarray = grid[1]
         self._yy: np.ndarray = grid[0]
